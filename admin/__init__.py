@@ -1,0 +1,1 @@
+"""The admin service: users, robots, patients, care teams, robot schedules and visits."""

@@ -1,0 +1,5 @@
+"""``python -m admin`` is ``telemed admin``."""
+
+from admin.cli import main
+
+main()

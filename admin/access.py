@@ -1,0 +1,158 @@
+"""Who may see which patient data: the role rules, as queries.
+
+============  ==========================================================================
+role          may read
+============  ==========================================================================
+admin         every record (manages them); visit comments are not shown
+physician     patients in their care team, or under a live break-glass grant (flagged);
+              those patients' visits and appointments, and their own bookings
+nurse         the appointments and visits she escorts, and those patients
+robot         its own agenda only
+============  ==========================================================================
+
+A denied access to patient data is itself audited (outcome ``denied``) in its own
+transaction, since the request's own work is rolled back.
+"""
+
+from __future__ import annotations
+
+import uuid
+from dataclasses import dataclass
+
+from sqlalchemy import ColumnElement, exists, or_, select, true
+from sqlalchemy.ext.asyncio import AsyncSession
+from sqlalchemy.orm import InstrumentedAttribute
+
+from admin.api.deps import AppContext, AuditRecorder, Principal
+from shared.db import Appointment, BreakGlassGrant, CareTeamMember, Encounter, Patient, Role, utcnow
+from shared.db.audit import AuditAction, AuditOutcome
+from shared.errors import AccessDenied
+
+#: A patient id column (in a correlated query) or one patient's id.
+PatientRef = ColumnElement[uuid.UUID] | InstrumentedAttribute[uuid.UUID] | uuid.UUID
+
+
+@dataclass(frozen=True)
+class PatientGrant:
+    """Why access to one patient is allowed."""
+
+    patient_id: uuid.UUID
+    break_glass: bool = False
+    reason: str | None = None
+
+
+def in_care_team(user_id: uuid.UUID, patient: PatientRef) -> ColumnElement[bool]:
+    return exists().where(
+        CareTeamMember.patient_id == patient, CareTeamMember.practitioner_id == user_id
+    )
+
+
+def escorted_by(nurse_id: uuid.UUID, patient: PatientRef) -> ColumnElement[bool]:
+    return or_(
+        exists().where(Appointment.patient_id == patient, Appointment.nurse_id == nurse_id),
+        exists().where(Encounter.patient_id == patient, Encounter.nurse_id == nurse_id),
+    )
+
+
+def patient_filter(p: Principal) -> ColumnElement[bool]:
+    """Rows of :class:`Patient` the principal may list (break-glass never lists)."""
+    if p.role == Role.admin:
+        return true()
+    if p.role == Role.physician:
+        return in_care_team(p.id, Patient.id)
+    if p.role == Role.nurse:
+        return escorted_by(p.id, Patient.id)
+    return Patient.id.is_(None)
+
+
+def appointment_filter(p: Principal) -> ColumnElement[bool]:
+    if p.role == Role.admin:
+        return true()
+    if p.role == Role.physician:
+        return or_(
+            Appointment.practitioner_id == p.id,
+            in_care_team(p.id, Appointment.patient_id),
+        )
+    if p.role == Role.nurse:
+        return Appointment.nurse_id == p.id
+    if p.role == "robot":
+        return Appointment.robot_id == p.id
+    return Appointment.id.is_(None)
+
+
+def visit_filter(p: Principal) -> ColumnElement[bool]:
+    if p.role == Role.admin:
+        return true()
+    if p.role == Role.physician:
+        return or_(
+            Encounter.practitioner_id == p.id,
+            in_care_team(p.id, Encounter.patient_id),
+        )
+    if p.role == Role.nurse:
+        return Encounter.nurse_id == p.id
+    return Encounter.id.is_(None)
+
+
+def sees_comments(p: Principal) -> bool:
+    """Only physicians read the clinical notes of the visits they may see."""
+    return p.role == Role.physician
+
+
+async def live_break_glass(
+    db: AsyncSession, user_id: uuid.UUID, patient_id: uuid.UUID
+) -> BreakGlassGrant | None:
+    row = await db.execute(
+        select(BreakGlassGrant)
+        .where(
+            BreakGlassGrant.user_id == user_id,
+            BreakGlassGrant.patient_id == patient_id,
+            BreakGlassGrant.expires_at > utcnow(),
+        )
+        .order_by(BreakGlassGrant.expires_at.desc())
+        .limit(1)
+    )
+    return row.scalar_one_or_none()
+
+
+async def audit_denial(
+    ctx: AppContext,
+    audit: AuditRecorder,
+    action: AuditAction,
+    entity_type: str,
+    entity_id: object,
+    patient_id: uuid.UUID | None,
+) -> None:
+    """Record a refused access in a transaction of its own."""
+    async with ctx.sessions() as side:
+        recorder = AuditRecorder(side, ctx, audit.principal, audit.request_id, audit.source_ip)
+        await recorder.record(
+            action, entity_type, entity_id, patient_id=patient_id, outcome=AuditOutcome.denied
+        )
+        await side.commit()
+
+
+async def check_patient(
+    db: AsyncSession,
+    ctx: AppContext,
+    audit: AuditRecorder,
+    p: Principal,
+    patient_id: uuid.UUID,
+    action: AuditAction = AuditAction.read,
+    entity_type: str = "Patient",
+) -> PatientGrant:
+    """Allow ``p`` to reach ``patient_id``'s data or raise :class:`AccessDenied` (audited)."""
+    if p.role == Role.admin:
+        return PatientGrant(patient_id)
+    allowed = False
+    if p.role == Role.physician:
+        allowed = bool(await db.scalar(select(in_care_team(p.id, patient_id))))
+        if not allowed:
+            grant = await live_break_glass(db, p.id, patient_id)
+            if grant is not None:
+                return PatientGrant(patient_id, break_glass=True, reason=grant.reason)
+    elif p.role == Role.nurse:
+        allowed = bool(await db.scalar(select(escorted_by(p.id, patient_id))))
+    if not allowed:
+        await audit_denial(ctx, audit, action, entity_type, patient_id, patient_id)
+        raise AccessDenied("you are not on this patient's care team")
+    return PatientGrant(patient_id)

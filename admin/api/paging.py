@@ -1,0 +1,37 @@
+"""Pagination of listings: ``limit`` / ``offset`` in, :class:`~admin.schemas.Page` out."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+from fastapi import Depends, Query
+from sqlalchemy import Select, func, select
+from sqlalchemy.ext.asyncio import AsyncSession
+
+MAX_LIMIT = 200
+
+
+@dataclass(frozen=True)
+class PageParams:
+    limit: int
+    offset: int
+
+
+def _page_params(
+    limit: Annotated[int, Query(ge=1, le=MAX_LIMIT, description="page size")] = 50,
+    offset: Annotated[int, Query(ge=0, le=1_000_000, description="records to skip")] = 0,
+) -> PageParams:
+    return PageParams(limit, offset)
+
+
+PageDep = Annotated[PageParams, Depends(_page_params)]
+
+
+async def fetch_page(
+    db: AsyncSession, query: Select[Any], page: PageParams
+) -> tuple[list[Any], int]:
+    """Run ``query`` (already filtered and ordered) for one page; return rows and total."""
+    total = await db.scalar(select(func.count()).select_from(query.order_by(None).subquery()))
+    rows = (await db.execute(query.limit(page.limit).offset(page.offset))).scalars().all()
+    return list(rows), int(total or 0)

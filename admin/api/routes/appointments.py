@@ -1,0 +1,132 @@
+"""Robot bookings: schedule, reschedule, cancel, list (admins book; others read their own)."""
+
+from __future__ import annotations
+
+import uuid
+from typing import Annotated
+
+from fastapi import APIRouter, Query
+from pydantic import AwareDatetime
+from sqlalchemy import select
+
+from admin import bookings
+from admin.access import appointment_filter
+from admin.api.deps import AdminDep, AuditDep, DbDep, PrincipalDep
+from admin.api.paging import PageDep, fetch_page
+from admin.problems import problem_responses
+from admin.schemas import (
+    AppointmentBooked,
+    AppointmentCreate,
+    AppointmentPublic,
+    AppointmentUpdate,
+    Page,
+)
+from shared.db import Appointment, AppointmentStatus
+from shared.db.audit import AuditAction
+from shared.errors import NotFoundError
+
+router = APIRouter(
+    prefix="/appointments", tags=["appointments"], responses=problem_responses(401, 403, 422)
+)
+
+
+def _booked(appt: Appointment, warnings: list[bookings.BookingWarning]) -> AppointmentBooked:
+    return AppointmentBooked(
+        **AppointmentPublic.model_validate(appt).model_dump(), warnings=warnings
+    )
+
+
+@router.post(
+    "", status_code=201, response_model=AppointmentBooked, responses=problem_responses(409)
+)
+async def book_appointment(
+    body: AppointmentCreate, db: DbDep, _: AdminDep, audit: AuditDep
+) -> AppointmentBooked:
+    """Book a robot. 409 names the booking it collides with; a physician or nurse already
+    booked then is reported in ``warnings``."""
+    appt, warnings = await bookings.book(db, body)
+    await audit.record(
+        AuditAction.create,
+        "Appointment",
+        appt.id,
+        patient_id=appt.patient_id,
+        detail={"warnings": [w.code for w in warnings]} if warnings else None,
+    )
+    await db.commit()
+    return _booked(appt, warnings)
+
+
+@router.get("", response_model=Page[AppointmentPublic])
+async def list_appointments(
+    db: DbDep,
+    principal: PrincipalDep,
+    audit: AuditDep,
+    page: PageDep,
+    robot_id: uuid.UUID | None = None,
+    patient_id: uuid.UUID | None = None,
+    practitioner_id: uuid.UUID | None = None,
+    nurse_id: uuid.UUID | None = None,
+    status: AppointmentStatus | None = None,
+    starts_after: Annotated[AwareDatetime | None, Query(alias="from")] = None,
+    ends_before: Annotated[AwareDatetime | None, Query(alias="to")] = None,
+) -> Page[AppointmentPublic]:
+    """Bookings the caller may see, in time order, filtered."""
+    query = select(Appointment).where(appointment_filter(principal))
+    for column, value in (
+        (Appointment.robot_id, robot_id),
+        (Appointment.patient_id, patient_id),
+        (Appointment.practitioner_id, practitioner_id),
+        (Appointment.nurse_id, nurse_id),
+        (Appointment.status, status),
+    ):
+        if value is not None:
+            query = query.where(column == value)
+    if starts_after is not None:
+        query = query.where(Appointment.ends_at > starts_after)
+    if ends_before is not None:
+        query = query.where(Appointment.starts_at < ends_before)
+    query = query.order_by(Appointment.starts_at, Appointment.id)
+    rows, total = await fetch_page(db, query, page)
+    await audit.record(
+        AuditAction.read, "Appointment", None, patient_id=patient_id, detail={"count": len(rows)}
+    )
+    await db.commit()
+    return Page[AppointmentPublic](
+        items=[AppointmentPublic.model_validate(r) for r in rows],
+        total=total,
+        limit=page.limit,
+        offset=page.offset,
+    )
+
+
+@router.get("/{appointment_id}", response_model=AppointmentPublic, responses=problem_responses(404))
+async def read_appointment(
+    appointment_id: uuid.UUID, db: DbDep, principal: PrincipalDep, audit: AuditDep
+) -> Appointment:
+    appt = await db.scalar(
+        select(Appointment).where(Appointment.id == appointment_id, appointment_filter(principal))
+    )
+    if appt is None:
+        raise NotFoundError("no such appointment among those you may see")
+    await audit.record(AuditAction.read, "Appointment", appt.id, patient_id=appt.patient_id)
+    await db.commit()
+    return appt
+
+
+@router.patch(
+    "/{appointment_id}", response_model=AppointmentBooked, responses=problem_responses(404, 409)
+)
+async def update_appointment(
+    appointment_id: uuid.UUID, body: AppointmentUpdate, db: DbDep, _: AdminDep, audit: AuditDep
+) -> AppointmentBooked:
+    """Reschedule, reassign, or change status (``cancelled`` frees the robot)."""
+    appt, warnings = await bookings.reschedule(db, appointment_id, body)
+    await audit.record(
+        AuditAction.update,
+        "Appointment",
+        appt.id,
+        patient_id=appt.patient_id,
+        detail={"fields": sorted(body.model_dump(exclude_unset=True))},
+    )
+    await db.commit()
+    return _booked(appt, warnings)

@@ -1,0 +1,137 @@
+"""Sign-in: OAuth2 token endpoint (password, client credentials, refresh), refresh, logout."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Form
+from sqlalchemy import select
+
+from admin import signin
+from admin.api.deps import (
+    ROBOT_ROLE,
+    AnonymousAuditDep,
+    AuditDep,
+    CtxDep,
+    DbDep,
+    Principal,
+    PrincipalDep,
+)
+from admin.problems import problem_responses
+from admin.schemas import Me, RefreshRequest, TokenPair
+from shared.db import Robot, SubjectKind, User
+from shared.db.audit import AuditAction, AuditOutcome
+from shared.errors import AuthenticationError
+
+router = APIRouter(prefix="/auth", tags=["auth"])
+
+FormStr = Annotated[str | None, Form(max_length=256)]
+
+
+class InvalidClient(AuthenticationError):
+    def __init__(self) -> None:
+        super().__init__("client authentication failed", error="invalid_client")
+
+
+@router.post("/token", response_model=TokenPair, responses=problem_responses(400, 401, 422))
+async def token(
+    db: DbDep,
+    ctx: CtxDep,
+    audit: AnonymousAuditDep,
+    grant_type: Annotated[Literal["password", "client_credentials", "refresh_token"], Form()],
+    username: FormStr = None,
+    password: FormStr = None,
+    client_id: FormStr = None,
+    client_secret: FormStr = None,
+    refresh_token: FormStr = None,
+) -> TokenPair:
+    """Obtain tokens (RFC 6749): staff by password, robots by client credentials."""
+    if grant_type == "refresh_token":
+        return await _refresh(db, ctx, refresh_token or "")
+    if grant_type == "password":
+        user = await db.scalar(select(User).where(User.username == (username or "")))
+        ok = ctx.passwords.verify(user.password_hash if user else None, password or "")
+        if user is None or not ok or not user.active:
+            await audit.record(
+                AuditAction.execute,
+                "Session",
+                outcome=AuditOutcome.failure,
+                detail={"grant": "password", "username": username},
+            )
+            await db.commit()
+            raise signin.InvalidGrant("wrong username or password, or account deactivated")
+        pair = await signin.issue(
+            db,
+            ctx.settings,
+            ctx.keys,
+            kind=SubjectKind.user,
+            subject_id=user.id,
+            role=user.role.value,
+        )
+        audit.principal = Principal(SubjectKind.user.value, user.id, user.role.value)
+    else:
+        robot = await db.scalar(select(Robot).where(Robot.serial_number == (client_id or "")))
+        ok = ctx.passwords.verify(robot.secret_hash if robot else None, client_secret or "")
+        if robot is None or not ok or not robot.active:
+            await audit.record(
+                AuditAction.execute,
+                "Session",
+                outcome=AuditOutcome.failure,
+                detail={"grant": "client_credentials", "client_id": client_id},
+            )
+            await db.commit()
+            raise InvalidClient()
+        pair = await signin.issue(
+            db, ctx.settings, ctx.keys, kind=SubjectKind.robot, subject_id=robot.id, role=ROBOT_ROLE
+        )
+        audit.principal = Principal(SubjectKind.robot.value, robot.id, ROBOT_ROLE)
+    await audit.record(AuditAction.execute, "Session", detail={"grant": grant_type})
+    await db.commit()
+    return pair
+
+
+async def _refresh(db: DbDep, ctx: CtxDep, token_value: str) -> TokenPair:
+    row = await signin.redeem(db, token_value)
+    if row.subject_kind == SubjectKind.robot:
+        robot = await db.get(Robot, row.subject_id)
+        active, role = (robot is not None and robot.active), ROBOT_ROLE
+    else:
+        user = await db.get(User, row.subject_id)
+        active, role = (user is not None and user.active), (user.role.value if user else "")
+    if not active:
+        raise signin.InvalidGrant("account deactivated")
+    pair = await signin.issue(
+        db,
+        ctx.settings,
+        ctx.keys,
+        kind=row.subject_kind,
+        subject_id=row.subject_id,
+        role=role,
+        family_id=row.family_id,
+        absolute_expires_at=row.absolute_expires_at,
+    )
+    await db.commit()
+    return pair
+
+
+@router.post("/refresh", response_model=TokenPair, responses=problem_responses(400, 422))
+async def refresh(body: RefreshRequest, db: DbDep, ctx: CtxDep) -> TokenPair:
+    """Rotate a refresh token (JSON body) and get a new access token."""
+    return await _refresh(db, ctx, body.refresh_token)
+
+
+@router.post("/logout", status_code=204, responses=problem_responses(400, 401, 422))
+async def logout(body: RefreshRequest, db: DbDep, audit: AuditDep) -> None:
+    """End the sign-in that ``refresh_token`` belongs to."""
+    row = await signin.redeem(db, body.refresh_token)
+    if row.subject_id != (audit.principal.id if audit.principal else None):
+        raise signin.InvalidGrant("refresh token belongs to another sign-in")
+    await signin.revoke_family(db, row.family_id)
+    await audit.record(AuditAction.execute, "Session", detail={"logout": True})
+    await db.commit()
+
+
+@router.get("/me", response_model=Me, responses=problem_responses(401))
+async def me(principal: PrincipalDep) -> Me:
+    """Who the access token belongs to."""
+    return Me(kind=principal.kind, id=principal.id, role=principal.role)

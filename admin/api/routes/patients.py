@@ -1,0 +1,277 @@
+"""Patients: records, care team assignment, visits, and emergency (break-glass) access."""
+
+from __future__ import annotations
+
+import uuid
+from datetime import timedelta
+from typing import Annotated
+
+from fastapi import APIRouter, Query
+from sqlalchemy import delete, or_, select
+from sqlalchemy.exc import IntegrityError
+
+from admin.access import check_patient, patient_filter, sees_comments, visit_filter
+from admin.api.deps import AdminDep, AuditDep, CtxDep, DbDep, PrincipalDep, require
+from admin.api.paging import PageDep, fetch_page
+from admin.problems import problem_responses
+from admin.schemas import (
+    BreakGlassPublic,
+    BreakGlassRequest,
+    CareTeamAssign,
+    CareTeamPublic,
+    Page,
+    PatientCreate,
+    PatientPublic,
+    PatientUpdate,
+    VisitPublic,
+)
+from admin.visits import visit_public
+from shared.db import BreakGlassGrant, CareTeamMember, Encounter, Patient, Role, User, utcnow
+from shared.db.audit import AuditAction
+from shared.errors import ConflictError, NotFoundError, RuleViolation
+
+router = APIRouter(
+    prefix="/patients", tags=["patients"], responses=problem_responses(401, 403, 422)
+)
+
+
+@router.post("", status_code=201, response_model=PatientPublic, responses=problem_responses(409))
+async def create_patient(body: PatientCreate, db: DbDep, _: AdminDep, audit: AuditDep) -> Patient:
+    patient = Patient(id=uuid.uuid4(), **body.model_dump())
+    db.add(patient)
+    try:
+        await db.flush()
+    except IntegrityError as exc:
+        raise ConflictError("a patient with this identifier exists", field="identifier") from exc
+    await audit.record(AuditAction.create, "Patient", patient.id, patient_id=patient.id)
+    await db.commit()
+    return patient
+
+
+@router.get("", response_model=Page[PatientPublic])
+async def list_patients(
+    db: DbDep,
+    principal: PrincipalDep,
+    audit: AuditDep,
+    page: PageDep,
+    identifier: Annotated[str | None, Query(max_length=64)] = None,
+    q: Annotated[str | None, Query(max_length=100, description="name contains")] = None,
+    active: bool | None = None,
+) -> Page[PatientPublic]:
+    """Patients the caller may see: all for admins, the care team's for physicians."""
+    query = (
+        select(Patient)
+        .where(patient_filter(principal))
+        .order_by(Patient.family_name, Patient.given_name, Patient.id)
+    )
+    if identifier is not None:
+        query = query.where(Patient.identifier == identifier)
+    if active is not None:
+        query = query.where(Patient.active == active)
+    if q:
+        pattern = f"%{q}%"
+        query = query.where(
+            or_(Patient.family_name.ilike(pattern), Patient.given_name.ilike(pattern))
+        )
+    rows, total = await fetch_page(db, query, page)
+    await audit.record(
+        AuditAction.read,
+        "Patient",
+        None,
+        detail={"count": len(rows), "patient_ids": [str(r.id) for r in rows]},
+    )
+    await db.commit()
+    return Page[PatientPublic](
+        items=[PatientPublic.model_validate(r) for r in rows],
+        total=total,
+        limit=page.limit,
+        offset=page.offset,
+    )
+
+
+async def _get(db: DbDep, patient_id: uuid.UUID) -> Patient:
+    patient = await db.get(Patient, patient_id)
+    if patient is None:
+        raise NotFoundError("no such patient")
+    return patient
+
+
+@router.get("/{patient_id}", response_model=PatientPublic, responses=problem_responses(404))
+async def read_patient(
+    patient_id: uuid.UUID, db: DbDep, ctx: CtxDep, principal: PrincipalDep, audit: AuditDep
+) -> Patient:
+    grant = await check_patient(db, ctx, audit, principal, patient_id)
+    patient = await _get(db, patient_id)
+    await audit.record(
+        AuditAction.read,
+        "Patient",
+        patient.id,
+        patient_id=patient.id,
+        break_glass=grant.break_glass,
+        reason=grant.reason,
+    )
+    await db.commit()
+    return patient
+
+
+@router.patch("/{patient_id}", response_model=PatientPublic, responses=problem_responses(404))
+async def update_patient(
+    patient_id: uuid.UUID, body: PatientUpdate, db: DbDep, _: AdminDep, audit: AuditDep
+) -> Patient:
+    """Change demographics; ``active: false`` deactivates the record (nothing is deleted)."""
+    patient = await _get(db, patient_id)
+    changes = body.model_dump(exclude_unset=True)
+    for key, value in changes.items():
+        if value is None and key in ("family_name", "given_name", "gender", "active"):
+            raise RuleViolation(f"{key} cannot be null", field=key)
+        setattr(patient, key, value)
+    await audit.record(
+        AuditAction.update,
+        "Patient",
+        patient.id,
+        patient_id=patient.id,
+        detail={"fields": sorted(changes)},
+    )
+    await db.commit()
+    return patient
+
+
+@router.get(
+    "/{patient_id}/visits", response_model=Page[VisitPublic], responses=problem_responses(404)
+)
+async def patient_visits(
+    patient_id: uuid.UUID,
+    db: DbDep,
+    ctx: CtxDep,
+    principal: PrincipalDep,
+    audit: AuditDep,
+    page: PageDep,
+) -> Page[VisitPublic]:
+    """A patient's visits, newest first."""
+    grant = await check_patient(db, ctx, audit, principal, patient_id, entity_type="Encounter")
+    await _get(db, patient_id)
+    query = select(Encounter).where(Encounter.patient_id == patient_id)
+    if not grant.break_glass:
+        query = query.where(visit_filter(principal))
+    query = query.order_by(Encounter.period_start.desc(), Encounter.id)
+    rows, total = await fetch_page(db, query, page)
+    await audit.record(
+        AuditAction.read,
+        "Encounter",
+        None,
+        patient_id=patient_id,
+        break_glass=grant.break_glass,
+        reason=grant.reason,
+        detail={"count": len(rows)},
+    )
+    await db.commit()
+    show = sees_comments(principal)
+    return Page[VisitPublic](
+        items=[visit_public(r, show) for r in rows],
+        total=total,
+        limit=page.limit,
+        offset=page.offset,
+    )
+
+
+@router.get(
+    "/{patient_id}/care-team", response_model=list[CareTeamPublic], responses=problem_responses(404)
+)
+async def care_team(patient_id: uuid.UUID, db: DbDep, _: AdminDep) -> list[CareTeamMember]:
+    await _get(db, patient_id)
+    rows = await db.execute(
+        select(CareTeamMember)
+        .where(CareTeamMember.patient_id == patient_id)
+        .order_by(CareTeamMember.assigned_at)
+    )
+    return list(rows.scalars().all())
+
+
+@router.post(
+    "/{patient_id}/care-team",
+    status_code=201,
+    response_model=CareTeamPublic,
+    responses=problem_responses(404, 409),
+)
+async def assign_physician(
+    patient_id: uuid.UUID, body: CareTeamAssign, db: DbDep, _: AdminDep, audit: AuditDep
+) -> CareTeamMember:
+    """Assign a physician to treat the patient."""
+    await _get(db, patient_id)
+    physician = await db.get(User, body.practitioner_id)
+    if physician is None or physician.role != Role.physician or not physician.active:
+        raise RuleViolation(
+            "practitioner_id does not name an active physician", field="practitioner_id"
+        )
+    member = CareTeamMember(
+        patient_id=patient_id, practitioner_id=physician.id, assigned_at=utcnow()
+    )
+    db.add(member)
+    try:
+        await db.flush()
+    except IntegrityError as exc:
+        raise ConflictError("the physician is on this care team already") from exc
+    await audit.record(AuditAction.create, "CareTeam", physician.id, patient_id=patient_id)
+    await db.commit()
+    return member
+
+
+@router.delete(
+    "/{patient_id}/care-team/{practitioner_id}", status_code=204, responses=problem_responses(404)
+)
+async def unassign_physician(
+    patient_id: uuid.UUID, practitioner_id: uuid.UUID, db: DbDep, _: AdminDep, audit: AuditDep
+) -> None:
+    result = await db.execute(
+        delete(CareTeamMember).where(
+            CareTeamMember.patient_id == patient_id,
+            CareTeamMember.practitioner_id == practitioner_id,
+        )
+    )
+    if not getattr(result, "rowcount", 0):
+        raise NotFoundError("the physician is not on this care team")
+    await audit.record(AuditAction.delete, "CareTeam", practitioner_id, patient_id=patient_id)
+    await db.commit()
+
+
+@router.post(
+    "/{patient_id}/break-glass",
+    status_code=201,
+    response_model=BreakGlassPublic,
+    responses=problem_responses(404),
+)
+async def break_glass(
+    patient_id: uuid.UUID,
+    body: BreakGlassRequest,
+    db: DbDep,
+    ctx: CtxDep,
+    audit: AuditDep,
+    principal: Annotated[object, require(Role.physician)],
+) -> BreakGlassGrant:
+    """Emergency access to a patient outside the caller's care team.
+
+    Needs a reason (10+ characters); lasts ``break_glass_ttl_s``; the grant and every access
+    under it are flagged ``break_glass`` in the audit trail for review.
+    """
+    await _get(db, patient_id)
+    assert audit.principal is not None
+    now = utcnow()
+    grant = BreakGlassGrant(
+        id=uuid.uuid4(),
+        user_id=audit.principal.id,
+        patient_id=patient_id,
+        reason=body.reason,
+        granted_at=now,
+        expires_at=now + timedelta(seconds=ctx.settings.break_glass_ttl_s),
+    )
+    db.add(grant)
+    await audit.record(
+        AuditAction.execute,
+        "BreakGlass",
+        grant.id,
+        patient_id=patient_id,
+        break_glass=True,
+        reason=body.reason,
+    )
+    await db.commit()
+    return grant

@@ -1,0 +1,162 @@
+"""Visits (FHIR Encounter): record, list, read, and the physician's comments."""
+
+from __future__ import annotations
+
+import uuid
+from typing import Annotated
+
+from fastapi import APIRouter, Query
+from pydantic import AwareDatetime
+from sqlalchemy import select
+
+from admin.access import check_patient, sees_comments, visit_filter
+from admin.api.deps import AdminDep, AuditDep, CtxDep, DbDep, PrincipalDep
+from admin.api.paging import PageDep, fetch_page
+from admin.problems import problem_responses
+from admin.schemas import Page, VisitCreate, VisitPublic, VisitUpdate
+from admin.visits import visit_public
+from shared.db import Appointment, Encounter, EncounterStatus, Patient, Robot, Role, User
+from shared.db.audit import AuditAction
+from shared.errors import AccessDenied, NotFoundError, RuleViolation
+
+router = APIRouter(prefix="/visits", tags=["visits"], responses=problem_responses(401, 403, 422))
+
+
+@router.post("", status_code=201, response_model=VisitPublic)
+async def create_visit(
+    body: VisitCreate, db: DbDep, principal: AdminDep, audit: AuditDep
+) -> VisitPublic:
+    """Record a visit (from an appointment or unscheduled)."""
+    checks = (
+        ("robot_id", Robot, None),
+        ("patient_id", Patient, None),
+        ("practitioner_id", User, Role.physician),
+        ("nurse_id", User, Role.nurse),
+    )
+    for field, model, role in checks:
+        row = await db.get(model, getattr(body, field))
+        if row is None or (role is not None and row.role != role):
+            what = role.value if role else model.__name__.lower()
+            raise RuleViolation(f"{field} does not name a {what}", field=field)
+    if body.appointment_id is not None:
+        appt = await db.get(Appointment, body.appointment_id)
+        if appt is None or appt.patient_id != body.patient_id:
+            raise RuleViolation(
+                "appointment_id does not name this patient's appointment", field="appointment_id"
+            )
+    visit = Encounter(id=uuid.uuid4(), **body.model_dump())
+    db.add(visit)
+    await db.flush()
+    await audit.record(AuditAction.create, "Encounter", visit.id, patient_id=visit.patient_id)
+    await db.commit()
+    return visit_public(visit, sees_comments(principal))
+
+
+@router.get("", response_model=Page[VisitPublic])
+async def list_visits(
+    db: DbDep,
+    principal: PrincipalDep,
+    audit: AuditDep,
+    page: PageDep,
+    patient_id: uuid.UUID | None = None,
+    robot_id: uuid.UUID | None = None,
+    practitioner_id: uuid.UUID | None = None,
+    nurse_id: uuid.UUID | None = None,
+    status: EncounterStatus | None = None,
+    starts_after: Annotated[AwareDatetime | None, Query(alias="from")] = None,
+    ends_before: Annotated[AwareDatetime | None, Query(alias="to")] = None,
+) -> Page[VisitPublic]:
+    """Visits the caller may see, newest first: a nurse sees those she escorts."""
+    query = select(Encounter).where(visit_filter(principal))
+    for column, value in (
+        (Encounter.patient_id, patient_id),
+        (Encounter.robot_id, robot_id),
+        (Encounter.practitioner_id, practitioner_id),
+        (Encounter.nurse_id, nurse_id),
+        (Encounter.status, status),
+    ):
+        if value is not None:
+            query = query.where(column == value)
+    if starts_after is not None:
+        query = query.where(Encounter.period_start >= starts_after)
+    if ends_before is not None:
+        query = query.where(Encounter.period_start < ends_before)
+    query = query.order_by(Encounter.period_start.desc(), Encounter.id)
+    rows, total = await fetch_page(db, query, page)
+    await audit.record(
+        AuditAction.read, "Encounter", None, patient_id=patient_id, detail={"count": len(rows)}
+    )
+    await db.commit()
+    show = sees_comments(principal)
+    return Page[VisitPublic](
+        items=[visit_public(r, show) for r in rows],
+        total=total,
+        limit=page.limit,
+        offset=page.offset,
+    )
+
+
+async def _visible(
+    db: DbDep, ctx: CtxDep, principal: PrincipalDep, audit: AuditDep, visit_id: uuid.UUID
+) -> tuple[Encounter, bool]:
+    visit = await db.scalar(
+        select(Encounter).where(Encounter.id == visit_id, visit_filter(principal))
+    )
+    if visit is not None:
+        return visit, False
+    if principal.role == Role.physician:  # maybe under a break-glass grant
+        visit = await db.get(Encounter, visit_id)
+        if visit is not None:
+            grant = await check_patient(
+                db, ctx, audit, principal, visit.patient_id, entity_type="Encounter"
+            )
+            return visit, grant.break_glass
+    raise NotFoundError("no such visit among those you may see")
+
+
+@router.get("/{visit_id}", response_model=VisitPublic, responses=problem_responses(404))
+async def read_visit(
+    visit_id: uuid.UUID, db: DbDep, ctx: CtxDep, principal: PrincipalDep, audit: AuditDep
+) -> VisitPublic:
+    visit, flagged = await _visible(db, ctx, principal, audit, visit_id)
+    await audit.record(
+        AuditAction.read, "Encounter", visit.id, patient_id=visit.patient_id, break_glass=flagged
+    )
+    await db.commit()
+    return visit_public(visit, sees_comments(principal))
+
+
+@router.patch("/{visit_id}", response_model=VisitPublic, responses=problem_responses(404))
+async def update_visit(
+    visit_id: uuid.UUID,
+    body: VisitUpdate,
+    db: DbDep,
+    ctx: CtxDep,
+    principal: PrincipalDep,
+    audit: AuditDep,
+) -> VisitPublic:
+    """Physicians write ``comments``; admins change status, start and duration."""
+    changes = body.model_dump(exclude_unset=True)
+    if principal.role == Role.physician:
+        if set(changes) - {"comments"}:
+            raise AccessDenied("physicians change only the comments of a visit")
+    elif principal.role == Role.admin:
+        if "comments" in changes:
+            raise AccessDenied("only physicians write visit comments")
+    else:
+        raise AccessDenied("this operation needs the role admin or physician")
+    visit, flagged = await _visible(db, ctx, principal, audit, visit_id)
+    for key, value in changes.items():
+        if value is None and key in ("status", "period_start"):
+            raise RuleViolation(f"{key} cannot be null", field=key)
+        setattr(visit, key, value)
+    await audit.record(
+        AuditAction.update,
+        "Encounter",
+        visit.id,
+        patient_id=visit.patient_id,
+        break_glass=flagged,
+        detail={"fields": sorted(changes)},
+    )
+    await db.commit()
+    return visit_public(visit, sees_comments(principal))

@@ -1,0 +1,316 @@
+"""``telemed admin``: initialise, serve, verify the audit trail, and script the records.
+
+Scripting commands sign in as ``--user`` (default ``admin``) with the password in
+``TELEMED_ADMIN_PASSWORD`` and print JSON on standard output.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import secrets
+import sys
+from collections.abc import Awaitable, Callable
+from datetime import datetime
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from admin.client import AdminClient, connect
+from admin.config import AdminSettings
+from shared.db import Role
+from shared.errors import AuditChainError, ConfigurationError
+
+app = typer.Typer(
+    help="The admin service: users, robots, patients, schedules.", no_args_is_help=True
+)
+audit_app = typer.Typer(help="The tamper-evident audit trail.", no_args_is_help=True)
+user_app = typer.Typer(help="Staff accounts.", no_args_is_help=True)
+robot_app = typer.Typer(help="Robots.", no_args_is_help=True)
+patient_app = typer.Typer(help="Patients.", no_args_is_help=True)
+schedule_app = typer.Typer(help="Robot bookings.", no_args_is_help=True)
+for sub, name in (
+    (audit_app, "audit"),
+    (user_app, "user"),
+    (robot_app, "robot"),
+    (patient_app, "patient"),
+    (schedule_app, "schedule"),
+):
+    app.add_typer(sub, name=name)
+
+Workdir = Annotated[Path, typer.Option(help="embedded data folder", envvar="TELEMED_WORKDIR")]
+Url = Annotated[str | None, typer.Option(help="a running service (default: in-process)")]
+User = Annotated[str, typer.Option("--user", help="admin account to sign in as")]
+DEFAULT_WORKDIR = Path("telemed-data")
+
+
+def _settings(workdir: Path, **overrides: Any) -> AdminSettings:
+    return AdminSettings(workdir=workdir, **{k: v for k, v in overrides.items() if v is not None})
+
+
+def _print(obj: Any) -> None:
+    print(json.dumps(obj, indent=2, default=str))
+
+
+@app.command()
+def init(
+    workdir: Workdir = DEFAULT_WORKDIR,
+    username: Annotated[str, typer.Option(help="first admin's username")] = "admin",
+) -> None:
+    """Create the database, keys, TLS material and the first admin (never prompts)."""
+    from admin.setup import initialise
+
+    password = os.environ.get("TELEMED_ADMIN_PASSWORD")
+    generated = password is None
+    if generated:
+        password = secrets.token_urlsafe(18)
+    assert password is not None
+    created = asyncio.run(initialise(_settings(workdir), username, password))
+    result: dict[str, Any] = {
+        "workdir": str(workdir.resolve()),
+        "admin": username,
+        "admin_created": created,
+    }
+    if created and generated:
+        result["admin_password"] = password  # printed once; stored only as an argon2 hash
+    _print(result)
+
+
+@app.command()
+def serve(
+    workdir: Workdir = DEFAULT_WORKDIR,
+    host: Annotated[str | None, typer.Option(help="listen address")] = None,
+    port: Annotated[int | None, typer.Option(help="listen port")] = None,
+    tls: Annotated[bool | None, typer.Option("--tls/--no-tls", help="serve HTTPS")] = None,
+) -> None:
+    """Serve the admin API (HTTPS with the local CA unless certificates are configured)."""
+    import logging
+
+    import uvicorn
+
+    from admin.app import create_app
+    from shared.security.tls import ensure_local_tls
+
+    settings = _settings(workdir, host=host, port=port, tls=tls)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    ssl: dict[str, str] = {}
+    if settings.tls:
+        if settings.tls_cert_file and settings.tls_key_file:
+            ssl = {
+                "ssl_certfile": str(settings.tls_cert_file),
+                "ssl_keyfile": str(settings.tls_key_file),
+            }
+        else:
+            files = ensure_local_tls(settings.tls_dir, (settings.host,))
+            ssl = {"ssl_certfile": str(files.cert), "ssl_keyfile": str(files.key)}
+    uvicorn.run(
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        log_level="info",
+        access_log=False,
+        **ssl,
+    )  # type: ignore[arg-type]
+
+
+@audit_app.command("verify")
+def audit_verify(workdir: Workdir = DEFAULT_WORKDIR) -> None:
+    """Check the whole audit chain; exit status 3 when it was tampered with."""
+    from admin.setup import verify_audit_trail
+
+    report = asyncio.run(verify_audit_trail(_settings(workdir)))
+    _print(
+        {
+            "ok": report.ok,
+            "entries": report.entries,
+            "head_seq": report.head_seq,
+            "head_mac": report.head_mac,
+            "problems": report.problems,
+        }
+    )
+    if not report.ok:
+        raise AuditChainError(f"audit trail broken: {len(report.problems)} problem(s)")
+
+
+def _run(
+    workdir: Path, url: str | None, user: str, action: Callable[[AdminClient], Awaitable[Any]]
+) -> None:
+    password = os.environ.get("TELEMED_ADMIN_PASSWORD")
+    if not password:
+        raise ConfigurationError("set TELEMED_ADMIN_PASSWORD to the admin's password")
+
+    async def go() -> Any:
+        ca = _settings(workdir).tls_dir / "ca.pem"
+        async with connect(workdir, url, ca if ca.exists() else None) as client:
+            await client.login(user, password)
+            return await action(client)
+
+    _print(asyncio.run(go()))
+
+
+@user_app.command("add")
+def user_add(
+    username: str,
+    role: Annotated[Role, typer.Option(help="admin, physician or nurse")],
+    name: Annotated[str, typer.Option(help="display name")],
+    workdir: Workdir = DEFAULT_WORKDIR,
+    url: Url = None,
+    user: User = "admin",
+) -> None:
+    """Create an account; its password comes from TELEMED_NEW_PASSWORD or is generated."""
+    new_password = os.environ.get("TELEMED_NEW_PASSWORD") or secrets.token_urlsafe(18)
+
+    async def act(c: AdminClient) -> Any:
+        out = await c.call(
+            "POST",
+            "/users",
+            json={
+                "username": username,
+                "role": role.value,
+                "display_name": name,
+                "password": new_password,
+            },
+        )
+        if "TELEMED_NEW_PASSWORD" not in os.environ:
+            out["password"] = new_password
+        return out
+
+    _run(workdir, url, user, act)
+
+
+@user_app.command("list")
+def user_list(
+    role: Annotated[Role | None, typer.Option()] = None,
+    workdir: Workdir = DEFAULT_WORKDIR,
+    url: Url = None,
+    user: User = "admin",
+) -> None:
+    params = {"role": role.value} if role else {}
+    _run(workdir, url, user, lambda c: c.call("GET", "/users", params=params))
+
+
+@user_app.command("deactivate")
+def user_deactivate(
+    user_id: str, workdir: Workdir = DEFAULT_WORKDIR, url: Url = None, user: User = "admin"
+) -> None:
+    _run(workdir, url, user, lambda c: c.call("PATCH", f"/users/{user_id}", json={"active": False}))
+
+
+@robot_app.command("add")
+def robot_add(
+    serial_number: str,
+    name: Annotated[str, typer.Option(help="display name")],
+    location: Annotated[str | None, typer.Option()] = None,
+    workdir: Workdir = DEFAULT_WORKDIR,
+    url: Url = None,
+    user: User = "admin",
+) -> None:
+    """Enrol a robot; prints its client secret and device key once."""
+    body = {"serial_number": serial_number, "display_name": name, "location": location}
+    _run(workdir, url, user, lambda c: c.call("POST", "/robots", json=body))
+
+
+@robot_app.command("list")
+def robot_list(workdir: Workdir = DEFAULT_WORKDIR, url: Url = None, user: User = "admin") -> None:
+    _run(workdir, url, user, lambda c: c.call("GET", "/robots"))
+
+
+@robot_app.command("agenda")
+def robot_agenda(
+    robot_id: str, workdir: Workdir = DEFAULT_WORKDIR, url: Url = None, user: User = "admin"
+) -> None:
+    _run(workdir, url, user, lambda c: c.call("GET", f"/robots/{robot_id}/agenda"))
+
+
+@patient_app.command("add")
+def patient_add(
+    identifier: str,
+    family: Annotated[str, typer.Option(help="family name")],
+    given: Annotated[str, typer.Option(help="given name")],
+    birth_date: Annotated[str | None, typer.Option(help="YYYY-MM-DD")] = None,
+    workdir: Workdir = DEFAULT_WORKDIR,
+    url: Url = None,
+    user: User = "admin",
+) -> None:
+    body = {
+        "identifier": identifier,
+        "family_name": family,
+        "given_name": given,
+        "birth_date": birth_date,
+    }
+    _run(workdir, url, user, lambda c: c.call("POST", "/patients", json=body))
+
+
+@patient_app.command("list")
+def patient_list(workdir: Workdir = DEFAULT_WORKDIR, url: Url = None, user: User = "admin") -> None:
+    _run(workdir, url, user, lambda c: c.call("GET", "/patients"))
+
+
+@patient_app.command("assign")
+def patient_assign(
+    patient_id: str,
+    practitioner_id: str,
+    workdir: Workdir = DEFAULT_WORKDIR,
+    url: Url = None,
+    user: User = "admin",
+) -> None:
+    """Put a physician on a patient's care team."""
+    _run(
+        workdir,
+        url,
+        user,
+        lambda c: c.call(
+            "POST", f"/patients/{patient_id}/care-team", json={"practitioner_id": practitioner_id}
+        ),
+    )
+
+
+@schedule_app.command("add")
+def schedule_add(
+    robot: Annotated[str, typer.Option(help="robot id")],
+    patient: Annotated[str, typer.Option(help="patient id")],
+    physician: Annotated[str, typer.Option(help="physician's user id")],
+    nurse: Annotated[str, typer.Option(help="nurse's user id")],
+    start: Annotated[
+        datetime,
+        typer.Option(help="start, with offset (RFC 3339)", formats=["%Y-%m-%dT%H:%M:%S%z"]),
+    ],
+    end: Annotated[
+        datetime, typer.Option(help="end, with offset (RFC 3339)", formats=["%Y-%m-%dT%H:%M:%S%z"])
+    ],
+    workdir: Workdir = DEFAULT_WORKDIR,
+    url: Url = None,
+    user: User = "admin",
+) -> None:
+    """Book a robot for a visit (refused when the robot is booked then)."""
+    body = {
+        "robot_id": robot,
+        "patient_id": patient,
+        "practitioner_id": physician,
+        "nurse_id": nurse,
+        "starts_at": start.isoformat(),
+        "ends_at": end.isoformat(),
+    }
+    _run(workdir, url, user, lambda c: c.call("POST", "/appointments", json=body))
+
+
+@schedule_app.command("list")
+def schedule_list(
+    robot: Annotated[str | None, typer.Option(help="robot id")] = None,
+    workdir: Workdir = DEFAULT_WORKDIR,
+    url: Url = None,
+    user: User = "admin",
+) -> None:
+    params = {"robot_id": robot} if robot else {}
+    _run(workdir, url, user, lambda c: c.call("GET", "/appointments", params=params))
+
+
+def main() -> None:
+    """``python -m admin``: the ``admin`` command group alone."""
+    from shared.cli import app as root
+    from shared.cli import main as root_main
+
+    del root
+    root_main(["admin", *sys.argv[1:]])

@@ -1,0 +1,61 @@
+"""Settings of the admin service (``TELEMED_ADMIN_*`` environment variables or ``.env``)."""
+
+from __future__ import annotations
+
+from datetime import timedelta
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import SettingsConfigDict
+
+from shared.config import ServiceSettings
+from shared.security.passwords import PasswordPolicy
+
+
+class AdminSettings(ServiceSettings):
+    """The admin web API's options.
+
+    Attributes
+    ----------
+    tls : bool
+        Serve HTTPS (default). With no ``tls_cert_file`` a local CA and server certificate are
+        generated under ``<workdir>/tls``; production names the hospital's files.
+    access_token_ttl_s : int
+        Lifetime of an access token, seconds.
+    refresh_idle_s : int
+        Automatic logoff: a sign-in unused this long (seconds) ends.
+    refresh_absolute_s : int
+        A sign-in ends this long (seconds) after the password was given, used or not.
+    break_glass_ttl_s : int
+        Lifetime of an emergency access grant, seconds.
+    argon2_time_cost, argon2_memory_kib, argon2_parallelism : int
+        Password hashing cost.
+    """
+
+    model_config = SettingsConfigDict(
+        env_prefix="TELEMED_ADMIN_", env_file=".env", extra="ignore", populate_by_name=True
+    )
+
+    port: int = Field(default=8443, ge=1, le=65535)
+    tls: bool = True
+    tls_cert_file: Path | None = None
+    tls_key_file: Path | None = None
+    access_token_ttl_s: int = Field(default=300, ge=10, le=3600)
+    refresh_idle_s: int = Field(default=900, ge=60)
+    refresh_absolute_s: int = Field(default=12 * 3600, ge=60)
+    break_glass_ttl_s: int = Field(default=3600, ge=60, le=24 * 3600)
+    argon2_time_cost: int = Field(default=3, ge=1)
+    argon2_memory_kib: int = Field(default=64 * 1024, ge=8)
+    argon2_parallelism: int = Field(default=4, ge=1)
+
+    @property
+    def access_token_ttl(self) -> timedelta:
+        return timedelta(seconds=self.access_token_ttl_s)
+
+    @property
+    def password_policy(self) -> PasswordPolicy:
+        return PasswordPolicy(
+            time_cost=self.argon2_time_cost,
+            memory_kib=self.argon2_memory_kib,
+            parallelism=self.argon2_parallelism,
+        )

@@ -1,0 +1,110 @@
+"""Sign-in sessions: issuing, rotating and revoking refresh tokens.
+
+A sign-in is a *family* of refresh tokens. Each refresh rotates the token (the old one is
+revoked, a new one issued in the same family) and slides the idle deadline; presenting a
+revoked token again means it was copied, so the whole family is revoked (RFC 6819 5.2.2.3).
+"""
+
+from __future__ import annotations
+
+import uuid
+from datetime import datetime, timedelta
+
+from sqlalchemy import select, update
+from sqlalchemy.ext.asyncio import AsyncSession
+
+from admin.config import AdminSettings
+from admin.schemas import TokenPair
+from shared.db import RefreshToken, SubjectKind, utcnow
+from shared.errors import AuthenticationError
+from shared.security.keys import Keyring
+from shared.security.tokens import hash_refresh_token, issue_access_token, new_refresh_token
+
+
+class InvalidGrant(AuthenticationError):
+    """RFC 6749 section 5.2 ``invalid_grant``: answered 400, not 401."""
+
+    status = 400
+    title = "Invalid grant"
+    slug = "invalid-grant"
+
+    def __init__(self, detail: str) -> None:
+        super().__init__(detail, error="invalid_grant")
+
+
+async def issue(
+    db: AsyncSession,
+    settings: AdminSettings,
+    keys: Keyring,
+    *,
+    kind: SubjectKind,
+    subject_id: uuid.UUID,
+    role: str,
+    family_id: uuid.UUID | None = None,
+    absolute_expires_at: datetime | None = None,
+) -> TokenPair:
+    """Stage a refresh token and sign an access token for the subject."""
+    now = utcnow()
+    token, digest = new_refresh_token()
+    absolute = absolute_expires_at or now + timedelta(seconds=settings.refresh_absolute_s)
+    idle = min(now + timedelta(seconds=settings.refresh_idle_s), absolute)
+    db.add(
+        RefreshToken(
+            token_hash=digest,
+            subject_kind=kind,
+            subject_id=subject_id,
+            family_id=family_id or uuid.uuid4(),
+            issued_at=now,
+            idle_expires_at=idle,
+            absolute_expires_at=absolute,
+        )
+    )
+    access = issue_access_token(
+        keys.signing_key,
+        subject_kind=kind.value,
+        subject_id=subject_id,
+        role=role,
+        ttl=settings.access_token_ttl,
+        now=now,
+    )
+    return TokenPair(
+        access_token=access,
+        expires_in=settings.access_token_ttl_s,
+        refresh_token=token,
+        refresh_expires_in=int((idle - now).total_seconds()),
+    )
+
+
+async def redeem(db: AsyncSession, token: str) -> RefreshToken:
+    """Revoke a live refresh token and return it, or raise ``invalid_grant``."""
+    row = await db.scalar(
+        select(RefreshToken).where(RefreshToken.token_hash == hash_refresh_token(token))
+    )
+    now = utcnow()
+    if row is None:
+        raise InvalidGrant("refresh token is not valid")
+    if row.revoked_at is not None:
+        await revoke_family(db, row.family_id)
+        await db.commit()
+        raise InvalidGrant("refresh token was already used; the sign-in is ended")
+    if row.idle_expires_at <= now or row.absolute_expires_at <= now:
+        raise InvalidGrant("the sign-in expired (automatic logoff)")
+    row.revoked_at = now
+    return row
+
+
+async def revoke_family(db: AsyncSession, family_id: uuid.UUID) -> None:
+    await db.execute(
+        update(RefreshToken)
+        .where(RefreshToken.family_id == family_id, RefreshToken.revoked_at.is_(None))
+        .values(revoked_at=utcnow())
+    )
+
+
+async def revoke_subject(db: AsyncSession, subject_id: uuid.UUID) -> None:
+    """End every sign-in of an account or robot (deactivation, credential rotation)."""
+    await db.execute(
+        update(RefreshToken)
+        .where(RefreshToken.subject_id == subject_id, RefreshToken.revoked_at.is_(None))
+        .values(revoked_at=utcnow())
+    )

@@ -1,0 +1,1 @@
+"""Benchmarks run by ``telemed bench NAME``; each measures our code beside an anchor."""

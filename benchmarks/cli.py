@@ -1,0 +1,36 @@
+"""``telemed bench NAME``: run one benchmark, print its table, write its JSON."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(help="Benchmarks (our code beside its anchor, in one run).", no_args_is_help=True)
+
+RESULTS = Path(__file__).parent / "results"
+
+
+@app.command("admin-api")
+def admin_api(
+    seconds: Annotated[float, typer.Option(help="seconds per closed-loop measurement")] = 10.0,
+    connections: Annotated[int, typer.Option(help="concurrent connections")] = 64,
+    rate: Annotated[float, typer.Option(help="requests/s of the open-loop run")] = 500.0,
+    postgres_url: Annotated[str, typer.Option(envvar="TELEMED_TEST_POSTGRES_URL")] = (
+        "postgresql+asyncpg://postgres@127.0.0.1:5432/postgres"
+    ),
+    backend: Annotated[list[str] | None, typer.Option(help="sqlite and/or postgresql")] = None,
+    out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "admin-api.json",
+) -> None:
+    """Requests/s and p50/p99 latency of the agenda and visit listings under load."""
+    from benchmarks.admin_api import run
+
+    run(
+        seconds=seconds,
+        connections=connections,
+        rate=rate,
+        postgres_url=postgres_url,
+        backends=backend or ["sqlite", "postgresql"],
+        out=out,
+    )

@@ -1,0 +1,78 @@
+"""People: patients, staff accounts and who treats whom.
+
+FHIR names: ``Patient``; a staff account with a role is a ``Practitioner`` with a
+``PractitionerRole``; the treating relation is a ``CareTeam`` participant.
+"""
+
+from __future__ import annotations
+
+import enum
+import uuid
+from datetime import date, datetime
+
+from sqlalchemy import ForeignKey, String, UniqueConstraint
+from sqlalchemy.orm import Mapped, mapped_column
+
+from shared.db.base import Base, IdMixin, TimestampMixin, enum_type, utcnow
+
+
+class Role(enum.StrEnum):
+    """What a staff account may do (PractitionerRole.code)."""
+
+    admin = "admin"
+    physician = "physician"
+    nurse = "nurse"
+
+
+class AdministrativeGender(enum.StrEnum):
+    """FHIR ``AdministrativeGender``."""
+
+    male = "male"
+    female = "female"
+    other = "other"
+    unknown = "unknown"
+
+
+class Patient(IdMixin, TimestampMixin, Base):
+    """A patient (FHIR Patient). Every read or change is audited."""
+
+    __tablename__ = "patient"
+
+    identifier: Mapped[str] = mapped_column(String(64), unique=True, comment="hospital MRN")
+    family_name: Mapped[str] = mapped_column(String(200))
+    given_name: Mapped[str] = mapped_column(String(200))
+    birth_date: Mapped[date | None]
+    gender: Mapped[AdministrativeGender] = mapped_column(
+        enum_type(AdministrativeGender),
+        default=AdministrativeGender.unknown,
+    )
+    ward: Mapped[str | None] = mapped_column(String(100), comment="location, e.g. ward and bed")
+    active: Mapped[bool] = mapped_column(default=True)
+
+
+class User(IdMixin, TimestampMixin, Base):
+    """A staff account (FHIR Practitioner + PractitionerRole)."""
+
+    __tablename__ = "user_account"
+
+    username: Mapped[str] = mapped_column(String(64), unique=True)
+    display_name: Mapped[str] = mapped_column(String(200))
+    role: Mapped[Role] = mapped_column(enum_type(Role))
+    password_hash: Mapped[str] = mapped_column(String(256))
+    active: Mapped[bool] = mapped_column(default=True)
+
+
+class CareTeamMember(Base):
+    """A physician assigned to treat a patient (FHIR CareTeam.participant)."""
+
+    __tablename__ = "care_team_member"
+    __table_args__ = (UniqueConstraint("patient_id", "practitioner_id"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True, autoincrement=True)
+    patient_id: Mapped[uuid.UUID] = mapped_column(
+        ForeignKey("patient.id", ondelete="CASCADE"), index=True
+    )
+    practitioner_id: Mapped[uuid.UUID] = mapped_column(
+        ForeignKey("user_account.id", ondelete="CASCADE"), index=True
+    )
+    assigned_at: Mapped[datetime] = mapped_column(default=utcnow)
