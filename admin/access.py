@@ -10,8 +10,8 @@ nurse         the appointments and visits she escorts, and those patients
 robot         its own agenda only
 ============  ==========================================================================
 
-A denied access to patient data is itself audited (outcome ``denied``) in its own
-transaction, since the request's own work is rolled back.
+A denied access to patient data is itself audited (outcome ``denied``); whatever the
+request had staged is rolled back first.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from sqlalchemy import ColumnElement, exists, or_, select, true
 from sqlalchemy.ext.asyncio import AsyncSession
 from sqlalchemy.orm import InstrumentedAttribute
 
-from admin.api.deps import AppContext, AuditRecorder, Principal
+from admin.api.deps import AuditRecorder, Principal
 from shared.db import Appointment, BreakGlassGrant, CareTeamMember, Encounter, Patient, Role, utcnow
 from shared.db.audit import AuditAction, AuditOutcome
 from shared.errors import AccessDenied
@@ -115,25 +115,26 @@ async def live_break_glass(
 
 
 async def audit_denial(
-    ctx: AppContext,
+    db: AsyncSession,
     audit: AuditRecorder,
     action: AuditAction,
     entity_type: str,
     entity_id: object,
     patient_id: uuid.UUID | None,
 ) -> None:
-    """Record a refused access in a transaction of its own."""
-    async with ctx.sessions() as side:
-        recorder = AuditRecorder(side, ctx, audit.principal, audit.request_id, audit.source_ip)
-        await recorder.record(
-            action, entity_type, entity_id, patient_id=patient_id, outcome=AuditOutcome.denied
-        )
-        await side.commit()
+    """Record a refused access: the request's staged work is dropped, the denial committed.
+
+    (One transaction, not a side one: on SQLite a second writer would wait for this one.)
+    """
+    await db.rollback()
+    await audit.record(
+        action, entity_type, entity_id, patient_id=patient_id, outcome=AuditOutcome.denied
+    )
+    await db.commit()
 
 
 async def check_patient(
     db: AsyncSession,
-    ctx: AppContext,
     audit: AuditRecorder,
     p: Principal,
     patient_id: uuid.UUID,
@@ -153,6 +154,6 @@ async def check_patient(
     elif p.role == Role.nurse:
         allowed = bool(await db.scalar(select(escorted_by(p.id, patient_id))))
     if not allowed:
-        await audit_denial(ctx, audit, action, entity_type, patient_id, patient_id)
+        await audit_denial(db, audit, action, entity_type, patient_id, patient_id)
         raise AccessDenied("you are not on this patient's care team")
     return PatientGrant(patient_id)

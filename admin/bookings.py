@@ -97,10 +97,13 @@ async def _flush_or_conflict(db: AsyncSession, appt: Appointment) -> None:
     except IntegrityError as exc:
         await db.rollback()
         other = await find_overlap(db, Appointment.robot_id, robot_id, starts_at, ends_at, own_id)
+        error = (
+            _robot_conflict(other)
+            if other is not None
+            else ConflictError("the booking conflicts with another record")
+        )
         await db.rollback()
-        if other is not None:
-            raise _robot_conflict(other) from exc
-        raise ConflictError("the booking conflicts with another record") from exc
+        raise error from exc
 
 
 async def book(

@@ -43,6 +43,9 @@ def main(argv: list[str] | None = None) -> None:
     except Exception as exc:  # a bug, not bad input: still one line unless debugging
         if os.environ.get("TELEMED_DEBUG"):
             raise
-        print(f"telemed: internal error: {type(exc).__name__}: {exc} "
-              "(set TELEMED_DEBUG=1 for the traceback)", file=sys.stderr)
+        print(
+            f"telemed: internal error: {type(exc).__name__}: {exc} "
+            "(set TELEMED_DEBUG=1 for the traceback)",
+            file=sys.stderr,
+        )
         sys.exit(70)

@@ -97,6 +97,8 @@ def require(*roles: str) -> Any:
 
 
 AdminDep = Annotated[Principal, require(Role.admin)]
+#: Staff only: admins, physicians and nurses (robots read their own agenda only).
+StaffDep = Annotated[Principal, require(Role.admin, Role.physician, Role.nurse)]
 
 
 @dataclass

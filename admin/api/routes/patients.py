@@ -11,7 +11,7 @@ from sqlalchemy import delete, or_, select
 from sqlalchemy.exc import IntegrityError
 
 from admin.access import check_patient, patient_filter, sees_comments, visit_filter
-from admin.api.deps import AdminDep, AuditDep, CtxDep, DbDep, PrincipalDep, require
+from admin.api.deps import AdminDep, AuditDep, CtxDep, DbDep, PrincipalDep, StaffDep, require
 from admin.api.paging import PageDep, fetch_page
 from admin.problems import problem_responses
 from admin.schemas import (
@@ -51,7 +51,7 @@ async def create_patient(body: PatientCreate, db: DbDep, _: AdminDep, audit: Aud
 @router.get("", response_model=Page[PatientPublic])
 async def list_patients(
     db: DbDep,
-    principal: PrincipalDep,
+    principal: StaffDep,
     audit: AuditDep,
     page: PageDep,
     identifier: Annotated[str | None, Query(max_length=64)] = None,
@@ -98,9 +98,9 @@ async def _get(db: DbDep, patient_id: uuid.UUID) -> Patient:
 
 @router.get("/{patient_id}", response_model=PatientPublic, responses=problem_responses(404))
 async def read_patient(
-    patient_id: uuid.UUID, db: DbDep, ctx: CtxDep, principal: PrincipalDep, audit: AuditDep
+    patient_id: uuid.UUID, db: DbDep, principal: PrincipalDep, audit: AuditDep
 ) -> Patient:
-    grant = await check_patient(db, ctx, audit, principal, patient_id)
+    grant = await check_patient(db, audit, principal, patient_id)
     patient = await _get(db, patient_id)
     await audit.record(
         AuditAction.read,
@@ -142,13 +142,12 @@ async def update_patient(
 async def patient_visits(
     patient_id: uuid.UUID,
     db: DbDep,
-    ctx: CtxDep,
     principal: PrincipalDep,
     audit: AuditDep,
     page: PageDep,
 ) -> Page[VisitPublic]:
     """A patient's visits, newest first."""
-    grant = await check_patient(db, ctx, audit, principal, patient_id, entity_type="Encounter")
+    grant = await check_patient(db, audit, principal, patient_id, entity_type="Encounter")
     await _get(db, patient_id)
     query = select(Encounter).where(Encounter.patient_id == patient_id)
     if not grant.break_glass:

@@ -10,7 +10,7 @@ from pydantic import AwareDatetime
 from sqlalchemy import select
 
 from admin.access import check_patient, sees_comments, visit_filter
-from admin.api.deps import AdminDep, AuditDep, CtxDep, DbDep, PrincipalDep
+from admin.api.deps import AdminDep, AuditDep, DbDep, PrincipalDep, StaffDep
 from admin.api.paging import PageDep, fetch_page
 from admin.problems import problem_responses
 from admin.schemas import Page, VisitCreate, VisitPublic, VisitUpdate
@@ -55,7 +55,7 @@ async def create_visit(
 @router.get("", response_model=Page[VisitPublic])
 async def list_visits(
     db: DbDep,
-    principal: PrincipalDep,
+    principal: StaffDep,
     audit: AuditDep,
     page: PageDep,
     patient_id: uuid.UUID | None = None,
@@ -97,7 +97,7 @@ async def list_visits(
 
 
 async def _visible(
-    db: DbDep, ctx: CtxDep, principal: PrincipalDep, audit: AuditDep, visit_id: uuid.UUID
+    db: DbDep, principal: PrincipalDep, audit: AuditDep, visit_id: uuid.UUID
 ) -> tuple[Encounter, bool]:
     visit = await db.scalar(
         select(Encounter).where(Encounter.id == visit_id, visit_filter(principal))
@@ -108,7 +108,7 @@ async def _visible(
         visit = await db.get(Encounter, visit_id)
         if visit is not None:
             grant = await check_patient(
-                db, ctx, audit, principal, visit.patient_id, entity_type="Encounter"
+                db, audit, principal, visit.patient_id, entity_type="Encounter"
             )
             return visit, grant.break_glass
     raise NotFoundError("no such visit among those you may see")
@@ -116,9 +116,9 @@ async def _visible(
 
 @router.get("/{visit_id}", response_model=VisitPublic, responses=problem_responses(404))
 async def read_visit(
-    visit_id: uuid.UUID, db: DbDep, ctx: CtxDep, principal: PrincipalDep, audit: AuditDep
+    visit_id: uuid.UUID, db: DbDep, principal: StaffDep, audit: AuditDep
 ) -> VisitPublic:
-    visit, flagged = await _visible(db, ctx, principal, audit, visit_id)
+    visit, flagged = await _visible(db, principal, audit, visit_id)
     await audit.record(
         AuditAction.read, "Encounter", visit.id, patient_id=visit.patient_id, break_glass=flagged
     )
@@ -131,7 +131,6 @@ async def update_visit(
     visit_id: uuid.UUID,
     body: VisitUpdate,
     db: DbDep,
-    ctx: CtxDep,
     principal: PrincipalDep,
     audit: AuditDep,
 ) -> VisitPublic:
@@ -145,7 +144,7 @@ async def update_visit(
             raise AccessDenied("only physicians write visit comments")
     else:
         raise AccessDenied("this operation needs the role admin or physician")
-    visit, flagged = await _visible(db, ctx, principal, audit, visit_id)
+    visit, flagged = await _visible(db, principal, audit, visit_id)
     for key, value in changes.items():
         if value is None and key in ("status", "period_start"):
             raise RuleViolation(f"{key} cannot be null", field=key)

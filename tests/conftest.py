@@ -1,0 +1,149 @@
+"""Fixtures shared by the whole suite: databases on both backends, the admin app, clients.
+
+PostgreSQL: the server named by ``TELEMED_TEST_POSTGRES_URL`` (default: the local one on
+127.0.0.1:5432). Each test gets a fresh database cloned from a migrated template. Where no
+server answers, the PostgreSQL cases are skipped with one loud line, unless
+``TELEMED_REQUIRE_POSTGRES=1`` (set by ``.ci/run``), which turns that into a failure.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import shutil
+import sys
+import uuid
+from collections.abc import AsyncIterator, Iterator
+from pathlib import Path
+from typing import Any
+
+import asyncpg
+import httpx
+import pytest
+from fastapi import FastAPI
+
+from admin.app import create_app
+from admin.config import AdminSettings
+from shared.db.migrate import upgrade
+from shared.security.keys import Keyring
+
+PG_URL = os.environ.get(
+    "TELEMED_TEST_POSTGRES_URL", "postgresql+asyncpg://postgres@127.0.0.1:5432/postgres"
+)
+REQUIRE_PG = os.environ.get("TELEMED_REQUIRE_POSTGRES") == "1"
+BACKENDS = ("sqlite", "postgresql")
+TEST_PASSWORD = "correct-horse-battery-staple"
+
+
+def _dsn(url: str) -> str:
+    return url.replace("postgresql+asyncpg://", "postgresql://")
+
+
+def _with_db(url: str, name: str) -> str:
+    base, _, _ = url.rpartition("/")
+    return f"{base}/{name}"
+
+
+async def _pg_exec(sql: str) -> None:
+    conn = await asyncpg.connect(_dsn(PG_URL), timeout=5)
+    try:
+        await conn.execute(sql)
+    finally:
+        await conn.close()
+
+
+@pytest.fixture(scope="session")
+def pg_template() -> Iterator[str | None]:
+    """A migrated template database on the PostgreSQL server, or None without a server."""
+    try:
+        asyncio.run(_pg_exec("SELECT 1"))
+    except (OSError, asyncpg.PostgresError, TimeoutError) as exc:
+        message = f"PostgreSQL at {PG_URL} does not answer ({exc}): PostgreSQL tests SKIPPED"
+        print(f"\n{'!' * 20} {message} {'!' * 20}", file=sys.stderr)
+        if REQUIRE_PG:
+            pytest.fail(f"TELEMED_REQUIRE_POSTGRES=1 but {message}")
+        yield None
+        return
+    name = f"telemed_tmpl_{uuid.uuid4().hex[:8]}"
+    asyncio.run(_pg_exec(f'CREATE DATABASE "{name}"'))
+    try:
+        asyncio.run(upgrade(_with_db(PG_URL, name)))
+        yield name
+    finally:
+        asyncio.run(_pg_exec(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+
+
+@pytest.fixture(scope="session")
+def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("tmpl") / "template.db"
+    asyncio.run(upgrade(f"sqlite+aiosqlite:///{path}"))
+    return path
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request: pytest.FixtureRequest) -> str:
+    return str(request.param)
+
+
+@pytest.fixture
+def db_url(
+    backend: str, tmp_path: Path, sqlite_template: Path, pg_template: str | None
+) -> Iterator[str]:
+    """A fresh, migrated database of ``backend`` for one test."""
+    if backend == "sqlite":
+        path = tmp_path / "telemed.db"
+        shutil.copyfile(sqlite_template, path)
+        yield f"sqlite+aiosqlite:///{path}"
+        return
+    if pg_template is None:
+        pytest.skip("PostgreSQL server not available (see the loud line above)")
+    name = f"telemed_test_{uuid.uuid4().hex[:10]}"
+    asyncio.run(_pg_exec(f'CREATE DATABASE "{name}" TEMPLATE "{pg_template}"'))
+    try:
+        yield _with_db(PG_URL, name)
+    finally:
+        asyncio.run(_pg_exec(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+
+
+@pytest.fixture
+def settings(tmp_path: Path, db_url: str) -> AdminSettings:
+    """Admin settings on a temp workdir; argon2 made cheap so the suite stays quick."""
+    return AdminSettings(
+        workdir=tmp_path / "work",
+        database_url=db_url,
+        tls=False,
+        argon2_time_cost=1,
+        argon2_memory_kib=64,
+        argon2_parallelism=1,
+    )
+
+
+@pytest.fixture
+def keys(settings: AdminSettings) -> Keyring:
+    return Keyring.load(settings.keys_dir, create=True)
+
+
+@pytest.fixture
+async def app(settings: AdminSettings, keys: Keyring) -> AsyncIterator[FastAPI]:
+    application = create_app(settings, keys)
+    async with application.router.lifespan_context(application):
+        yield application
+
+
+@pytest.fixture
+async def client(app: FastAPI) -> AsyncIterator[httpx.AsyncClient]:
+    transport = httpx.ASGITransport(app=app, client=("127.0.0.1", 50000))
+    async with httpx.AsyncClient(transport=transport, base_url="http://admin.test") as c:
+        yield c
+
+
+def bearer(token: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token}"}
+
+
+async def login(client: httpx.AsyncClient, username: str, password: str = TEST_PASSWORD) -> Any:
+    resp = await client.post(
+        "/auth/token", data={"grant_type": "password", "username": username, "password": password}
+    )
+    assert resp.status_code == 200, resp.text
+    return resp.json()
