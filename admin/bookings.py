@@ -132,10 +132,11 @@ async def reschedule(
     appt = await db.get(Appointment, appointment_id)
     if appt is None:
         raise NotFoundError("no such appointment")
-    changes: dict[str, Any] = data.model_dump(exclude_unset=True)
-    for key, value in changes.items():
-        if value is None and key not in ("description", "cancellation_reason"):
-            raise RuleViolation(f"{key} cannot be null", field=key)
+    changes: dict[str, Any] = {  # null clears the texts, and means "no change" elsewhere
+        k: v
+        for k, v in data.model_dump(exclude_unset=True).items()
+        if v is not None or k in ("description", "cancellation_reason")
+    }
     merged = {
         name: changes.get(name, getattr(appt, name))
         for name in ("robot_id", "practitioner_id", "nurse_id", "starts_at", "ends_at", "status")

@@ -7,6 +7,7 @@ database. Errors come back as :class:`ApiError` carrying the problem's ``detail`
 
 from __future__ import annotations
 
+import ssl
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -61,7 +62,7 @@ async def connect(
 ) -> AsyncIterator[AdminClient]:
     """An :class:`AdminClient` on ``url``, or on the in-process service of ``workdir``."""
     if url:
-        verify: Any = str(ca_file) if ca_file else True
+        verify: Any = ssl.create_default_context(cafile=str(ca_file)) if ca_file else True
         async with httpx.AsyncClient(base_url=url, verify=verify, timeout=30) as http:
             yield AdminClient(http)
         return

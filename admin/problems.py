@@ -8,6 +8,7 @@ where useful, extra members: ``errors`` (validation: one entry per field, naming
 from __future__ import annotations
 
 import logging
+import re
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -15,6 +16,7 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict
+from sqlalchemy.exc import DataError, DBAPIError, IntegrityError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from shared.errors import AuthenticationError, TelemedError
@@ -88,17 +90,24 @@ def _telemed_error(request: Request, exc: Exception) -> JSONResponse:
     )
 
 
+def _allowed_methods(request: Request) -> str:
+    """The methods the OpenAPI schema documents for the request's path (RFC 9110 Allow)."""
+    for template, ops in request.app.openapi().get("paths", {}).items():
+        pattern = "^" + re.sub(r"\\\{[^}]+\\\}", "[^/]+", re.escape(template)) + "$"
+        if re.match(pattern, request.url.path):
+            return ", ".join(sorted(m.upper() for m in ops))
+    return ""
+
+
 def _http_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     slug = _HTTP_SLUGS.get(exc.status_code, "http-error")
     title = slug.replace("-", " ").capitalize()
+    headers = dict(exc.headers) if exc.headers else {}
+    if exc.status_code == 405:
+        headers["Allow"] = _allowed_methods(request)
     return problem_response(
-        exc.status_code,
-        title,
-        str(exc.detail),
-        slug,
-        request,
-        headers=dict(exc.headers) if exc.headers else None,
+        exc.status_code, title, str(exc.detail), slug, request, headers=headers or None
     )
 
 
@@ -127,6 +136,25 @@ def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     )
 
 
+def _database_refused(request: Request, exc: Exception) -> JSONResponse:
+    """Defence in depth: a constraint the API's own validation missed is still no 500."""
+    assert isinstance(exc, DBAPIError)
+    logger.warning(
+        "database refused %s %s: %s", request.method, request.url.path, type(exc.orig).__name__
+    )
+    if isinstance(exc, IntegrityError):
+        return problem_response(
+            409, "Conflict", "the change conflicts with stored records", "conflict", request
+        )
+    return problem_response(
+        422,
+        "Rule violated",
+        "a value does not fit the records (too long or out of range)",
+        "rule-violated",
+        request,
+    )
+
+
 def _unexpected(request: Request, exc: Exception) -> JSONResponse:
     logger.error("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
     return problem_response(
@@ -139,6 +167,8 @@ def install_problem_handlers(app: FastAPI) -> None:
     app.add_exception_handler(TelemedError, _telemed_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(IntegrityError, _database_refused)
+    app.add_exception_handler(DataError, _database_refused)
     app.add_exception_handler(Exception, _unexpected)
 
 

@@ -5,6 +5,7 @@ Times are RFC 3339 with an offset (naive times are refused) and are returned in 
 
 from __future__ import annotations
 
+import re
 import uuid
 from datetime import date, datetime
 from typing import Annotated, Generic, TypeVar
@@ -13,8 +14,10 @@ from pydantic import (
     AfterValidator,
     AwareDatetime,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
+    StrictBool,
     StringConstraints,
     model_validator,
 )
@@ -31,6 +34,7 @@ from shared.security.passwords import MIN_PASSWORD_LENGTH
 T = TypeVar("T")
 
 Name = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=200)]
+Place = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=100)]
 Username = Annotated[
     str, StringConstraints(strip_whitespace=True, pattern=r"^[a-z0-9][a-z0-9._-]{1,63}$")
 ]
@@ -50,7 +54,29 @@ def _not_future(value: date) -> date:
     return value
 
 
-BirthDate = Annotated[date, AfterValidator(_not_future)]
+def _iso_date_only(value: object) -> object:
+    if isinstance(value, date) or (isinstance(value, str) and _ISO_DATE.match(value)):
+        return value
+    raise ValueError("expected a date as YYYY-MM-DD")
+
+
+_ISO_DATE = re.compile(r"^\d{4}-\d{2}-\d{2}$")
+BirthDate = Annotated[date, BeforeValidator(_iso_date_only), AfterValidator(_not_future)]
+
+_RFC3339 = re.compile(r"^\d{4}-\d{2}-\d{2}[Tt ]\d{2}:\d{2}")
+
+
+def _rfc3339_only(value: object) -> object:
+    """Refuse numbers (pydantic would read them as Unix times): dates are RFC 3339 text."""
+    if isinstance(value, str) and _RFC3339.match(value):
+        return value
+    if isinstance(value, datetime):
+        return value
+    raise ValueError("expected an RFC 3339 date-time with an offset, e.g. 2027-03-01T09:00:00Z")
+
+
+#: A point in time: RFC 3339 with an offset (naive times and Unix numbers are refused).
+Instant = Annotated[AwareDatetime, BeforeValidator(_rfc3339_only)]
 
 
 class Strict(BaseModel):
@@ -107,7 +133,7 @@ class UserUpdate(Strict):
     display_name: Name | None = None
     role: Role | None = None
     password: Password | None = None
-    active: bool | None = None
+    active: StrictBool | None = None
 
 
 class UserPublic(Public):
@@ -133,7 +159,7 @@ class RobotUpdate(Strict):
     display_name: Name | None = None
     location: Name | None = None
     status: RobotStatus | None = None
-    active: bool | None = None
+    active: StrictBool | None = None
 
 
 class RobotPublic(Public):
@@ -166,7 +192,7 @@ class PatientCreate(Strict):
     given_name: Name
     birth_date: BirthDate | None = None
     gender: AdministrativeGender = AdministrativeGender.unknown
-    ward: Name | None = None
+    ward: Place | None = None
 
 
 class PatientUpdate(Strict):
@@ -174,8 +200,8 @@ class PatientUpdate(Strict):
     given_name: Name | None = None
     birth_date: BirthDate | None = None
     gender: AdministrativeGender | None = None
-    ward: Name | None = None
-    active: bool | None = None
+    ward: Place | None = None
+    active: StrictBool | None = None
 
 
 class PatientPublic(Public):
@@ -232,8 +258,8 @@ class AppointmentCreate(_Period):
     patient_id: uuid.UUID
     practitioner_id: uuid.UUID
     nurse_id: uuid.UUID
-    starts_at: AwareDatetime
-    ends_at: AwareDatetime
+    starts_at: Instant
+    ends_at: Instant
     description: Annotated[str, StringConstraints(max_length=500)] | None = None
 
 
@@ -241,8 +267,8 @@ class AppointmentUpdate(_Period):
     robot_id: uuid.UUID | None = None
     practitioner_id: uuid.UUID | None = None
     nurse_id: uuid.UUID | None = None
-    starts_at: AwareDatetime | None = None
-    ends_at: AwareDatetime | None = None
+    starts_at: Instant | None = None
+    ends_at: Instant | None = None
     status: AppointmentStatus | None = None
     description: Annotated[str, StringConstraints(max_length=500)] | None = None
     cancellation_reason: Text | None = None
@@ -284,14 +310,14 @@ class VisitCreate(Strict):
     patient_id: uuid.UUID
     practitioner_id: uuid.UUID
     nurse_id: uuid.UUID
-    period_start: AwareDatetime
+    period_start: Instant
     duration_s: Annotated[float, Field(ge=0, le=7 * 24 * 3600)] | None = None
     status: EncounterStatus = EncounterStatus.planned
 
 
 class VisitUpdate(Strict):
     status: EncounterStatus | None = None
-    period_start: AwareDatetime | None = None
+    period_start: Instant | None = None
     duration_s: Annotated[float, Field(ge=0, le=7 * 24 * 3600)] | None = None
     comments: Text | None = Field(default=None, description="physicians only")
 

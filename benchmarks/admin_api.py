@@ -17,9 +17,6 @@ import json
 import os
 import platform
 import secrets
-import socket
-import subprocess
-import sys
 import tempfile
 import time
 import uuid
@@ -31,17 +28,12 @@ import httpx
 
 from admin.client import connect
 from admin.config import AdminSettings
+from admin.launcher import admin_server
 from admin.setup import initialise
 
 ADMIN_PASSWORD = secrets.token_urlsafe(16)  # throwaway database in a temp folder
 SEED_VISITS = 200
 SEED_BOOKINGS = 200
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _percentile(values: list[float], q: float) -> float:
@@ -174,20 +166,6 @@ async def _open_loop(
     }
 
 
-def _wait_healthy(base: str, proc: subprocess.Popen[bytes], timeout: float = 60) -> None:
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"server exited with {proc.returncode}")
-        try:
-            if httpx.get(base + "/health", timeout=1).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise RuntimeError("server did not become healthy")
-
-
 def _bench_backend(
     name: str, db_url: str | None, seconds: float, connections: int, rate: float
 ) -> dict[str, Any]:
@@ -202,26 +180,8 @@ def _bench_backend(
             os.environ.pop("TELEMED_DATABASE_URL", None)
         asyncio.run(initialise(AdminSettings(workdir=workdir), "admin", ADMIN_PASSWORD))
         ids = asyncio.run(_seed(workdir))
-        port = _free_port()
-        proc = subprocess.Popen(  # noqa: S603
-            [
-                sys.executable,
-                "-m",
-                "admin",
-                "serve",
-                "--workdir",
-                str(workdir),
-                "--no-tls",
-                "--port",
-                str(port),
-            ],
-            env=env,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-        )
-        base = f"http://127.0.0.1:{port}"
-        try:
-            _wait_healthy(base, proc)
+        with admin_server(workdir, env=env) as server:
+            base = server.base_url
             token = httpx.post(
                 base + "/auth/token",
                 data={
@@ -257,9 +217,6 @@ def _bench_backend(
                     return result
 
             return asyncio.run(load())
-        finally:
-            proc.terminate()
-            proc.wait(timeout=10)
 
 
 def _pg_database(admin_url: str) -> tuple[str, str]:

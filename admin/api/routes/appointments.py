@@ -6,7 +6,6 @@ import uuid
 from typing import Annotated
 
 from fastapi import APIRouter, Query
-from pydantic import AwareDatetime
 from sqlalchemy import select
 
 from admin import bookings
@@ -19,6 +18,7 @@ from admin.schemas import (
     AppointmentCreate,
     AppointmentPublic,
     AppointmentUpdate,
+    Instant,
     Page,
 )
 from shared.db import Appointment, AppointmentStatus
@@ -26,7 +26,7 @@ from shared.db.audit import AuditAction
 from shared.errors import NotFoundError
 
 router = APIRouter(
-    prefix="/appointments", tags=["appointments"], responses=problem_responses(401, 403, 422)
+    prefix="/appointments", tags=["appointments"], responses=problem_responses(400, 401, 403, 422)
 )
 
 
@@ -67,8 +67,8 @@ async def list_appointments(
     practitioner_id: uuid.UUID | None = None,
     nurse_id: uuid.UUID | None = None,
     status: AppointmentStatus | None = None,
-    starts_after: Annotated[AwareDatetime | None, Query(alias="from")] = None,
-    ends_before: Annotated[AwareDatetime | None, Query(alias="to")] = None,
+    starts_after: Annotated[Instant | None, Query(alias="from")] = None,
+    ends_before: Annotated[Instant | None, Query(alias="to")] = None,
 ) -> Page[AppointmentPublic]:
     """Bookings the caller may see, in time order, filtered."""
     query = select(Appointment).where(appointment_filter(principal))

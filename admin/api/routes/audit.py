@@ -13,7 +13,7 @@ from admin.problems import problem_responses
 from admin.schemas import AuditEventPublic, Page
 from shared.db import AuditEvent
 
-router = APIRouter(prefix="/audit", tags=["audit"], responses=problem_responses(401, 403, 422))
+router = APIRouter(prefix="/audit", tags=["audit"], responses=problem_responses(400, 401, 403, 422))
 
 
 @router.get("", response_model=Page[AuditEventPublic])

@@ -30,8 +30,11 @@ from shared.db import BreakGlassGrant, CareTeamMember, Encounter, Patient, Role,
 from shared.db.audit import AuditAction
 from shared.errors import ConflictError, NotFoundError, RuleViolation
 
+#: Fields a PATCH may clear with null; null elsewhere means "no change".
+NULLABLE = frozenset({"birth_date", "ward"})
+
 router = APIRouter(
-    prefix="/patients", tags=["patients"], responses=problem_responses(401, 403, 422)
+    prefix="/patients", tags=["patients"], responses=problem_responses(400, 401, 403, 422)
 )
 
 
@@ -120,10 +123,12 @@ async def update_patient(
 ) -> Patient:
     """Change demographics; ``active: false`` deactivates the record (nothing is deleted)."""
     patient = await _get(db, patient_id)
-    changes = body.model_dump(exclude_unset=True)
+    changes = {
+        k: v
+        for k, v in body.model_dump(exclude_unset=True).items()
+        if v is not None or k in NULLABLE
+    }
     for key, value in changes.items():
-        if value is None and key in ("family_name", "given_name", "gender", "active"):
-            raise RuleViolation(f"{key} cannot be null", field=key)
         setattr(patient, key, value)
     await audit.record(
         AuditAction.update,

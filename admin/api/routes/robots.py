@@ -7,7 +7,6 @@ import uuid
 from typing import Annotated
 
 from fastapi import APIRouter, Query
-from pydantic import AwareDatetime
 from sqlalchemy import or_, select
 from sqlalchemy.exc import IntegrityError
 
@@ -18,6 +17,7 @@ from admin.api.paging import PageDep, fetch_page
 from admin.problems import problem_responses
 from admin.schemas import (
     AppointmentPublic,
+    Instant,
     Page,
     RobotCreate,
     RobotCredentials,
@@ -29,7 +29,9 @@ from shared.db.audit import AuditAction
 from shared.errors import AccessDenied, ConflictError, NotFoundError
 from shared.security.envelope import seal
 
-router = APIRouter(prefix="/robots", tags=["robots"], responses=problem_responses(401, 403, 422))
+router = APIRouter(
+    prefix="/robots", tags=["robots"], responses=problem_responses(400, 401, 403, 422)
+)
 
 DEVICE_KEY_BYTES = 32
 
@@ -160,8 +162,8 @@ async def robot_agenda(
     principal: PrincipalDep,
     audit: AuditDep,
     page: PageDep,
-    starts_after: Annotated[AwareDatetime | None, Query(alias="from")] = None,
-    ends_before: Annotated[AwareDatetime | None, Query(alias="to")] = None,
+    starts_after: Annotated[Instant | None, Query(alias="from")] = None,
+    ends_before: Annotated[Instant | None, Query(alias="to")] = None,
     status: AppointmentStatus | None = None,
 ) -> Page[AppointmentPublic]:
     """A robot's bookings in time order. Admins read any agenda; a robot only its own."""

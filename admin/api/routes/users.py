@@ -18,7 +18,7 @@ from shared.db import Role, User
 from shared.db.audit import AuditAction
 from shared.errors import ConflictError, NotFoundError, RuleViolation
 
-router = APIRouter(prefix="/users", tags=["users"], responses=problem_responses(401, 403, 422))
+router = APIRouter(prefix="/users", tags=["users"], responses=problem_responses(400, 401, 403, 422))
 
 
 @router.post("", status_code=201, response_model=UserPublic, responses=problem_responses(409))

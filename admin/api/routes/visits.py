@@ -6,20 +6,21 @@ import uuid
 from typing import Annotated
 
 from fastapi import APIRouter, Query
-from pydantic import AwareDatetime
 from sqlalchemy import select
 
 from admin.access import check_patient, sees_comments, visit_filter
 from admin.api.deps import AdminDep, AuditDep, DbDep, PrincipalDep, StaffDep
 from admin.api.paging import PageDep, fetch_page
 from admin.problems import problem_responses
-from admin.schemas import Page, VisitCreate, VisitPublic, VisitUpdate
+from admin.schemas import Instant, Page, VisitCreate, VisitPublic, VisitUpdate
 from admin.visits import visit_public
 from shared.db import Appointment, Encounter, EncounterStatus, Patient, Robot, Role, User
 from shared.db.audit import AuditAction
 from shared.errors import AccessDenied, NotFoundError, RuleViolation
 
-router = APIRouter(prefix="/visits", tags=["visits"], responses=problem_responses(401, 403, 422))
+router = APIRouter(
+    prefix="/visits", tags=["visits"], responses=problem_responses(400, 401, 403, 422)
+)
 
 
 @router.post("", status_code=201, response_model=VisitPublic)
@@ -63,8 +64,8 @@ async def list_visits(
     practitioner_id: uuid.UUID | None = None,
     nurse_id: uuid.UUID | None = None,
     status: EncounterStatus | None = None,
-    starts_after: Annotated[AwareDatetime | None, Query(alias="from")] = None,
-    ends_before: Annotated[AwareDatetime | None, Query(alias="to")] = None,
+    starts_after: Annotated[Instant | None, Query(alias="from")] = None,
+    ends_before: Annotated[Instant | None, Query(alias="to")] = None,
 ) -> Page[VisitPublic]:
     """Visits the caller may see, newest first: a nurse sees those she escorts."""
     query = select(Encounter).where(visit_filter(principal))
@@ -146,9 +147,8 @@ async def update_visit(
         raise AccessDenied("this operation needs the role admin or physician")
     visit, flagged = await _visible(db, principal, audit, visit_id)
     for key, value in changes.items():
-        if value is None and key in ("status", "period_start"):
-            raise RuleViolation(f"{key} cannot be null", field=key)
-        setattr(visit, key, value)
+        if value is not None or key in ("duration_s", "comments"):  # null: no change
+            setattr(visit, key, value)
     await audit.record(
         AuditAction.update,
         "Encounter",

@@ -1,0 +1,117 @@
+"""The real server on loopback: HTTPS with the local CA, and schema-driven fuzzing.
+
+The fuzzer is schemathesis (``st run``) against the served OpenAPI schema, signed in as an
+admin, with every check except ``positive_data_acceptance`` (which expects any schema-valid
+body to succeed, but a booking naming a robot that does not exist is rightly refused).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import shutil
+import ssl
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import pytest
+
+from admin.config import AdminSettings
+from admin.launcher import admin_server
+from admin.setup import initialise
+from tests.conftest import TEST_PASSWORD
+
+FUZZ_EXAMPLES = int(os.environ.get("TELEMED_FUZZ_EXAMPLES", "12"))
+
+
+def _prepare(tmp_path: Path, db_url: str) -> tuple[Path, dict[str, str]]:
+    workdir = tmp_path / "served"
+    env = {
+        "TELEMED_DATABASE_URL": db_url,
+        "TELEMED_ADMIN_ACCESS_TOKEN_TTL_S": "3600",
+        "TELEMED_ADMIN_ARGON2_TIME_COST": "1",
+        "TELEMED_ADMIN_ARGON2_MEMORY_KIB": "64",
+        "TELEMED_ADMIN_ARGON2_PARALLELISM": "1",
+    }
+    settings = AdminSettings(
+        workdir=workdir,
+        database_url=db_url,
+        argon2_time_cost=1,
+        argon2_memory_kib=64,
+        argon2_parallelism=1,
+    )
+    asyncio.run(initialise(settings, "admin", TEST_PASSWORD))
+    return workdir, env
+
+
+def _token(base: str, verify: ssl.SSLContext | bool = True) -> str:
+    r = httpx.post(
+        base + "/auth/token",
+        verify=verify,
+        data={"grant_type": "password", "username": "admin", "password": TEST_PASSWORD},
+    )
+    assert r.status_code == 200, r.text
+    return str(r.json()["access_token"])
+
+
+def test_https_with_the_local_ca(tmp_path: Path, db_url: str) -> None:
+    workdir, env = _prepare(tmp_path, db_url)
+    with admin_server(workdir, tls=True, env=env) as server:
+        assert server.ca_file is not None and server.base_url.startswith("https://")
+        ca = ssl.create_default_context(cafile=str(server.ca_file))
+        assert httpx.get(server.base_url + "/health", verify=ca).json()["status"] == "ok"
+        with pytest.raises(httpx.ConnectError, match="CERTIFICATE_VERIFY_FAILED"):
+            httpx.get(server.base_url + "/health", verify=ssl.create_default_context())
+        token = _token(server.base_url, ca)
+        me = httpx.get(
+            server.base_url + "/auth/me", verify=ca, headers={"Authorization": f"Bearer {token}"}
+        )
+        assert me.json()["role"] == "admin"
+        assert httpx.get(server.base_url + "/patients", verify=ca).status_code == 401
+
+
+def test_schema_fuzzing_finds_nothing(tmp_path: Path, db_url: str) -> None:
+    st = shutil.which("st", path=str(Path(sys.executable).parent)) or shutil.which("st")
+    assert st, "schemathesis (the [dev] extra) is required"
+    workdir, env = _prepare(tmp_path, db_url)
+    with admin_server(workdir, env=env) as server:
+        token = _token(server.base_url)
+        proc = subprocess.run(  # noqa: S603
+            [
+                st,
+                "run",
+                server.base_url + "/openapi.json",
+                "-H",
+                f"Authorization: Bearer {token}",
+                "--checks",
+                "all",
+                "--exclude-checks",
+                "positive_data_acceptance",
+                "--max-examples",
+                str(FUZZ_EXAMPLES),
+                "--workers",
+                "1",
+                "--seed",
+                "20261214",
+                "--no-color",
+                "--generation-database",
+                "none",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=900,
+            check=False,
+            cwd=tmp_path,
+        )
+        summary = proc.stdout[-3000:]
+        assert proc.returncode == 0, summary
+        assert " passed" in summary and "failures" not in summary.split("Test cases:")[-1]
+        # The run was authenticated: its requests reached the handlers and were audited.
+        audit = httpx.get(
+            server.base_url + "/audit",
+            params={"limit": 1},
+            headers={"Authorization": f"Bearer {token}"},
+        )
+        assert audit.status_code == 200 and audit.json()["total"] > 50

@@ -1,0 +1,105 @@
+"""Envelope encryption, tokens, passwords, keys and the local CA."""
+
+from __future__ import annotations
+
+import os
+import secrets
+import ssl
+import stat
+import uuid
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+
+import pytest
+from cryptography import x509
+
+from shared.errors import AuthenticationError, ConfigurationError
+from shared.security.envelope import SealError, seal, unseal
+from shared.security.keys import AUDIT_KEY_FILE, Keyring
+from shared.security.passwords import PasswordPolicy, Passwords
+from shared.security.tls import ensure_local_tls
+from shared.security.tokens import issue_access_token, verify_access_token
+
+
+def test_envelope_round_trip_and_binding() -> None:
+    kek = secrets.token_bytes(32)
+    sealed = seal(kek, b"device key", b"robot:1")
+    assert b"device key" not in sealed
+    assert unseal(kek, sealed, b"robot:1") == b"device key"
+    with pytest.raises(SealError, match="authentication"):
+        unseal(kek, sealed, b"robot:2")
+    with pytest.raises(SealError, match="authentication"):
+        unseal(secrets.token_bytes(32), sealed, b"robot:1")
+    flipped = bytearray(sealed)
+    flipped[-1] ^= 1
+    with pytest.raises(SealError, match="authentication"):
+        unseal(kek, bytes(flipped), b"robot:1")
+    with pytest.raises(SealError, match="truncated"):
+        unseal(kek, sealed[:10], b"robot:1")
+    with pytest.raises(SealError, match="unknown format"):
+        unseal(kek, b"XXXX" + sealed[4:], b"robot:1")
+
+
+def test_tokens(tmp_path: Path) -> None:
+    keys = Keyring.load(tmp_path, create=True)
+    sid = uuid.uuid4()
+    tok = issue_access_token(
+        keys.signing_key,
+        subject_kind="user",
+        subject_id=sid,
+        role="nurse",
+        ttl=timedelta(minutes=5),
+    )
+    claims = verify_access_token(keys.verify_key, tok)
+    assert (claims.subject_kind, claims.subject_id, claims.role) == ("user", sid, "nurse")
+    old = issue_access_token(
+        keys.signing_key,
+        subject_kind="user",
+        subject_id=sid,
+        role="nurse",
+        ttl=timedelta(minutes=5),
+        now=datetime.now(UTC) - timedelta(minutes=10),
+    )
+    with pytest.raises(AuthenticationError, match="expired"):
+        verify_access_token(keys.verify_key, old)
+    header, payload, sig = tok.split(".")
+    with pytest.raises(AuthenticationError, match="not valid"):
+        verify_access_token(keys.verify_key, f"{header}.{payload}.{sig[:-2]}AA")
+
+
+def test_passwords() -> None:
+    pw = Passwords(PasswordPolicy(time_cost=1, memory_kib=64, parallelism=1))
+    h = pw.hash("a long passphrase")
+    assert h.startswith("$argon2id$")
+    assert pw.verify(h, "a long passphrase")
+    assert not pw.verify(h, "a long passphrasE")
+    assert not pw.verify(None, "not-a-real-password")
+    assert not pw.verify("garbage", "x")
+
+
+def test_keys_are_private_and_stable(tmp_path: Path) -> None:
+    first = Keyring.load(tmp_path / "k", create=True)
+    second = Keyring.load(tmp_path / "k", create=True)
+    assert first.audit_key == second.audit_key and first.kek == second.kek
+    for f in (tmp_path / "k").iterdir():
+        assert stat.S_IMODE(os.stat(f).st_mode) == 0o600
+    (tmp_path / "k" / AUDIT_KEY_FILE).write_bytes(b"short")
+    with pytest.raises(ConfigurationError, match="expected 32"):
+        Keyring.load(tmp_path / "k")
+    with pytest.raises(ConfigurationError, match="telemed admin init"):
+        Keyring.load(tmp_path / "missing")
+
+
+def test_local_ca_signs_a_server_certificate(tmp_path: Path) -> None:
+    files = ensure_local_tls(tmp_path / "tls")
+    cert = x509.load_pem_x509_certificate(files.cert.read_bytes())
+    ca = x509.load_pem_x509_certificate(files.ca_cert.read_bytes())
+    cert.verify_directly_issued_by(ca)
+    sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "localhost" in sans.get_values_for_type(x509.DNSName)
+    ctx = ssl.create_default_context(cafile=str(files.ca_cert))
+    ctx.load_verify_locations(cafile=str(files.ca_cert))
+    server = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    server.load_cert_chain(files.cert, files.key)
+    assert stat.S_IMODE(os.stat(files.key).st_mode) == 0o600
+    assert ensure_local_tls(tmp_path / "tls") == files  # idempotent
