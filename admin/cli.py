@@ -95,24 +95,22 @@ def serve(
 
     settings = _settings(workdir, host=host, port=port, tls=tls)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
-    ssl: dict[str, str] = {}
+    certfile = keyfile = None
     if settings.tls:
         if settings.tls_cert_file and settings.tls_key_file:
-            ssl = {
-                "ssl_certfile": str(settings.tls_cert_file),
-                "ssl_keyfile": str(settings.tls_key_file),
-            }
+            certfile, keyfile = str(settings.tls_cert_file), str(settings.tls_key_file)
         else:
             files = ensure_local_tls(settings.tls_dir, (settings.host,))
-            ssl = {"ssl_certfile": str(files.cert), "ssl_keyfile": str(files.key)}
+            certfile, keyfile = str(files.cert), str(files.key)
     uvicorn.run(
         create_app(settings),
         host=settings.host,
         port=settings.port,
         log_level="info",
         access_log=False,
-        **ssl,
-    )  # type: ignore[arg-type]
+        ssl_certfile=certfile,
+        ssl_keyfile=keyfile,
+    )
 
 
 @audit_app.command("verify")

@@ -1,6 +1,7 @@
 """``telemed demo``: the admin service on embedded defaults with sample records.
 
-Until the robot and file server exist, the demo initialises a working directory, fills it
+Until the robot and file server exist, the demo initialises a fresh working directory
+(``./telemed-demo``, recreated at every run; it refuses a folder it did not make), fills it
 with sample staff, robots, patients, care teams, bookings and visits (through the API, so
 everything is audited), prints the sign-in details and serves the API over HTTPS.
 """
@@ -11,6 +12,7 @@ import asyncio
 import json
 import os
 import secrets
+import shutil
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Annotated, Any
@@ -23,6 +25,7 @@ from admin.setup import initialise
 
 app = typer.Typer(help="Run the system on one machine with sample data.")
 
+DEMO_MARKER = "DEMO-DATA"
 SAMPLE_PASSWORD_ENV = "TELEMED_DEMO_PASSWORD"  # noqa: S105 (a variable name)
 
 
@@ -113,23 +116,26 @@ async def seed(client: AdminClient, staff_password: str) -> dict[str, Any]:
 
 @app.callback(invoke_without_command=True)
 def demo(
-    workdir: Annotated[Path, typer.Option(help="embedded data folder")] = Path("telemed-data"),
+    workdir: Annotated[Path, typer.Option(help="demo data folder (recreated)")] = Path(
+        "telemed-demo"
+    ),
     host: Annotated[str, typer.Option()] = "127.0.0.1",
     port: Annotated[int, typer.Option()] = 8443,
     serve: Annotated[bool, typer.Option("--serve/--no-serve", help="serve after seeding")] = True,
 ) -> None:
     """Initialise ``workdir``, add sample records, and serve the admin API."""
+    if (workdir / DEMO_MARKER).exists():
+        shutil.rmtree(workdir)  # the demo's own sample data: start afresh every time
+    elif workdir.exists() and any(workdir.iterdir()):
+        raise typer.BadParameter(f"{workdir} exists and is not a demo folder; choose another")
+    workdir.mkdir(parents=True, exist_ok=True)
+    (workdir / DEMO_MARKER).write_text("sample data of `telemed demo`; deleted on next run\n")
     settings = AdminSettings(workdir=workdir, host=host, port=port)
     admin_password = os.environ.get("TELEMED_ADMIN_PASSWORD") or secrets.token_urlsafe(18)
     staff_password = os.environ.get(SAMPLE_PASSWORD_ENV) or secrets.token_urlsafe(18)
 
     async def prepare() -> dict[str, Any]:
         created = await initialise(settings, "admin", admin_password)
-        if not created and "TELEMED_ADMIN_PASSWORD" not in os.environ:
-            raise typer.BadParameter(
-                f"{workdir} is initialised already: set TELEMED_ADMIN_PASSWORD to its admin "
-                "password, or use another --workdir"
-            )
         async with connect(workdir) as client:
             await client.login("admin", admin_password)
             info = await seed(client, staff_password)

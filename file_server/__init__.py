@@ -1,0 +1,1 @@
+"""The hospital file server: media ingest, storage, records and live relay."""

@@ -1,0 +1,1 @@
+"""The physician client: live view, previous-visit comparison, measurements."""

@@ -1,0 +1,1 @@
+"""The robot daemon: captures, measures, codes and streams a visit (seed sections 3-4)."""

@@ -202,3 +202,43 @@ async def test_wrong_method_is_problem_json(
     r = await client.request(method, "/patients", headers=world.headers["admin"])
     assert r.status_code == 405
     assert r.headers["content-type"] == "application/problem+json"
+
+
+async def test_405_names_the_allowed_methods(client: httpx.AsyncClient, world: World) -> None:
+    r = await client.put(f"/patients/{world['p1']}", headers=world.headers["admin"])
+    assert r.status_code == 405 and r.headers["allow"] == "GET, PATCH"
+
+
+def test_schema_limits_fit_the_columns() -> None:
+    """Every length the API accepts fits the column it is stored in (on PostgreSQL too)."""
+    from sqlalchemy import Enum, String
+
+    from admin import schemas
+    from shared.db import Patient, Robot, User
+
+    checked = 0
+    for model, table in (
+        (schemas.PatientCreate, Patient),
+        (schemas.PatientUpdate, Patient),
+        (schemas.RobotCreate, Robot),
+        (schemas.RobotUpdate, Robot),
+        (schemas.UserCreate, User),
+        (schemas.UserUpdate, User),
+    ):
+        props = model.model_json_schema()["properties"]
+        for name, prop in props.items():
+            column = table.__table__.columns.get(name)
+            if (
+                column is None
+                or not isinstance(column.type, String)
+                or isinstance(column.type, Enum)
+            ):
+                continue
+            variants = prop.get("anyOf", [prop])
+            limits = [v["maxLength"] for v in variants if "maxLength" in v]
+            patterns = [v["pattern"] for v in variants if "pattern" in v]
+            assert limits or patterns, f"{model.__name__}.{name} has no length limit"
+            for limit in limits:
+                assert limit <= column.type.length, f"{model.__name__}.{name}: {limit}"
+            checked += 1
+    assert checked >= 15

@@ -18,6 +18,7 @@ from admin.schemas import (
     AppointmentCreate,
     AppointmentPublic,
     AppointmentUpdate,
+    BookingWarning,
     Instant,
     Page,
 )
@@ -30,7 +31,7 @@ router = APIRouter(
 )
 
 
-def _booked(appt: Appointment, warnings: list[bookings.BookingWarning]) -> AppointmentBooked:
+def _booked(appt: Appointment, warnings: list[BookingWarning]) -> AppointmentBooked:
     return AppointmentBooked(
         **AppointmentPublic.model_validate(appt).model_dump(), warnings=warnings
     )

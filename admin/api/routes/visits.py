@@ -28,17 +28,14 @@ async def create_visit(
     body: VisitCreate, db: DbDep, principal: AdminDep, audit: AuditDep
 ) -> VisitPublic:
     """Record a visit (from an appointment or unscheduled)."""
-    checks = (
-        ("robot_id", Robot, None),
-        ("patient_id", Patient, None),
-        ("practitioner_id", User, Role.physician),
-        ("nurse_id", User, Role.nurse),
-    )
-    for field, model, role in checks:
-        row = await db.get(model, getattr(body, field))
-        if row is None or (role is not None and row.role != role):
-            what = role.value if role else model.__name__.lower()
-            raise RuleViolation(f"{field} does not name a {what}", field=field)
+    if await db.get(Robot, body.robot_id) is None:
+        raise RuleViolation("robot_id does not name a robot", field="robot_id")
+    if await db.get(Patient, body.patient_id) is None:
+        raise RuleViolation("patient_id does not name a patient", field="patient_id")
+    for field, role in (("practitioner_id", Role.physician), ("nurse_id", Role.nurse)):
+        user = await db.get(User, getattr(body, field))
+        if user is None or user.role != role:
+            raise RuleViolation(f"{field} does not name a {role.value}", field=field)
     if body.appointment_id is not None:
         appt = await db.get(Appointment, body.appointment_id)
         if appt is None or appt.patient_id != body.patient_id:

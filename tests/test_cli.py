@@ -1,0 +1,211 @@
+"""The ``telemed`` command: sub-commands per service, one-line errors, settings from env."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from admin.config import AdminSettings
+from file_server.config import FileServerSettings
+
+ENV = {
+    **os.environ,
+    "TELEMED_ADMIN_ARGON2_TIME_COST": "1",
+    "TELEMED_ADMIN_ARGON2_MEMORY_KIB": "64",
+    "TELEMED_ADMIN_ARGON2_PARALLELISM": "1",
+}
+
+
+def telemed(
+    *args: str, env: dict[str, str] | None = None, cwd: Path | None = None
+) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "shared.cli_entry", *args],  # noqa: S603
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+        env=env or ENV,
+        cwd=cwd,
+    )
+
+
+def test_sub_command_per_service() -> None:
+    out = telemed("--help").stdout
+    for name in ("admin", "bench", "demo"):
+        assert name in out
+
+
+def test_init_generates_password_once_and_is_idempotent(tmp_path: Path) -> None:
+    env = {k: v for k, v in ENV.items() if k != "TELEMED_ADMIN_PASSWORD"}
+    first = telemed("admin", "init", "--workdir", str(tmp_path / "w"), env=env)
+    assert first.returncode == 0, first.stderr
+    report = json.loads(first.stdout)
+    assert report["admin_created"] and len(report["admin_password"]) >= 16
+    for sub in (
+        "keys/token-signing.pem",
+        "keys/audit.key",
+        "keys/kek.key",
+        "tls/ca.pem",
+        "telemed.db",
+    ):
+        assert (tmp_path / "w" / sub).exists(), sub
+    second = json.loads(telemed("admin", "init", "--workdir", str(tmp_path / "w"), env=env).stdout)
+    assert second["admin_created"] is False and "admin_password" not in second
+
+
+def test_scripting_commands(tmp_path: Path) -> None:
+    env = {**ENV, "TELEMED_ADMIN_PASSWORD": "correct-horse-battery"}
+    w = str(tmp_path / "w")
+    assert telemed("admin", "init", "--workdir", w, env=env).returncode == 0
+    doc = json.loads(
+        telemed(
+            "admin",
+            "user",
+            "add",
+            "dr.who",
+            "--role",
+            "physician",
+            "--name",
+            "Dr Who",
+            "--workdir",
+            w,
+            env=env,
+        ).stdout
+    )
+    nurse = json.loads(
+        telemed(
+            "admin",
+            "user",
+            "add",
+            "n.one",
+            "--role",
+            "nurse",
+            "--name",
+            "N One",
+            "--workdir",
+            w,
+            env=env,
+        ).stdout
+    )
+    robot = json.loads(
+        telemed("admin", "robot", "add", "RB-9", "--name", "r9", "--workdir", w, env=env).stdout
+    )
+    patient = json.loads(
+        telemed(
+            "admin",
+            "patient",
+            "add",
+            "MRN-9",
+            "--family",
+            "Doe",
+            "--given",
+            "J",
+            "--workdir",
+            w,
+            env=env,
+        ).stdout
+    )
+    assert (
+        telemed(
+            "admin", "patient", "assign", patient["id"], doc["id"], "--workdir", w, env=env
+        ).returncode
+        == 0
+    )
+    args = [
+        "admin",
+        "schedule",
+        "add",
+        "--robot",
+        robot["robot"]["id"],
+        "--patient",
+        patient["id"],
+        "--physician",
+        doc["id"],
+        "--nurse",
+        nurse["id"],
+        "--start",
+        "2027-01-01T09:00:00+0000",
+        "--end",
+        "2027-01-01T09:30:00+0000",
+        "--workdir",
+        w,
+    ]
+    assert telemed(*args, env=env).returncode == 0
+    clash = telemed(*args, env=env)
+    assert clash.returncode == 1 and clash.stdout == ""
+    assert clash.stderr.startswith("telemed: error: HTTP 409: the robot is already booked")
+    assert len(clash.stderr.splitlines()) == 1
+    agenda = json.loads(
+        telemed("admin", "robot", "agenda", robot["robot"]["id"], "--workdir", w, env=env).stdout
+    )
+    assert agenda["total"] == 1
+    verify = telemed("admin", "audit", "verify", "--workdir", w, env=env)
+    assert verify.returncode == 0 and json.loads(verify.stdout)["entries"] >= 8
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["admin", "patient", "list", "--workdir", "/nonexistent/x"], "TELEMED_ADMIN_PASSWORD"),
+        (["admin", "audit", "verify", "--workdir", "/nonexistent/x"], "key file missing"),
+        (["admin", "init", "--workdir", "{tmp}/w"], "at least 12 characters"),
+    ],
+)
+def test_errors_are_one_line(tmp_path: Path, args: list[str], message: str) -> None:
+    env = (
+        {**ENV, "TELEMED_ADMIN_PASSWORD": "short"}
+        if "init" in args
+        else {k: v for k, v in ENV.items() if k != "TELEMED_ADMIN_PASSWORD"}
+    )
+    proc = telemed(*[a.format(tmp=tmp_path) for a in args], env=env)
+    assert proc.returncode != 0
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert proc.stderr.startswith("telemed: error:") and message in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_bad_database_url_is_one_line(tmp_path: Path) -> None:
+    env = {
+        **ENV,
+        "TELEMED_DATABASE_URL": "mysql://x@y/z",
+        "TELEMED_ADMIN_PASSWORD": "correct-horse-battery",
+    }
+    proc = telemed("admin", "init", "--workdir", str(tmp_path / "w"), env=env)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == (
+        "telemed: error: database driver 'mysql' is not supported; "
+        "use one of sqlite+aiosqlite, postgresql+asyncpg"
+    )
+
+
+def test_unbuilt_services_say_so(tmp_path: Path) -> None:
+    for pkg in ("robot_client", "file_server", "physician_client"):
+        proc = subprocess.run(
+            [sys.executable, "-m", pkg],
+            capture_output=True,  # noqa: S603
+            text=True,
+            timeout=60,
+            check=False,
+        )
+        assert proc.returncode == 2 and "not built yet" in proc.stderr
+
+
+def test_settings_from_environment_and_dotenv(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / ".env").write_text("TELEMED_ADMIN_PORT=9443\nTELEMED_WORKDIR=/srv/telemed\n")
+    s = AdminSettings()
+    assert s.port == 9443 and s.workdir == Path("/srv/telemed")
+    assert s.resolved_database_url == "sqlite+aiosqlite:////srv/telemed/telemed.db"
+    monkeypatch.setenv("TELEMED_DATABASE_URL", "postgresql+asyncpg://t@db/t")
+    assert AdminSettings().resolved_database_url == "postgresql+asyncpg://t@db/t"
+    assert FileServerSettings().resolved_storage_dir == Path("/srv/telemed/storage")
+    defaults = AdminSettings(_env_file=None, workdir=Path("x"))
+    assert defaults.host == "127.0.0.1" and defaults.tls is True
