@@ -130,7 +130,7 @@ async def audit_denial(
     await audit.record(
         action, entity_type, entity_id, patient_id=patient_id, outcome=AuditOutcome.denied
     )
-    await db.commit()
+    await audit.commit()
 
 
 async def check_patient(

@@ -15,6 +15,7 @@ from admin.api.deps import AppContext
 from admin.api.routes import appointments, audit, auth, health, patients, robots, users, visits
 from admin.config import AdminSettings
 from admin.problems import Problem, install_problem_handlers
+from shared.db.audit import AuditWriter
 from shared.db.engine import make_engine, make_sessionmaker
 from shared.security.keys import Keyring
 from shared.security.passwords import Passwords
@@ -33,11 +34,14 @@ def create_app(settings: AdminSettings | None = None, keys: Keyring | None = Non
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         engine = make_engine(settings.resolved_database_url)
-        app.state.ctx = AppContext(settings, keys, passwords, make_sessionmaker(engine))
+        sessions = make_sessionmaker(engine)
+        writer = AuditWriter(sessions, keys.audit_key)
+        app.state.ctx = AppContext(settings, keys, passwords, sessions, writer)
         logger.info("admin service up (database %s)", engine.dialect.name)
         try:
             yield
         finally:
+            await writer.close()
             await engine.dispose()
 
     app = FastAPI(

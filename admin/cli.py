@@ -84,6 +84,7 @@ def serve(
     host: Annotated[str | None, typer.Option(help="listen address")] = None,
     port: Annotated[int | None, typer.Option(help="listen port")] = None,
     tls: Annotated[bool | None, typer.Option("--tls/--no-tls", help="serve HTTPS")] = None,
+    workers: Annotated[int, typer.Option(min=1, max=64, help="worker processes")] = 1,
 ) -> None:
     """Serve the admin API (HTTPS with the local CA unless certificates are configured)."""
     import logging
@@ -102,8 +103,13 @@ def serve(
         else:
             files = ensure_local_tls(settings.tls_dir, (settings.host,))
             certfile, keyfile = str(files.cert), str(files.key)
+    # Workers are separate processes: they rebuild the settings from the environment.
+    os.environ["TELEMED_WORKDIR"] = str(settings.workdir)
+    os.environ["TELEMED_ADMIN_TLS"] = str(settings.tls).lower()
     uvicorn.run(
-        create_app(settings),
+        "admin.app:create_app" if workers > 1 else create_app(settings),
+        factory=workers > 1,
+        workers=workers,
         host=settings.host,
         port=settings.port,
         log_level="info",

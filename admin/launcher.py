@@ -40,6 +40,7 @@ def admin_server(
     *,
     tls: bool = False,
     env: dict[str, str] | None = None,
+    workers: int = 1,
     timeout_s: float = 60.0,
 ) -> Iterator[RunningServer]:
     """Serve ``workdir`` (already initialised) until the block ends."""
@@ -54,6 +55,8 @@ def admin_server(
         "--port",
         str(port),
         "--tls" if tls else "--no-tls",
+        "--workers",
+        str(workers),
     ]
     full_env = {**os.environ, **(env or {})}
     proc = subprocess.Popen(  # noqa: S603 (our own interpreter and arguments)

@@ -1,7 +1,7 @@
 """Benchmark ``admin-api``: listing endpoints under concurrent load, SQLite and PostgreSQL.
 
 The service runs as its own process (``telemed admin serve --no-tls``, one uvicorn worker)
-on loopback; the load generator (httpx, asyncio) runs in this process, so both share the
+on loopback; the load generator (aiohttp, asyncio) runs in this process, so both share the
 machine's cores. The anchor is the same server's ``/health`` (framework + one ``SELECT 1``):
 the ratio shows what the listing itself costs (auth, access rules, query, audit append).
 
@@ -25,6 +25,13 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+
+try:
+    import aiohttp
+except ImportError as exc:  # the load generator is a [dev] dependency
+    raise SystemExit(
+        "telemed: error: `telemed bench admin-api` needs aiohttp (pip install 'telemed[dev]')"
+    ) from exc
 
 from admin.client import connect
 from admin.config import AdminSettings
@@ -109,8 +116,18 @@ async def _seed(workdir: Path) -> dict[str, str]:
         return {"robot": robot["id"], "patient": patient["id"]}
 
 
+async def _get_ok(client: aiohttp.ClientSession, path: str) -> bool:
+    """One request, body read; a transport error counts as a failed request, not a crash."""
+    try:
+        async with client.get(path) as resp:
+            await resp.read()
+            return resp.status == 200
+    except aiohttp.ClientError:
+        return False
+
+
 async def _closed_loop(
-    client: httpx.AsyncClient, path: str, seconds: float, connections: int
+    client: aiohttp.ClientSession, path: str, seconds: float, connections: int
 ) -> dict[str, Any]:
     latencies: list[float] = []
     errors = 0
@@ -120,10 +137,9 @@ async def _closed_loop(
         nonlocal errors
         while time.perf_counter() < deadline:
             t = time.perf_counter()
-            r = await client.get(path)
-            latencies.append(time.perf_counter() - t)
-            if r.status_code != 200:
+            if not await _get_ok(client, path):
                 errors += 1
+            latencies.append(time.perf_counter() - t)
 
     start = time.perf_counter()
     await asyncio.gather(*(worker() for _ in range(connections)))
@@ -138,7 +154,7 @@ async def _closed_loop(
 
 
 async def _open_loop(
-    client: httpx.AsyncClient, paths: list[str], rate: float, seconds: float
+    client: aiohttp.ClientSession, paths: list[str], rate: float, seconds: float
 ) -> dict[str, Any]:
     latencies: list[float] = []
     errors = 0
@@ -149,10 +165,9 @@ async def _open_loop(
         nonlocal errors
         scheduled = start + i / rate
         await asyncio.sleep(max(0.0, scheduled - time.perf_counter()))
-        r = await client.get(paths[i % len(paths)])
-        latencies.append(time.perf_counter() - scheduled)
-        if r.status_code != 200:
+        if not await _get_ok(client, paths[i % len(paths)]):
             errors += 1
+        latencies.append(time.perf_counter() - scheduled)
 
     await asyncio.gather(*(one(i) for i in range(n)))
     elapsed = time.perf_counter() - start
@@ -167,7 +182,7 @@ async def _open_loop(
 
 
 def _bench_backend(
-    name: str, db_url: str | None, seconds: float, connections: int, rate: float
+    db_url: str | None, seconds: float, connections: int, rates: list[float], workers: int
 ) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         workdir = Path(tmp)
@@ -180,7 +195,7 @@ def _bench_backend(
             os.environ.pop("TELEMED_DATABASE_URL", None)
         asyncio.run(initialise(AdminSettings(workdir=workdir), "admin", ADMIN_PASSWORD))
         ids = asyncio.run(_seed(workdir))
-        with admin_server(workdir, env=env) as server:
+        with admin_server(workdir, env=env, workers=workers) as server:
             base = server.base_url
             token = httpx.post(
                 base + "/auth/token",
@@ -197,23 +212,21 @@ def _bench_backend(
             }
 
             async def load() -> dict[str, Any]:
-                limits = httpx.Limits(
-                    max_connections=connections, max_keepalive_connections=connections
-                )
-                async with httpx.AsyncClient(
+                connector = aiohttp.TCPConnector(limit=connections, keepalive_timeout=2.0)
+                async with aiohttp.ClientSession(
                     base_url=base,
-                    limits=limits,
-                    timeout=30,
+                    connector=connector,
                     headers={"Authorization": f"Bearer {token}"},
+                    timeout=aiohttp.ClientTimeout(total=60),
                 ) as c:
                     for path in endpoints.values():  # warm-up
                         await _closed_loop(c, path, 1.0, 8)
                     result: dict[str, Any] = {}
                     for label, path in endpoints.items():
                         result[label] = await _closed_loop(c, path, seconds, connections)
-                    result["open loop (agenda+visits)"] = await _open_loop(
-                        c, [endpoints["robot agenda"], endpoints["patient visits"]], rate, seconds
-                    )
+                    both = [endpoints["robot agenda"], endpoints["patient visits"]]
+                    for rate in rates:
+                        result[f"open loop {rate:g}/s"] = await _open_loop(c, both, rate, seconds)
                     return result
 
             return asyncio.run(load())
@@ -250,21 +263,20 @@ def run(
     *,
     seconds: float,
     connections: int,
-    rate: float,
+    rates: list[float],
     postgres_url: str,
     backends: list[str],
+    workers: int,
     out: Path,
 ) -> None:
     results: dict[str, Any] = {}
     for backend in backends:
         if backend == "sqlite":
-            results["sqlite"] = _bench_backend("sqlite", None, seconds, connections, rate)
+            results["sqlite"] = _bench_backend(None, seconds, connections, rates, workers)
         elif backend == "postgresql":
             url, name = _pg_database(postgres_url)
             try:
-                results["postgresql"] = _bench_backend(
-                    "postgresql", url, seconds, connections, rate
-                )
+                results["postgresql"] = _bench_backend(url, seconds, connections, rates, workers)
             finally:
                 _drop_pg(postgres_url, name)
         else:
@@ -276,11 +288,11 @@ def run(
         "setup": {
             "seconds": seconds,
             "connections": connections,
-            "open_loop_rate": rate,
+            "open_loop_rates": rates,
             "seed": {"bookings": SEED_BOOKINGS, "visits": SEED_VISITS},
             "page": 50,
-            "server": "1 uvicorn worker, plain HTTP on loopback, load from httpx in a "
-            "second process on the same 2 cores",
+            "server": f"{workers} uvicorn worker(s) (uvloop, httptools), plain HTTP on "
+            "loopback; load from aiohttp in another process on the same 2 cores",
         },
         "results": results,
     }

@@ -16,11 +16,14 @@ RESULTS = Path(__file__).parent / "results"
 def admin_api(
     seconds: Annotated[float, typer.Option(help="seconds per closed-loop measurement")] = 10.0,
     connections: Annotated[int, typer.Option(help="concurrent connections")] = 64,
-    rate: Annotated[float, typer.Option(help="requests/s of the open-loop run")] = 500.0,
+    rate: Annotated[
+        list[float] | None, typer.Option(help="requests/s of an open-loop run (repeatable)")
+    ] = None,
     postgres_url: Annotated[str, typer.Option(envvar="TELEMED_TEST_POSTGRES_URL")] = (
         "postgresql+asyncpg://postgres@127.0.0.1:5432/postgres"
     ),
     backend: Annotated[list[str] | None, typer.Option(help="sqlite and/or postgresql")] = None,
+    workers: Annotated[int, typer.Option(help="server worker processes")] = 2,
     out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "admin-api.json",
 ) -> None:
     """Requests/s and p50/p99 latency of the agenda and visit listings under load."""
@@ -29,8 +32,9 @@ def admin_api(
     run(
         seconds=seconds,
         connections=connections,
-        rate=rate,
+        rates=rate or [100.0, 200.0, 500.0],
         postgres_url=postgres_url,
         backends=backend or ["sqlite", "postgresql"],
+        workers=workers,
         out=out,
     )

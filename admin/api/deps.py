@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import uuid
 from collections.abc import AsyncIterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Annotated, Any
 
 from fastapi import Depends, Request
@@ -16,7 +16,7 @@ from sqlalchemy.ext.asyncio import AsyncSession, async_sessionmaker
 
 from admin.config import AdminSettings
 from shared.db import Robot, Role, User
-from shared.db.audit import AuditAction, AuditOutcome, append_audit
+from shared.db.audit import AuditAction, AuditOutcome, AuditWriter, append_audit
 from shared.errors import AccessDenied, AuthenticationError
 from shared.security.keys import Keyring
 from shared.security.passwords import Passwords
@@ -33,6 +33,7 @@ class AppContext:
     keys: Keyring
     passwords: Passwords
     sessions: async_sessionmaker[AsyncSession]
+    audit_writer: AuditWriter
 
 
 @dataclass(frozen=True)
@@ -103,13 +104,20 @@ StaffDep = Annotated[Principal, require(Role.admin, Role.physician, Role.nurse)]
 
 @dataclass
 class AuditRecorder:
-    """Appends audit entries for the current request to its unit of work."""
+    """Audit entries of the current request.
+
+    Entries of changes (and of refusals) are appended to the request's own transaction;
+    entries of successful reads wait, and :meth:`commit` writes them through the service's
+    :class:`~shared.db.audit.AuditWriter` after the transaction and before the response.
+    Routes therefore finish with ``await audit.commit()``.
+    """
 
     db: AsyncSession
     ctx: AppContext
     principal: Principal | None
     request_id: str | None
     source_ip: str | None
+    deferred: list[dict[str, Any]] = field(default_factory=list)
 
     async def record(
         self,
@@ -124,23 +132,31 @@ class AuditRecorder:
         detail: dict[str, Any] | None = None,
     ) -> None:
         p = self.principal
-        await append_audit(
-            self.db,
-            self.ctx.keys.audit_key,
-            actor_kind=p.kind if p else "anonymous",
-            actor_id=p.id if p else None,
-            actor_role=p.role if p else None,
-            action=action,
-            entity_type=entity_type,
-            entity_id=None if entity_id is None else str(entity_id),
-            patient_id=patient_id,
-            outcome=outcome,
-            break_glass=break_glass,
-            reason=reason,
-            request_id=self.request_id,
-            source_ip=self.source_ip,
-            detail=detail,
-        )
+        entry: dict[str, Any] = {
+            "actor_kind": p.kind if p else "anonymous",
+            "actor_id": p.id if p else None,
+            "actor_role": p.role if p else None,
+            "action": action,
+            "entity_type": entity_type,
+            "entity_id": None if entity_id is None else str(entity_id),
+            "patient_id": patient_id,
+            "outcome": outcome,
+            "break_glass": break_glass,
+            "reason": reason,
+            "request_id": self.request_id,
+            "source_ip": self.source_ip,
+            "detail": detail,
+        }
+        if action == AuditAction.read and outcome == AuditOutcome.success:
+            self.deferred.append(entry)
+        else:
+            await append_audit(self.db, self.ctx.keys.audit_key, **entry)
+
+    async def commit(self) -> None:
+        """Commit the request's transaction, then make its read entries durable."""
+        await self.db.commit()
+        entries, self.deferred = self.deferred, []
+        await self.ctx.audit_writer.append(entries)
 
 
 def _recorder(

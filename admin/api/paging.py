@@ -31,7 +31,16 @@ PageDep = Annotated[PageParams, Depends(_page_params)]
 async def fetch_page(
     db: AsyncSession, query: Select[Any], page: PageParams
 ) -> tuple[list[Any], int]:
-    """Run ``query`` (already filtered and ordered) for one page; return rows and total."""
+    """Run ``query`` (filtered, ordered, one entity) for one page; return rows and total.
+
+    The total rides along as ``count(*) OVER ()`` in the same statement; only a page past
+    the end needs a second query to count.
+    """
+    windowed = query.add_columns(func.count().over().label("_total"))
+    result = (await db.execute(windowed.limit(page.limit).offset(page.offset))).all()
+    if result:
+        return [row[0] for row in result], int(result[0][-1])
+    if page.offset == 0:
+        return [], 0
     total = await db.scalar(select(func.count()).select_from(query.order_by(None).subquery()))
-    rows = (await db.execute(query.limit(page.limit).offset(page.offset))).scalars().all()
-    return list(rows), int(total or 0)
+    return [], int(total or 0)

@@ -1,7 +1,8 @@
 """The append-only audit trail (FHIR AuditEvent) and its database shell.
 
-Every read or change of patient data appends one :class:`AuditEvent` in the same transaction
-as the work it records, so an access is never recorded without happening or the reverse.
+Every change of patient data appends one :class:`AuditEvent` in the same transaction as the
+change, so a change is never recorded without happening or the reverse; every read appends
+its entry through :class:`AuditWriter` before the data is returned.
 Appends are serialised (PostgreSQL: a transaction-scoped advisory lock; SQLite: every
 transaction is ``BEGIN IMMEDIATE``) so the chain of MACs (:mod:`shared.security.auditchain`)
 never forks. Database triggers refuse UPDATE and DELETE on the table.
@@ -9,14 +10,16 @@ never forks. Database triggers refuse UPDATE and DELETE on the table.
 
 from __future__ import annotations
 
+import asyncio
 import enum
+import logging
 import uuid
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import JSON, String, Text, select, text
-from sqlalchemy.ext.asyncio import AsyncSession
+from sqlalchemy import JSON, String, Text, insert, select, text
+from sqlalchemy.ext.asyncio import AsyncSession, async_sessionmaker
 from sqlalchemy.orm import Mapped, mapped_column
 
 from shared.db.base import Base, enum_type, utcnow
@@ -27,6 +30,8 @@ from shared.security.auditchain import (
     chain_mac,
     verify_chain,
 )
+
+logger = logging.getLogger(__name__)
 
 #: Arbitrary constant naming the audit append lock on PostgreSQL.
 AUDIT_LOCK_KEY = 0x7E1E_A0D1
@@ -72,41 +77,112 @@ class AuditEvent(Base):
     mac: Mapped[str] = mapped_column(String(64))
 
 
-async def append_audit(session: AsyncSession, key: bytes, **fields: Any) -> AuditEvent:
-    """Append one entry inside the caller's transaction and return it.
+def _entry_values(fields: dict[str, Any]) -> dict[str, Any]:
+    unknown = set(fields) - set(CHAINED_FIELDS)
+    if unknown:
+        raise TypeError(f"unknown audit fields: {sorted(unknown)}")
+    values: dict[str, Any] = dict.fromkeys(CHAINED_FIELDS)
+    values["break_glass"] = False
+    values.update(fields)
+    values["action"] = AuditAction(values["action"])
+    values["outcome"] = AuditOutcome(values["outcome"] or AuditOutcome.success)
+    return values
+
+
+async def append_audit_batch(
+    session: AsyncSession, key: bytes, entries: Sequence[dict[str, Any]]
+) -> list[int]:
+    """Append entries, in order, inside the caller's transaction; return their ``seq``.
 
     Parameters
     ----------
     session : AsyncSession
-        The unit of work being audited; the entry commits or rolls back with it.
+        The unit of work; the entries commit or roll back with it.
     key : bytes
         The audit MAC key (32 bytes).
-    **fields
-        The :data:`~shared.security.auditchain.CHAINED_FIELDS` except ``seq`` and
+    entries : sequence of dict
+        Each holds :data:`~shared.security.auditchain.CHAINED_FIELDS` except ``seq`` and
         ``recorded_at``; omitted ones are null (``break_glass`` false).
     """
-    unknown = set(fields) - set(CHAINED_FIELDS)
-    if unknown:
-        raise TypeError(f"unknown audit fields: {sorted(unknown)}")
-    bind = session.get_bind()
-    if bind.dialect.name == "postgresql":
+    prepared = [_entry_values(dict(e)) for e in entries]
+    if not prepared:
+        return []
+    if session.get_bind().dialect.name == "postgresql":
         await session.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": AUDIT_LOCK_KEY})
     head = (
         await session.execute(
             select(AuditEvent.seq, AuditEvent.mac).order_by(AuditEvent.seq.desc()).limit(1)
         )
     ).first()
-    seq, prev = (head[0] + 1, head[1]) if head else (1, GENESIS_MAC)
-    values: dict[str, Any] = dict.fromkeys(CHAINED_FIELDS)
-    values["break_glass"] = False
-    values.update(fields)
-    values.update(seq=seq, recorded_at=utcnow())
-    values["action"] = AuditAction(values["action"])
-    values["outcome"] = AuditOutcome(values["outcome"] or AuditOutcome.success)
-    event = AuditEvent(**values, prev_mac=prev, mac=chain_mac(key, prev, values))
-    session.add(event)
-    await session.flush()
-    return event
+    seq, prev = (head[0], head[1]) if head else (0, GENESIS_MAC)
+    now = utcnow()
+    rows = []
+    for values in prepared:
+        seq += 1
+        values.update(seq=seq, recorded_at=now)
+        mac = chain_mac(key, prev, values)
+        rows.append({**values, "prev_mac": prev, "mac": mac})
+        prev = mac
+    await session.execute(insert(AuditEvent), rows)
+    return [r["seq"] for r in rows]
+
+
+async def append_audit(session: AsyncSession, key: bytes, **fields: Any) -> int:
+    """Append one entry inside the caller's transaction; return its ``seq``."""
+    return (await append_audit_batch(session, key, [fields]))[0]
+
+
+class AuditWriter:
+    """Group commit of audit entries that need not share the audited transaction.
+
+    A read changes nothing, so its entry need not commit *with* it, only before the data
+    leaves the server: the request awaits :meth:`append`, which returns once the entry is
+    durable. Entries queued while a batch is being written go into the next batch, so
+    concurrent readers share one lock, one head lookup and one commit. Changes keep
+    appending inside their own transaction (:func:`append_audit`).
+    """
+
+    def __init__(self, sessions: async_sessionmaker[AsyncSession], key: bytes) -> None:
+        self._sessions = sessions
+        self._key = key
+        self._pending: list[tuple[dict[str, Any], asyncio.Future[None]]] = []
+        self._drainer: asyncio.Task[None] | None = None
+
+    async def append(self, entries: Sequence[dict[str, Any]]) -> None:
+        """Queue ``entries`` and wait until they are committed; raise if that fails."""
+        if not entries:
+            return
+        loop = asyncio.get_running_loop()
+        futures = []
+        for entry in entries:
+            fut: asyncio.Future[None] = loop.create_future()
+            self._pending.append((dict(entry), fut))
+            futures.append(fut)
+        if self._drainer is None or self._drainer.done():
+            self._drainer = asyncio.create_task(self._drain())
+        await asyncio.gather(*(asyncio.shield(f) for f in futures))
+
+    async def _drain(self) -> None:
+        while self._pending:
+            batch, self._pending = self._pending, []
+            try:
+                async with self._sessions() as db:
+                    await append_audit_batch(db, self._key, [entry for entry, _ in batch])
+                    await db.commit()
+            except Exception as exc:  # each waiting request fails; nothing is half-written
+                logger.error("audit batch of %d entries failed", len(batch), exc_info=exc)
+                for _, fut in batch:
+                    if not fut.done():
+                        fut.set_exception(exc)
+            else:
+                for _, fut in batch:
+                    if not fut.done():
+                        fut.set_result(None)
+
+    async def close(self) -> None:
+        """Wait for queued entries (service shutdown)."""
+        if self._drainer is not None:
+            await asyncio.gather(self._drainer, return_exceptions=True)
 
 
 async def _rows(session: AsyncSession, batch: int = 5000) -> AsyncIterator[dict[str, Any]]:

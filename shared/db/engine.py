@@ -1,7 +1,9 @@
 """The async engine and session factory, with the per-backend rules the records rely on.
 
-SQLite (embedded default): foreign keys on, WAL journal, a busy timeout, and every
-transaction opened with ``BEGIN IMMEDIATE``, so writers are serialised before they read. That
+SQLite (embedded default): foreign keys on, WAL journal, a busy timeout, every transaction
+opened with ``BEGIN IMMEDIATE`` (writers are serialised before they read), and one
+connection per process, so a service's concurrent requests queue in the event loop rather
+than in SQLite's sleeping busy handler (other processes, e.g. the CLI, still use the latter). That
 makes the booking overlap check and the audit chain append race-free. PostgreSQL: the
 exclusion constraint and an advisory lock do the same (see :mod:`shared.db.scheduling` and
 :mod:`shared.db.audit`).
@@ -38,6 +40,11 @@ def make_engine(url: str, **kwargs: Any) -> AsyncEngine:
             f"use one of {', '.join(SUPPORTED_DRIVERS)}"
         )
     if parsed.drivername.startswith("sqlite"):
+        # One connection per process: concurrent requests queue for it in the event loop
+        # (cheap) instead of in SQLite's busy handler, which sleeps up to 100 ms a retry.
+        kwargs.setdefault("pool_size", 1)
+        kwargs.setdefault("max_overflow", 0)
+        kwargs.setdefault("pool_timeout", 60)
         engine = create_async_engine(
             parsed, connect_args={"timeout": SQLITE_BUSY_TIMEOUT_MS / 1000}, **kwargs
         )
@@ -45,7 +52,7 @@ def make_engine(url: str, **kwargs: Any) -> AsyncEngine:
         return engine
     kwargs.setdefault("pool_size", 20)
     kwargs.setdefault("max_overflow", 20)
-    kwargs.setdefault("pool_pre_ping", True)
+    kwargs.setdefault("pool_recycle", 1800)  # seconds; no pre-ping round trip per request
     return create_async_engine(parsed, **kwargs)
 
 

@@ -143,7 +143,12 @@ async def test_failed_request_leaves_nothing_half_written(
     )
     assert r.status_code == 409
     after = (await ok(await client.get("/audit", headers=h)))["total"]
-    assert after == before  # neither a patient nor an audit entry for the failed create
+    # One entry: the first listing of the trail itself. Nothing for the failed create.
+    assert after == before + 1
+    newest = (await ok(await client.get("/audit", headers=h, params={"limit": 1})))["items"][0]
+    assert newest["entity_type"] == "AuditEvent"
+    patients = await ok(await client.get("/patients", headers=h, params={"identifier": "MRN-p1"}))
+    assert patients["total"] == 1
 
 
 async def test_visit_comments_are_for_physicians(client: httpx.AsyncClient, world: World) -> None:

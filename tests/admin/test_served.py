@@ -106,6 +106,8 @@ def test_schema_fuzzing_finds_nothing(tmp_path: Path, db_url: str) -> None:
             cwd=tmp_path,
         )
         summary = proc.stdout[-3000:]
+        counts = [ln.strip() for ln in summary.splitlines() if " generated, " in ln]
+        print(f"schemathesis ({db_url.split(':')[0]}): {counts}")  # shown with pytest -s
         assert proc.returncode == 0, summary
         assert " passed" in summary and "failures" not in summary.split("Test cases:")[-1]
         # The run was authenticated: its requests reached the handlers and were audited.

@@ -53,7 +53,7 @@ async def book_appointment(
         patient_id=appt.patient_id,
         detail={"warnings": [w.code for w in warnings]} if warnings else None,
     )
-    await db.commit()
+    await audit.commit()
     return _booked(appt, warnings)
 
 
@@ -91,7 +91,7 @@ async def list_appointments(
     await audit.record(
         AuditAction.read, "Appointment", None, patient_id=patient_id, detail={"count": len(rows)}
     )
-    await db.commit()
+    await audit.commit()
     return Page[AppointmentPublic](
         items=[AppointmentPublic.model_validate(r) for r in rows],
         total=total,
@@ -110,7 +110,7 @@ async def read_appointment(
     if appt is None:
         raise NotFoundError("no such appointment among those you may see")
     await audit.record(AuditAction.read, "Appointment", appt.id, patient_id=appt.patient_id)
-    await db.commit()
+    await audit.commit()
     return appt
 
 
@@ -129,5 +129,5 @@ async def update_appointment(
         patient_id=appt.patient_id,
         detail={"fields": sorted(body.model_dump(exclude_unset=True))},
     )
-    await db.commit()
+    await audit.commit()
     return _booked(appt, warnings)

@@ -7,11 +7,12 @@ import uuid
 from fastapi import APIRouter
 from sqlalchemy import select
 
-from admin.api.deps import AdminDep, DbDep
+from admin.api.deps import AdminDep, AuditDep, DbDep
 from admin.api.paging import PageDep, fetch_page
 from admin.problems import problem_responses
 from admin.schemas import AuditEventPublic, Page
 from shared.db import AuditEvent
+from shared.db.audit import AuditAction
 
 router = APIRouter(prefix="/audit", tags=["audit"], responses=problem_responses(400, 401, 403, 422))
 
@@ -21,6 +22,7 @@ async def list_audit(
     db: DbDep,
     _: AdminDep,
     page: PageDep,
+    audit: AuditDep,
     patient_id: uuid.UUID | None = None,
     actor_id: uuid.UUID | None = None,
     break_glass: bool | None = None,
@@ -34,8 +36,13 @@ async def list_audit(
     if break_glass is not None:
         query = query.where(AuditEvent.break_glass == break_glass)
     rows, total = await fetch_page(db, query, page)
+    items = [AuditEventPublic.model_validate(r) for r in rows]
+    await audit.record(
+        AuditAction.read, "AuditEvent", None, patient_id=patient_id, detail={"count": len(rows)}
+    )
+    await audit.commit()  # reading the trail is itself recorded
     return Page[AuditEventPublic](
-        items=[AuditEventPublic.model_validate(r) for r in rows],
+        items=items,
         total=total,
         limit=page.limit,
         offset=page.offset,

@@ -58,7 +58,7 @@ async def token(
                 outcome=AuditOutcome.failure,
                 detail={"grant": "password", "username": username},
             )
-            await db.commit()
+            await audit.commit()
             raise signin.InvalidGrant("wrong username or password, or account deactivated")
         pair = await signin.issue(
             db,
@@ -79,14 +79,14 @@ async def token(
                 outcome=AuditOutcome.failure,
                 detail={"grant": "client_credentials", "client_id": client_id},
             )
-            await db.commit()
+            await audit.commit()
             raise InvalidClient()
         pair = await signin.issue(
             db, ctx.settings, ctx.keys, kind=SubjectKind.robot, subject_id=robot.id, role=ROBOT_ROLE
         )
         audit.principal = Principal(SubjectKind.robot.value, robot.id, ROBOT_ROLE)
     await audit.record(AuditAction.execute, "Session", detail={"grant": grant_type})
-    await db.commit()
+    await audit.commit()
     return pair
 
 
@@ -128,7 +128,7 @@ async def logout(body: RefreshRequest, db: DbDep, audit: AuditDep) -> None:
         raise signin.InvalidGrant("refresh token belongs to another sign-in")
     await signin.revoke_family(db, row.family_id)
     await audit.record(AuditAction.execute, "Session", detail={"logout": True})
-    await db.commit()
+    await audit.commit()
 
 
 @router.get("/me", response_model=Me, responses=problem_responses(401))

@@ -47,7 +47,7 @@ async def create_patient(body: PatientCreate, db: DbDep, _: AdminDep, audit: Aud
     except IntegrityError as exc:
         raise ConflictError("a patient with this identifier exists", field="identifier") from exc
     await audit.record(AuditAction.create, "Patient", patient.id, patient_id=patient.id)
-    await db.commit()
+    await audit.commit()
     return patient
 
 
@@ -83,7 +83,7 @@ async def list_patients(
         None,
         detail={"count": len(rows), "patient_ids": [str(r.id) for r in rows]},
     )
-    await db.commit()
+    await audit.commit()
     return Page[PatientPublic](
         items=[PatientPublic.model_validate(r) for r in rows],
         total=total,
@@ -113,7 +113,7 @@ async def read_patient(
         break_glass=grant.break_glass,
         reason=grant.reason,
     )
-    await db.commit()
+    await audit.commit()
     return patient
 
 
@@ -137,7 +137,7 @@ async def update_patient(
         patient_id=patient.id,
         detail={"fields": sorted(changes)},
     )
-    await db.commit()
+    await audit.commit()
     return patient
 
 
@@ -153,12 +153,13 @@ async def patient_visits(
 ) -> Page[VisitPublic]:
     """A patient's visits, newest first."""
     grant = await check_patient(db, audit, principal, patient_id, entity_type="Encounter")
-    await _get(db, patient_id)
     query = select(Encounter).where(Encounter.patient_id == patient_id)
     if not grant.break_glass:
         query = query.where(visit_filter(principal))
     query = query.order_by(Encounter.period_start.desc(), Encounter.id)
     rows, total = await fetch_page(db, query, page)
+    if not rows:  # no visits yet, or no such patient?
+        await _get(db, patient_id)
     await audit.record(
         AuditAction.read,
         "Encounter",
@@ -168,7 +169,7 @@ async def patient_visits(
         reason=grant.reason,
         detail={"count": len(rows)},
     )
-    await db.commit()
+    await audit.commit()
     show = sees_comments(principal)
     return Page[VisitPublic](
         items=[visit_public(r, show) for r in rows],
@@ -181,14 +182,20 @@ async def patient_visits(
 @router.get(
     "/{patient_id}/care-team", response_model=list[CareTeamPublic], responses=problem_responses(404)
 )
-async def care_team(patient_id: uuid.UUID, db: DbDep, _: AdminDep) -> list[CareTeamMember]:
+async def care_team(
+    patient_id: uuid.UUID, db: DbDep, _: AdminDep, audit: AuditDep
+) -> list[CareTeamMember]:
+    """The physicians assigned to the patient."""
     await _get(db, patient_id)
     rows = await db.execute(
         select(CareTeamMember)
         .where(CareTeamMember.patient_id == patient_id)
         .order_by(CareTeamMember.assigned_at)
     )
-    return list(rows.scalars().all())
+    members = list(rows.scalars().all())
+    await audit.record(AuditAction.read, "CareTeam", None, patient_id=patient_id)
+    await audit.commit()
+    return members
 
 
 @router.post(
@@ -216,7 +223,7 @@ async def assign_physician(
     except IntegrityError as exc:
         raise ConflictError("the physician is on this care team already") from exc
     await audit.record(AuditAction.create, "CareTeam", physician.id, patient_id=patient_id)
-    await db.commit()
+    await audit.commit()
     return member
 
 
@@ -235,7 +242,7 @@ async def unassign_physician(
     if not getattr(result, "rowcount", 0):
         raise NotFoundError("the physician is not on this care team")
     await audit.record(AuditAction.delete, "CareTeam", practitioner_id, patient_id=patient_id)
-    await db.commit()
+    await audit.commit()
 
 
 @router.post(
@@ -277,5 +284,5 @@ async def break_glass(
         break_glass=True,
         reason=body.reason,
     )
-    await db.commit()
+    await audit.commit()
     return grant

@@ -65,7 +65,7 @@ async def enrol_robot(
             f"serial number {body.serial_number!r} is enrolled already", field="serial_number"
         ) from exc
     await audit.record(AuditAction.create, "Device", robot.id)
-    await db.commit()
+    await audit.commit()
     return RobotCredentials(
         robot=RobotPublic.model_validate(robot),
         client_id=robot.serial_number,
@@ -129,7 +129,7 @@ async def update_robot(
     if changes.get("active") is False:
         await signin.revoke_subject(db, robot.id)
     await audit.record(AuditAction.update, "Device", robot.id, detail={"fields": sorted(changes)})
-    await db.commit()
+    await audit.commit()
     return robot
 
 
@@ -144,7 +144,7 @@ async def rotate_credentials(
     secret, device_key = _new_credentials(ctx, robot)
     await signin.revoke_subject(db, robot.id)
     await audit.record(AuditAction.update, "Device", robot.id, detail={"credentials": "rotated"})
-    await db.commit()
+    await audit.commit()
     return RobotCredentials(
         robot=RobotPublic.model_validate(robot),
         client_id=robot.serial_number,
@@ -169,7 +169,6 @@ async def robot_agenda(
     """A robot's bookings in time order. Admins read any agenda; a robot only its own."""
     if not (principal.is_admin or (principal.kind == "robot" and principal.id == robot_id)):
         raise AccessDenied("a robot's agenda is for admins and the robot itself")
-    await _get(db, robot_id)
     query = (
         select(Appointment)
         .where(Appointment.robot_id == robot_id, appointment_filter(principal))
@@ -182,13 +181,15 @@ async def robot_agenda(
     if status is not None:
         query = query.where(Appointment.status == status)
     rows, total = await fetch_page(db, query, page)
+    if not rows and principal.kind != "robot":  # an empty agenda, or no such robot?
+        await _get(db, robot_id)
     await audit.record(
         AuditAction.read,
         "Appointment",
         None,
         detail={"robot_id": str(robot_id), "count": len(rows)},
     )
-    await db.commit()
+    await audit.commit()
     return Page[AppointmentPublic](
         items=[AppointmentPublic.model_validate(r) for r in rows],
         total=total,

@@ -38,7 +38,7 @@ async def create_user(
     except IntegrityError as exc:
         raise ConflictError(f"username {body.username!r} is taken", field="username") from exc
     await audit.record(AuditAction.create, "User", user.id)
-    await db.commit()
+    await audit.commit()
     return user
 
 
@@ -106,5 +106,5 @@ async def update_user(
     if changes.get("active") is False:
         await signin.revoke_subject(db, user.id)
     await audit.record(AuditAction.update, "User", user.id, detail={"fields": sorted(changes)})
-    await db.commit()
+    await audit.commit()
     return user

@@ -46,7 +46,7 @@ async def create_visit(
     db.add(visit)
     await db.flush()
     await audit.record(AuditAction.create, "Encounter", visit.id, patient_id=visit.patient_id)
-    await db.commit()
+    await audit.commit()
     return visit_public(visit, sees_comments(principal))
 
 
@@ -84,7 +84,7 @@ async def list_visits(
     await audit.record(
         AuditAction.read, "Encounter", None, patient_id=patient_id, detail={"count": len(rows)}
     )
-    await db.commit()
+    await audit.commit()
     show = sees_comments(principal)
     return Page[VisitPublic](
         items=[visit_public(r, show) for r in rows],
@@ -120,7 +120,7 @@ async def read_visit(
     await audit.record(
         AuditAction.read, "Encounter", visit.id, patient_id=visit.patient_id, break_glass=flagged
     )
-    await db.commit()
+    await audit.commit()
     return visit_public(visit, sees_comments(principal))
 
 
@@ -154,5 +154,5 @@ async def update_visit(
         break_glass=flagged,
         detail={"fields": sorted(changes)},
     )
-    await db.commit()
+    await audit.commit()
     return visit_public(visit, sees_comments(principal))
