@@ -313,8 +313,6 @@ def schedule_list(
 
 def main() -> None:
     """``python -m admin``: the ``admin`` command group alone."""
-    from shared.cli import app as root
     from shared.cli import main as root_main
 
-    del root
     root_main(["admin", *sys.argv[1:]])
