@@ -28,6 +28,9 @@ class AdminSettings(ServiceSettings):
         A sign-in ends this long (seconds) after the password was given, used or not.
     break_glass_ttl_s : int
         Lifetime of an emergency access grant, seconds.
+    sign_in_max_failures, sign_in_lockout_s : int
+        After this many consecutive wrong passwords an account is locked for this long
+        (seconds); an admin setting a new password unlocks it.
     argon2_time_cost, argon2_memory_kib, argon2_parallelism : int
         Password hashing cost.
     """
@@ -44,6 +47,8 @@ class AdminSettings(ServiceSettings):
     refresh_idle_s: int = Field(default=900, ge=60)
     refresh_absolute_s: int = Field(default=12 * 3600, ge=60)
     break_glass_ttl_s: int = Field(default=3600, ge=60, le=24 * 3600)
+    sign_in_max_failures: int = Field(default=5, ge=1, le=100)
+    sign_in_lockout_s: int = Field(default=900, ge=1, le=24 * 3600)
     argon2_time_cost: int = Field(default=3, ge=1)
     argon2_memory_kib: int = Field(default=64 * 1024, ge=8)
     argon2_parallelism: int = Field(default=4, ge=1)

@@ -15,7 +15,7 @@ from sqlalchemy.ext.asyncio import AsyncSession
 
 from admin.config import AdminSettings
 from admin.schemas import TokenPair
-from shared.db import RefreshToken, SubjectKind, utcnow
+from shared.db import RefreshToken, SubjectKind, User, utcnow
 from shared.errors import AuthenticationError
 from shared.security.keys import Keyring
 from shared.security.tokens import hash_refresh_token, issue_access_token, new_refresh_token
@@ -91,6 +91,14 @@ async def redeem(db: AsyncSession, token: str) -> RefreshToken:
         raise InvalidGrant("the sign-in expired (automatic logoff)")
     row.revoked_at = now
     return row
+
+
+def count_failure(user: User, settings: AdminSettings) -> None:
+    """One more wrong password: past the limit, lock the account for a while."""
+    user.failed_sign_ins += 1
+    if user.failed_sign_ins >= settings.sign_in_max_failures:
+        user.failed_sign_ins = 0
+        user.locked_until = utcnow() + timedelta(seconds=settings.sign_in_lockout_s)
 
 
 async def revoke_family(db: AsyncSession, family_id: uuid.UUID) -> None:

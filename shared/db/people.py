@@ -60,6 +60,10 @@ class User(IdMixin, TimestampMixin, Base):
     role: Mapped[Role] = mapped_column(enum_type(Role))
     password_hash: Mapped[str] = mapped_column(String(256))
     active: Mapped[bool] = mapped_column(default=True)
+    failed_sign_ins: Mapped[int] = mapped_column(
+        default=0, server_default="0", comment="consecutive wrong passwords"
+    )
+    locked_until: Mapped[datetime | None] = mapped_column(comment="sign-in lockout end, UTC")
 
 
 class CareTeamMember(Base):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from dataclasses import dataclass
 
 from argon2 import PasswordHasher
@@ -46,6 +47,15 @@ class Passwords:
 
     def hash(self, secret: str) -> str:
         return self._hasher.hash(secret)
+
+    async def hash_async(self, secret: str) -> str:
+        """:meth:`hash` in a worker thread: argon2 takes tens of ms and must not stall the
+        event loop (the C code releases the GIL, so hashes also run in parallel)."""
+        return await asyncio.to_thread(self.hash, secret)
+
+    async def verify_async(self, stored_hash: str | None, secret: str) -> bool:
+        """:meth:`verify` in a worker thread."""
+        return await asyncio.to_thread(self.verify, stored_hash, secret)
 
     def verify(self, stored_hash: str | None, secret: str) -> bool:
         """True when ``secret`` matches; constant work whether or not the account exists."""

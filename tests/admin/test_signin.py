@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from datetime import timedelta
+from typing import Any
 
 import httpx
 from sqlalchemy import update
@@ -148,3 +149,39 @@ async def test_admin_cannot_lock_themselves_out(client: httpx.AsyncClient, world
         f"/users/{world['admin']}", headers=world.headers["admin"], json={"active": False}
     )
     assert r.status_code == 422
+
+
+async def test_repeated_wrong_passwords_lock_the_account(
+    client: httpx.AsyncClient, world: World, settings: AdminSettings
+) -> None:
+    def attempt(password: str) -> Any:
+        return client.post(
+            "/auth/token",
+            data={"grant_type": "password", "username": "nurse2", "password": password},
+        )
+
+    for _ in range(settings.sign_in_max_failures):
+        r = await attempt("wrong-password-here")
+        assert r.status_code == 400 and "wrong username" in r.json()["detail"]
+    locked = await attempt(TEST_PASSWORD)  # even the right password, for now
+    assert locked.status_code == 400 and "locked" in locked.json()["detail"]
+    await ok(
+        await client.patch(
+            f"/users/{world['nurse2']}",
+            headers=world.headers["admin"],
+            json={"password": "a-brand-new-password"},
+        )
+    )
+    assert (await attempt("a-brand-new-password")).status_code == 200
+
+
+async def test_a_success_resets_the_failure_count(
+    client: httpx.AsyncClient, world: World, settings: AdminSettings
+) -> None:
+    for _ in range(3):
+        for _ in range(settings.sign_in_max_failures - 1):
+            await client.post(
+                "/auth/token",
+                data={"grant_type": "password", "username": "nurse2", "password": "nope-nope"},
+            )
+        await login(client, "nurse2")

@@ -19,7 +19,7 @@ from admin.api.deps import (
 )
 from admin.problems import problem_responses
 from admin.schemas import Me, RefreshRequest, TokenPair
-from shared.db import Robot, SubjectKind, User
+from shared.db import Robot, SubjectKind, User, utcnow
 from shared.db.audit import AuditAction, AuditOutcome
 from shared.errors import AuthenticationError
 
@@ -50,16 +50,33 @@ async def token(
         return await _refresh(db, ctx, refresh_token or "")
     if grant_type == "password":
         user = await db.scalar(select(User).where(User.username == (username or "")))
-        ok = ctx.passwords.verify(user.password_hash if user else None, password or "")
-        if user is None or not ok or not user.active:
+        if user is not None and user.locked_until is not None and user.locked_until > utcnow():
             await audit.record(
                 AuditAction.execute,
                 "Session",
+                user.id,
+                outcome=AuditOutcome.failure,
+                detail={"grant": "password", "locked": True},
+            )
+            await audit.commit()
+            raise signin.InvalidGrant(
+                "too many failed sign-ins: the account is locked for "
+                f"up to {ctx.settings.sign_in_lockout_s} s"
+            )
+        ok = await ctx.passwords.verify_async(user.password_hash if user else None, password or "")
+        if user is None or not ok or not user.active:
+            if user is not None and not ok:
+                signin.count_failure(user, ctx.settings)
+            await audit.record(
+                AuditAction.execute,
+                "Session",
+                user.id if user else None,
                 outcome=AuditOutcome.failure,
                 detail={"grant": "password", "username": username},
             )
             await audit.commit()
             raise signin.InvalidGrant("wrong username or password, or account deactivated")
+        user.failed_sign_ins, user.locked_until = 0, None
         pair = await signin.issue(
             db,
             ctx.settings,
@@ -71,7 +88,9 @@ async def token(
         audit.principal = Principal(SubjectKind.user.value, user.id, user.role.value)
     else:
         robot = await db.scalar(select(Robot).where(Robot.serial_number == (client_id or "")))
-        ok = ctx.passwords.verify(robot.secret_hash if robot else None, client_secret or "")
+        ok = await ctx.passwords.verify_async(
+            robot.secret_hash if robot else None, client_secret or ""
+        )
         if robot is None or not ok or not robot.active:
             await audit.record(
                 AuditAction.execute,

@@ -41,10 +41,10 @@ def device_key_context(robot_id: uuid.UUID) -> bytes:
     return b"robot-device-key:" + str(robot_id).encode()
 
 
-def _new_credentials(ctx: CtxDep, robot: Robot) -> tuple[str, bytes]:
+async def _new_credentials(ctx: CtxDep, robot: Robot) -> tuple[str, bytes]:
     secret = secrets.token_urlsafe(32)
     device_key = secrets.token_bytes(DEVICE_KEY_BYTES)
-    robot.secret_hash = ctx.passwords.hash(secret)
+    robot.secret_hash = await ctx.passwords.hash_async(secret)
     robot.device_key_sealed = seal(ctx.keys.kek, device_key, device_key_context(robot.id))
     robot.credentials_rotated_at = utcnow()
     return secret, device_key
@@ -56,7 +56,7 @@ async def enrol_robot(
 ) -> RobotCredentials:
     """Enrol a robot; its client secret and device key are returned once, here only."""
     robot = Robot(id=uuid.uuid4(), **body.model_dump(), status=RobotStatus.offline)
-    secret, device_key = _new_credentials(ctx, robot)
+    secret, device_key = await _new_credentials(ctx, robot)
     db.add(robot)
     try:
         await db.flush()
@@ -141,7 +141,7 @@ async def rotate_credentials(
 ) -> RobotCredentials:
     """Issue a new client secret and device key; the old ones stop working now."""
     robot = await _get(db, robot_id)
-    secret, device_key = _new_credentials(ctx, robot)
+    secret, device_key = await _new_credentials(ctx, robot)
     await signin.revoke_subject(db, robot.id)
     await audit.record(AuditAction.update, "Device", robot.id, detail={"credentials": "rotated"})
     await audit.commit()

@@ -30,7 +30,7 @@ async def create_user(
         username=body.username,
         display_name=body.display_name,
         role=body.role,
-        password_hash=ctx.passwords.hash(body.password),
+        password_hash=await ctx.passwords.hash_async(body.password),
     )
     db.add(user)
     try:
@@ -99,7 +99,8 @@ async def update_user(
             "an admin cannot deactivate or demote their own account", field="active"
         )
     if "password" in changes:
-        user.password_hash = ctx.passwords.hash(changes.pop("password"))
+        user.password_hash = await ctx.passwords.hash_async(changes.pop("password"))
+        user.failed_sign_ins, user.locked_until = 0, None  # a new password unlocks
         await signin.revoke_subject(db, user.id)
     for key, value in changes.items():
         setattr(user, key, value)
