@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import Annotated, Any, TypeVar
 
 from fastapi import Depends, Query
 from sqlalchemy import Select, func, select
 from sqlalchemy.ext.asyncio import AsyncSession
+
+from admin.schemas import Page
+
+T = TypeVar("T")
 
 MAX_LIMIT = 200
 
@@ -16,6 +20,10 @@ MAX_LIMIT = 200
 class PageParams:
     limit: int
     offset: int
+
+    def wrap(self, items: list[T], total: int) -> Page[T]:
+        """The response page holding ``items`` (already converted) of ``total``."""
+        return Page[T](items=items, total=total, limit=self.limit, offset=self.offset)
 
 
 def _page_params(

@@ -92,12 +92,7 @@ async def list_appointments(
         AuditAction.read, "Appointment", None, patient_id=patient_id, detail={"count": len(rows)}
     )
     await audit.commit()
-    return Page[AppointmentPublic](
-        items=[AppointmentPublic.model_validate(r) for r in rows],
-        total=total,
-        limit=page.limit,
-        offset=page.offset,
-    )
+    return page.wrap([AppointmentPublic.model_validate(r) for r in rows], total)
 
 
 @router.get("/{appointment_id}", response_model=AppointmentPublic, responses=problem_responses(404))

@@ -41,9 +41,4 @@ async def list_audit(
         AuditAction.read, "AuditEvent", None, patient_id=patient_id, detail={"count": len(rows)}
     )
     await audit.commit()  # reading the trail is itself recorded
-    return Page[AuditEventPublic](
-        items=items,
-        total=total,
-        limit=page.limit,
-        offset=page.offset,
-    )
+    return page.wrap(items, total)

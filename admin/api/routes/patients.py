@@ -84,12 +84,7 @@ async def list_patients(
         detail={"count": len(rows), "patient_ids": [str(r.id) for r in rows]},
     )
     await audit.commit()
-    return Page[PatientPublic](
-        items=[PatientPublic.model_validate(r) for r in rows],
-        total=total,
-        limit=page.limit,
-        offset=page.offset,
-    )
+    return page.wrap([PatientPublic.model_validate(r) for r in rows], total)
 
 
 async def _get(db: DbDep, patient_id: uuid.UUID) -> Patient:
@@ -171,12 +166,7 @@ async def patient_visits(
     )
     await audit.commit()
     show = sees_comments(principal)
-    return Page[VisitPublic](
-        items=[visit_public(r, show) for r in rows],
-        total=total,
-        limit=page.limit,
-        offset=page.offset,
-    )
+    return page.wrap([visit_public(r, show) for r in rows], total)
 
 
 @router.get(

@@ -42,12 +42,23 @@ def device_key_context(robot_id: uuid.UUID) -> bytes:
 
 
 async def _new_credentials(ctx: CtxDep, robot: Robot) -> tuple[str, bytes]:
+    """Give ``robot`` a new secret and device key (stored hashed and sealed)."""
     secret = secrets.token_urlsafe(32)
     device_key = secrets.token_bytes(DEVICE_KEY_BYTES)
     robot.secret_hash = await ctx.passwords.hash_async(secret)
     robot.device_key_sealed = seal(ctx.keys.kek, device_key, device_key_context(robot.id))
     robot.credentials_rotated_at = utcnow()
     return secret, device_key
+
+
+def _shown_once(robot: Robot, secret: str, device_key: bytes) -> RobotCredentials:
+    """The response carrying the only copy of the credentials outside the robot."""
+    return RobotCredentials(
+        robot=RobotPublic.model_validate(robot),
+        client_id=robot.serial_number,
+        client_secret=secret,
+        device_key_hex=device_key.hex(),
+    )
 
 
 @router.post("", status_code=201, response_model=RobotCredentials, responses=problem_responses(409))
@@ -66,12 +77,7 @@ async def enrol_robot(
         ) from exc
     await audit.record(AuditAction.create, "Device", robot.id)
     await audit.commit()
-    return RobotCredentials(
-        robot=RobotPublic.model_validate(robot),
-        client_id=robot.serial_number,
-        client_secret=secret,
-        device_key_hex=device_key.hex(),
-    )
+    return _shown_once(robot, secret, device_key)
 
 
 @router.get("", response_model=Page[RobotPublic])
@@ -94,12 +100,7 @@ async def list_robots(
             or_(Robot.serial_number.ilike(pattern), Robot.display_name.ilike(pattern))
         )
     rows, total = await fetch_page(db, query, page)
-    return Page[RobotPublic](
-        items=[RobotPublic.model_validate(r) for r in rows],
-        total=total,
-        limit=page.limit,
-        offset=page.offset,
-    )
+    return page.wrap([RobotPublic.model_validate(r) for r in rows], total)
 
 
 async def _get(db: DbDep, robot_id: uuid.UUID) -> Robot:
@@ -145,12 +146,7 @@ async def rotate_credentials(
     await signin.revoke_subject(db, robot.id)
     await audit.record(AuditAction.update, "Device", robot.id, detail={"credentials": "rotated"})
     await audit.commit()
-    return RobotCredentials(
-        robot=RobotPublic.model_validate(robot),
-        client_id=robot.serial_number,
-        client_secret=secret,
-        device_key_hex=device_key.hex(),
-    )
+    return _shown_once(robot, secret, device_key)
 
 
 @router.get(
@@ -190,9 +186,4 @@ async def robot_agenda(
         detail={"robot_id": str(robot_id), "count": len(rows)},
     )
     await audit.commit()
-    return Page[AppointmentPublic](
-        items=[AppointmentPublic.model_validate(r) for r in rows],
-        total=total,
-        limit=page.limit,
-        offset=page.offset,
-    )
+    return page.wrap([AppointmentPublic.model_validate(r) for r in rows], total)

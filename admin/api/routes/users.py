@@ -60,12 +60,7 @@ async def list_users(
         pattern = f"%{q}%"
         query = query.where(or_(User.username.ilike(pattern), User.display_name.ilike(pattern)))
     rows, total = await fetch_page(db, query, page)
-    return Page[UserPublic](
-        items=[UserPublic.model_validate(r) for r in rows],
-        total=total,
-        limit=page.limit,
-        offset=page.offset,
-    )
+    return page.wrap([UserPublic.model_validate(r) for r in rows], total)
 
 
 async def _get(db: DbDep, user_id: uuid.UUID) -> User:

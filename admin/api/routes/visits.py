@@ -86,12 +86,7 @@ async def list_visits(
     )
     await audit.commit()
     show = sees_comments(principal)
-    return Page[VisitPublic](
-        items=[visit_public(r, show) for r in rows],
-        total=total,
-        limit=page.limit,
-        offset=page.offset,
-    )
+    return page.wrap([visit_public(r, show) for r in rows], total)
 
 
 async def _visible(
