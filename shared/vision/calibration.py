@@ -1,0 +1,240 @@
+"""Camera calibration (seed section 3.2): pinhole model with lens distortion, via OpenCV.
+
+Conventions (OpenCV's): pixel coordinates (x, y) with the origin at the centre of the top-left
+pixel; ``camera_matrix`` K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels; distortion
+``[k1, k2, p1, p2, k3]``; extrinsics (R, t) take world (board or rig) coordinates into camera
+coordinates, ``x_cam = R x_world + t``, millimetres. Board points lie on z = 0, row-major with
+x along the columns, spaced ``square_mm``.
+
+Corner refinement follows OpenCV's own calibration test: ``cornerSubPix`` with a 5x5 window,
+30 iterations or 0.1 px.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+SUBPIX_WINDOW = (5, 5)
+SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 0.1)
+MIN_VIEWS = 3
+BOARD_KINDS = ("chessboard", "circles", "acircles")
+
+
+class CalibrationError(ValueError):
+    """Calibration cannot proceed (bad board spec, unreadable image, too few views...)."""
+
+
+@dataclass(frozen=True)
+class Board:
+    """A planar target: ``kind`` and its inner-corner (or circle) grid ``cols`` x ``rows``."""
+
+    kind: str
+    cols: int
+    rows: int
+
+    @classmethod
+    def parse(cls, spec: str) -> Board:
+        """Read ``KIND:COLSxROWS``, e.g. ``chessboard:9x6`` (inner corners, OpenCV's
+        ``patternSize``)."""
+        m = re.fullmatch(r"(\w+):(\d+)x(\d+)", spec.strip())
+        if not m or m.group(1) not in BOARD_KINDS:
+            raise CalibrationError(
+                f"board {spec!r} is not KIND:COLSxROWS with KIND one of {', '.join(BOARD_KINDS)}"
+            )
+        cols, rows = int(m.group(2)), int(m.group(3))
+        if not (2 <= cols <= 100 and 2 <= rows <= 100):
+            raise CalibrationError(f"board {spec!r}: columns and rows must be 2..100")
+        return cls(m.group(1), cols, rows)
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return (self.cols, self.rows)
+
+    def object_points(self, square_mm: float) -> NDArray[np.float32]:
+        """(cols*rows, 3) float32 board coordinates, mm, z = 0."""
+        if not square_mm > 0:
+            raise CalibrationError("the square size must be positive (mm)")
+        pts = np.zeros((self.cols * self.rows, 3), np.float32)
+        grid = np.indices(self.size).T.reshape(-1, 2).astype(np.float32)
+        if self.kind == "acircles":  # asymmetric grid: odd rows shifted by half a pitch
+            grid[:, 0] = grid[:, 0] * 2 + (grid[:, 1] % 2)
+        pts[:, :2] = grid * square_mm
+        return pts
+
+
+def detect(gray: NDArray[np.uint8], board: Board) -> NDArray[np.float32] | None:
+    """The board's points in a gray image, (N, 2) float32 pixels, or None when not found."""
+    if board.kind == "chessboard":
+        found, corners = cv2.findChessboardCorners(gray, board.size)
+        if not found:
+            return None
+        cv2.cornerSubPix(gray, corners, SUBPIX_WINDOW, (-1, -1), SUBPIX_CRITERIA)
+    else:
+        flag = (
+            cv2.CALIB_CB_SYMMETRIC_GRID if board.kind == "circles" else cv2.CALIB_CB_ASYMMETRIC_GRID
+        )
+        found, corners = cv2.findCirclesGrid(gray, board.size, flags=flag)
+        if not found:
+            return None
+    return np.asarray(corners, dtype=np.float32).reshape(-1, 2)
+
+
+def read_gray(path: str | Path) -> NDArray[np.uint8]:
+    """Read an image as 8-bit gray; a missing or undecodable file is a CalibrationError."""
+    data = np.fromfile(str(path), dtype=np.uint8) if Path(path).is_file() else None
+    if data is None:
+        raise CalibrationError(f"cannot read image {path}: no such file")
+    img = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise CalibrationError(f"cannot decode image {path}: not a supported image format")
+    return np.asarray(img, dtype=np.uint8)
+
+
+@dataclass(frozen=True)
+class CameraCalibration:
+    """Intrinsics, distortion and per-view results of one camera.
+
+    Attributes
+    ----------
+    camera_matrix : (3, 3) ndarray of float64
+        K, pixels.
+    dist_coeffs : (5,) ndarray of float64
+        k1, k2, p1, p2, k3.
+    image_size : (int, int)
+        (width, height), pixels.
+    rms_px : float
+        Root-mean-square reprojection error over all points, pixels.
+    per_view_rms_px : tuple of float
+        The same for each used view.
+    rotations, translations : tuple of (3, 3) and (3,) ndarrays
+        Each view's extrinsics (board to camera), mm.
+    views : tuple of str
+        Names of the views used.
+    """
+
+    camera_matrix: NDArray[np.float64]
+    dist_coeffs: NDArray[np.float64]
+    image_size: tuple[int, int]
+    rms_px: float
+    per_view_rms_px: tuple[float, ...]
+    rotations: tuple[NDArray[np.float64], ...]
+    translations: tuple[NDArray[np.float64], ...]
+    views: tuple[str, ...]
+
+    def to_json(self) -> dict[str, Any]:
+        """The contract's JSON: nested 3x3 ``camera_matrix``, flat ``dist_coeffs``."""
+        return {
+            "rms_px": self.rms_px,
+            "camera_matrix": self.camera_matrix.tolist(),
+            "dist_coeffs": self.dist_coeffs.ravel().tolist(),
+            "image_size": list(self.image_size),
+            "per_view_errors_px": [
+                {"view": v, "rms_px": e}
+                for v, e in zip(self.views, self.per_view_rms_px, strict=True)
+            ],
+        }
+
+
+def calibrate_points(
+    object_points: Sequence[ArrayLike],
+    image_points: Sequence[ArrayLike],
+    image_size: tuple[int, int],
+    views: Sequence[str] | None = None,
+    flags: int = 0,
+) -> CameraCalibration:
+    """Calibrate from point correspondences.
+
+    Parameters
+    ----------
+    object_points : sequence of (N, 3) array_like
+        Board points per view, mm.
+    image_points : sequence of (N, 2) array_like
+        Their pixels per view.
+    image_size : (int, int)
+        (width, height).
+    views : sequence of str, optional
+        Names for the per-view errors.
+    flags : int
+        OpenCV ``CALIB_*`` flags (0: all five distortion terms, free aspect ratio).
+    """
+    if len(object_points) != len(image_points):
+        raise CalibrationError("object and image points must have one entry per view")
+    if len(object_points) < MIN_VIEWS:
+        raise CalibrationError(
+            f"need at least {MIN_VIEWS} views with the board found, got {len(object_points)}"
+        )
+    obj = [np.asarray(o, np.float32).reshape(-1, 3) for o in object_points]
+    img = [np.asarray(i, np.float32).reshape(-1, 2) for i in image_points]
+    rms, k, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, image_size, None, None, flags=flags)
+    per_view = []
+    for o, i, r, t in zip(obj, img, rvecs, tvecs, strict=True):
+        proj, _ = cv2.projectPoints(o, r, t, k, dist)
+        per_view.append(float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - i) ** 2, axis=1)))))
+    return CameraCalibration(
+        camera_matrix=np.asarray(k, np.float64),
+        dist_coeffs=np.asarray(dist, np.float64).ravel()[:5],
+        image_size=(int(image_size[0]), int(image_size[1])),
+        rms_px=float(rms),
+        per_view_rms_px=tuple(per_view),
+        rotations=tuple(np.asarray(cv2.Rodrigues(r)[0], np.float64) for r in rvecs),
+        translations=tuple(np.asarray(t, np.float64).ravel() for t in tvecs),
+        views=tuple(views) if views is not None else tuple(f"view-{i}" for i in range(len(obj))),
+    )
+
+
+def calibrate_images(
+    paths: Sequence[str | Path], board: Board, square_mm: float
+) -> CameraCalibration:
+    """Find the board in each image and calibrate; images without the board are skipped."""
+    obj, img, names = [], [], []
+    size: tuple[int, int] | None = None
+    pts = board.object_points(square_mm)
+    for path in paths:
+        gray = read_gray(path)
+        h, w = gray.shape
+        if size is None:
+            size = (w, h)
+        elif size != (w, h):
+            raise CalibrationError(f"{path} is {w}x{h}, the others {size[0]}x{size[1]}")
+        found = detect(gray, board)
+        if found is not None:
+            obj.append(pts)
+            img.append(found)
+            names.append(Path(path).name)
+    if size is None:
+        raise CalibrationError("no images given")
+    if len(obj) < MIN_VIEWS:
+        raise CalibrationError(
+            f"the {board.kind} {board.cols}x{board.rows} was found in {len(obj)} of "
+            f"{len(paths)} images; need at least {MIN_VIEWS} (check --board)"
+        )
+    return calibrate_points(obj, img, size, names)
+
+
+def pixel_ray(
+    camera_matrix: ArrayLike,
+    dist_coeffs: ArrayLike,
+    rotation: ArrayLike,
+    translation: ArrayLike,
+    pixel: ArrayLike,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The world ray seen by a pixel: (camera centre, unit direction), world frame, mm.
+
+    ``pixel`` is (x, y) in the distorted image, e.g. the laser spot's sub-pixel centroid.
+    """
+    k = np.asarray(camera_matrix, np.float64).reshape(3, 3)
+    d = np.asarray(dist_coeffs, np.float64).ravel()
+    r = np.asarray(rotation, np.float64).reshape(3, 3)
+    t = np.asarray(translation, np.float64).reshape(3)
+    uv = np.asarray(pixel, np.float64).reshape(1, 1, 2)
+    xn = cv2.undistortPoints(uv, k, d).reshape(2)
+    direction = r.T @ np.array([xn[0], xn[1], 1.0])
+    return -r.T @ t, direction / np.linalg.norm(direction)

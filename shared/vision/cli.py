@@ -1,0 +1,55 @@
+"""``telemed vision``: camera calibration and calibration targets (more commands to come)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from shared.errors import TelemedError
+
+app = typer.Typer(help="Robot vision: calibration (seed section 3).", no_args_is_help=True)
+
+
+class VisionError(TelemedError):
+    """A vision command refused its input."""
+
+
+@app.command()
+def calibrate(
+    images: Annotated[list[Path], typer.Argument(help="views of the board")],
+    board: Annotated[str, typer.Option(help="KIND:COLSxROWS inner corners, e.g. chessboard:9x6")],
+    square_mm: Annotated[float, typer.Option(help="square (or circle pitch) size, mm")],
+    out: Annotated[Path | None, typer.Option(help="also write the JSON here")] = None,
+) -> None:
+    """Calibrate one camera; JSON on standard output."""
+    from shared.vision.calibration import Board, CalibrationError, calibrate_images
+
+    try:
+        result = calibrate_images(images, Board.parse(board), square_mm).to_json()
+    except CalibrationError as exc:
+        raise VisionError(str(exc)) from exc
+    text = json.dumps(result, indent=2)
+    if out is not None:
+        out.write_text(text + "\n")
+    print(text)
+
+
+@app.command()
+def target(
+    out: Annotated[Path, typer.Argument(help="SVG file to write")],
+    board: Annotated[str, typer.Option(help="chessboard:COLSxROWS inner corners")] = (
+        "chessboard:9x6"
+    ),
+    square_mm: Annotated[float, typer.Option(help="square size, mm")] = 25.0,
+) -> None:
+    """Write a printable chessboard at exact millimetres."""
+    from shared.vision.calibration import Board, CalibrationError
+    from shared.vision.target import chessboard_svg
+
+    try:
+        out.write_text(chessboard_svg(Board.parse(board), square_mm))
+    except CalibrationError as exc:
+        raise VisionError(str(exc)) from exc
