@@ -238,3 +238,106 @@ def pixel_ray(
     xn = cv2.undistortPoints(uv, k, d).reshape(2)
     direction = r.T @ np.array([xn[0], xn[1], 1.0])
     return -r.T @ t, direction / np.linalg.norm(direction)
+
+
+@dataclass(frozen=True)
+class StereoCalibration:
+    """Two calibrated cameras and the pose of the right one relative to the left.
+
+    ``rotation`` and ``translation`` take left-camera coordinates into right-camera
+    coordinates (``x_R = R x_L + T``, mm), as ``cv2.stereoCalibrate`` returns them.
+    """
+
+    left: CameraCalibration
+    right: CameraCalibration
+    rotation: NDArray[np.float64]
+    translation: NDArray[np.float64]
+    rms_px: float
+
+    @property
+    def baseline_mm(self) -> float:
+        return float(np.linalg.norm(self.translation))
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "left": self.left.to_json(),
+            "right": self.right.to_json(),
+            "R": self.rotation.tolist(),
+            "T": self.translation.ravel().tolist(),
+            "baseline_mm": self.baseline_mm,
+            "rms_px": self.rms_px,
+        }
+
+
+def stereo_calibrate_points(
+    object_points: Sequence[ArrayLike],
+    left_points: Sequence[ArrayLike],
+    right_points: Sequence[ArrayLike],
+    image_size: tuple[int, int],
+    views: Sequence[str] | None = None,
+) -> StereoCalibration:
+    """Calibrate each camera, then their relative pose with the intrinsics held fixed."""
+    if not len(object_points) == len(left_points) == len(right_points):
+        raise CalibrationError("stereo views need the board in both images of every pair")
+    left = calibrate_points(object_points, left_points, image_size, views)
+    right = calibrate_points(object_points, right_points, image_size, views)
+    obj = [np.asarray(o, np.float32).reshape(-1, 3) for o in object_points]
+    lp = [np.asarray(p, np.float32).reshape(-1, 2) for p in left_points]
+    rp = [np.asarray(p, np.float32).reshape(-1, 2) for p in right_points]
+    rms, *_, rotation, translation, _e, _f = cv2.stereoCalibrate(
+        obj,
+        lp,
+        rp,
+        left.camera_matrix,
+        left.dist_coeffs,
+        right.camera_matrix,
+        right.dist_coeffs,
+        image_size,
+        flags=cv2.CALIB_FIX_INTRINSIC,
+    )
+    return StereoCalibration(
+        left,
+        right,
+        np.asarray(rotation, np.float64),
+        np.asarray(translation, np.float64).ravel(),
+        float(rms),
+    )
+
+
+def stereo_calibrate_images(
+    left_paths: Sequence[str | Path],
+    right_paths: Sequence[str | Path],
+    board: Board,
+    square_mm: float,
+) -> StereoCalibration:
+    """Pair the views in order; pairs where either image lacks the board are skipped."""
+    if len(left_paths) != len(right_paths):
+        raise CalibrationError(
+            f"{len(left_paths)} left and {len(right_paths)} right images: they must pair up"
+        )
+    pts = board.object_points(square_mm)
+    obj, lp, rp, names = [], [], [], []
+    size: tuple[int, int] | None = None
+    for lpath, rpath in zip(left_paths, right_paths, strict=True):
+        lg, rg = read_gray(lpath), read_gray(rpath)
+        for path, gray in ((lpath, lg), (rpath, rg)):
+            shape = (gray.shape[1], gray.shape[0])
+            if size is None:
+                size = shape
+            elif size != shape:
+                raise CalibrationError(
+                    f"{path} is {shape[0]}x{shape[1]}, the others {size[0]}x{size[1]}"
+                )
+        found_l, found_r = detect(lg, board), detect(rg, board)
+        if found_l is not None and found_r is not None:
+            obj.append(pts)
+            lp.append(found_l)
+            rp.append(found_r)
+            names.append(f"{Path(lpath).name}+{Path(rpath).name}")
+    if size is None:
+        raise CalibrationError("no images given")
+    if len(obj) < MIN_VIEWS:
+        raise CalibrationError(
+            f"the board was found in both images of {len(obj)} pairs; need at least {MIN_VIEWS}"
+        )
+    return stereo_calibrate_points(obj, lp, rp, size, names)

@@ -37,6 +37,27 @@ def calibrate(
     print(text)
 
 
+@app.command("stereo-calibrate")
+def stereo_calibrate(
+    left: Annotated[list[Path], typer.Option(help="left views (repeat the option)")],
+    right: Annotated[list[Path], typer.Option(help="right views, paired in order")],
+    board: Annotated[str, typer.Option(help="KIND:COLSxROWS inner corners")],
+    square_mm: Annotated[float, typer.Option(help="square size, mm")],
+    out: Annotated[Path | None, typer.Option(help="also write the JSON here")] = None,
+) -> None:
+    """Calibrate a camera pair; JSON with both cameras, R, T, baseline_mm, rms_px."""
+    from shared.vision.calibration import Board, CalibrationError, stereo_calibrate_images
+
+    try:
+        result = stereo_calibrate_images(left, right, Board.parse(board), square_mm).to_json()
+    except CalibrationError as exc:
+        raise VisionError(str(exc)) from exc
+    text = json.dumps(result, indent=2)
+    if out is not None:
+        out.write_text(text + "\n")
+    print(text)
+
+
 @app.command()
 def target(
     out: Annotated[Path, typer.Argument(help="SVG file to write")],

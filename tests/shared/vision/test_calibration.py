@@ -166,3 +166,26 @@ def test_cli_contract(tmp_path: Path) -> None:
         "telemed: error: the chessboard 9x6 was found in 1 of 1 "
         "images; need at least 3 (check --board)"
     )
+
+
+def test_stereo_pair_recovers_the_baseline() -> None:
+    from shared.vision.calibration import stereo_calibrate_points
+
+    rng = np.random.default_rng(21)
+    obj, left, k, dist = synthetic_views(rng, noise_px=0.05)
+    r_lr = cv2.Rodrigues(np.array([0.0, -0.05, 0.01]))[0]
+    t_lr = np.array([-120.0, 1.5, 2.0])  # right camera 120 mm to the left's +x
+    right = []
+    pts = obj[0]
+    for o, li in zip(obj, left, strict=True):
+        ok, rvec, tvec = cv2.solvePnP(o, li, k, dist)
+        assert ok
+        r_l = cv2.Rodrigues(rvec)[0]
+        r_r, t_r = r_lr @ r_l, r_lr @ tvec.ravel() + t_lr
+        proj, _ = cv2.projectPoints(pts, cv2.Rodrigues(r_r)[0], t_r, k, dist)
+        right.append(proj.reshape(-1, 2) + 0.05 * rng.standard_normal((len(pts), 2)))
+    st = stereo_calibrate_points(obj, left, right, (1280, 960))
+    assert st.baseline_mm == pytest.approx(np.linalg.norm(t_lr), rel=2e-3)
+    assert np.allclose(st.rotation, r_lr, atol=2e-3)
+    report = st.to_json()
+    assert set(report) == {"left", "right", "R", "T", "baseline_mm", "rms_px"}
