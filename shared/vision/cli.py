@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -56,6 +56,37 @@ def stereo_calibrate(
     if out is not None:
         out.write_text(text + "\n")
     print(text)
+
+
+@app.command()
+def measure(
+    images: Annotated[list[Path], typer.Argument(help="image i is camera i's view")],
+    rig: Annotated[Path, typer.Option(help="RIG.json (cameras, laser, optional error_model)")],
+    confidence: Annotated[float, typer.Option(help="interval probability, a fraction")] = 0.99,
+    method: Annotated[
+        str | None, typer.Option(help="calibrated, seed-gamma, seed-gamma-shortest, student-t")
+    ] = None,
+) -> None:
+    """Distance to the laser spot and its tolerance interval; JSON on standard output."""
+    import cv2
+    import numpy as np
+
+    from shared.vision.rig import Rig, RigError
+    from shared.vision.rig import measure as measure_distance
+
+    try:
+        loaded = Rig.load(rig)
+        views: list[np.ndarray[Any, np.dtype[np.uint8]]] = []
+        for path in images:
+            data = np.fromfile(str(path), dtype=np.uint8) if path.is_file() else None
+            image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None else None
+            if image is None:
+                raise RigError(f"cannot read image {path}")
+            views.append(np.asarray(image, dtype=np.uint8))
+        result = measure_distance(loaded, views, confidence, method)
+    except RigError as exc:
+        raise VisionError(str(exc)) from exc
+    print(json.dumps(result.to_json(), indent=2))
 
 
 @app.command()

@@ -1,0 +1,129 @@
+"""``telemed vision measure`` end to end on rendered views of a four-camera cross."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from shared.vision.rig import Rig, RigError, measure
+from tests.shared.vision.test_laser import add_spot, skin
+
+K = [[900.0, 0.0, 320.0], [0.0, 900.0, 240.0], [0.0, 0.0, 1.0]]
+DIST = [-0.05, 0.01, 0.0, 0.0, 0.0]
+BASELINE = 100.0
+
+
+def look_at(centre: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R, t of a camera at ``centre`` looking at ``target`` (x right, y down, z forward)."""
+    z = (target - centre) / np.linalg.norm(target - centre)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    r = np.stack([x, y, z])
+    return r, -r @ centre
+
+
+def rig_json() -> dict[str, Any]:
+    aim = np.array([0.0, 0.0, 1000.0])
+    cams = []
+    for name, c in (
+        ("c1", [0, BASELINE, 0]),
+        ("c2", [0, -BASELINE, 0]),
+        ("c3", [BASELINE, 0, 0]),
+        ("c4", [-BASELINE, 0, 0]),
+    ):
+        r, t = look_at(np.array(c, float), aim)
+        cams.append(
+            {
+                "name": name,
+                "camera_matrix": K,
+                "dist_coeffs": DIST,
+                "R": r.tolist(),
+                "t": t.tolist(),
+                "image_size": [640, 480],
+            }
+        )
+    return {
+        "units": "mm",
+        "laser": {"origin": [0, 0, 0], "direction": [0.02, -0.01, 1.0]},
+        "cameras": cams,
+    }
+
+
+def render(rig: dict[str, Any], distance: float, seed: int) -> list[np.ndarray]:
+    d = np.asarray(rig["laser"]["direction"], float)
+    spot = distance * d / np.linalg.norm(d)
+    rng = np.random.default_rng(seed)
+    views = []
+    for cam in rig["cameras"]:
+        r, t = np.asarray(cam["R"]), np.asarray(cam["t"])
+        px = cv2.projectPoints(spot[None], cv2.Rodrigues(r)[0], t, np.asarray(K), np.asarray(DIST))[
+            0
+        ].reshape(2)
+        img = add_spot(skin(rng, 480, 640), px[0], px[1], gain=45.0)
+        views.append(np.rint(img).astype(np.uint8))
+    return views
+
+
+@pytest.mark.parametrize("distance", [600.0, 987.6, 1400.0])
+def test_measure_recovers_the_distance(distance: float) -> None:
+    rig = rig_json()
+    m = measure(Rig.from_json(rig), render(rig, distance, int(distance)))
+    assert abs(m.distance_mm - distance) < 0.01 * distance / 10  # < 1 mm per metre
+    assert m.method == "student-t" and len(m.per_camera_mm) == 4
+    assert m.interval_mm[0] < m.distance_mm < m.interval_mm[1]
+
+
+def test_cli_contract_and_errors(tmp_path: Path) -> None:
+    rig = rig_json()
+    (tmp_path / "rig.json").write_text(json.dumps(rig))
+    paths = []
+    for i, img in enumerate(render(rig, 1000.0, 5)):
+        paths.append(tmp_path / f"cam{i}.png")
+        cv2.imwrite(str(paths[-1]), img)
+
+    def run(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(  # noqa: S603
+            [sys.executable, "-m", "shared.cli_entry", "vision", "measure", *args],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=False,
+        )
+
+    ok = run("--rig", str(tmp_path / "rig.json"), *map(str, paths), "--confidence", "0.95")
+    assert ok.returncode == 0, ok.stderr
+    out = json.loads(ok.stdout)
+    assert set(out) >= {"distance_mm", "per_camera_mm", "interval_mm", "confidence", "method"}
+    assert abs(out["distance_mm"] - 1000.0) < 1.0 and out["confidence"] == 0.95
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.rint(skin(np.random.default_rng(0), 480, 640)).astype(np.uint8))
+    for args, message in (
+        ([*map(str, paths[:3])], "the rig has 4 cameras, got 3 images"),
+        ([*map(str, paths[:3]), str(blank)], "camera c4: no laser spot"),
+        ([*map(str, paths[:3]), str(tmp_path / "nope.png")], "cannot read image"),
+    ):
+        bad = run("--rig", str(tmp_path / "rig.json"), *args)
+        assert bad.returncode == 1 and message in bad.stderr, bad.stderr
+        assert len(bad.stderr.strip().splitlines()) == 1
+    (tmp_path / "bad.json").write_text('{"units": "mm", "laser": {"origin": [0, 0]}}')
+    bad = run("--rig", str(tmp_path / "bad.json"), *map(str, paths))
+    assert bad.returncode == 1 and "laser.origin" in bad.stderr
+
+
+def test_rig_validation() -> None:
+    rig = rig_json()
+    rig["cameras"][0]["R"] = np.diag([1.0, 1.0, -1.0]).tolist()
+    with pytest.raises(RigError, match="not a rotation"):
+        Rig.from_json(rig)
+    with pytest.raises(RigError, match="units"):
+        Rig.from_json({**rig_json(), "units": "inch"})
+    with pytest.raises(RigError, match="at least 2 cameras"):
+        Rig.from_json({**rig_json(), "cameras": rig_json()["cameras"][:1]})
