@@ -38,3 +38,23 @@ def admin_api(
         workers=workers,
         out=out,
     )
+
+
+@app.command("distance")
+def distance(
+    trials: Annotated[int, typer.Option(help="Monte Carlo trials per (distance, noise)")] = 10_000,
+    distance_mm: Annotated[list[float] | None, typer.Option(help="true distances")] = None,
+    noise_px: Annotated[list[float] | None, typer.Option(help="spot noise, pixels")] = None,
+    seed: Annotated[int, typer.Option()] = 2026,
+    out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "distance.json",
+) -> None:
+    """Distance error and interval coverage/width per method on the simulated cross."""
+    from benchmarks.distance import run
+
+    run(
+        trials=trials,
+        distances=distance_mm or [500.0, 1000.0, 1500.0],
+        noises=noise_px or [0.1, 0.25, 0.5],
+        seed=seed,
+        out=out,
+    )

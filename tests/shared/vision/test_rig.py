@@ -12,49 +12,13 @@ import cv2
 import numpy as np
 import pytest
 
+from shared.sim.cross import CrossRig
 from shared.vision.rig import Rig, RigError, measure
 from tests.shared.vision.test_laser import add_spot, skin
 
-K = [[900.0, 0.0, 320.0], [0.0, 900.0, 240.0], [0.0, 0.0, 1.0]]
-DIST = [-0.05, 0.01, 0.0, 0.0, 0.0]
-BASELINE = 100.0
-
-
-def look_at(centre: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """R, t of a camera at ``centre`` looking at ``target`` (x right, y down, z forward)."""
-    z = (target - centre) / np.linalg.norm(target - centre)
-    x = np.cross([0.0, 1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    r = np.stack([x, y, z])
-    return r, -r @ centre
-
 
 def rig_json() -> dict[str, Any]:
-    aim = np.array([0.0, 0.0, 1000.0])
-    cams = []
-    for name, c in (
-        ("c1", [0, BASELINE, 0]),
-        ("c2", [0, -BASELINE, 0]),
-        ("c3", [BASELINE, 0, 0]),
-        ("c4", [-BASELINE, 0, 0]),
-    ):
-        r, t = look_at(np.array(c, float), aim)
-        cams.append(
-            {
-                "name": name,
-                "camera_matrix": K,
-                "dist_coeffs": DIST,
-                "R": r.tolist(),
-                "t": t.tolist(),
-                "image_size": [640, 480],
-            }
-        )
-    return {
-        "units": "mm",
-        "laser": {"origin": [0, 0, 0], "direction": [0.02, -0.01, 1.0]},
-        "cameras": cams,
-    }
+    return CrossRig().rig_json()
 
 
 def render(rig: dict[str, Any], distance: float, seed: int) -> list[np.ndarray]:
@@ -64,9 +28,8 @@ def render(rig: dict[str, Any], distance: float, seed: int) -> list[np.ndarray]:
     views = []
     for cam in rig["cameras"]:
         r, t = np.asarray(cam["R"]), np.asarray(cam["t"])
-        px = cv2.projectPoints(spot[None], cv2.Rodrigues(r)[0], t, np.asarray(K), np.asarray(DIST))[
-            0
-        ].reshape(2)
+        k, dist = np.asarray(cam["camera_matrix"]), np.asarray(cam["dist_coeffs"])
+        px = cv2.projectPoints(spot[None], cv2.Rodrigues(r)[0], t, k, dist)[0].reshape(2)
         img = add_spot(skin(rng, 480, 640), px[0], px[1], gain=45.0)
         views.append(np.rint(img).astype(np.uint8))
     return views
