@@ -11,6 +11,7 @@
     +-- AccessDenied             authenticated but not allowed                  (HTTP 403)
     +-- AuthenticationError      no or bad credentials                          (HTTP 401)
     +-- AuditChainError          the audit trail failed verification           (exit 3)
+    +-- InputError (ValueError)  data a pure function refuses: an image, a rig, a frame
 
 HTTP services render each as RFC 9457 problem JSON (``type``, ``title``, ``status``,
 ``detail``, plus the ``extra`` members).
@@ -81,3 +82,11 @@ class AuditChainError(TelemedError):
     exit_code = 3
     title = "Audit chain broken"
     slug = "audit-chain"
+
+
+class InputError(TelemedError, ValueError):
+    """Data that a computation refuses (the vision maths, codecs): the message says why."""
+
+    status = 422
+    title = "Unprocessable input"
+    slug = "input"

@@ -22,13 +22,15 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from shared.errors import InputError
+
 SUBPIX_WINDOW = (5, 5)
 SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 0.1)
 MIN_VIEWS = 3
 BOARD_KINDS = ("chessboard", "circles", "acircles")
 
 
-class CalibrationError(ValueError):
+class CalibrationError(InputError):
     """Calibration cannot proceed (bad board spec, unreadable image, too few views...)."""
 
 

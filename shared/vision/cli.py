@@ -8,13 +8,15 @@ from typing import Annotated, Any
 
 import typer
 
-from shared.errors import TelemedError
-
 app = typer.Typer(help="Robot vision: calibration (seed section 3).", no_args_is_help=True)
 
 
-class VisionError(TelemedError):
-    """A vision command refused its input."""
+def _emit(result: dict[str, Any], out: Path | None) -> None:
+    """Print the JSON result, and keep a copy in ``out`` when asked."""
+    text = json.dumps(result, indent=2)
+    if out is not None:
+        out.write_text(text + "\n")
+    print(text)
 
 
 @app.command()
@@ -25,16 +27,9 @@ def calibrate(
     out: Annotated[Path | None, typer.Option(help="also write the JSON here")] = None,
 ) -> None:
     """Calibrate one camera; JSON on standard output."""
-    from shared.vision.calibration import Board, CalibrationError, calibrate_images
+    from shared.vision.calibration import Board, calibrate_images
 
-    try:
-        result = calibrate_images(images, Board.parse(board), square_mm).to_json()
-    except CalibrationError as exc:
-        raise VisionError(str(exc)) from exc
-    text = json.dumps(result, indent=2)
-    if out is not None:
-        out.write_text(text + "\n")
-    print(text)
+    _emit(calibrate_images(images, Board.parse(board), square_mm).to_json(), out)
 
 
 @app.command("stereo-calibrate")
@@ -46,16 +41,9 @@ def stereo_calibrate(
     out: Annotated[Path | None, typer.Option(help="also write the JSON here")] = None,
 ) -> None:
     """Calibrate a camera pair; JSON with both cameras, R, T, baseline_mm, rms_px."""
-    from shared.vision.calibration import Board, CalibrationError, stereo_calibrate_images
+    from shared.vision.calibration import Board, stereo_calibrate_images
 
-    try:
-        result = stereo_calibrate_images(left, right, Board.parse(board), square_mm).to_json()
-    except CalibrationError as exc:
-        raise VisionError(str(exc)) from exc
-    text = json.dumps(result, indent=2)
-    if out is not None:
-        out.write_text(text + "\n")
-    print(text)
+    _emit(stereo_calibrate_images(left, right, Board.parse(board), square_mm).to_json(), out)
 
 
 @app.command()
@@ -74,19 +62,15 @@ def measure(
     from shared.vision.rig import Rig, RigError
     from shared.vision.rig import measure as measure_distance
 
-    try:
-        loaded = Rig.load(rig)
-        views: list[np.ndarray[Any, np.dtype[np.uint8]]] = []
-        for path in images:
-            data = np.fromfile(str(path), dtype=np.uint8) if path.is_file() else None
-            image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None else None
-            if image is None:
-                raise RigError(f"cannot read image {path}")
-            views.append(np.asarray(image, dtype=np.uint8))
-        result = measure_distance(loaded, views, confidence, method)
-    except RigError as exc:
-        raise VisionError(str(exc)) from exc
-    print(json.dumps(result.to_json(), indent=2))
+    loaded = Rig.load(rig)
+    views: list[np.ndarray[Any, np.dtype[np.uint8]]] = []
+    for path in images:
+        data = np.fromfile(str(path), dtype=np.uint8) if path.is_file() else None
+        image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None else None
+        if image is None:
+            raise RigError(f"cannot read image {path}")
+        views.append(np.asarray(image, dtype=np.uint8))
+    _emit(measure_distance(loaded, views, confidence, method).to_json(), None)
 
 
 @app.command()
@@ -98,10 +82,7 @@ def target(
     square_mm: Annotated[float, typer.Option(help="square size, mm")] = 25.0,
 ) -> None:
     """Write a printable chessboard at exact millimetres."""
-    from shared.vision.calibration import Board, CalibrationError
+    from shared.vision.calibration import Board
     from shared.vision.target import chessboard_svg
 
-    try:
-        out.write_text(chessboard_svg(Board.parse(board), square_mm))
-    except CalibrationError as exc:
-        raise VisionError(str(exc)) from exc
+    out.write_text(chessboard_svg(Board.parse(board), square_mm))

@@ -29,6 +29,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from shared.errors import InputError
+
 FieldOrder = Literal["tff", "bff"]
 Frame = NDArray[np.uint8]
 
@@ -42,7 +44,7 @@ INT_ROUNDING = 50
 METHODS = ("seed-sinc8", "seed-int", "linear", "line-double")
 
 
-class DeinterlaceError(ValueError):
+class DeinterlaceError(InputError):
     """A frame or an option the de-interlacer cannot take."""
 
 

@@ -23,10 +23,12 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from shared.errors import InputError
+
 Vector = NDArray[np.float64]
 
 
-class GeometryError(ValueError):
+class GeometryError(InputError):
     """The rays cannot give a distance (parallel, degenerate or pointing away)."""
 
 

@@ -24,8 +24,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from shared.errors import InputError
 
-class SpotError(ValueError):
+
+class SpotError(InputError):
     """No single usable laser spot in the image (the message says which case)."""
 
 

@@ -23,13 +23,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from shared.errors import InputError
 from shared.vision.calibration import CalibrationError, pixel_ray
 from shared.vision.distance import GeometryError, closest_approach
 from shared.vision.laser import SpotDetector, SpotError
 from shared.vision.tolerance import ErrorModel, ToleranceError, tolerance_interval
 
 
-class RigError(ValueError):
+class RigError(InputError):
     """RIG.json is malformed, or the images do not fit it (the message says where)."""
 
 

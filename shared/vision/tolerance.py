@@ -35,11 +35,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import optimize, stats
 
+from shared.errors import InputError
+
 IntervalKind = Literal["equal-tailed", "shortest"]
 METHODS = ("calibrated", "seed-gamma", "student-t")
 
 
-class ToleranceError(ValueError):
+class ToleranceError(InputError):
     """The estimates or the error model cannot give an interval (the message says why)."""
 
 
