@@ -74,6 +74,55 @@ def measure(
 
 
 @app.command()
+def deinterlace(
+    src: Annotated[Path, typer.Argument(metavar="IN", help="interlaced .y4m")],
+    dst: Annotated[Path, typer.Argument(metavar="OUT", help="progressive .y4m, twice the rate")],
+    method: Annotated[str, typer.Option(help="seed-int, seed-sinc8, linear, line-double")] = (
+        "seed-int"
+    ),
+    field_order: Annotated[
+        str | None, typer.Option(help="tff or bff (default: the y4m I flag, else tff)")
+    ] = None,
+) -> None:
+    """Each interlaced frame becomes two progressive frames (bob); prints JSON counts."""
+    from shared.vision import y4m
+    from shared.vision.deinterlace import METHODS, DeinterlaceError, bob
+
+    if method not in METHODS:
+        raise DeinterlaceError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
+    if field_order not in (None, "tff", "bff"):
+        raise DeinterlaceError("--field-order must be tff or bff")
+    if not src.is_file():
+        raise y4m.Y4MError(f"cannot read {src}: no such file")
+    frames_in = 0
+    tmp = dst.with_name(dst.name + ".part")
+    try:
+        with src.open("rb") as fin, tmp.open("wb") as fout:
+            header, frames = y4m.read(fin)
+            order = field_order or ("bff" if header.interlacing == "b" else "tff")
+            out_header = y4m.progressive_header(header)
+            y4m.write_header(fout, out_header)
+            for planes in frames:
+                pairs = [bob(p, method, order) for p in planes]  # type: ignore[arg-type]
+                y4m.write_frame(fout, out_header, [a for a, _ in pairs])
+                y4m.write_frame(fout, out_header, [b for _, b in pairs])
+                frames_in += 1
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a failed run leaves no partial output behind
+        raise
+    tmp.replace(dst)  # only a complete output appears under the requested name
+    _emit(
+        {
+            "frames_in": frames_in,
+            "frames_out": 2 * frames_in,
+            "method": method,
+            "field_order": order,
+        },
+        None,
+    )
+
+
+@app.command()
 def target(
     out: Annotated[Path, typer.Argument(help="SVG file to write")],
     board: Annotated[str, typer.Option(help="chessboard:COLSxROWS inner corners")] = (
