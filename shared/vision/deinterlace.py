@@ -24,8 +24,9 @@ and 4:2:0 chroma planes (passed separately) are handled alike.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -90,16 +91,25 @@ def _missing_rows(field: Frame, first_offset: int, count: int, method: str) -> F
         b = rows[4 : 4 + count].astype(np.uint16)
         return ((a + b + 1) >> 1).astype(np.uint8)
     if method == "seed-sinc8":
-        acc = np.zeros((count, *field.shape[1:]), dtype=np.float64)
-        for j, c in enumerate(SINC8_TAPS):
-            acc += c * rows[j : j + count]
-        return np.clip(np.rint(acc), 0, 255).astype(np.uint8)
+        acc = _vertical_taps(rows, SINC8_TAPS, cv2.CV_64F, count)
+        return np.asarray(np.clip(np.rint(acc), 0, 255), dtype=np.uint8)
     if method == "seed-int":
-        iacc: NDArray[np.int32] = np.full((count, *field.shape[1:]), INT_ROUNDING, dtype=np.int32)
-        for j, c in enumerate(INT_TAPS):
-            iacc += int(c) * rows[j : j + count].astype(np.int32)
-        return np.clip(np.floor_divide(iacc, 100), 0, 255).astype(np.uint8)
+        # Integer taps on 8-bit data: every partial sum is an integer below 2^24, so float32
+        # holds it exactly and the result is bit-exact integer arithmetic.
+        iacc = _vertical_taps(rows, INT_TAPS.astype(np.float32), cv2.CV_32F, count)
+        return np.asarray(np.clip(np.floor_divide(iacc + INT_ROUNDING, 100), 0, 255), np.uint8)
     raise DeinterlaceError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
+
+
+def _vertical_taps(rows: Frame, taps: NDArray[Any], depth: int, count: int) -> NDArray[Any]:
+    """``out[r] = sum_j taps[j] * rows[r + j]`` for r < count, by OpenCV's ``filter2D`` in
+    ``depth`` (CV_32F or CV_64F); ``rows`` is the padded field, (n, W) or (n, W, C)."""
+    kernel: NDArray[Any] = np.asarray(taps, dtype=np.float64).reshape(-1, 1)
+    if depth == cv2.CV_32F:
+        kernel = kernel.astype(np.float32)
+    planes = rows if rows.ndim == 2 else rows.reshape(rows.shape[0], -1)
+    out = cv2.filter2D(planes, depth, kernel, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)
+    return np.asarray(out[:count].reshape((count, *rows.shape[1:])))
 
 
 def interpolate_field(frame: Frame, parity: int, method: str = "seed-int") -> Frame:
