@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from shared.vision import y4m
 from shared.vision.deinterlace import interpolate_field
@@ -116,3 +118,28 @@ def test_deinterlace_errors_leave_no_output(tmp_path: Path) -> None:
         assert bad.returncode == 1 and message in bad.stderr
     missing = telemed("deinterlace", str(tmp_path / "nope.y4m"), str(dst))
     assert missing.returncode == 1 and "no such file" in missing.stderr
+
+
+@given(st.binary(max_size=600))
+@settings(max_examples=400, deadline=None)
+def test_fuzz_random_bytes_only_raise_y4m_errors(data: bytes) -> None:
+    try:
+        _, frames = y4m.read(io.BytesIO(data))
+        for _ in frames:
+            pass
+    except y4m.Y4MError:
+        pass
+
+
+@given(st.integers(0, 200), st.binary(max_size=8))
+@settings(max_examples=300, deadline=None)
+def test_fuzz_corrupted_valid_streams(cut: int, junk: bytes) -> None:
+    """A valid stream truncated or with bytes spliced in: decoded frames or a Y4MError."""
+    data, _ = make_stream(6, 4, 2, "420")
+    mutated = data[:cut] + junk + data[cut + len(junk) :]
+    try:
+        header, frames = y4m.read(io.BytesIO(mutated))
+        for planes in frames:
+            assert [p.shape for p in planes] == header.planes
+    except y4m.Y4MError:
+        pass
