@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import os
 import shutil
+import subprocess
 import sys
 import uuid
 from collections.abc import AsyncIterator, Iterator
@@ -147,3 +148,17 @@ async def login(client: httpx.AsyncClient, username: str, password: str = TEST_P
     )
     assert resp.status_code == 200, resp.text
     return resp.json()
+
+
+def run_telemed(
+    *args: str, env: dict[str, str] | None = None, timeout: float = 120
+) -> subprocess.CompletedProcess[str]:
+    """Run the real ``telemed`` command line in a child process (as users and scripts do)."""
+    return subprocess.run(  # noqa: S603
+        [sys.executable, "-m", "shared.cli_entry", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+        env=env,
+    )

@@ -12,6 +12,7 @@ import pytest
 
 from admin.config import AdminSettings
 from file_server.config import FileServerSettings
+from tests.conftest import run_telemed
 
 ENV = {
     **os.environ,
@@ -21,18 +22,8 @@ ENV = {
 }
 
 
-def telemed(
-    *args: str, env: dict[str, str] | None = None, cwd: Path | None = None
-) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "shared.cli_entry", *args],  # noqa: S603
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-        env=env or ENV,
-        cwd=cwd,
-    )
+def telemed(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    return run_telemed(*args, env=env or ENV)
 
 
 def test_sub_command_per_service() -> None:

@@ -9,7 +9,6 @@ from __future__ import annotations
 import re
 import shlex
 import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +16,7 @@ import yaml
 
 from admin.config import AdminSettings
 from shared.config import ServiceSettings
+from tests.conftest import run_telemed
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -28,13 +28,7 @@ def compose() -> dict[str, Any]:
 
 
 def _telemed(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "shared.cli_entry", *args],  # noqa: S603
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=False,
-    )
+    return run_telemed(*args, timeout=60)
 
 
 def test_services_and_dependencies_exist() -> None:

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 
 import httpx
 import pytest
@@ -15,6 +13,7 @@ from sqlalchemy.exc import DBAPIError
 from admin.config import AdminSettings
 from shared.db.engine import make_engine
 from tests.admin.world import World
+from tests.conftest import run_telemed
 
 
 async def _execute(url: str, *statements: str, bypass_triggers: bool = False) -> None:
@@ -35,23 +34,7 @@ async def _execute(url: str, *statements: str, bypass_triggers: bool = False) ->
 
 def _verify(settings: AdminSettings) -> tuple[int, dict[str, object], str]:
     env = {**os.environ, "TELEMED_DATABASE_URL": settings.resolved_database_url}
-    proc = subprocess.run(  # noqa: S603
-        [
-            sys.executable,
-            "-m",
-            "shared.cli_entry",
-            "admin",
-            "audit",
-            "verify",
-            "--workdir",
-            str(settings.workdir),
-        ],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=120,
-        check=False,
-    )
+    proc = run_telemed("admin", "audit", "verify", "--workdir", str(settings.workdir), env=env)
     return proc.returncode, json.loads(proc.stdout), proc.stderr
 
 

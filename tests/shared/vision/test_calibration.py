@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -22,6 +19,7 @@ from shared.vision.calibration import (
 )
 from shared.vision.distance import closest_approach
 from shared.vision.target import chessboard_svg
+from tests.conftest import run_telemed
 
 DATA = Path(__file__).resolve().parents[4] / "shared" / "data" / "calib"
 SAMPLES = sorted(DATA.glob("left*.jpg"))
@@ -110,26 +108,16 @@ def test_printable_target_is_at_exact_millimetres() -> None:
 @needs_samples
 def test_cli_contract(tmp_path: Path) -> None:
     out = tmp_path / "cal.json"
-    proc = subprocess.run(  # noqa: S603
-        [
-            sys.executable,
-            "-m",
-            "shared.cli_entry",
-            "vision",
-            "calibrate",
-            *map(str, SAMPLES),
-            "--board",
-            "chessboard:9x6",
-            "--square-mm",
-            "25",
-            "--out",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-        env=os.environ.copy(),
+    proc = run_telemed(
+        "vision",
+        "calibrate",
+        *map(str, SAMPLES),
+        "--board",
+        "chessboard:9x6",
+        "--square-mm",
+        "25",
+        "--out",
+        str(out),
     )
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
@@ -143,23 +131,8 @@ def test_cli_contract(tmp_path: Path) -> None:
     }
     assert np.asarray(report["camera_matrix"]).shape == (3, 3)
     assert len(report["dist_coeffs"]) == 5 and report["image_size"] == [640, 480]
-    bad = subprocess.run(  # noqa: S603
-        [
-            sys.executable,
-            "-m",
-            "shared.cli_entry",
-            "vision",
-            "calibrate",
-            str(SAMPLES[0]),
-            "--board",
-            "chessboard:9x6",
-            "--square-mm",
-            "25",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
+    bad = run_telemed(
+        "vision", "calibrate", str(SAMPLES[0]), "--board", "chessboard:9x6", "--square-mm", "25"
     )
     assert bad.returncode == 1
     assert bad.stderr.strip() == (

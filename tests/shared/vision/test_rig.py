@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +13,7 @@ import pytest
 
 from shared.sim.cross import CrossRig
 from shared.vision.rig import Rig, RigError, measure
+from tests.conftest import run_telemed
 from tests.shared.vision.test_laser import add_spot, skin
 
 
@@ -53,13 +53,7 @@ def test_cli_contract_and_errors(tmp_path: Path) -> None:
         cv2.imwrite(str(paths[-1]), img)
 
     def run(*args: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run(  # noqa: S603
-            [sys.executable, "-m", "shared.cli_entry", "vision", "measure", *args],
-            capture_output=True,
-            text=True,
-            timeout=120,
-            check=False,
-        )
+        return run_telemed("vision", "measure", *args)
 
     ok = run("--rig", str(tmp_path / "rig.json"), *map(str, paths), "--confidence", "0.95")
     assert ok.returncode == 0, ok.stderr

@@ -106,7 +106,8 @@ def test_calibrated_removes_camera_bias(model: ErrorModel) -> None:
     rng = np.random.default_rng(11)
     errors = [calibrated(row, model).estimate_mm - TRUE_MM for row in captures(rng, 2000)]
     plain = [row.mean() - TRUE_MM for row in captures(np.random.default_rng(11), 2000)]
-    assert abs(np.mean(errors)) < 0.1 < abs(np.mean(plain)) + 0.1
+    assert abs(np.mean(errors)) < 0.1  # bias removed by the error model
+    assert abs(np.mean(plain) - BIAS.mean()) < 0.1  # the plain mean keeps the 0.2 mm bias
     assert np.median(np.abs(errors)) < 1.0
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import io
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +14,7 @@ from hypothesis import strategies as st
 
 from shared.vision import y4m
 from shared.vision.deinterlace import interpolate_field
+from tests.conftest import run_telemed
 
 
 def make_stream(
@@ -67,13 +67,7 @@ def test_malformed_streams(data: bytes, message: str) -> None:
 
 
 def telemed(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "shared.cli_entry", "vision", *args],  # noqa: S603
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
+    return run_telemed("vision", *args)
 
 
 def test_deinterlace_command(tmp_path: Path) -> None:
