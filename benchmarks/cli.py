@@ -10,6 +10,8 @@ import typer
 app = typer.Typer(help="Benchmarks (our code beside its anchor, in one run).", no_args_is_help=True)
 
 RESULTS = Path(__file__).parent / "results"
+#: The shared data sets beside the repository (../shared/data).
+DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
 
 
 @app.command("admin-api")
@@ -58,3 +60,18 @@ def distance(
         seed=seed,
         out=out,
     )
+
+
+@app.command("deinterlace")
+def deinterlace(
+    clip: Annotated[list[Path] | None, typer.Option(help="progressive clips (repeatable)")] = None,
+    speed_frames: Annotated[int, typer.Option(help="interlaced 1080p frames timed")] = 30,
+    out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "deinterlace.json",
+) -> None:
+    """PSNR over the missing rows, SSIM and 1080p speed: ours vs FFmpeg yadif/bwdif/w3fdif."""
+    from benchmarks.deinterlace import run
+
+    clips = clip or sorted((DATA / "video").glob("*.*"))
+    if not clips:
+        raise typer.BadParameter(f"no clips in {DATA / 'video'}; pass --clip")
+    run(clips=clips, speed_frames=speed_frames, out=out)

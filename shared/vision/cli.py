@@ -75,38 +75,45 @@ def measure(
 
 @app.command()
 def deinterlace(
-    src: Annotated[Path, typer.Argument(metavar="IN", help="interlaced .y4m")],
+    src: Annotated[Path, typer.Argument(metavar="IN", help="interlaced .y4m or any video")],
     dst: Annotated[Path, typer.Argument(metavar="OUT", help="progressive .y4m, twice the rate")],
-    method: Annotated[str, typer.Option(help="seed-int, seed-sinc8, linear, line-double")] = (
-        "seed-int"
-    ),
+    method: Annotated[
+        str,
+        typer.Option(help="motion-adaptive, seed-int, seed-sinc8, lanczos4, linear, line-double"),
+    ] = "motion-adaptive",
     field_order: Annotated[
         str | None, typer.Option(help="tff or bff (default: the y4m I flag, else tff)")
     ] = None,
 ) -> None:
     """Each interlaced frame becomes two progressive frames (bob); prints JSON counts."""
     from shared.vision import y4m
-    from shared.vision.deinterlace import METHODS, DeinterlaceError, bob
+    from shared.vision.deinterlace import DeinterlaceError, Deinterlacer, check_method
+    from shared.vision.video import open_video
 
-    if method not in METHODS:
-        raise DeinterlaceError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
+    check_method(method)
     if field_order not in (None, "tff", "bff"):
         raise DeinterlaceError("--field-order must be tff or bff")
-    if not src.is_file():
-        raise y4m.Y4MError(f"cannot read {src}: no such file")
-    frames_in = 0
+    frames_in = frames_out = 0
     tmp = dst.with_name(dst.name + ".part")
     try:
-        with src.open("rb") as fin, tmp.open("wb") as fout:
-            header, frames = y4m.read(fin)
+        with open_video(src) as (header, frames), tmp.open("wb") as fout:
             order = field_order or ("bff" if header.interlacing == "b" else "tff")
             out_header = y4m.progressive_header(header)
             y4m.write_header(fout, out_header)
+            engines: list[Deinterlacer] = []
+
+            def write(ready: list[list[y4m.Plane]]) -> None:
+                nonlocal frames_out
+                for planes in zip(*ready, strict=True):
+                    y4m.write_frame(fout, out_header, list(planes))
+                    frames_out += 1
+
             for planes in frames:
-                pairs = [bob(p, method, order) for p in planes]  # type: ignore[arg-type]
-                y4m.write_frame(fout, out_header, [a for a, _ in pairs])
-                y4m.write_frame(fout, out_header, [b for _, b in pairs])
+                if not engines:
+                    engines = [Deinterlacer(method, order) for _ in planes]  # type: ignore[arg-type]
+                write([e.push(p) for e, p in zip(engines, planes, strict=True)])
                 frames_in += 1
+            write([e.flush() for e in engines])
     except BaseException:
         tmp.unlink(missing_ok=True)  # a failed run leaves no partial output behind
         raise
@@ -114,7 +121,7 @@ def deinterlace(
     _emit(
         {
             "frames_in": frames_in,
-            "frames_out": 2 * frames_in,
+            "frames_out": frames_out,
             "method": method,
             "field_order": order,
         },

@@ -8,6 +8,10 @@ row (numpy ``reflect``, OpenCV ``BORDER_REFLECT_101``).
 
 Methods (all 8-bit in, 8-bit out):
 
+``motion-adaptive`` (the default)
+    Uses the neighbouring fields: FFmpeg bwdif's motion test and temporal prediction with
+    a Lanczos-4 intra interpolator (:mod:`shared.vision.adaptive`). Streaming only
+    (:class:`Deinterlacer`): output lags the input by two fields.
 ``seed-sinc8``
     eq. (6) in floating point: the 8-tap truncated sinc normalised to sum 1,
     ``(105/152) * [-1/7, 1/5, -1/3, 1, 1, -1/3, 1/5, -1/7]``, rounded to nearest.
@@ -15,6 +19,8 @@ Methods (all 8-bit in, 8-bit out):
     eq. (7) with the rounding fixed (SEED-NOTES): ``floor((-10 a + 14 b - 23 c + 69 d + 69 e
     - 23 f + 14 g - 10 h + 50) / 100)`` clipped to 0..255 (the seed's ``+30`` biased every
     interpolated pixel down by 0.2 levels).
+``lanczos4``
+    The 8-tap Lanczos-4 kernel (the windowed sinc), intra-field, float, rounded.
 ``linear``, ``line-double``
     Baselines: the mean of the two neighbouring field rows; repeating the row above.
 
@@ -24,6 +30,7 @@ and 4:2:0 chroma planes (passed separately) are handled alike.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
 from typing import Any, Literal
 
 import cv2
@@ -31,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.errors import InputError
+from shared.vision.adaptive import interpolate_missing, mirror_index
 
 FieldOrder = Literal["tff", "bff"]
 Frame = NDArray[np.uint8]
@@ -42,7 +50,13 @@ SINC8_TAPS = (105.0 / 152.0) * np.array(
 #: eq. (7): the integer taps (they sum to 100) and the corrected rounding offset.
 INT_TAPS = np.array([-10, 14, -23, 69, 69, -23, 14, -10], dtype=np.int32)
 INT_ROUNDING = 50
-METHODS = ("seed-sinc8", "seed-int", "linear", "line-double")
+_LX = np.arange(8) - 3.5
+#: Lanczos-4 (a = 4) at the half-integer offsets -3.5 .. 3.5, normalised to sum 1.
+LANCZOS4_TAPS = np.sinc(_LX) * np.sinc(_LX / 4.0) / np.sum(np.sinc(_LX) * np.sinc(_LX / 4.0))
+DEFAULT_METHOD = "motion-adaptive"
+#: Methods that use one field only (usable frame by frame through :func:`bob`).
+INTRA_METHODS = ("seed-sinc8", "seed-int", "lanczos4", "linear", "line-double")
+METHODS = (DEFAULT_METHOD, *INTRA_METHODS)
 
 
 class DeinterlaceError(InputError):
@@ -73,32 +87,33 @@ def _check(frame: Frame) -> None:
 def _missing_rows(field: Frame, first_offset: int, count: int, method: str) -> Frame:
     """Interpolate ``count`` rows, the j-th lying between field rows ``j + first_offset`` and
     ``j + first_offset + 1`` (field coordinates; out-of-range rows mirrored)."""
-    n = field.shape[0]
     # Field rows needed: from first_offset - 3 to first_offset + count + 3 (taps K-3..K+4).
     lo, hi = first_offset - 3, first_offset + count + 4
-    index = np.arange(lo, hi)
-    if n == 1:
-        index = np.zeros_like(index)
-    else:
-        period = 2 * (n - 1)
-        index = np.abs(index) % period
-        index = np.where(index >= n, period - index, index)
-    rows = field[index]  # padded field; row r here is field row lo + r
+    rows = field[mirror_index(np.arange(lo, hi), field.shape[0])]  # row r is field row lo + r
     if method == "line-double":
         return np.array(rows[3 : 3 + count], dtype=np.uint8)
     if method == "linear":
         a = rows[3 : 3 + count].astype(np.uint16)
         b = rows[4 : 4 + count].astype(np.uint16)
         return ((a + b + 1) >> 1).astype(np.uint8)
-    if method == "seed-sinc8":
-        acc = _vertical_taps(rows, SINC8_TAPS, cv2.CV_64F, count)
+    if method in ("seed-sinc8", "lanczos4"):
+        taps = SINC8_TAPS if method == "seed-sinc8" else LANCZOS4_TAPS
+        acc = _vertical_taps(rows, taps, cv2.CV_64F, count)
         return np.asarray(np.clip(np.rint(acc), 0, 255), dtype=np.uint8)
     if method == "seed-int":
         # Integer taps on 8-bit data: every partial sum is an integer below 2^24, so float32
         # holds it exactly and the result is bit-exact integer arithmetic.
         iacc = _vertical_taps(rows, INT_TAPS.astype(np.float32), cv2.CV_32F, count)
         return np.asarray(np.clip(np.floor_divide(iacc + INT_ROUNDING, 100), 0, 255), np.uint8)
-    raise DeinterlaceError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
+    raise DeinterlaceError(f"unknown method {method!r}")
+
+
+def check_method(method: str, intra: bool = False) -> None:
+    """Raise :class:`DeinterlaceError` unless ``method`` is known (and intra, if asked)."""
+    names = INTRA_METHODS if intra else METHODS
+    if method not in names:
+        hint = " (it needs neighbouring fields: use Deinterlacer)" if method in METHODS else ""
+        raise DeinterlaceError(f"unknown method {method!r}{hint}; use one of {', '.join(names)}")
 
 
 def _vertical_taps(rows: Frame, taps: NDArray[Any], depth: int, count: int) -> NDArray[Any]:
@@ -125,6 +140,7 @@ def interpolate_field(frame: Frame, parity: int, method: str = "seed-int") -> Fr
         One of :data:`METHODS`.
     """
     _check(frame)
+    check_method(method, intra=True)
     if parity not in (0, 1):
         raise DeinterlaceError("parity must be 0 (top field) or 1 (bottom field)")
     h = frame.shape[0]
@@ -138,9 +154,117 @@ def interpolate_field(frame: Frame, parity: int, method: str = "seed-int") -> Fr
     return out
 
 
-def bob(frame: Frame, method: str = "seed-int", order: FieldOrder = "tff") -> tuple[Frame, Frame]:
-    """The two progressive frames of one interlaced frame, in display order."""
+def _first_parity(order: str) -> int:
     if order not in ("tff", "bff"):
         raise DeinterlaceError("field order must be 'tff' or 'bff'")
-    first, second = (0, 1) if order == "tff" else (1, 0)
-    return interpolate_field(frame, first, method), interpolate_field(frame, second, method)
+    return 0 if order == "tff" else 1
+
+
+def bob(frame: Frame, method: str = "seed-int", order: FieldOrder = "tff") -> tuple[Frame, Frame]:
+    """The two progressive frames of one interlaced frame, in display order (intra methods)."""
+    first = _first_parity(order)
+    return interpolate_field(frame, first, method), interpolate_field(frame, 1 - first, method)
+
+
+class Deinterlacer:
+    """Streaming bob for every method: push interlaced frames, take progressive frames.
+
+    Each pushed frame adds two fields; each field becomes one output frame, in display
+    order. Intra methods answer at once; ``motion-adaptive`` needs the two following
+    fields, so it answers two fields late and :meth:`flush` returns the rest (at the ends
+    of the stream the missing neighbours are mirrored in time).
+
+    Parameters
+    ----------
+    method : str
+        One of :data:`METHODS`.
+    order : {"tff", "bff"}
+        Which field was captured first.
+    """
+
+    def __init__(self, method: str = DEFAULT_METHOD, order: FieldOrder = "tff") -> None:
+        check_method(method)
+        self.method = method
+        self._first = _first_parity(order)
+        self._fields: dict[int, tuple[Frame, int]] = {}  # field index -> (frame, parity)
+        self._received = 0  # fields pushed
+        self._emitted = 0  # fields returned
+        self._shape: tuple[int, ...] | None = None
+
+    def push(self, frame: Frame) -> list[Frame]:
+        """Add one interlaced frame; return the progressive frames now ready."""
+        _check(frame)
+        if self._shape is None:
+            self._shape = frame.shape
+        elif frame.shape != self._shape:
+            raise DeinterlaceError(f"frame shape {frame.shape} differs from {self._shape}")
+        if self.method in INTRA_METHODS:
+            first = self._first
+            return [interpolate_field(frame, p, self.method) for p in (first, 1 - first)]
+        for parity in (self._first, 1 - self._first):
+            self._fields[self._received] = (frame, parity)
+            self._received += 1
+        ready = []
+        while self._emitted + 2 < self._received:
+            ready.append(self._emit(self._emitted))
+        return ready
+
+    def flush(self) -> list[Frame]:
+        """Return the frames still held back (end of stream)."""
+        ready = []
+        while self._emitted < self._received:
+            ready.append(self._emit(self._emitted))
+        return ready
+
+    def _emit(self, j: int) -> Frame:
+        last = self._received - 1
+
+        def field(k: int) -> int:
+            if k < 0:
+                k += 2
+            if k > last:
+                k -= 2
+            return min(max(k, 0), last)
+
+        frame, parity = self._fields[j]
+        around = [self._fields[field(j + k)][0] for k in (-2, -1, 0, 1, 2)]
+        out = np.empty_like(frame)
+        out[parity::2] = frame[parity::2]
+        channels = [...] if frame.ndim == 2 else [np.s_[..., c] for c in range(frame.shape[2])]
+        for ch in channels:
+            fields = tuple(
+                f[ch][q::2] for f, q in zip(around, [parity, 1 - parity] * 3, strict=False)
+            )
+            interpolate_missing(fields, parity, out[ch][1 - parity :: 2])  # type: ignore[arg-type]
+        self._emitted = j + 1
+        for old in [k for k in self._fields if k < j - 1]:
+            del self._fields[old]
+        return out
+
+
+def deinterlace(
+    frames: Iterable[Frame], method: str = DEFAULT_METHOD, order: FieldOrder = "tff"
+) -> Iterator[Frame]:
+    """Progressive frames (two per interlaced frame, display order) of a frame sequence."""
+    engine = Deinterlacer(method, order)
+    for frame in frames:
+        yield from engine.push(frame)
+    yield from engine.flush()
+
+
+def interlace(frames: Iterable[Frame], order: FieldOrder = "tff") -> Iterator[Frame]:
+    """Interlaced frames cut from a progressive sequence: frame k takes its first field from
+    progressive frame 2k and its second from 2k+1 (odd heights lose their last row; an
+    odd frame at the end is dropped). The ground truth of output field j is input frame j."""
+    first = _first_parity(order)
+    pending: Frame | None = None
+    for frame in frames:
+        _check(frame)
+        frame = frame[: frame.shape[0] // 2 * 2]
+        if pending is None:
+            pending = frame
+            continue
+        out = pending.copy()
+        out[1 - first :: 2] = frame[1 - first :: 2]
+        pending = None
+        yield out

@@ -1,0 +1,165 @@
+"""Benchmark ``deinterlace``: our methods beside FFmpeg's yadif, bwdif and w3fdif.
+
+Quality: every clip in ``../shared/data/video`` is cut into fields (field j from progressive
+frame j, top field first), de-interlaced, and compared with the progressive frames:
+Y-PSNR over the interpolated rows only (the kept rows are exact for every method), and SSIM
+(Gaussian 11x11, sigma 1.5, on the whole frame). Speed: output luma Mpx/s on 1920x1080 (the
+first frames of a clip scaled up), one thread each (numba and OpenCV set to one thread;
+FFmpeg filter graph with ``threads=1``), after one warm-up run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from datetime import UTC, datetime
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from shared.vision.deinterlace import METHODS, deinterlace, interlace
+from shared.vision.video import read_luma
+
+FFMPEG = {
+    "ffmpeg-yadif": ("yadif", "mode=send_field:parity=tff:deint=all"),
+    "ffmpeg-bwdif": ("bwdif", "mode=send_field:parity=tff:deint=all"),
+    "ffmpeg-w3fdif": ("w3fdif", "filter=complex:mode=field:parity=tff:deint=all"),
+}
+Frames = list[np.ndarray]
+
+
+def ffmpeg_deinterlace(frames: Frames, name: str) -> Frames:
+    """Bob ``frames`` (gray, TFF) through FFmpeg's filter ``name`` via PyAV, one thread."""
+    import av
+    import av.filter
+
+    filt, args = FFMPEG[name]
+    graph = av.filter.Graph()
+    graph.threads = 1
+    h, w = frames[0].shape
+    src = graph.add_buffer(width=w, height=h, format="gray", time_base=Fraction(1, 25))
+    node = graph.add(filt, args)
+    sink = graph.add("buffersink")
+    src.link_to(node)
+    node.link_to(sink)
+    graph.configure()
+    out: Frames = []
+
+    def drain() -> None:
+        while True:
+            try:
+                frame = sink.pull()
+                out.append(np.asarray(frame.to_ndarray(), dtype=np.uint8))  # type: ignore[attr-defined]
+            except (av.BlockingIOError, av.EOFError):
+                return
+
+    for i, frame in enumerate(frames):
+        vf = av.VideoFrame.from_ndarray(frame, format="gray")
+        vf.pts = i
+        src.push(vf)
+        drain()
+    src.push(None)
+    drain()
+    return out
+
+
+def ssim(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean SSIM (Wang et al. 2004; Gaussian window 11, sigma 1.5, K = 0.01, 0.03)."""
+    x, y = a.astype(np.float64), b.astype(np.float64)
+    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+
+    def blur(z: np.ndarray) -> np.ndarray:
+        return cv2.GaussianBlur(z, (11, 11), 1.5)
+
+    mx, my = blur(x), blur(y)
+    sxx, syy, sxy = blur(x * x) - mx * mx, blur(y * y) - my * my, blur(x * y) - mx * my
+    num = (2 * mx * my + c1) * (2 * sxy + c2)
+    return float(np.mean(num / ((mx * mx + my * my + c1) * (sxx + syy + c2))))
+
+
+def score(outs: Frames, truth: Frames) -> dict[str, float]:
+    """Y-PSNR over the interpolated rows (dB) and mean SSIM of the output frames."""
+    if len(outs) != len(truth):
+        raise RuntimeError(f"{len(outs)} frames out for {len(truth)} fields")
+    sq = [
+        np.mean((o[1 - j % 2 :: 2].astype(np.float64) - t[1 - j % 2 :: 2]) ** 2)
+        for j, (o, t) in enumerate(zip(outs, truth, strict=True))
+    ]
+    return {
+        "psnr_db": round(float(10 * np.log10(255**2 / max(np.mean(sq), 1e-12))), 3),
+        "ssim": round(float(np.mean([ssim(o, t) for o, t in zip(outs, truth, strict=True)])), 5),
+    }
+
+
+def runners() -> dict[str, Callable[[Frames], Frames]]:
+    """Every method under test by name: ours first, then FFmpeg's."""
+
+    def ours(method: str) -> Callable[[Frames], Frames]:
+        return lambda frames: list(deinterlace(frames, method))
+
+    def theirs(name: str) -> Callable[[Frames], Frames]:
+        return lambda frames: ffmpeg_deinterlace(frames, name)
+
+    return {m: ours(m) for m in METHODS} | {n: theirs(n) for n in FFMPEG}
+
+
+def mpx_per_s(run: Callable[[Frames], Frames], frames: Frames, repeat: int = 3) -> float:
+    """Best of ``repeat`` runs: output luma megapixels per second."""
+    run(frames[:4])  # warm-up (numba compiles on the first call)
+    best = float("inf")
+    for _ in range(repeat):
+        start = time.perf_counter()
+        outs = run(frames)
+        best = min(best, time.perf_counter() - start)
+    return sum(o.size for o in outs) / best / 1e6
+
+
+def run(clips: list[Path], speed_frames: int, out: Path) -> None:
+    cv2.setNumThreads(1)
+    os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+    methods = runners()
+    quality: dict[str, dict[str, dict[str, float]]] = {}
+    for clip in clips:
+        truth = read_luma(clip)
+        truth = [t[: t.shape[0] // 2 * 2] for t in truth][: len(truth) // 2 * 2]
+        inter = list(interlace(truth))
+        quality[clip.name] = {name: score(fn(inter), truth) for name, fn in methods.items()}
+    first = read_luma(clips[0], limit=2 * speed_frames)
+    scaled = [np.asarray(cv2.resize(f, (1920, 1080)), dtype=np.uint8) for f in first]
+    big = list(interlace(scaled))
+    speed = {name: round(mpx_per_s(fn, big), 1) for name, fn in methods.items()}
+    result: dict[str, Any] = {
+        "benchmark": "deinterlace",
+        "date": datetime.now(UTC).isoformat(timespec="seconds"),
+        "speed_source": f"{clips[0].name}, {len(big)} interlaced frames scaled to 1920x1080",
+        "quality": quality,
+        "mean_psnr_db": {
+            name: round(float(np.mean([quality[c][name]["psnr_db"] for c in quality])), 3)
+            for name in methods
+        },
+        "speed_mpx_s": speed,
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print(table(result))
+
+
+def table(result: dict[str, Any]) -> str:
+    """The Markdown table of a result (PSNR dB / SSIM per clip, mean PSNR, speed)."""
+    clips = list(result["quality"])
+    ref = result["mean_psnr_db"]["ffmpeg-bwdif"]
+    head = "| method | " + " | ".join(clips) + " | mean PSNR | vs bwdif | Mpx/s 1080p |"
+    lines = [head, "|---|" + "---:|" * (len(clips) + 3)]
+    for name, mean in result["mean_psnr_db"].items():
+        scores = [result["quality"][c][name] for c in clips]
+        cells = [f"{q['psnr_db']:.2f} / {q['ssim']:.4f}" for q in scores]
+        lines.append(
+            f"| {name} | " + " | ".join(cells) + f" | {mean:.2f} | {mean - ref:+.2f} dB | "
+            f"{result['speed_mpx_s'][name]:.0f} |"
+        )
+    return "\n".join(lines)
