@@ -1,0 +1,279 @@
+"""The simulated patient: skin with a wound on a plane or a limb, the laser spot, and what
+the rig's four cameras capture of it (progressive or interlaced, with breathing).
+
+Everything is procedural and deterministic given a seed. Each view carries its ground
+truth: the true distance along the beam, the spot's pixel, the wound and tissue masks at
+the pixel centres, and the wound's true skin area (exact: the wound is drawn in the
+surface's isometric (u, v) coordinates, where its area has a closed form).
+
+Tissue labels: 0 skin, 1 granulation (red), 2 slough (yellow), 3 necrosis (dark).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.sim.cross import CrossRig
+from shared.sim.render import Camera, Cylinder, Plane, Surface, render
+
+F64 = NDArray[np.float64]
+SKIN, GRANULATION, SLOUGH, NECROSIS = 0, 1, 2, 3
+#: Linear-light BGR reflectances of each class (0..1).
+COLOURS = {
+    SKIN: (0.42, 0.52, 0.78),
+    GRANULATION: (0.16, 0.14, 0.62),
+    SLOUGH: (0.25, 0.62, 0.72),
+    NECROSIS: (0.07, 0.07, 0.09),
+}
+
+
+@dataclass(frozen=True)
+class Wound:
+    """An irregular wound: ``r(a) = radius (1 + sum_k amp_k cos(k a + phase_k))`` about
+    ``centre`` in surface mm, for k = 2, 3, ... (by default beside the laser spot, which
+    the nurse aims at the wound's margin).
+
+    Its area is ``pi radius^2 (1 + sum_k amp_k^2 / 2)`` exactly.
+    """
+
+    centre: tuple[float, float] = (28.0, 6.0)
+    radius_mm: float = 15.0
+    amplitudes: tuple[float, ...] = (0.18, 0.1, 0.06)
+    phases: tuple[float, ...] = (0.3, 1.9, 4.0)
+    seed: int = 0
+
+    @property
+    def area_mm2(self) -> float:
+        """True skin area, mm^2."""
+        return float(np.pi * self.radius_mm**2 * (1 + sum(a * a for a in self.amplitudes) / 2))
+
+    def boundary(self, angle: F64) -> F64:
+        """Radius (mm) of the boundary at polar ``angle`` (radians)."""
+        r = np.ones_like(angle)
+        for k, (a, p) in enumerate(zip(self.amplitudes, self.phases, strict=True), start=2):
+            r = r + a * np.cos(k * angle + p)
+        return np.asarray(self.radius_mm * r, np.float64)
+
+    def tissue(self, u: F64, v: F64) -> NDArray[np.int8]:
+        """Tissue label of each surface point."""
+        du, dv = u - self.centre[0], v - self.centre[1]
+        rel = np.hypot(du, dv) / self.boundary(np.arctan2(dv, du))
+        pattern = _waves(u, v, self.seed + 101, count=8, shortest_mm=4.0, longest_mm=20.0)
+        label = np.full(u.shape, GRANULATION, np.int8)
+        label[(pattern > 0.35) & (rel > 0.25)] = SLOUGH
+        label[(pattern < -0.45) & (rel < 0.7)] = NECROSIS
+        label[rel > 1.0] = SKIN
+        return label
+
+
+def _waves(u: F64, v: F64, seed: int, count: int, shortest_mm: float, longest_mm: float) -> F64:
+    """A smooth random field (sum of plane waves, about -1..1) at surface points."""
+    rng = np.random.default_rng(seed)
+    out = np.zeros_like(u)
+    for _ in range(count):
+        wavelength = rng.uniform(shortest_mm, longest_mm)
+        angle, phase = rng.uniform(0, np.pi), rng.uniform(0, 2 * np.pi)
+        k = 2 * np.pi / wavelength
+        out += np.cos(k * (u * np.cos(angle) + v * np.sin(angle)) + phase)
+    return np.asarray(out * np.sqrt(2.0 / count), np.float64)
+
+
+@dataclass(frozen=True)
+class Patient:
+    """The skin in front of the rig.
+
+    Attributes
+    ----------
+    shape : {"plane", "cylinder"}
+        Flat skin (abdomen, back) or a limb.
+    distance_mm : float
+        Along the rig's z axis, from the laser to the skin (the plane's point, or the
+        cylinder's nearest line).
+    radius_mm : float
+        The limb's radius (cylinder only).
+    tilt_deg : (float, float)
+        The plane's rotation about the rig's x and y axes (the limb's axis: about z).
+    wound : Wound
+    breathing_mm : float
+        Amplitude of the skin's motion along z (breathing), mm; period ``breathing_s``.
+    spot_sigma_mm : float
+        The laser spot's Gaussian radius on the skin.
+    """
+
+    shape: Literal["plane", "cylinder"] = "plane"
+    distance_mm: float = 1000.0
+    radius_mm: float = 45.0
+    tilt_deg: tuple[float, float] = (0.0, 0.0)
+    wound: Wound = field(default_factory=Wound)
+    breathing_mm: float = 0.0
+    breathing_s: float = 4.0
+    spot_sigma_mm: float = 2.0
+    seed: int = 0
+
+    def surface(self, time_s: float = 0.0) -> Surface:
+        """The skin surface at ``time_s`` (breathing moves it along z)."""
+        z = self.distance_mm + self.breathing_mm * np.sin(2 * np.pi * time_s / self.breathing_s)
+        ax, ay = np.radians(self.tilt_deg)
+        rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
+        ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
+        rot = ry @ rx
+        if self.shape == "plane":
+            return Plane(np.array([0.0, 0.0, z]), rot @ np.array([1.0, 0, 0]), rot @ [0, 1.0, 0])
+        axis = np.array([np.cos(ax), np.sin(ax), 0.0])  # the limb lies across the view
+        return Cylinder(
+            np.array([0.0, 0.0, z + self.radius_mm]), axis, np.array([0, 0, 1.0]), self.radius_mm
+        )
+
+    def colour(self, u: F64, v: F64) -> F64:
+        """Linear BGR reflectance (N, 3) at surface points."""
+        label = self.wound.tissue(u, v)
+        base = np.asarray([COLOURS[int(k)] for k in range(4)])[label]
+        skin_tone = 1 + 0.08 * _waves(u, v, self.seed, count=10, shortest_mm=3.0, longest_mm=60.0)
+        pores = 1 + 0.04 * _waves(u, v, self.seed + 7, count=6, shortest_mm=0.6, longest_mm=1.5)
+        return np.asarray(base * (skin_tone * pores)[:, None], np.float64)
+
+    def laser(self, u: F64, v: F64, spot_uv: tuple[float, float]) -> F64:
+        """The laser's irradiance (N, 3), BGR, peak 1 in red, at surface points."""
+        r2 = (u - spot_uv[0]) ** 2 + (v - spot_uv[1]) ** 2
+        glow = np.exp(-r2 / (2 * self.spot_sigma_mm**2))
+        return np.asarray(glow[:, None] * np.array([0.03, 0.05, 1.0]), np.float64)
+
+
+@dataclass
+class View:
+    """One camera's capture and its ground truth.
+
+    Attributes
+    ----------
+    image : (H, W, 3) uint8, BGR
+    spot_px : (2,) float64
+        True spot centre (pixels); NaN when behind the skin or out of view.
+    wound_mask : (H, W) bool
+        The wound at each pixel centre.
+    tissue : (H, W) int8
+        Tissue labels at the pixel centres (-1 where the ray misses the skin).
+    """
+
+    image: NDArray[np.uint8]
+    spot_px: F64
+    wound_mask: NDArray[np.bool_]
+    tissue: NDArray[np.int8]
+
+
+@dataclass
+class Capture:
+    """The four views of one moment with the scene's truth."""
+
+    views: list[View]
+    distance_mm: float
+    area_mm2: float
+
+
+def rig_cameras(rig: CrossRig) -> list[Camera]:
+    """The cross's cameras as render cameras."""
+    return [
+        Camera(
+            np.asarray(c["camera_matrix"], np.float64),
+            np.asarray(c["dist_coeffs"], np.float64),
+            np.asarray(c["R"], np.float64),
+            np.asarray(c["t"], np.float64),
+            (int(c["image_size"][0]), int(c["image_size"][1])),
+        )
+        for c in rig.cameras()
+    ]
+
+
+@dataclass(frozen=True)
+class Exposure:
+    """Illumination and sensor: ``gain`` x reflectance + ``laser`` x the spot's irradiance
+    + ``ambient``, sRGB-like gamma, Gaussian noise of ``noise_levels`` (8-bit levels),
+    clipping at 255.
+
+    The laser outshines room light by orders of magnitude, so the rig measures on short
+    exposures (:data:`MEASUREMENT`: the skin dim, the spot bright and unclipped) and
+    photographs the wound on normal ones (:data:`PHOTO`, laser off).
+    """
+
+    gain: float = 0.85
+    laser: float = 0.0
+    ambient: float = 0.02
+    noise_levels: float = 1.5
+    gamma: float = 1 / 2.2
+
+
+PHOTO = Exposure()
+MEASUREMENT = Exposure(gain=0.1, laser=0.85, ambient=0.005)
+
+
+def _spot(patient: Patient, rig: CrossRig, surface: Surface) -> tuple[float, tuple[float, float]]:
+    s, u, v = surface.intersect(np.zeros(3), rig.beam[None])
+    if np.isnan(s[0]):
+        raise ValueError("the laser misses the skin")
+    return float(s[0]), (float(u[0]), float(v[0]))
+
+
+def capture(
+    patient: Patient,
+    rig: CrossRig | None = None,
+    *,
+    time_s: float = 0.0,
+    interlaced: bool = False,
+    field_interval_s: float = 1 / 60,
+    exposure: Exposure | None = None,
+    supersample: int = 2,
+    seed: int = 0,
+) -> Capture:
+    """Render what each camera of ``rig`` sees at ``time_s`` (default exposure:
+    :data:`MEASUREMENT`).
+
+    With ``interlaced`` the even rows are exposed at ``time_s`` and the odd rows one field
+    interval later (top field first), the skin having moved in between; the truth is the
+    top field's.
+    """
+    rig = rig or CrossRig()
+    exposure = exposure or MEASUREMENT
+    rng = np.random.default_rng(seed)
+    times = (time_s, time_s + field_interval_s) if interlaced else (time_s,)
+    distance, spot_uv = _spot(patient, rig, patient.surface(time_s))
+    views = []
+    for cam in rig_cameras(rig):
+        fields = []
+        for t in times:
+            surface = patient.surface(t)
+            _, uv = _spot(patient, rig, surface)
+
+            def light(u: F64, v: F64, uv: tuple[float, float] = uv) -> F64:
+                out = exposure.gain * patient.colour(u, v)
+                if exposure.laser > 0:
+                    out = out + exposure.laser * patient.laser(u, v, uv)
+                return out
+
+            shot = render(cam, surface, light, supersample=supersample, background=0.0)
+            fields.append(shot)
+        lit = fields[0].image
+        if interlaced:
+            lit = lit.copy()
+            lit[1::2] = fields[1].image[1::2]
+        radiance = np.clip(lit + exposure.ambient, 0, None)
+        levels = 255.0 * np.minimum(radiance, 1.0) ** exposure.gamma
+        levels = levels + rng.normal(0.0, exposure.noise_levels, levels.shape)
+        image = np.asarray(np.clip(np.rint(levels), 0, 255), np.uint8)
+        u, v = fields[0].u, fields[0].v
+        hit = ~np.isnan(u)
+        tissue = np.full(u.shape, -1, np.int8)
+        tissue[hit] = patient.wound.tissue(u[hit], v[hit])
+        spot_world = patient.surface(time_s).point(np.array([spot_uv[0]]), np.array([spot_uv[1]]))
+        spot_px = cam.project(spot_world)[0]
+        if not (0 <= spot_px[0] < cam.size[0] and 0 <= spot_px[1] < cam.size[1]):
+            spot_px = np.full(2, np.nan)
+        views.append(View(image, spot_px, tissue > SKIN, tissue))
+    return Capture(views, distance, patient.wound.area_mm2)
+
+
+def moved(patient: Patient, **changes: object) -> Patient:
+    """A copy of ``patient`` with fields changed (a convenience for pose sweeps)."""
+    return replace(patient, **changes)  # type: ignore[arg-type]
