@@ -1,5 +1,8 @@
 """The simulated robot rig: the stand-in for hardware we do not have (tests, benchmarks, demo).
 
-So far: the four-camera cross geometry and spot observations (``cross``); rendered skin,
-wounds and interlaced capture follow with the vision issue.
+``cross``: the seed's four-camera cross and its spot observations; ``render``: ray-cast
+cameras with distortion over planes and cylinders; ``scene``: the patient (skin, wound
+tissues, laser spot, exposure, interlaced capture with breathing) with ground truth;
+``boards``: rendered calibration targets and the rig's calibration procedure;
+``cli``: ``telemed sim`` to write such captures to disk.
 """

@@ -19,12 +19,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from shared.vision.calibration import UNDISTORT_CRITERIA
+
 Texture = Callable[[NDArray[np.float64], NDArray[np.float64]], NDArray[np.float64]]
 F64 = NDArray[np.float64]
-
-#: Undistortion iterations: enough that rendering, then detecting, then re-projecting
-#: closes to well under 0.001 px for the distortions the rig uses.
-_UNDISTORT = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
 
 
 @dataclass(frozen=True)
@@ -86,7 +84,7 @@ class Camera:
 def _camera_rays(k: F64, dist: F64, pixels: F64) -> F64:
     """Camera-frame unit directions (N, 3) through (N, 2) distorted pixels."""
     norm = cv2.undistortPoints(
-        np.asarray(pixels, np.float64).reshape(-1, 1, 2), k, dist, criteria=_UNDISTORT
+        np.asarray(pixels, np.float64).reshape(-1, 1, 2), k, dist, criteria=UNDISTORT_CRITERIA
     ).reshape(-1, 2)
     cam = np.concatenate([norm, np.ones((len(norm), 1))], axis=1)
     return np.asarray(cam / np.linalg.norm(cam, axis=1, keepdims=True), np.float64)

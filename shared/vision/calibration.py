@@ -27,7 +27,14 @@ from shared.errors import InputError
 SUBPIX_WINDOW = (5, 5)
 SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 0.1)
 MIN_VIEWS = 3
-BOARD_KINDS = ("chessboard", "circles", "acircles")
+#: Iterate undistortion to convergence (OpenCV's default stops after 5 fixed iterations).
+UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+BOARD_KINDS = ("chessboard", "circles", "acircles", "charuco")
+#: ChArUco boards: marker side / square side, and the ArUco dictionary.
+CHARUCO_MARKER_RATIO = 0.75
+CHARUCO_DICTIONARY = cv2.aruco.DICT_4X4_100
+#: Fewest ChArUco corners that make a usable view (partial views are ChArUco's point).
+CHARUCO_MIN_CORNERS = 8
 
 
 class CalibrationError(InputError):
@@ -36,7 +43,14 @@ class CalibrationError(InputError):
 
 @dataclass(frozen=True)
 class Board:
-    """A planar target: ``kind`` and its inner-corner (or circle) grid ``cols`` x ``rows``."""
+    """A planar target: ``kind`` and its grid ``cols`` x ``rows``.
+
+    For ``chessboard``, ``circles`` and ``acircles`` the grid counts inner corners (or
+    circles), OpenCV's ``patternSize``. For ``charuco`` it counts *squares*, as OpenCV's
+    ``CharucoBoard`` does (inner corners: ``(cols-1) x (rows-1)``); markers are
+    :data:`CHARUCO_MARKER_RATIO` of a square, from ``DICT_4X4_100``. ChArUco corners are
+    identified, so a view that shows only part of the board still counts.
+    """
 
     kind: str
     cols: int
@@ -60,10 +74,24 @@ class Board:
     def size(self) -> tuple[int, int]:
         return (self.cols, self.rows)
 
-    def object_points(self, square_mm: float) -> NDArray[np.float32]:
-        """(cols*rows, 3) float32 board coordinates, mm, z = 0."""
+    def charuco(self, square_mm: float) -> Any:
+        """The OpenCV ``CharucoBoard`` (mm units) of a ``charuco`` board."""
+        if self.kind != "charuco":
+            raise CalibrationError(f"a {self.kind} board is not a ChArUco board")
         if not square_mm > 0:
             raise CalibrationError("the square size must be positive (mm)")
+        dictionary = cv2.aruco.getPredefinedDictionary(CHARUCO_DICTIONARY)
+        return cv2.aruco.CharucoBoard(
+            self.size, square_mm, CHARUCO_MARKER_RATIO * square_mm, dictionary
+        )
+
+    def object_points(self, square_mm: float) -> NDArray[np.float32]:
+        """(N, 3) float32 board coordinates of every point, mm, z = 0 (row-major; for
+        ChArUco, the inner corners by id, from the board's outer corner)."""
+        if not square_mm > 0:
+            raise CalibrationError("the square size must be positive (mm)")
+        if self.kind == "charuco":
+            return np.asarray(self.charuco(square_mm).getChessboardCorners(), np.float32)
         pts = np.zeros((self.cols * self.rows, 3), np.float32)
         grid = np.indices(self.size).T.reshape(-1, 2).astype(np.float32)
         if self.kind == "acircles":  # asymmetric grid: odd rows shifted by half a pitch
@@ -72,8 +100,46 @@ class Board:
         return pts
 
 
+def detect_points(
+    gray: NDArray[np.uint8], board: Board, square_mm: float
+) -> tuple[NDArray[np.float32], NDArray[np.float32]] | None:
+    """The board's points found in a gray image: (object (N, 3) mm, image (N, 2) px), or
+    None when the board is not found (for ChArUco: fewer than
+    :data:`CHARUCO_MIN_CORNERS` corners)."""
+    if board.kind == "charuco":
+        detector = cv2.aruco.CharucoDetector(board.charuco(square_mm))
+        corners, ids, _, _ = detector.detectBoard(gray)
+        if ids is None or len(ids) < CHARUCO_MIN_CORNERS:
+            return None
+        obj = board.object_points(square_mm)[np.asarray(ids).ravel()]
+        return obj, np.asarray(corners, np.float32).reshape(-1, 2)
+    found = detect(gray, board)
+    return None if found is None else (board.object_points(square_mm), found)
+
+
+def common_points(
+    *found: tuple[NDArray[np.float32], NDArray[np.float32]] | None,
+) -> tuple[NDArray[np.float32], ...] | None:
+    """The board points seen in every one of several views: (object (N, 3), image (N, 2)
+    of view 1, image of view 2, ...), or None when a view lacks the board or fewer than
+    :data:`CHARUCO_MIN_CORNERS` points are shared."""
+    if any(f is None for f in found):
+        return None
+    views = [f for f in found if f is not None]
+    keys = [{tuple(p.tolist()): i for i, p in enumerate(obj)} for obj, _ in views]
+    shared = [k for k in keys[0] if all(k in other for other in keys[1:])]
+    if len(shared) < min(CHARUCO_MIN_CORNERS, len(keys[0])):
+        return None
+    obj = np.asarray(shared, np.float32).reshape(-1, 3)
+    images = [img[[k[p] for p in shared]] for (_, img), k in zip(views, keys, strict=True)]
+    return (obj, *images)
+
+
 def detect(gray: NDArray[np.uint8], board: Board) -> NDArray[np.float32] | None:
-    """The board's points in a gray image, (N, 2) float32 pixels, or None when not found."""
+    """A full grid's points in a gray image, (N, 2) float32 pixels, or None when not found
+    (chessboard and circle grids; ChArUco views go through :func:`detect_points`)."""
+    if board.kind == "charuco":
+        raise CalibrationError("ChArUco views may be partial: use detect_points")
     if board.kind == "chessboard":
         found, corners = cv2.findChessboardCorners(gray, board.size)
         if not found:
@@ -130,6 +196,26 @@ class CameraCalibration:
     rotations: tuple[NDArray[np.float64], ...]
     translations: tuple[NDArray[np.float64], ...]
     views: tuple[str, ...]
+
+    @classmethod
+    def from_json(cls, data: Any) -> CameraCalibration:
+        """Read :meth:`to_json`'s output back (per-view poses are not stored)."""
+        k = np.asarray(data["camera_matrix"], np.float64)
+        dist = np.asarray(data["dist_coeffs"], np.float64).ravel()
+        size = tuple(int(v) for v in data["image_size"])
+        if k.shape != (3, 3) or dist.shape != (5,) or len(size) != 2:
+            raise ValueError("camera_matrix must be 3x3, dist_coeffs 5 numbers, image_size 2")
+        errors = data.get("per_view_errors_px", [])
+        return cls(
+            camera_matrix=k,
+            dist_coeffs=dist,
+            image_size=(size[0], size[1]),
+            rms_px=float(data.get("rms_px", 0.0)),
+            per_view_rms_px=tuple(float(e["rms_px"]) for e in errors),
+            rotations=(),
+            translations=(),
+            views=tuple(str(e["view"]) for e in errors),
+        )
 
     def to_json(self) -> dict[str, Any]:
         """The contract's JSON: nested 3x3 ``camera_matrix``, flat ``dist_coeffs``."""
@@ -198,7 +284,7 @@ def calibrate_images(
     """Find the board in each image and calibrate; images without the board are skipped."""
     obj, img, names = [], [], []
     size: tuple[int, int] | None = None
-    pts = board.object_points(square_mm)
+    board.object_points(square_mm)  # refuses a bad square size before any image is read
     for path in paths:
         gray = read_gray(path)
         h, w = gray.shape
@@ -206,10 +292,10 @@ def calibrate_images(
             size = (w, h)
         elif size != (w, h):
             raise CalibrationError(f"{path} is {w}x{h}, the others {size[0]}x{size[1]}")
-        found = detect(gray, board)
+        found = detect_points(gray, board, square_mm)
         if found is not None:
-            obj.append(pts)
-            img.append(found)
+            obj.append(found[0])
+            img.append(found[1])
             names.append(Path(path).name)
     if size is None:
         raise CalibrationError("no images given")
@@ -237,7 +323,7 @@ def pixel_ray(
     r = np.asarray(rotation, np.float64).reshape(3, 3)
     t = np.asarray(translation, np.float64).reshape(3)
     uv = np.asarray(pixel, np.float64).reshape(1, 1, 2)
-    xn = cv2.undistortPoints(uv, k, d).reshape(2)
+    xn = cv2.undistortPoints(uv, k, d, criteria=UNDISTORT_CRITERIA).reshape(2)
     direction = r.T @ np.array([xn[0], xn[1], 1.0])
     return -r.T @ t, direction / np.linalg.norm(direction)
 
@@ -317,7 +403,7 @@ def stereo_calibrate_images(
         raise CalibrationError(
             f"{len(left_paths)} left and {len(right_paths)} right images: they must pair up"
         )
-    pts = board.object_points(square_mm)
+    board.object_points(square_mm)  # refuses a bad square size before any image is read
     obj, lp, rp, names = [], [], [], []
     size: tuple[int, int] | None = None
     for lpath, rpath in zip(left_paths, right_paths, strict=True):
@@ -330,11 +416,13 @@ def stereo_calibrate_images(
                 raise CalibrationError(
                     f"{path} is {shape[0]}x{shape[1]}, the others {size[0]}x{size[1]}"
                 )
-        found_l, found_r = detect(lg, board), detect(rg, board)
-        if found_l is not None and found_r is not None:
-            obj.append(pts)
-            lp.append(found_l)
-            rp.append(found_r)
+        shared = common_points(
+            detect_points(lg, board, square_mm), detect_points(rg, board, square_mm)
+        )
+        if shared is not None:
+            obj.append(shared[0])
+            lp.append(shared[1])
+            rp.append(shared[2])
             names.append(f"{Path(lpath).name}+{Path(rpath).name}")
     if size is None:
         raise CalibrationError("no images given")

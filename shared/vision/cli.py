@@ -46,6 +46,61 @@ def stereo_calibrate(
     _emit(stereo_calibrate_images(left, right, Board.parse(board), square_mm).to_json(), out)
 
 
+@app.command("rig-calibrate")
+def rig_calibrate(
+    captures: Annotated[Path, typer.Argument(help="one folder per pose: board-N.png, spot-N.png")],
+    board: Annotated[str, typer.Option(help="the target, e.g. charuco:10x7")],
+    square_mm: Annotated[float, typer.Option(help="square size, mm")],
+    out: Annotated[Path, typer.Option(help="RIG.json to write")],
+    intrinsics: Annotated[
+        list[Path] | None,
+        typer.Option(help="per-camera JSON from `telemed vision calibrate` (repeat, in order)"),
+    ] = None,
+) -> None:
+    """Calibrate the rig: extrinsics in the rig frame, the beam, and the error model."""
+    import cv2
+    import numpy as np
+
+    from shared.vision.calibration import (
+        Board,
+        CalibrationError,
+        CameraCalibration,
+        read_gray,
+    )
+    from shared.vision.rigcal import PoseCapture, calibrate_rig
+
+    if not captures.is_dir():
+        raise CalibrationError(f"cannot read {captures}: not a directory")
+    folders = sorted(p for p in captures.iterdir() if p.is_dir())
+    poses = []
+    for folder in folders:
+        boards = sorted(folder.glob("board-*.png"), key=lambda p: int(p.stem.split("-")[1]))
+        spots = [folder / f"spot-{p.stem.split('-')[1]}.png" for p in boards]
+        if not boards:
+            continue
+        colour = []
+        for path in spots:
+            image = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.is_file() else None
+            if image is None:
+                raise CalibrationError(f"cannot read spot image {path}")
+            colour.append(np.asarray(image, np.uint8))
+        poses.append(PoseCapture([read_gray(p) for p in boards], colour))
+    if not poses:
+        raise CalibrationError(f"{captures} holds no pose folders with board-N.png images")
+    given = None
+    if intrinsics:
+        given = []
+        for path in intrinsics:
+            try:
+                data = json.loads(path.read_text())
+                given.append(CameraCalibration.from_json(data))
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                raise CalibrationError(f"cannot read intrinsics {path}: {exc}") from None
+    result = calibrate_rig(poses, Board.parse(board), square_mm, given)
+    out.write_text(json.dumps(result.rig_json, indent=2) + "\n")
+    _emit(result.report(), None)
+
+
 @app.command()
 def measure(
     images: Annotated[list[Path], typer.Argument(help="image i is camera i's view")],
