@@ -103,21 +103,48 @@ def rig_calibrate(
 
 @app.command()
 def measure(
-    images: Annotated[list[Path], typer.Argument(help="image i is camera i's view")],
-    rig: Annotated[Path, typer.Option(help="RIG.json (cameras, laser, optional error_model)")],
+    images: Annotated[
+        list[Path] | None, typer.Argument(help="image i is camera i's view (fixed cameras)")
+    ] = None,
+    rig: Annotated[Path, typer.Option(help="RIG.json (cameras, laser, optional error_model)")] = (
+        Path("RIG.json")
+    ),
+    angles_deg: Annotated[
+        str | None,
+        typer.Option(
+            "--angles-deg",
+            help="pan/tilt cameras instead of images: 'THETA,PHI;THETA,PHI;...' per camera",
+        ),
+    ] = None,
     confidence: Annotated[float, typer.Option(help="interval probability, a fraction")] = 0.99,
     method: Annotated[
         str | None, typer.Option(help="calibrated, seed-gamma, seed-gamma-shortest, student-t")
     ] = None,
 ) -> None:
     """Distance to the laser spot and its tolerance interval; JSON on standard output."""
+    import math
+
     import cv2
     import numpy as np
 
-    from shared.vision.rig import Rig, RigError
+    from shared.vision.rig import Rig, RigError, measure_angles
     from shared.vision.rig import measure as measure_distance
 
     loaded = Rig.load(rig)
+    if angles_deg is not None:
+        if images:
+            raise RigError("give images (fixed cameras) or --angles-deg (pan/tilt), not both")
+        try:
+            pairs = [tuple(float(x) for x in item.split(",")) for item in angles_deg.split(";")]
+        except ValueError:
+            raise RigError(f"--angles-deg {angles_deg!r} is not THETA,PHI;... numbers") from None
+        if any(len(p) != 2 or not all(math.isfinite(x) for x in p) for p in pairs):
+            raise RigError("--angles-deg needs one finite THETA,PHI pair per camera")
+        rad = [(math.radians(p[0]), math.radians(p[1])) for p in pairs]
+        _emit(measure_angles(loaded, rad, confidence, method).to_json(), None)
+        return
+    if not images:
+        raise RigError("give one image per camera, or --angles-deg for pan/tilt cameras")
     views: list[np.ndarray[Any, np.dtype[np.uint8]]] = []
     for path in images:
         data = np.fromfile(str(path), dtype=np.uint8) if path.is_file() else None

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from shared.errors import InputError
 from shared.vision.calibration import CalibrationError, pixel_ray
-from shared.vision.distance import GeometryError, closest_approach
+from shared.vision.distance import GeometryError, closest_approach, direction_from_angles
 from shared.vision.laser import SpotDetector, SpotError
 from shared.vision.tolerance import ErrorModel, ToleranceError, tolerance_interval
 
@@ -172,6 +172,41 @@ def measure(
         except (SpotError, GeometryError, CalibrationError) as exc:
             raise RigError(f"camera {cam.name}: {exc}") from exc
         spots.append((spot.x, spot.y))
+    return _interval(rig, per_camera, confidence, method, tuple(spots))
+
+
+def measure_angles(
+    rig: Rig,
+    angles_rad: Sequence[tuple[float, float]],
+    confidence: float = 0.99,
+    method: str | None = None,
+) -> Measurement:
+    """Distance from pan/tilt cameras that turned until the spot sat at their image centre.
+
+    ``angles_rad[i] = (theta_i, phi_i)``: camera i's line of sight in the rig frame as the
+    seed's eq. (8) spherical angles (theta from the x axis in the xy plane, phi up from that
+    plane), radians. The camera centres come from the rig's extrinsics.
+    """
+    if len(angles_rad) != len(rig.cameras):
+        raise RigError(f"the rig has {len(rig.cameras)} cameras, got {len(angles_rad)} angles")
+    per_camera = []
+    for cam, (theta, phi) in zip(rig.cameras, angles_rad, strict=True):
+        centre = -cam.rotation.T @ cam.translation
+        try:
+            ray = direction_from_angles(theta, phi)
+            per_camera.append(closest_approach(centre, ray, rig.laser_direction, rig.laser_origin))
+        except GeometryError as exc:
+            raise RigError(f"camera {cam.name}: {exc}") from exc
+    return _interval(rig, per_camera, confidence, method, ())
+
+
+def _interval(
+    rig: Rig,
+    per_camera: list[float],
+    confidence: float,
+    method: str | None,
+    spots: tuple[tuple[float, float], ...],
+) -> Measurement:
     try:
         interval = tolerance_interval(per_camera, confidence, method, rig.error_model)
     except ToleranceError as exc:
@@ -182,5 +217,5 @@ def measure(
         interval_mm=(interval.low_mm, interval.high_mm),
         confidence=confidence,
         method=interval.method,
-        spots_px=tuple(spots),
+        spots_px=spots,
     )

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from shared.sim.cross import CrossRig
-from shared.vision.rig import Rig, RigError, measure
+from shared.vision.rig import Rig, RigError, measure, measure_angles
 from tests.conftest import run_telemed
 from tests.shared.vision.test_laser import add_spot, skin
 
@@ -44,6 +44,10 @@ def test_measure_recovers_the_distance(distance: float) -> None:
     assert m.interval_mm[0] < m.distance_mm < m.interval_mm[1]
 
 
+def run(*args: str) -> subprocess.CompletedProcess[str]:
+    return run_telemed("vision", "measure", *args)
+
+
 def test_cli_contract_and_errors(tmp_path: Path) -> None:
     rig = rig_json()
     (tmp_path / "rig.json").write_text(json.dumps(rig))
@@ -51,9 +55,6 @@ def test_cli_contract_and_errors(tmp_path: Path) -> None:
     for i, img in enumerate(render(rig, 1000.0, 5)):
         paths.append(tmp_path / f"cam{i}.png")
         cv2.imwrite(str(paths[-1]), img)
-
-    def run(*args: str) -> subprocess.CompletedProcess[str]:
-        return run_telemed("vision", "measure", *args)
 
     ok = run("--rig", str(tmp_path / "rig.json"), *map(str, paths), "--confidence", "0.95")
     assert ok.returncode == 0, ok.stderr
@@ -84,3 +85,39 @@ def test_rig_validation() -> None:
         Rig.from_json({**rig_json(), "units": "inch"})
     with pytest.raises(RigError, match="at least 2 cameras"):
         Rig.from_json({**rig_json(), "cameras": rig_json()["cameras"][:1]})
+
+
+def true_angles_deg(rig: Rig, distance: float) -> list[tuple[float, float]]:
+    """Each camera's line of sight to the spot as eq. (8) angles (theta, phi), degrees."""
+    spot = rig.laser_origin + distance * rig.laser_direction
+    out = []
+    for cam in rig.cameras:
+        d = spot - (-cam.rotation.T @ cam.translation)
+        d /= np.linalg.norm(d)
+        out.append((float(np.degrees(np.arctan2(d[1], d[0]))), float(np.degrees(np.arcsin(d[2])))))
+    return out
+
+
+@pytest.mark.parametrize("distance", [600.0, 1000.0, 1400.0])
+def test_pan_tilt_angles_give_the_distance(distance: float) -> None:
+    rig = Rig.from_json(rig_json())
+    angles = [(np.radians(t), np.radians(p)) for t, p in true_angles_deg(rig, distance)]
+    m = measure_angles(rig, angles)
+    assert m.distance_mm == pytest.approx(distance, abs=1e-6)
+    assert m.spots_px == ()
+
+
+def test_pan_tilt_cli(tmp_path: Path) -> None:
+    (tmp_path / "rig.json").write_text(json.dumps(rig_json()))
+    rig = Rig.from_json(rig_json())
+    spec = ";".join(f"{t!r},{p!r}" for t, p in true_angles_deg(rig, 800.0))
+    ok = run("--rig", str(tmp_path / "rig.json"), "--angles-deg", spec)
+    assert ok.returncode == 0, ok.stderr
+    assert json.loads(ok.stdout)["distance_mm"] == pytest.approx(800.0, abs=1e-6)
+    for bad_spec, message in (("1,2;3", "one finite THETA,PHI pair"), ("a,b", "not THETA,PHI")):
+        bad = run("--rig", str(tmp_path / "rig.json"), "--angles-deg", bad_spec)
+        assert bad.returncode == 1 and message in bad.stderr
+    short = run("--rig", str(tmp_path / "rig.json"), "--angles-deg", "0,80;10,80")
+    assert short.returncode == 1 and "got 2 angles" in short.stderr
+    neither = run("--rig", str(tmp_path / "rig.json"))
+    assert neither.returncode == 1 and "one image per camera" in neither.stderr
