@@ -4,8 +4,10 @@ Quality: every clip in ``../shared/data/video`` is cut into fields (field j from
 frame j, top field first), de-interlaced, and compared with the progressive frames:
 Y-PSNR over the interpolated rows only (the kept rows are exact for every method), and SSIM
 (Gaussian 11x11, sigma 1.5, on the whole frame). Speed: output luma Mpx/s on 1920x1080 (the
-first frames of a clip scaled up), one thread each (numba and OpenCV set to one thread;
-FFmpeg filter graph with ``threads=1``), after one warm-up run.
+first frames of each clip scaled up), one thread each (numba and OpenCV set to one thread;
+FFmpeg filter graph with ``threads=1``, its time including PyAV's frame conversions), best
+of three runs after a warm-up, on each clip (the speed of motion-adaptive filters depends on
+how much of the picture moves).
 """
 
 from __future__ import annotations
@@ -129,14 +131,16 @@ def run(clips: list[Path], speed_frames: int, out: Path) -> None:
         truth = [t[: t.shape[0] // 2 * 2] for t in truth][: len(truth) // 2 * 2]
         inter = list(interlace(truth))
         quality[clip.name] = {name: score(fn(inter), truth) for name, fn in methods.items()}
-    first = read_luma(clips[0], limit=2 * speed_frames)
-    scaled = [np.asarray(cv2.resize(f, (1920, 1080)), dtype=np.uint8) for f in first]
-    big = list(interlace(scaled))
-    speed = {name: round(mpx_per_s(fn, big), 1) for name, fn in methods.items()}
+    speed: dict[str, dict[str, float]] = {}
+    for clip in clips:
+        first = read_luma(clip, limit=2 * speed_frames)
+        scaled = [np.asarray(cv2.resize(f, (1920, 1080)), dtype=np.uint8) for f in first]
+        big = list(interlace(scaled))
+        speed[clip.name] = {name: round(mpx_per_s(fn, big), 1) for name, fn in methods.items()}
     result: dict[str, Any] = {
         "benchmark": "deinterlace",
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
-        "speed_source": f"{clips[0].name}, {len(big)} interlaced frames scaled to 1920x1080",
+        "speed_source": f"each clip's first {speed_frames} interlaced frames scaled to 1920x1080",
         "quality": quality,
         "mean_psnr_db": {
             name: round(float(np.mean([quality[c][name]["psnr_db"] for c in quality])), 3)
@@ -153,13 +157,19 @@ def table(result: dict[str, Any]) -> str:
     """The Markdown table of a result (PSNR dB / SSIM per clip, mean PSNR, speed)."""
     clips = list(result["quality"])
     ref = result["mean_psnr_db"]["ffmpeg-bwdif"]
-    head = "| method | " + " | ".join(clips) + " | mean PSNR | vs bwdif | Mpx/s 1080p |"
-    lines = [head, "|---|" + "---:|" * (len(clips) + 3)]
+    head = (
+        "| method | " + " | ".join(f"{c} dB / SSIM" for c in clips) + " | mean PSNR | vs bwdif | "
+    )
+    head += " | ".join(f"Mpx/s {c} 1080p" for c in clips) + " |"
+    lines = [head, "|---|" + "---:|" * (2 * len(clips) + 2)]
     for name, mean in result["mean_psnr_db"].items():
         scores = [result["quality"][c][name] for c in clips]
         cells = [f"{q['psnr_db']:.2f} / {q['ssim']:.4f}" for q in scores]
         lines.append(
-            f"| {name} | " + " | ".join(cells) + f" | {mean:.2f} | {mean - ref:+.2f} dB | "
-            f"{result['speed_mpx_s'][name]:.0f} |"
+            f"| {name} | "
+            + " | ".join(cells)
+            + f" | {mean:.2f} | {mean - ref:+.2f} dB | "
+            + " | ".join(f"{result['speed_mpx_s'][c][name]:.0f}" for c in clips)
+            + " |"
         )
     return "\n".join(lines)

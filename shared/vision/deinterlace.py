@@ -104,7 +104,10 @@ def _missing_rows(field: Frame, first_offset: int, count: int, method: str) -> F
         # Integer taps on 8-bit data: every partial sum is an integer below 2^24, so float32
         # holds it exactly and the result is bit-exact integer arithmetic.
         iacc = _vertical_taps(rows, INT_TAPS.astype(np.float32), cv2.CV_32F, count)
-        return np.asarray(np.clip(np.floor_divide(iacc + INT_ROUNDING, 100), 0, 255), np.uint8)
+        # Division of exact integers below 2^24 by 100 in float32, then floor: exact (the
+        # quotient needs 8 integer bits and resolves 0.01 steps with 16 to spare).
+        quotient = np.floor(np.divide(iacc + INT_ROUNDING, np.float32(100)))
+        return np.asarray(np.clip(quotient, 0, 255), np.uint8)
     raise DeinterlaceError(f"unknown method {method!r}")
 
 
