@@ -75,3 +75,18 @@ def deinterlace(
     if not clips:
         raise typer.BadParameter(f"no clips in {DATA / 'video'}; pass --clip")
     run(clips=clips, speed_frames=speed_frames, out=out)
+
+
+@app.command("lossless")
+def lossless(
+    image: Annotated[list[Path] | None, typer.Option(help="images (repeatable)")] = None,
+    out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "lossless.json",
+) -> None:
+    """Bits per pixel and speed: the seed's lossless coder vs PNG, JPEG-LS, JPEG 2000, WebP,
+    JPEG XL, FFV1."""
+    from benchmarks.lossless import run
+
+    images = image or sorted((DATA / "images").glob("*/*.png"))
+    if not images:
+        raise typer.BadParameter(f"no images in {DATA / 'images'}; pass --image")
+    run(images=images, out=out)

@@ -1,0 +1,336 @@
+"""The lossless ROI coder's bitstream: what :func:`encode` writes and :func:`decode` reads.
+
+Layout (big-endian)::
+
+    magic "TMLS" | version u8 | mode u8 | flags u8 | width u32 | height u32
+    roi kind u8 (0 whole image, 1 rectangle x y w h u32 x4, 2 bitmap: length u32 + bytes)
+    crc32 u32 of the ROI samples (raster order, channels interleaved, little-endian)
+    planes u8, then per plane: length u32 + range-coded bytes
+
+Modes: 0 gray 8-bit, 1 gray 16-bit, 2 RGB 8-bit. Flags: bit 0 MED (else GAP), bit 1 no
+context correction, bit 2 joint coding of four, bit 3 no colour transform (RGB planes
+coded as they are; else JPEG 2000's reversible colour transform, RCT).
+
+Decoding checks everything before it allocates: the magic, the version, a known mode, the
+dimensions against ``max_pixels``, every length against the bytes present; a truncated
+or corrupted payload shows up as the range decoder running off the end, a sample out of
+range, or the CRC, and raises :class:`CodecError` naming which.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.codec import masks, planecoder
+from shared.codec.rangecoder import finish, new_decoder, new_encoder, new_model
+from shared.errors import InputError
+
+MAGIC = b"TMLS"
+VERSION = 1
+MODES = {0: ("gray", 8), 1: ("gray", 16), 2: ("rgb", 8)}
+FLAG_MED, FLAG_NO_CORRECTION, FLAG_JOINT, FLAG_NO_RCT = 1, 2, 4, 8
+ROI_WHOLE, ROI_RECT, ROI_BITMAP = 0, 1, 2
+#: Default ceiling on width x height a decoder accepts (a hostile header cannot make it
+#: allocate more): 64 Mpx.
+MAX_PIXELS = 1 << 26
+MAX_SIDE = 1 << 16
+_HEAD = struct.Struct(">4sBBBII")
+
+
+class CodecError(InputError):
+    """A bitstream or an image the codec refuses (the message says why)."""
+
+
+@dataclass(frozen=True)
+class LosslessOptions:
+    """Coder variant. The defaults are the measured best (``telemed bench lossless``)."""
+
+    predictor: Literal["gap", "med"] = "gap"
+    correction: bool = True
+    joint: bool = False
+    colour_transform: bool = True
+
+    @property
+    def flags(self) -> int:
+        return (
+            (FLAG_MED if self.predictor == "med" else 0)
+            | (0 if self.correction else FLAG_NO_CORRECTION)
+            | (FLAG_JOINT if self.joint else 0)
+            | (0 if self.colour_transform else FLAG_NO_RCT)
+        )
+
+    @classmethod
+    def from_flags(cls, flags: int) -> LosslessOptions:
+        if flags & ~(FLAG_MED | FLAG_NO_CORRECTION | FLAG_JOINT | FLAG_NO_RCT):
+            raise CodecError(f"unknown coder flags 0x{flags:02x}")
+        return cls(
+            predictor="med" if flags & FLAG_MED else "gap",
+            correction=not flags & FLAG_NO_CORRECTION,
+            joint=bool(flags & FLAG_JOINT),
+            colour_transform=not flags & FLAG_NO_RCT,
+        )
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """A decoded image: (H, W) or (H, W, 3) samples (zero outside the ROI) and the ROI."""
+
+    image: NDArray[np.generic]
+    mask: NDArray[np.bool_]
+
+
+def _mode_of(image: NDArray[np.generic]) -> int:
+    if image.ndim == 2 and image.dtype == np.uint8:
+        return 0
+    if image.ndim == 2 and image.dtype == np.uint16:
+        return 1
+    if image.ndim == 3 and image.shape[2] == 3 and image.dtype == np.uint8:
+        return 2
+    raise CodecError(
+        f"cannot code a {image.dtype} image of shape {image.shape}: "
+        "need 8- or 16-bit gray (H, W) or 8-bit RGB (H, W, 3)"
+    )
+
+
+def rct_forward(rgb: NDArray[np.uint8]) -> list[NDArray[np.int32]]:
+    """JPEG 2000's reversible colour transform: Y, Cb + 255, Cr + 255 (0..255, 0..510)."""
+    r, g, b = (rgb[..., i].astype(np.int32) for i in range(3))
+    return [(r + 2 * g + b) >> 2, b - g + 255, r - g + 255]
+
+
+def rct_inverse(
+    y: NDArray[np.int32], cb: NDArray[np.int32], cr: NDArray[np.int32]
+) -> NDArray[np.int32]:
+    """Inverse of :func:`rct_forward`, (H, W, 3) int32."""
+    cb, cr = cb - 255, cr - 255
+    g = y - ((cb + cr) >> 2)
+    return np.stack([cr + g, g, cb + g], axis=-1)
+
+
+def _crc(image: NDArray[np.generic], mask: NDArray[np.bool_]) -> int:
+    samples = np.ascontiguousarray(image[mask]).astype(image.dtype.newbyteorder("<"))
+    return zlib.crc32(samples.tobytes()) & 0xFFFFFFFF
+
+
+def _run_plane(
+    plane: NDArray[np.int32],
+    mask: NDArray[np.uint8],
+    side: NDArray[np.uint8],
+    maxval: int,
+    options: LosslessOptions,
+    decode: bool,
+    data: NDArray[np.uint8] | None = None,
+) -> tuple[bytes, NDArray[np.uint8]]:
+    """Encode a plane (returns its bytes) or decode one from ``data`` (into ``plane``)."""
+    model = new_model(planecoder.model_size())
+    level = np.zeros(plane.shape, np.uint8)
+    args = (
+        mask,
+        side,
+        maxval,
+        planecoder.PRED_MED if options.predictor == "med" else planecoder.PRED_GAP,
+        options.correction,
+        options.joint,
+    )
+    if decode:
+        assert data is not None
+        st = new_decoder(data)
+        planecoder.code_plane(plane, *args, True, st, data, model, level)
+        if st[3] >= 1 << 20:
+            raise CodecError("corrupt stream: a decoded sample is out of range")
+        if st[3] > 0:
+            raise CodecError("truncated stream: the plane's data ends early")
+        return b"", level
+    size = int(mask.sum()) * (3 if maxval > 255 else 2) + 1024
+    while True:
+        buf = np.zeros(size, np.uint8)
+        st = new_encoder()
+        planecoder.code_plane(plane, *args, False, st, buf, model, level)
+        n = finish(st, buf)
+        if n <= size:
+            return buf[:n].tobytes(), level
+        size, (model) = n + 1024, new_model(planecoder.model_size())
+        level = np.zeros(plane.shape, np.uint8)
+
+
+def _planes(
+    image: NDArray[np.generic], mode: int, options: LosslessOptions
+) -> list[tuple[NDArray[np.int32], int]]:
+    if mode == 2:
+        if options.colour_transform:
+            y, cb, cr = rct_forward(image.astype(np.uint8))
+            return [(y, 255), (cb, 510), (cr, 510)]
+        return [(image[..., i].astype(np.int32), 255) for i in range(3)]
+    return [(image.astype(np.int32), 65535 if mode == 1 else 255)]
+
+
+def encode(
+    image: NDArray[np.generic],
+    roi: NDArray[np.bool_] | tuple[int, int, int, int] | None = None,
+    options: LosslessOptions | None = None,
+) -> bytes:
+    """Code ``image`` losslessly over the ROI.
+
+    Parameters
+    ----------
+    image : (H, W) uint8/uint16 or (H, W, 3) uint8 (R, G, B)
+    roi : None, (x, y, w, h) rectangle, or (H, W) bool mask
+        The pixels to code; the rest are not coded (the lossy layer's job).
+    options : LosslessOptions
+    """
+    options = options or LosslessOptions()
+    mode = _mode_of(image)
+    h, w = image.shape[:2]
+    if not (1 <= h < MAX_SIDE and 1 <= w < MAX_SIDE) or h * w > MAX_PIXELS:
+        raise CodecError(f"image {w}x{h} is outside 1..{MAX_SIDE - 1} per side / {MAX_PIXELS} px")
+    roi_bytes = struct.pack(">B", ROI_WHOLE)
+    if roi is None:
+        mask = np.ones((h, w), np.bool_)
+    elif isinstance(roi, tuple):
+        x0, y0, rw, rh = (int(v) for v in roi)
+        if not (0 <= x0 and 0 <= y0 and rw > 0 and rh > 0 and x0 + rw <= w and y0 + rh <= h):
+            raise CodecError(f"ROI rectangle {roi} is not inside the {w}x{h} image")
+        mask = masks.rectangle_mask((h, w), x0, y0, rw, rh)
+        roi_bytes = struct.pack(">BIIII", ROI_RECT, x0, y0, rw, rh)
+    else:
+        mask = np.asarray(roi)
+        if mask.shape != (h, w) or mask.dtype != np.bool_:
+            raise CodecError(
+                f"ROI mask must be a ({h}, {w}) bool array, got {mask.dtype} {mask.shape}"
+            )
+        if not mask.any():
+            raise CodecError("the ROI mask is empty")
+        coded = _mask_bytes(mask)
+        roi_bytes = struct.pack(">BI", ROI_BITMAP, len(coded)) + coded
+    mask_u8 = mask.astype(np.uint8)
+    out = [_HEAD.pack(MAGIC, VERSION, mode, options.flags, w, h), roi_bytes]
+    out.append(struct.pack(">I", _crc(image, mask)))
+    planes = _planes(image, mode, options)
+    out.append(struct.pack(">B", len(planes)))
+    side = np.zeros((h, w), np.uint8)
+    for i, (plane, maxval) in enumerate(planes):
+        data, level = _run_plane(plane, mask_u8, side, maxval, options, decode=False)
+        if i == 0 and len(planes) == 3 and options.colour_transform:
+            side = level
+        out.append(struct.pack(">I", len(data)) + data)
+    return b"".join(out)
+
+
+def _mask_bytes(mask: NDArray[np.bool_]) -> bytes:
+    model = new_model(masks.MASK_CONTEXTS)
+    size = mask.size // 4 + 1024
+    buf = np.zeros(size, np.uint8)
+    st = new_encoder()
+    masks.code_mask(mask.astype(np.uint8), False, st, buf, model, masks.template())
+    n = finish(st, buf)
+    if n > size:  # cannot happen for a bitmap (<= ~1.01 bit per pixel), but never truncate
+        raise CodecError("internal: mask coder overflow")
+    return buf[:n].tobytes()
+
+
+class _Reader:
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+        self.pos = 0
+
+    def take(self, n: int, what: str) -> bytes:
+        if n < 0 or self.pos + n > len(self.data):
+            raise CodecError(
+                f"truncated stream: {what} needs {n} bytes, {len(self.data) - self.pos} left"
+            )
+        chunk = self.data[self.pos : self.pos + n]
+        self.pos += n
+        return chunk
+
+    def unpack(self, fmt: str, what: str) -> tuple[int, ...]:
+        s = struct.Struct(fmt)
+        return s.unpack(self.take(s.size, what))
+
+
+def decode(data: bytes, max_pixels: int = MAX_PIXELS) -> Decoded:
+    """Decode a stream written by :func:`encode`.
+
+    Raises
+    ------
+    CodecError
+        Not one of our streams, an unsupported version, dimensions above ``max_pixels``,
+        truncation, corruption, or a checksum mismatch.
+    """
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise CodecError("a stream must be bytes")
+    rd = _Reader(bytes(data))
+    magic, version, mode, flags, w, h = _HEAD.unpack(rd.take(_HEAD.size, "the header"))
+    if magic != MAGIC:
+        raise CodecError("not a telemed lossless stream (bad magic)")
+    if version != VERSION:
+        raise CodecError(
+            f"stream version {version} is not supported (this decoder reads {VERSION})"
+        )
+    if mode not in MODES:
+        raise CodecError(f"unknown colour mode {mode}")
+    options = LosslessOptions.from_flags(flags)
+    if not (1 <= w < MAX_SIDE and 1 <= h < MAX_SIDE) or w * h > max_pixels:
+        raise CodecError(f"image {w}x{h} exceeds the decoder's limit ({max_pixels} pixels)")
+    (kind,) = rd.unpack(">B", "the ROI kind")
+    if kind == ROI_WHOLE:
+        mask = np.ones((h, w), np.bool_)
+    elif kind == ROI_RECT:
+        x0, y0, rw, rh = rd.unpack(">IIII", "the ROI rectangle")
+        if not (rw > 0 and rh > 0 and x0 + rw <= w and y0 + rh <= h):
+            raise CodecError(f"ROI rectangle ({x0}, {y0}, {rw}, {rh}) is outside the image")
+        mask = masks.rectangle_mask((h, w), x0, y0, rw, rh)
+    elif kind == ROI_BITMAP:
+        (n,) = rd.unpack(">I", "the ROI bitmap length")
+        coded = np.frombuffer(rd.take(n, "the ROI bitmap"), np.uint8).copy()
+        model = new_model(masks.MASK_CONTEXTS)
+        st = new_decoder(coded)
+        bitmap = np.zeros((h, w), np.uint8)
+        masks.code_mask(bitmap, True, st, coded, model, masks.template())
+        if st[3] > 0:
+            raise CodecError("truncated stream: the ROI bitmap ends early")
+        mask = bitmap.astype(np.bool_)
+        if not mask.any():
+            raise CodecError("corrupt stream: the ROI bitmap is empty")
+    else:
+        raise CodecError(f"unknown ROI kind {kind}")
+    (crc,) = rd.unpack(">I", "the checksum")
+    (n_planes,) = rd.unpack(">B", "the plane count")
+    kind_name, bits = MODES[mode]
+    expected = 3 if kind_name == "rgb" else 1
+    if n_planes != expected:
+        raise CodecError(f"{n_planes} planes for a {kind_name} image (need {expected})")
+    template = _planes(
+        np.zeros((1, 1, 3) if expected == 3 else (1, 1), np.uint8 if bits == 8 else np.uint16),
+        mode,
+        options,
+    )
+    mask_u8 = mask.astype(np.uint8)
+    side = np.zeros((h, w), np.uint8)
+    decoded = []
+    for i, (_, maxval) in enumerate(template):
+        (n,) = rd.unpack(">I", f"plane {i}'s length")
+        payload = np.frombuffer(rd.take(n, f"plane {i}"), np.uint8).copy()  # numba: writable
+        plane = np.zeros((h, w), np.int32)
+        _, level = _run_plane(plane, mask_u8, side, maxval, options, decode=True, data=payload)
+        if i == 0 and expected == 3 and options.colour_transform:
+            side = level
+        decoded.append(plane)
+    if rd.pos != len(rd.data):
+        raise CodecError(f"corrupt stream: {len(rd.data) - rd.pos} bytes after the last plane")
+    if expected == 3:
+        rgb = rct_inverse(*decoded) if options.colour_transform else np.stack(decoded, axis=-1)
+        if np.any((rgb < 0) | (rgb > 255)):
+            raise CodecError("corrupt stream: colour samples out of range")
+        image: NDArray[np.generic] = rgb.astype(np.uint8)
+    else:
+        image = decoded[0].astype(np.uint8 if bits == 8 else np.uint16)
+    image[~mask] = 0
+    if _crc(image, mask) != crc:
+        raise CodecError("corrupt stream: the decoded pixels fail the checksum")
+    return Decoded(image, mask)

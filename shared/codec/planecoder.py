@@ -1,0 +1,428 @@
+"""The seed's lossless coder for one sample plane (section 4), compiled with numba.
+
+Per pixel, in raster order, over the pixels of the region of interest only:
+
+1. **Prediction** from already coded pixels: CALIC's gradient-adjusted prediction (GAP,
+   the seed's "gradient of previously encoded pixels in x and y") or LOCO-I's median edge
+   detector (MED), from W, WW, N, NN, NW, NE, NNE.
+2. **Context correction** (the seed's conditional ML estimate of the residual from the W, N,
+   NW, NE neighbourhood): a compound context of 8 texture bits (the neighbours and two
+   gradients compared with the prediction) and 4 error-energy levels; the mean prediction
+   error seen in that context is added to the prediction, and the residual's sign flipped
+   when that mean is negative (CALIC's bias cancellation).
+3. **Mapping**: the residual folded into ``0 .. maxval`` by the seed's order
+   (0, -1, 1, -2, 2 -> 0, 1, 2, 3, 4), the one-sided tail appended where the sample range
+   ends.
+4. **Coding**: adaptive binary range coding of the mapped symbol: a zero flag, the exponent
+   in unary, the mantissa bits, each under contexts of the error energy (8 levels, CALIC's
+   thresholds) and an optional per-pixel side context (the luma residual, for chroma).
+   Or, the seed's joint coding of four: four consecutive ROI pixels whose symbols are all 0 or
+   1 are coded as one 16-letter event (a binary tree of adaptive contexts), with an escape to
+   per-symbol coding otherwise.
+
+Pixels outside the ROI are not coded: both sides fill them with the prediction, so the
+contexts at the ROI border only ever use pixels the decoder has. Encoder and decoder share
+one kernel (``decode`` flag): the model they run is the same code.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.codec.rangecoder import (
+    decode_bit,
+    encode_bit,
+)
+
+PRED_GAP, PRED_MED = 0, 1
+#: CALIC's error-energy thresholds (8-bit scale).
+ENERGY_THRESHOLDS = np.array([5, 15, 25, 42, 60, 85, 140], np.int64)
+N_ENERGY = 8
+N_SIDE = 4
+MAX_EXP = 18
+_BIAS_CONTEXTS = 256 * 4
+
+
+@numba.njit(cache=True, inline="always")
+def _predict(  # pragma: no cover - compiled
+    r: NDArray[np.int32], y: int, x: int, width: int, mid: int, pred: int, scale: int
+) -> tuple[int, int, int]:
+    """(prediction, texture bits, energy without the error term) at (y, x)."""
+    if x >= 1:
+        w = r[y, x - 1]
+    elif y >= 1:
+        w = r[y - 1, x]
+    else:
+        w = mid
+    n = r[y - 1, x] if y >= 1 else w
+    ww = r[y, x - 2] if x >= 2 else w
+    nn = r[y - 2, x] if y >= 2 else n
+    nw = r[y - 1, x - 1] if (y >= 1 and x >= 1) else n
+    ne = r[y - 1, x + 1] if (y >= 1 and x + 1 < width) else n
+    nne = r[y - 2, x + 1] if (y >= 2 and x + 1 < width) else ne
+    dh = abs(w - ww) + abs(n - nw) + abs(n - ne)
+    dv = abs(w - nw) + abs(n - nn) + abs(ne - nne)
+    if pred == PRED_MED:
+        if nw >= max(w, n):
+            p = min(w, n)
+        elif nw <= min(w, n):
+            p = max(w, n)
+        else:
+            p = w + n - nw
+    else:
+        diff = dv - dh
+        t80, t32, t8 = 80 * scale, 32 * scale, 8 * scale
+        if diff > t80:
+            p = w
+        elif diff < -t80:
+            p = n
+        else:
+            p2 = 2 * (w + n) + (ne - nw)  # 4 x ((W + N) / 2 + (NE - NW) / 4)
+            if diff > t32:
+                p2 = (p2 + 4 * w) >> 1
+            elif diff > t8:
+                p2 = (3 * p2 + 4 * w) >> 2
+            elif diff < -t32:
+                p2 = (p2 + 4 * n) >> 1
+            elif diff < -t8:
+                p2 = (3 * p2 + 4 * n) >> 2
+            p = (p2 + 2) >> 2
+    texture = 0
+    if n < p:
+        texture |= 1
+    if w < p:
+        texture |= 2
+    if nw < p:
+        texture |= 4
+    if ne < p:
+        texture |= 8
+    if nn < p:
+        texture |= 16
+    if ww < p:
+        texture |= 32
+    if 2 * n - nn < p:
+        texture |= 64
+    if 2 * w - ww < p:
+        texture |= 128
+    return p, texture, dh + dv
+
+
+@numba.njit(cache=True, inline="always")
+def _energy_level(delta: int, thresholds: NDArray[np.int64]) -> int:  # pragma: no cover
+    q = 0
+    while q < thresholds.shape[0] and delta >= thresholds[q]:
+        q += 1
+    return q
+
+
+@numba.njit(cache=True, inline="always")
+def _map(e: int, xt: int, maxval: int, flip: bool) -> int:  # pragma: no cover
+    lo, hi = -xt, maxval - xt
+    if flip:
+        e, lo, hi = -e, -hi, -lo
+    t = min(-lo, hi)
+    a = abs(e)
+    if a <= t:
+        return 2 * a - 1 if e < 0 else 2 * a
+    return t + a
+
+
+@numba.njit(cache=True, inline="always")
+def _unmap(m: int, xt: int, maxval: int, flip: bool) -> int:  # pragma: no cover
+    lo, hi = -xt, maxval - xt
+    if flip:
+        lo, hi = -hi, -lo
+    t = min(-lo, hi)
+    if m <= 2 * t:
+        e = -((m + 1) >> 1) if (m & 1) else (m >> 1)
+    else:
+        a = m - t
+        e = a if hi > -lo else -a
+    if flip:
+        e = -e
+    return xt + e
+
+
+# Model layout (binary contexts): zero flags [q][zero-run bit], exponent bits [q][i],
+# mantissa heads [q][e][j][prefix] (the first two mantissa bits), mantissa tails [e][j],
+# joint-of-four escape flags [q], joint-of-four ternary tree [q][node][decision].
+_NQ = N_ENERGY * N_SIDE
+_ZERO = 0
+_EXP = _ZERO + _NQ * 2
+_HEAD = _EXP + _NQ * MAX_EXP
+_TAIL = _HEAD + _NQ * MAX_EXP * 4
+_JFLAG = _TAIL + MAX_EXP * MAX_EXP
+_JTREE = _JFLAG + _NQ
+MODEL_SIZE = _JTREE + _NQ * 80
+#: First node index of each depth of the ternary tree over four digits (1 + 3 + 9 + 27).
+_DEPTH_OFFSET = np.array([0, 1, 4, 13], np.int64)
+
+
+def model_size() -> int:
+    """Number of binary contexts :func:`code_plane` uses."""
+    return MODEL_SIZE
+
+
+@numba.njit(cache=True, inline="always")
+def _code_symbol(  # pragma: no cover - compiled
+    st: NDArray[np.int64],
+    buf: NDArray[np.uint8],
+    model: NDArray[np.int32],
+    decode: bool,
+    m: int,
+    q: int,
+    qz: int,
+    emax: int,
+) -> int:
+    """Code (or decode, when ``decode``) one mapped symbol; ``q`` the entropy context,
+    ``qz`` the zero flag's context."""
+    if decode:
+        if decode_bit(st, buf, model, _ZERO + qz) == 0:
+            return 0
+        e = 0
+        while e < emax and decode_bit(st, buf, model, _EXP + q * MAX_EXP + e):
+            e += 1
+        v = 1
+        for j in range(e):
+            if j < 2:
+                ctx = _HEAD + ((q * MAX_EXP + e) * 2 + j) * 2 + (v & 1 if j == 1 else 0)
+            else:
+                ctx = _TAIL + e * MAX_EXP + j
+            v = (v << 1) | decode_bit(st, buf, model, ctx)
+        return v
+    if m == 0:
+        encode_bit(st, buf, model, _ZERO + qz, 0)
+        return 0
+    encode_bit(st, buf, model, _ZERO + qz, 1)
+    e = 0
+    while (m >> (e + 1)) != 0:
+        e += 1
+    for i in range(e):
+        encode_bit(st, buf, model, _EXP + q * MAX_EXP + i, 1)
+    if e < emax:
+        encode_bit(st, buf, model, _EXP + q * MAX_EXP + e, 0)
+    v = 1
+    for j in range(e):
+        bit = (m >> (e - 1 - j)) & 1
+        if j < 2:
+            ctx = _HEAD + ((q * MAX_EXP + e) * 2 + j) * 2 + (v & 1 if j == 1 else 0)
+        else:
+            ctx = _TAIL + e * MAX_EXP + j
+        encode_bit(st, buf, model, ctx, bit)
+        v = (v << 1) | bit
+    return m
+
+
+@numba.njit(cache=True, inline="always")
+def _code_digit(  # pragma: no cover - compiled
+    st: NDArray[np.int64],
+    buf: NDArray[np.uint8],
+    model: NDArray[np.int32],
+    decode: bool,
+    digit: int,
+    base: int,
+) -> int:
+    """A ternary digit 0/1/2 as two binary decisions at contexts ``base``, ``base + 1``."""
+    if decode:
+        if decode_bit(st, buf, model, base) == 0:
+            return 0
+        return 1 + decode_bit(st, buf, model, base + 1)
+    encode_bit(st, buf, model, base, 0 if digit == 0 else 1)
+    if digit > 0:
+        encode_bit(st, buf, model, base + 1, digit - 1)
+    return digit
+
+
+@numba.njit(cache=True, inline="always")
+def _model(  # pragma: no cover - compiled
+    r: NDArray[np.int32],
+    y: int,
+    x: int,
+    width: int,
+    mid: int,
+    pred: int,
+    scale: int,
+    thresholds: NDArray[np.int64],
+    bias: bool,
+    bias_sum: NDArray[np.int64],
+    bias_n: NDArray[np.int64],
+    maxval: int,
+    ew: int,
+    side: int,
+) -> tuple[int, int, int, bool, int, int]:
+    """(prediction, corrected prediction, bias context, flip, entropy ctx, zero ctx)."""
+    p, texture, grad = _predict(r, y, x, width, mid, pred, scale)
+    q_energy = _energy_level(grad + 2 * abs(ew), thresholds)
+    c = texture * 4 + (q_energy >> 1)
+    xt = p
+    flip = False
+    if bias and bias_n[c] > 0:
+        s = bias_sum[c]
+        n = bias_n[c]
+        xt = p + (2 * s + n) // (2 * n)
+        flip = s < 0
+    xt = min(max(xt, 0), maxval)
+    q = q_energy + N_ENERGY * side
+    qz = q * 2 + (1 if (q_energy == 0 and ew == 0) else 0)
+    return p, xt, c, flip, q, qz
+
+
+@numba.njit(cache=True)
+def code_plane(  # noqa: PLR0913, PLR0912, PLR0915  # pragma: no cover - compiled
+    plane: NDArray[np.int32],
+    mask: NDArray[np.uint8],
+    side: NDArray[np.uint8],
+    maxval: int,
+    pred: int,
+    bias: bool,
+    joint: bool,
+    decode: bool,
+    st: NDArray[np.int64],
+    buf: NDArray[np.uint8],
+    model: NDArray[np.int32],
+    residual_level: NDArray[np.uint8],
+) -> None:
+    """Encode ``plane`` (or decode into it) over ``mask``.
+
+    Parameters
+    ----------
+    plane : (H, W) int32
+        Samples 0..maxval (encoding); filled in (decoding; outside the mask: predictions).
+    mask : (H, W) uint8
+        1 where the sample is coded.
+    side : (H, W) uint8
+        A side context 0..3 per pixel (the luma residual level, for chroma), else zeros.
+    maxval : int
+        Largest sample value (255, 510 for RCT chroma, 65535).
+    pred, bias, joint : the variant (:data:`PRED_GAP`/:data:`PRED_MED`, context
+        correction on/off, joint coding of four on/off).
+    decode : bool
+        Decode from ``buf`` instead of encoding into it.
+    st, buf : range coder state and buffer.
+    model : the binary model (:func:`model_size` contexts).
+    residual_level : (H, W) uint8, output
+        Each coded pixel's residual magnitude level 0..3 (a side context for later planes).
+    """
+    h, w = plane.shape
+    scale = max(1, (maxval + 1) >> 8)
+    thresholds = ENERGY_THRESHOLDS * scale
+    mid = (maxval + 1) >> 1
+    emax = 0
+    while (maxval >> (emax + 1)) != 0:
+        emax += 1
+    bias_sum = np.zeros(_BIAS_CONTEXTS, np.int64)
+    bias_n = np.zeros(_BIAS_CONTEXTS, np.int64)
+    r = np.zeros((h, w), np.int32)
+    gm = np.zeros(4, np.int64)
+    gq = np.zeros(4, np.int64)
+    gqz = np.zeros(4, np.int64)
+    for y in range(h):
+        ew = 0  # the residual at W (0 at the row start and after an uncoded pixel)
+        x = 0
+        while x < w:
+            if mask[y, x] == 0:
+                p, _, _ = _predict(r, y, x, w, mid, pred, scale)
+                r[y, x] = p
+                residual_level[y, x] = 0
+                ew = 0
+                x += 1
+                continue
+            group = joint and x + 3 < w and mask[y, x + 1] and mask[y, x + 2] and mask[y, x + 3]
+            count = 4 if group else 1
+            small = False
+            if group and not decode:
+                # The encoder models the four pixels first (the model sees the true values,
+                # exactly as the decoder will after decoding them), then codes.
+                ew0 = ew
+                for k in range(4):
+                    xk = x + k
+                    p, xt, c, flip, q, qz = _model(
+                        r, y, xk, w, mid, pred, scale, thresholds, bias, bias_sum, bias_n,
+                        maxval, ew0, side[y, xk],
+                    )  # fmt: skip
+                    value = plane[y, xk]
+                    gm[k] = _map(value - xt, xt, maxval, flip)
+                    gq[k] = q
+                    gqz[k] = qz
+                    ew0 = _commit(
+                        r, y, xk, value, p, xt, c, bias, bias_sum, bias_n, scale, residual_level
+                    )
+                small = gm[0] <= 2 and gm[1] <= 2 and gm[2] <= 2 and gm[3] <= 2
+                encode_bit(st, buf, model, _JFLAG + gq[0], 0 if small else 1)
+                if small:
+                    prefix = 0
+                    for k in range(4):
+                        base = _JTREE + (gq[0] * 40 + _DEPTH_OFFSET[k] + prefix) * 2
+                        _code_digit(st, buf, model, False, gm[k], base)
+                        prefix = prefix * 3 + gm[k]
+                else:
+                    for k in range(4):
+                        _code_symbol(st, buf, model, False, gm[k], gq[k], gqz[k], emax)
+                ew = ew0
+                x += 4
+                continue
+            for k in range(count):
+                xk = x + k
+                p, xt, c, flip, q, qz = _model(
+                    r, y, xk, w, mid, pred, scale, thresholds, bias, bias_sum, bias_n,
+                    maxval, ew, side[y, xk],
+                )  # fmt: skip
+                if group and k == 0:  # decoding a group: its escape flag and tree first
+                    small = decode_bit(st, buf, model, _JFLAG + q) == 0
+                    if small:
+                        prefix = 0
+                        for kk in range(4):
+                            base = _JTREE + (q * 40 + _DEPTH_OFFSET[kk] + prefix) * 2
+                            gm[kk] = _code_digit(st, buf, model, True, 0, base)
+                            prefix = prefix * 3 + gm[kk]
+                if group and small:
+                    value = _unmap(gm[k], xt, maxval, flip)
+                elif decode:
+                    m = _code_symbol(st, buf, model, True, 0, q, qz, emax)
+                    value = _unmap(m, xt, maxval, flip)
+                else:
+                    value = plane[y, xk]
+                    m = _map(value - xt, xt, maxval, flip)
+                    _code_symbol(st, buf, model, False, m, q, qz, emax)
+                if value < 0 or value > maxval:  # only a corrupt stream gets here
+                    value = min(max(value, 0), maxval)
+                    st[3] += 1 << 20  # flag: the caller reports a corrupt stream
+                ew = _commit(
+                    r, y, xk, value, p, xt, c, bias, bias_sum, bias_n, scale, residual_level
+                )
+            x += count
+    if decode:
+        for y in range(h):
+            for x in range(w):
+                plane[y, x] = r[y, x]
+
+
+@numba.njit(cache=True, inline="always")
+def _commit(  # pragma: no cover - compiled
+    r: NDArray[np.int32],
+    y: int,
+    x: int,
+    value: int,
+    p: int,
+    xt: int,
+    c: int,
+    bias: bool,
+    bias_sum: NDArray[np.int64],
+    bias_n: NDArray[np.int64],
+    scale: int,
+    residual_level: NDArray[np.uint8],
+) -> int:
+    """Store a coded pixel and update the model; returns its residual (the next ``ew``)."""
+    r[y, x] = value
+    err = value - xt
+    a = abs(err)
+    residual_level[y, x] = 0 if a == 0 else (1 if a <= scale else (2 if a <= 4 * scale else 3))
+    if bias:
+        bias_sum[c] += value - p
+        bias_n[c] += 1
+        if bias_n[c] >= 255:
+            bias_sum[c] >>= 1
+            bias_n[c] >>= 1
+    return err

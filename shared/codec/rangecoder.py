@@ -1,0 +1,198 @@
+"""An adaptive binary range coder (LZMA's carry-less-cache design), compiled with numba.
+
+Probabilities are 12-bit estimates of P(bit = 0), one per context, adapted after every bit
+with a rate that starts fast and slows down as the context sees more bits (shift 1, 2, 3,
+... up to :data:`MAX_SHIFT`: a cheap approximation of counting). All arithmetic is integer,
+so encoder and decoder agree bit for bit on every machine.
+
+State layout (int64 arrays, so the numba kernels can share them):
+
+- encoder ``st``: ``[low, range, cache, cache_size, out_pos]``; output into a preallocated
+  ``uint8`` buffer;
+- decoder ``st``: ``[code, range, in_pos, overrun]``; ``overrun`` counts bytes read past
+  the end of the input (a truncated stream), which the caller turns into an error.
+
+A model is one int32 array, a context per element: the probability in the low 16 bits and
+the number of bits seen (capped at 255) above them. (Keeping the count in a separate uint8
+array made every coded bit ~15x slower: the narrow stores defeat the CPU's store-to-load
+forwarding on the coder state.)
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+PROB_BITS = 12
+PROB_ONE = 1 << PROB_BITS
+MAX_SHIFT = 6
+_TOP = 1 << 24
+# Adaptation shift after n observations: 1, 2, 2, 3, 3, 3, 3, 4 ... capped at MAX_SHIFT.
+SHIFTS = np.minimum(np.floor(np.log2(np.arange(256) + 2)).astype(np.int32), MAX_SHIFT).astype(
+    np.int32
+)
+COUNT_LIMIT = 255
+
+
+def new_model(size: int) -> NDArray[np.int32]:
+    """A fresh model of ``size`` binary contexts (p = 1/2, nothing seen)."""
+    return np.full(size, PROB_ONE // 2, np.int32)
+
+
+def new_encoder() -> NDArray[np.int64]:
+    return np.array([0, 0xFFFFFFFF, 0, 1, 0], np.int64)
+
+
+@numba.njit(cache=True)
+def _shift_low(st: NDArray[np.int64], out: NDArray[np.uint8]) -> None:  # pragma: no cover
+    low = st[0]
+    if low < 0xFF000000 or low >= (1 << 32):
+        carry = low >> 32
+        temp = st[2]
+        while True:
+            if st[4] < out.shape[0]:  # the caller sees out_pos > len(out) and retries
+                out[st[4]] = (temp + carry) & 0xFF
+            st[4] += 1
+            temp = 0xFF
+            st[3] -= 1
+            if st[3] == 0:
+                break
+        st[2] = (low >> 24) & 0xFF
+    st[3] += 1
+    st[0] = (low & 0x00FFFFFF) << 8
+
+
+@numba.njit(cache=True, inline="always")
+def encode_bit(  # pragma: no cover - compiled
+    st: NDArray[np.int64], out: NDArray[np.uint8], model: NDArray[np.int32], i: int, bit: int
+) -> None:
+    state = model[i]
+    p = state & 0xFFFF
+    c = state >> 16
+    shift = SHIFTS[c]
+    bound = (st[1] >> PROB_BITS) * p
+    if bit == 0:
+        st[1] = bound
+        p += (PROB_ONE - p) >> shift
+    else:
+        st[0] += bound
+        st[1] -= bound
+        p -= p >> shift
+    p = min(max(p, 1), PROB_ONE - 1)
+    if c < COUNT_LIMIT:
+        c += 1
+    model[i] = p | (c << 16)
+    while st[1] < _TOP:
+        st[1] <<= 8
+        # _shift_low, written out: numba's inlining of it here costs ~10x per bit.
+        low = st[0]
+        if low < 0xFF000000 or low >= (1 << 32):
+            carry = low >> 32
+            temp = st[2]
+            while True:
+                if st[4] < out.shape[0]:
+                    out[st[4]] = (temp + carry) & 0xFF
+                st[4] += 1
+                temp = 0xFF
+                st[3] -= 1
+                if st[3] == 0:
+                    break
+            st[2] = (low >> 24) & 0xFF
+        st[3] += 1
+        st[0] = (low & 0x00FFFFFF) << 8
+
+
+@numba.njit(cache=True, inline="always")
+def encode_direct(
+    st: NDArray[np.int64], out: NDArray[np.uint8], value: int, nbits: int
+) -> None:  # pragma: no cover
+    """``nbits`` equiprobable bits of ``value``, most significant first."""
+    for k in range(nbits - 1, -1, -1):
+        st[1] >>= 1
+        if (value >> k) & 1:
+            st[0] += st[1]
+        while st[1] < _TOP:
+            st[1] <<= 8
+            _shift_low(st, out)
+
+
+@numba.njit(cache=True)
+def finish(st: NDArray[np.int64], out: NDArray[np.uint8]) -> int:  # pragma: no cover
+    """Flush the encoder; returns the number of bytes written."""
+    for _ in range(5):
+        _shift_low(st, out)
+    return int(st[4])
+
+
+@numba.njit(cache=True, inline="always")
+def _next_byte(st: NDArray[np.int64], data: NDArray[np.uint8]) -> int:  # pragma: no cover
+    pos = st[2]
+    st[2] = pos + 1
+    if pos < data.shape[0]:
+        return int(data[pos])
+    st[3] += 1
+    return 0
+
+
+@numba.njit(cache=True)
+def new_decoder(data: NDArray[np.uint8]) -> NDArray[np.int64]:  # pragma: no cover
+    st = np.zeros(4, np.int64)
+    st[1] = 0xFFFFFFFF
+    for _ in range(5):
+        st[0] = ((st[0] << 8) | _next_byte(st, data)) & 0xFFFFFFFFFF
+    st[0] &= 0xFFFFFFFF
+    return st
+
+
+@numba.njit(cache=True, inline="always")
+def decode_bit(  # pragma: no cover - compiled
+    st: NDArray[np.int64], data: NDArray[np.uint8], model: NDArray[np.int32], i: int
+) -> int:
+    state = model[i]
+    p = state & 0xFFFF
+    c = state >> 16
+    shift = SHIFTS[c]
+    bound = (st[1] >> PROB_BITS) * p
+    if st[0] < bound:
+        st[1] = bound
+        bit = 0
+        p += (PROB_ONE - p) >> shift
+    else:
+        st[0] -= bound
+        st[1] -= bound
+        bit = 1
+        p -= p >> shift
+    p = min(max(p, 1), PROB_ONE - 1)
+    if c < COUNT_LIMIT:
+        c += 1
+    model[i] = p | (c << 16)
+    while st[1] < _TOP:
+        st[1] <<= 8
+        pos = st[2]
+        st[2] = pos + 1
+        byte = 0
+        if pos < data.shape[0]:
+            byte = data[pos]
+        else:
+            st[3] += 1
+        st[0] = ((st[0] << 8) | byte) & 0xFFFFFFFF
+    return bit
+
+
+@numba.njit(cache=True, inline="always")
+def decode_direct(
+    st: NDArray[np.int64], data: NDArray[np.uint8], nbits: int
+) -> int:  # pragma: no cover
+    value = 0
+    for _ in range(nbits):
+        st[1] >>= 1
+        bit = 0
+        if st[0] >= st[1]:
+            st[0] -= st[1]
+            bit = 1
+        value = (value << 1) | bit
+        while st[1] < _TOP:
+            st[1] <<= 8
+            st[0] = ((st[0] << 8) | _next_byte(st, data)) & 0xFFFFFFFF
+    return value
