@@ -18,7 +18,6 @@ import json
 import time
 from collections.abc import Callable
 from datetime import UTC, datetime
-from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -91,7 +90,9 @@ def ffv1_round_trip(image: Image) -> tuple[int, Image]:
         stream.width, stream.height, stream.pix_fmt = image.shape[1], image.shape[0], fmt
         stream.codec_context.options = {"level": "3", "context": "1"}
         stream.codec_context.thread_count = 1
-        planes = image if gray else np.dstack([image[..., ::-1], np.zeros(image.shape[:2], np.uint8)])
+        planes = (
+            image if gray else np.dstack([image[..., ::-1], np.zeros(image.shape[:2], np.uint8)])
+        )
         frame = av.VideoFrame.from_ndarray(planes, format="gray" if gray else "bgra")
         frame = frame if gray else frame.reformat(format="bgr0")  # packed: drops alpha only
         size = 0
@@ -119,9 +120,7 @@ def anchors() -> dict[str, Codec]:
         "jpeg-ls": (lambda img: bytes(ic.jpegls_encode(img)), lambda b, _: ic.jpegls_decode(b)),
         "jpeg2000": (j2k, lambda b, _: ic.jpeg2k_decode(b)),
         "webp-lossless": (
-            lambda img: bytes(
-                ic.webp_encode(_rgb(img), level=100, lossless=True, method=6)
-            ),
+            lambda img: bytes(ic.webp_encode(_rgb(img), level=100, lossless=True, method=6)),
             lambda b, img: _webp_decode(ic, b, img),
         ),
         "jpegxl-e7": (
@@ -137,7 +136,7 @@ def _rgb(img: Image) -> Image:
 
 
 def _webp_decode(ic: Any, data: bytes, like: Image) -> Image:
-    out = ic.webp_decode(data)
+    out = np.asarray(ic.webp_decode(data))
     return out[..., 0] if like.ndim == 2 and out.ndim == 3 else out
 
 

@@ -325,6 +325,7 @@ def decode(data: bytes, max_pixels: int = MAX_PIXELS) -> Decoded:
         raise CodecError(f"corrupt stream: {len(rd.data) - rd.pos} bytes after the last plane")
     if expected == 3:
         rgb = rct_inverse(*decoded) if options.colour_transform else np.stack(decoded, axis=-1)
+        rgb[~mask] = 0  # outside the ROI the planes hold predictions, not samples
         if np.any((rgb < 0) | (rgb > 255)):
             raise CodecError("corrupt stream: colour samples out of range")
         image: NDArray[np.generic] = rgb.astype(np.uint8)

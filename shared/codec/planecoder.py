@@ -319,6 +319,8 @@ def code_plane(  # noqa: PLR0913, PLR0912, PLR0915  # pragma: no cover - compile
     gq = np.zeros(4, np.int64)
     gqz = np.zeros(4, np.int64)
     for y in range(h):
+        if decode and st[3] != 0:
+            return  # ran off the end of the data (or a sample out of range): stop early
         ew = 0  # the residual at W (0 at the row start and after an uncoded pixel)
         x = 0
         while x < w:

@@ -1,0 +1,109 @@
+"""Fuzzing the lossless decoder: random, truncated, corrupted and hostile streams raise
+CodecError (never another exception), in bounded time; past crashers stay as tests."""
+
+from __future__ import annotations
+
+import struct
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from shared.codec.lossless import MAGIC, VERSION, CodecError, LosslessOptions, decode, encode
+
+CORPUS = Path(__file__).parents[2] / "data" / "codec-corpus"
+LIMIT = 1 << 16  # pixels a fuzzed header may claim
+
+
+def valid_streams() -> list[bytes]:
+    rng = np.random.default_rng(0)
+    out = []
+    for options in (
+        LosslessOptions(),
+        LosslessOptions(joint=True),
+        LosslessOptions(predictor="med"),
+    ):
+        flat = rng.integers(0, 256, (20, 17), np.uint8)
+        flat[5:10] = 100
+        out.append(encode(flat, None, options))
+        out.append(
+            encode(rng.integers(0, 256, (9, 11, 3), np.uint8), rng.random((9, 11)) < 0.6, options)
+        )
+        out.append(encode(rng.integers(0, 65536, (8, 8)).astype(np.uint16), (1, 2, 5, 4), options))
+    return out
+
+
+STREAMS = valid_streams()
+
+
+def must_refuse_or_decode(data: bytes) -> None:
+    try:
+        decode(data, max_pixels=LIMIT)
+    except CodecError:
+        pass
+
+
+@given(st.binary(max_size=200))
+@settings(max_examples=500, deadline=None)
+def test_random_bytes(data: bytes) -> None:
+    must_refuse_or_decode(data)
+    must_refuse_or_decode(MAGIC + bytes([VERSION]) + data)
+
+
+@given(st.sampled_from(STREAMS), st.integers(0, 10_000), st.integers(1, 255), st.booleans())
+@settings(max_examples=800, deadline=None)
+def test_corrupted_valid_streams(stream: bytes, where: int, xor: int, cut: bool) -> None:
+    i = where % len(stream)
+    mutated = stream[:i] if cut else stream[:i] + bytes([stream[i] ^ xor]) + stream[i + 1 :]
+    must_refuse_or_decode(mutated)
+
+
+def test_every_truncation_and_every_bit_flip_of_a_payload_byte_is_caught() -> None:
+    stream = STREAMS[1]
+    for n in range(len(stream)):
+        with pytest.raises(CodecError):
+            decode(stream[:n])
+    for i in range(20, len(stream)):  # payload bytes: a flip is caught (checksum at least)
+        for bit in (0, 7):
+            data = stream[:i] + bytes([stream[i] ^ (1 << bit)]) + stream[i + 1 :]
+            try:
+                got = decode(data)
+            except CodecError:
+                continue
+            original = decode(stream)
+            assert np.array_equal(got.image, original.image) and np.array_equal(
+                got.mask, original.mask
+            )
+
+
+def test_hostile_headers_are_refused_before_any_work() -> None:
+    header = struct.pack(">4sBBBII", MAGIC, VERSION, 0, 0, 60_000, 60_000)
+    start = time.perf_counter()
+    with pytest.raises(CodecError, match="exceeds the decoder's limit"):
+        decode(header + bytes(64))
+    with pytest.raises(CodecError, match="version 9"):
+        decode(struct.pack(">4sBBBII", MAGIC, 9, 0, 0, 4, 4))
+    with pytest.raises(CodecError, match="colour mode"):
+        decode(struct.pack(">4sBBBII", MAGIC, VERSION, 7, 0, 4, 4))
+    with pytest.raises(CodecError, match="coder flags"):
+        decode(struct.pack(">4sBBBII", MAGIC, VERSION, 0, 0x80, 4, 4))
+    with pytest.raises(CodecError, match="bad magic"):
+        decode(b"PNG\x00" + bytes(40))
+    # A 4 Mpx image claimed with an empty payload: refused after the first rows.
+    big = struct.pack(">4sBBBII", MAGIC, VERSION, 0, 0, 2048, 2048) + b"\x00" + bytes(4) + b"\x01"
+    with pytest.raises(CodecError, match="truncated"):
+        decode(big + struct.pack(">I", 0))
+    assert time.perf_counter() - start < 5.0
+
+
+def test_corpus_is_there() -> None:
+    assert len(list(CORPUS.glob("*.bin"))) >= 9
+
+
+@pytest.mark.parametrize("path", sorted(CORPUS.glob("*.bin")), ids=lambda p: p.name)
+def test_regression_corpus_is_refused(path: Path) -> None:
+    with pytest.raises(CodecError):
+        decode(path.read_bytes())

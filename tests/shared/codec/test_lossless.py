@@ -1,0 +1,134 @@
+"""The lossless ROI coder: exact round trips (every variant, gray 8/16-bit, RGB, ROIs),
+the mapping and colour transform, compression that beats the anchors, and bad streams."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from shared.codec.lossless import (
+    CodecError,
+    LosslessOptions,
+    decode,
+    encode,
+    rct_forward,
+    rct_inverse,
+)
+from shared.codec.masks import polygon_mask, rectangle_mask
+
+DATA = Path(__file__).parents[2] / "data" / "images"
+VARIANTS = [
+    LosslessOptions(),
+    LosslessOptions(predictor="med"),
+    LosslessOptions(correction=False),
+    LosslessOptions(joint=True),
+    LosslessOptions(colour_transform=False),
+]
+
+
+def gray() -> np.ndarray:
+    return np.asarray(cv2.imread(str(DATA / "camera.png"), cv2.IMREAD_GRAYSCALE))
+
+
+def colour() -> np.ndarray:
+    return np.asarray(cv2.cvtColor(cv2.imread(str(DATA / "4.1.05.png")), cv2.COLOR_BGR2RGB))
+
+
+@pytest.mark.parametrize("options", VARIANTS, ids=lambda o: f"{o.flags:02x}")
+@pytest.mark.parametrize("kind", ["gray", "rgb", "gray16"])
+def test_round_trip_whole_and_masked(options: LosslessOptions, kind: str) -> None:
+    image = {"gray": gray, "rgb": colour}.get(kind, lambda: gray().astype(np.uint16) * 251)()
+    whole = decode(encode(image, None, options))
+    assert whole.image.dtype == image.dtype and np.array_equal(whole.image, image)
+    assert whole.mask.all()
+    mask = polygon_mask(image.shape[:2], [(30, 20), (220, 60), (200, 230), (40, 180)])
+    part = decode(encode(image, mask, options))
+    assert np.array_equal(part.mask, mask)
+    assert np.array_equal(part.image[mask], image[mask]) and not part.image[~mask].any()
+
+
+def test_rectangle_roi_and_roi_costs_only_its_pixels() -> None:
+    image = gray()
+    whole = len(encode(image))
+    box = len(encode(image, (64, 64, 128, 128)))
+    assert box < 0.4 * whole  # a quarter of the pixels, plus context start-up
+    got = decode(encode(image, (64, 64, 128, 128)))
+    assert np.array_equal(got.mask, rectangle_mask(image.shape, 64, 64, 128, 128))
+    assert np.array_equal(got.image[64:192, 64:192], image[64:192, 64:192])
+
+
+def test_compresses_better_than_png_and_jpeg_ls() -> None:
+    import imagecodecs as ic
+
+    image = gray()
+    ours = len(encode(image))
+    assert ours < len(ic.jpegls_encode(image)) < len(ic.png_encode(image, level=9))
+    rgb = colour()
+    j2k = len(ic.jpeg2k_encode(rgb, level=0, reversible=True, mct=True))
+    assert len(encode(rgb)) < j2k
+
+
+def test_rct_is_reversible_everywhere() -> None:
+    values = np.arange(0, 256, 5, dtype=np.uint8)
+    r, g, b = np.meshgrid(values, values, values, indexing="ij")
+    rgb = np.stack([r.ravel(), g.ravel(), b.ravel()], axis=-1).reshape(-1, 1, 3)
+    y, cb, cr = rct_forward(rgb)
+    assert y.min() >= 0 and y.max() <= 255 and cb.min() >= 0 and cb.max() <= 510
+    assert np.array_equal(rct_inverse(y, cb, cr), rgb)
+
+
+@given(
+    arrays(np.uint8, st.tuples(st.integers(1, 24), st.integers(1, 24))),
+    st.sampled_from(VARIANTS),
+    st.integers(0, 2**32 - 1),
+)
+@settings(max_examples=60, deadline=None)
+def test_random_images_and_masks_round_trip(
+    image: np.ndarray, options: LosslessOptions, seed: int
+) -> None:
+    rng = np.random.default_rng(seed)
+    mask = rng.random(image.shape) < rng.uniform(0.05, 1.0)
+    if not mask.any():
+        mask[0, 0] = True
+    got = decode(encode(image, mask, options))
+    assert np.array_equal(got.image[mask], image[mask]) and np.array_equal(got.mask, mask)
+
+
+@given(arrays(np.uint16, st.tuples(st.integers(1, 12), st.integers(1, 12))))
+@settings(max_examples=30, deadline=None)
+def test_random_16_bit_images(image: np.ndarray) -> None:
+    assert np.array_equal(decode(encode(image)).image, image)
+
+
+def test_refuses_bad_images_and_rois() -> None:
+    with pytest.raises(CodecError, match="need 8- or 16-bit gray"):
+        encode(np.zeros((4, 4), np.float32))
+    with pytest.raises(CodecError, match="need 8- or 16-bit gray"):
+        encode(np.zeros((4, 4, 4), np.uint8))
+    with pytest.raises(CodecError, match="not inside"):
+        encode(np.zeros((4, 4), np.uint8), (2, 2, 5, 1))
+    with pytest.raises(CodecError, match="empty"):
+        encode(np.zeros((4, 4), np.uint8), np.zeros((4, 4), np.bool_))
+    with pytest.raises(CodecError, match="bool array"):
+        encode(np.zeros((4, 4), np.uint8), np.ones((3, 4), np.bool_))
+
+
+@given(
+    arrays(np.uint8, st.tuples(st.integers(1, 16), st.integers(1, 16), st.just(3))),
+    st.integers(0, 2**32 - 1),
+)
+@settings(max_examples=60, deadline=None)
+def test_random_colour_images_and_masks_round_trip(image: np.ndarray, seed: int) -> None:
+    """Outside the ROI the colour planes hold predictions whose inverse RCT may leave
+    0..255: that must not be taken for corruption (a bug the benchmark found)."""
+    rng = np.random.default_rng(seed)
+    mask = rng.random(image.shape[:2]) < rng.uniform(0.05, 1.0)
+    mask.flat[rng.integers(mask.size)] = True
+    got = decode(encode(image, mask))
+    assert np.array_equal(got.image[mask], image[mask]) and not got.image[~mask].any()
