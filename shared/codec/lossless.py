@@ -5,7 +5,9 @@ Layout (big-endian)::
     magic "TMLS" | version u8 | mode u8 | flags u8 | width u32 | height u32
     roi kind u8 (0 whole image, 1 rectangle x y w h u32 x4, 2 bitmap: length u32 + bytes)
     crc32 u32 of the ROI samples (raster order, channels interleaved, little-endian)
-    planes u8, then per plane: length u32 + range-coded bytes
+    planes u8, then per plane: kind u8 (0 samples; 1 value indices, followed by the value
+    table: length u32 + zlib-compressed bitmap of the values used), length u32 + range-coded
+    bytes
 
 Modes: 0 gray 8-bit, 1 gray 16-bit, 2 RGB 8-bit. Flags: bit 0 MED (else GAP), bit 1 no
 context correction, bit 2 joint coding of four, bit 3 no colour transform (RGB planes
@@ -36,6 +38,11 @@ VERSION = 1
 MODES = {0: ("gray", 8), 1: ("gray", 16), 2: ("rgb", 8)}
 FLAG_MED, FLAG_NO_CORRECTION, FLAG_JOINT, FLAG_NO_RCT = 1, 2, 4, 8
 ROI_WHOLE, ROI_RECT, ROI_BITMAP = 0, 1, 2
+PLANE_PLAIN, PLANE_PACKED = 0, 1
+#: Histogram packing is tried when a plane uses at most this share of its value range (the
+#: smaller result is kept): sparse histograms (sensor bit depth below 8, contrast
+#: stretched scans, graphics) code far better as value indices.
+PACK_RATIO = 0.9
 #: Default ceiling on width x height a decoder accepts (a hostile header cannot make it
 #: allocate more): 64 Mpx.
 MAX_PIXELS = 1 << 26
@@ -216,9 +223,29 @@ def encode(
     side = np.zeros((h, w), np.uint8)
     for i, (plane, maxval) in enumerate(planes):
         data, level = _run_plane(plane, mask_u8, side, maxval, options, decode=False)
+        header = struct.pack(">B", PLANE_PLAIN)
+        roi_values = plane[mask] if roi is not None else plane.ravel()
+        used = np.flatnonzero(np.bincount(roi_values, minlength=maxval + 1)).astype(np.int32)
+        if used.size <= PACK_RATIO * (maxval + 1):
+            # A sparse histogram: value indices may code smaller; a cheap entropy estimate
+            # of the two decides (coding both would halve the encoder's speed).
+            lookup = np.zeros(maxval + 1, np.int32)
+            lookup[used] = np.arange(used.size, dtype=np.int32)
+            index = lookup[plane]
+            present = np.zeros(maxval + 1, np.bool_)
+            present[used] = True
+            table = zlib.compress(np.packbits(present).tobytes(), 9)
+            gain_bits = planecoder.med_residual_bits(
+                plane, mask_u8, maxval
+            ) - planecoder.med_residual_bits(index, mask_u8, int(used.size) - 1)
+            if gain_bits > 8 * (len(table) + 4):
+                data, level = _run_plane(
+                    index, mask_u8, side, int(used.size) - 1, options, decode=False
+                )
+                header = struct.pack(">BI", PLANE_PACKED, len(table)) + table
         if i == 0 and len(planes) == 3 and options.colour_transform:
             side = level
-        out.append(struct.pack(">I", len(data)) + data)
+        out.append(header + struct.pack(">I", len(data)) + data)
     return b"".join(out)
 
 
@@ -232,6 +259,26 @@ def _mask_bytes(mask: NDArray[np.bool_]) -> bytes:
     if n > size:  # cannot happen for a bitmap (<= ~1.01 bit per pixel), but never truncate
         raise CodecError("internal: mask coder overflow")
     return buf[:n].tobytes()
+
+
+def _value_table(rd: _Reader, maxval: int, i: int) -> NDArray[np.int32]:
+    """The sorted sample values a packed plane's indices stand for."""
+    (n,) = rd.unpack(">I", f"plane {i}'s value table length")
+    if n > 2 * (maxval + 1) // 8 + 64:
+        raise CodecError(f"corrupt stream: plane {i}'s value table is {n} bytes")
+    try:
+        bits = zlib.decompressobj().decompress(
+            rd.take(n, f"plane {i}'s value table"), (maxval + 8) // 8
+        )
+    except zlib.error as exc:
+        raise CodecError(f"corrupt stream: plane {i}'s value table: {exc}") from None
+    if len(bits) != (maxval + 8) // 8:
+        raise CodecError(f"corrupt stream: plane {i}'s value table has the wrong size")
+    present = np.unpackbits(np.frombuffer(bits, np.uint8))[: maxval + 1].astype(np.bool_)
+    values = np.flatnonzero(present).astype(np.int32)
+    if values.size < 1:
+        raise CodecError(f"corrupt stream: plane {i}'s value table is empty")
+    return values
 
 
 class _Reader:
@@ -314,10 +361,19 @@ def decode(data: bytes, max_pixels: int = MAX_PIXELS) -> Decoded:
     side = np.zeros((h, w), np.uint8)
     decoded = []
     for i, (_, maxval) in enumerate(template):
+        (kind_of_plane,) = rd.unpack(">B", f"plane {i}'s kind")
+        values = None
+        if kind_of_plane == PLANE_PACKED:
+            values = _value_table(rd, maxval, i)
+        elif kind_of_plane != PLANE_PLAIN:
+            raise CodecError(f"unknown kind {kind_of_plane} of plane {i}")
         (n,) = rd.unpack(">I", f"plane {i}'s length")
         payload = np.frombuffer(rd.take(n, f"plane {i}"), np.uint8).copy()  # numba: writable
         plane = np.zeros((h, w), np.int32)
-        _, level = _run_plane(plane, mask_u8, side, maxval, options, decode=True, data=payload)
+        top = maxval if values is None else int(values.size) - 1
+        _, level = _run_plane(plane, mask_u8, side, top, options, decode=True, data=payload)
+        if values is not None:
+            plane = values[np.clip(plane, 0, top)]
         if i == 0 and expected == 3 and options.colour_transform:
             side = level
         decoded.append(plane)

@@ -428,3 +428,34 @@ def _commit(  # pragma: no cover - compiled
             bias_sum[c] >>= 1
             bias_n[c] >>= 1
     return err
+
+
+@numba.njit(cache=True)
+def med_residual_bits(
+    plane: NDArray[np.int32], mask: NDArray[np.uint8], maxval: int
+) -> float:  # pragma: no cover - compiled
+    """Zeroth-order entropy (bits) of the ROI's MED residuals: a quick stand-in for the
+    coder's output size (the encoder uses it to choose samples or value indices)."""
+    h, w = plane.shape
+    counts = np.zeros(2 * maxval + 1, np.int64)
+    total = 0
+    for y in range(h):
+        for x in range(w):
+            if mask[y, x] == 0:
+                continue
+            wv = plane[y, x - 1] if x > 0 else (plane[y - 1, x] if y > 0 else 0)
+            nv = plane[y - 1, x] if y > 0 else wv
+            nw = plane[y - 1, x - 1] if (x > 0 and y > 0) else nv
+            if nw >= max(wv, nv):
+                p = min(wv, nv)
+            elif nw <= min(wv, nv):
+                p = max(wv, nv)
+            else:
+                p = wv + nv - nw
+            counts[plane[y, x] - p + maxval] += 1
+            total += 1
+    bits = 0.0
+    for c in counts:
+        if c > 0:
+            bits -= c * np.log2(c / total)
+    return bits
