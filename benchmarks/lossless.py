@@ -41,6 +41,7 @@ CLASSIC = (
 SYNTHETIC = ("text", "circles", "slope", "squares", "crosses", "horiz", "montage", "frymire")
 OURS = {
     "ours": LosslessOptions(),
+    "ours-gap": LosslessOptions(predictor="gap"),
     "ours-med": LosslessOptions(predictor="med"),
     "ours-no-correction": LosslessOptions(correction=False),
     "ours-joint4": LosslessOptions(joint=True),

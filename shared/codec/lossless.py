@@ -5,13 +5,14 @@ Layout (big-endian)::
     magic "TMLS" | version u8 | mode u8 | flags u8 | width u32 | height u32
     roi kind u8 (0 whole image, 1 rectangle x y w h u32 x4, 2 bitmap: length u32 + bytes)
     crc32 u32 of the ROI samples (raster order, channels interleaved, little-endian)
-    planes u8, then per plane: kind u8 (0 samples; 1 value indices, followed by the value
-    table: length u32 + zlib-compressed bitmap of the values used), length u32 + range-coded
-    bytes
+    planes u8, then per plane: kind u8 (bit 0: value indices, followed by the value table:
+    length u32 + zlib-compressed bitmap of the values used; bit 1: MED predictor, else GAP),
+    length u32 + range-coded bytes
 
-Modes: 0 gray 8-bit, 1 gray 16-bit, 2 RGB 8-bit. Flags: bit 0 MED (else GAP), bit 1 no
-context correction, bit 2 joint coding of four, bit 3 no colour transform (RGB planes
-coded as they are; else JPEG 2000's reversible colour transform, RCT).
+Modes: 0 gray 8-bit, 1 gray 16-bit, 2 RGB 8-bit. Flags: bit 0 MED everywhere, bit 4 the
+predictor chosen per plane (else GAP everywhere), bit 1 no context correction, bit 2 joint
+coding of four, bit 3 no colour transform (RGB planes coded as they are; else JPEG 2000's
+reversible colour transform, RCT).
 
 Decoding checks everything before it allocates: the magic, the version, a known mode, the
 dimensions against ``max_pixels``, every length against the bytes present; a truncated
@@ -36,9 +37,12 @@ from shared.errors import InputError
 MAGIC = b"TMLS"
 VERSION = 1
 MODES = {0: ("gray", 8), 1: ("gray", 16), 2: ("rgb", 8)}
-FLAG_MED, FLAG_NO_CORRECTION, FLAG_JOINT, FLAG_NO_RCT = 1, 2, 4, 8
+FLAG_MED, FLAG_NO_CORRECTION, FLAG_JOINT, FLAG_NO_RCT, FLAG_AUTO = 1, 2, 4, 8, 16
 ROI_WHOLE, ROI_RECT, ROI_BITMAP = 0, 1, 2
-PLANE_PLAIN, PLANE_PACKED = 0, 1
+PLANE_PLAIN, PLANE_PACKED, PLANE_MED = 0, 1, 2  # plane kind bits: packed, MED predictor
+#: "auto" takes MED only when its residual entropy estimate is this much below GAP's (the
+#: estimate ignores the context correction, which helps GAP more on natural images).
+MED_MARGIN = 0.97
 #: Histogram packing is tried when a plane uses at most this share of its value range (the
 #: smaller result is kept): sparse histograms (sensor bit depth below 8, contrast
 #: stretched scans, graphics) code far better as value indices.
@@ -56,9 +60,14 @@ class CodecError(InputError):
 
 @dataclass(frozen=True)
 class LosslessOptions:
-    """Coder variant. The defaults are the measured best (``telemed bench lossless``)."""
+    """Coder variant. The defaults are the measured best (``telemed bench lossless``).
 
-    predictor: Literal["gap", "med"] = "gap"
+    ``predictor="auto"`` picks GAP or MED per plane from a quick residual-entropy estimate
+    (MED wins on graphics-like pictures with flat areas and hard edges); the choice is
+    recorded per plane in the stream.
+    """
+
+    predictor: Literal["auto", "gap", "med"] = "auto"
     correction: bool = True
     joint: bool = False
     colour_transform: bool = True
@@ -67,6 +76,7 @@ class LosslessOptions:
     def flags(self) -> int:
         return (
             (FLAG_MED if self.predictor == "med" else 0)
+            | (FLAG_AUTO if self.predictor == "auto" else 0)
             | (0 if self.correction else FLAG_NO_CORRECTION)
             | (FLAG_JOINT if self.joint else 0)
             | (0 if self.colour_transform else FLAG_NO_RCT)
@@ -74,10 +84,12 @@ class LosslessOptions:
 
     @classmethod
     def from_flags(cls, flags: int) -> LosslessOptions:
-        if flags & ~(FLAG_MED | FLAG_NO_CORRECTION | FLAG_JOINT | FLAG_NO_RCT):
+        if flags & ~(FLAG_MED | FLAG_NO_CORRECTION | FLAG_JOINT | FLAG_NO_RCT | FLAG_AUTO):
             raise CodecError(f"unknown coder flags 0x{flags:02x}")
+        if flags & FLAG_MED and flags & FLAG_AUTO:
+            raise CodecError(f"contradictory coder flags 0x{flags:02x}")
         return cls(
-            predictor="med" if flags & FLAG_MED else "gap",
+            predictor="auto" if flags & FLAG_AUTO else ("med" if flags & FLAG_MED else "gap"),
             correction=not flags & FLAG_NO_CORRECTION,
             joint=bool(flags & FLAG_JOINT),
             colour_transform=not flags & FLAG_NO_RCT,
@@ -133,6 +145,7 @@ def _run_plane(
     options: LosslessOptions,
     decode: bool,
     data: NDArray[np.uint8] | None = None,
+    pred: int = 0,
 ) -> tuple[bytes, NDArray[np.uint8]]:
     """Encode a plane (returns its bytes) or decode one from ``data`` (into ``plane``)."""
     model = new_model(planecoder.model_size())
@@ -141,7 +154,7 @@ def _run_plane(
         mask,
         side,
         maxval,
-        planecoder.PRED_MED if options.predictor == "med" else planecoder.PRED_GAP,
+        pred,
         options.correction,
         options.joint,
     )
@@ -222,8 +235,8 @@ def encode(
     out.append(struct.pack(">B", len(planes)))
     side = np.zeros((h, w), np.uint8)
     for i, (plane, maxval) in enumerate(planes):
-        data, level = _run_plane(plane, mask_u8, side, maxval, options, decode=False)
-        header = struct.pack(">B", PLANE_PLAIN)
+        kind, samples, top = PLANE_PLAIN, plane, maxval
+        table = b""
         roi_values = plane[mask] if roi is not None else plane.ravel()
         used = np.flatnonzero(np.bincount(roi_values, minlength=maxval + 1)).astype(np.int32)
         if used.size <= PACK_RATIO * (maxval + 1):
@@ -234,19 +247,33 @@ def encode(
             index = lookup[plane]
             present = np.zeros(maxval + 1, np.bool_)
             present[used] = True
-            table = zlib.compress(np.packbits(present).tobytes(), 9)
-            gain_bits = planecoder.med_residual_bits(
-                plane, mask_u8, maxval
-            ) - planecoder.med_residual_bits(index, mask_u8, int(used.size) - 1)
-            if gain_bits > 8 * (len(table) + 4):
-                data, level = _run_plane(
-                    index, mask_u8, side, int(used.size) - 1, options, decode=False
-                )
-                header = struct.pack(">BI", PLANE_PACKED, len(table)) + table
+            packed_table = zlib.compress(np.packbits(present).tobytes(), 9)
+            gain_bits = planecoder.residual_bits(
+                plane, mask_u8, maxval, planecoder.PRED_MED
+            ) - planecoder.residual_bits(index, mask_u8, int(used.size) - 1, planecoder.PRED_MED)
+            if gain_bits > 8 * (len(packed_table) + 4):
+                kind, samples, top = PLANE_PACKED, index, int(used.size) - 1
+                table = struct.pack(">I", len(packed_table)) + packed_table
+        pred = _choose_predictor(samples, mask_u8, top, options)
+        if pred == planecoder.PRED_MED:
+            kind |= PLANE_MED
+        data, level = _run_plane(samples, mask_u8, side, top, options, False, pred=pred)
         if i == 0 and len(planes) == 3 and options.colour_transform:
             side = level
-        out.append(header + struct.pack(">I", len(data)) + data)
+        out.append(struct.pack(">B", kind) + table + struct.pack(">I", len(data)) + data)
     return b"".join(out)
+
+
+def _choose_predictor(
+    samples: NDArray[np.int32], mask: NDArray[np.uint8], maxval: int, options: LosslessOptions
+) -> int:
+    if options.predictor == "gap":
+        return planecoder.PRED_GAP
+    if options.predictor == "med":
+        return planecoder.PRED_MED
+    gap = planecoder.residual_bits(samples, mask, maxval, planecoder.PRED_GAP)
+    med = planecoder.residual_bits(samples, mask, maxval, planecoder.PRED_MED)
+    return planecoder.PRED_MED if med < MED_MARGIN * gap else planecoder.PRED_GAP
 
 
 def _mask_bytes(mask: NDArray[np.bool_]) -> bytes:
@@ -362,16 +389,19 @@ def decode(data: bytes, max_pixels: int = MAX_PIXELS) -> Decoded:
     decoded = []
     for i, (_, maxval) in enumerate(template):
         (kind_of_plane,) = rd.unpack(">B", f"plane {i}'s kind")
-        values = None
-        if kind_of_plane == PLANE_PACKED:
-            values = _value_table(rd, maxval, i)
-        elif kind_of_plane != PLANE_PLAIN:
+        if kind_of_plane & ~(PLANE_PACKED | PLANE_MED):
             raise CodecError(f"unknown kind {kind_of_plane} of plane {i}")
+        if options.predictor != "auto" and bool(kind_of_plane & PLANE_MED) != (
+            options.predictor == "med"
+        ):
+            raise CodecError(f"corrupt stream: plane {i}'s predictor contradicts the flags")
+        pred = planecoder.PRED_MED if kind_of_plane & PLANE_MED else planecoder.PRED_GAP
+        values = _value_table(rd, maxval, i) if kind_of_plane & PLANE_PACKED else None
         (n,) = rd.unpack(">I", f"plane {i}'s length")
         payload = np.frombuffer(rd.take(n, f"plane {i}"), np.uint8).copy()  # numba: writable
         plane = np.zeros((h, w), np.int32)
         top = maxval if values is None else int(values.size) - 1
-        _, level = _run_plane(plane, mask_u8, side, top, options, decode=True, data=payload)
+        _, level = _run_plane(plane, mask_u8, side, top, options, True, payload, pred)
         if values is not None:
             plane = values[np.clip(plane, 0, top)]
         if i == 0 and expected == 3 and options.colour_transform:

@@ -431,27 +431,23 @@ def _commit(  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def med_residual_bits(
-    plane: NDArray[np.int32], mask: NDArray[np.uint8], maxval: int
-) -> float:  # pragma: no cover - compiled
-    """Zeroth-order entropy (bits) of the ROI's MED residuals: a quick stand-in for the
-    coder's output size (the encoder uses it to choose samples or value indices)."""
+def residual_bits(  # pragma: no cover - compiled
+    plane: NDArray[np.int32], mask: NDArray[np.uint8], maxval: int, pred: int
+) -> float:
+    """Zeroth-order entropy (bits) of the ROI's prediction residuals under ``pred`` (no
+    context modelling): a quick stand-in for the coder's output size, which the encoder uses
+    to choose the predictor and between samples and value indices."""
     h, w = plane.shape
     counts = np.zeros(2 * maxval + 1, np.int64)
     total = 0
+    scale = max(1, (maxval + 1) >> 8)
+    mid = (maxval + 1) >> 1
     for y in range(h):
         for x in range(w):
             if mask[y, x] == 0:
                 continue
-            wv = plane[y, x - 1] if x > 0 else (plane[y - 1, x] if y > 0 else 0)
-            nv = plane[y - 1, x] if y > 0 else wv
-            nw = plane[y - 1, x - 1] if (x > 0 and y > 0) else nv
-            if nw >= max(wv, nv):
-                p = min(wv, nv)
-            elif nw <= min(wv, nv):
-                p = max(wv, nv)
-            else:
-                p = wv + nv - nw
+            p, _, _ = _predict(plane, y, x, w, mid, pred, scale)
+            p = min(max(p, 0), maxval)  # GAP may overshoot the sample range
             counts[plane[y, x] - p + maxval] += 1
             total += 1
     bits = 0.0

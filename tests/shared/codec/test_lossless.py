@@ -26,6 +26,7 @@ DATA = Path(__file__).parents[2] / "data" / "images"
 VARIANTS = [
     LosslessOptions(),
     LosslessOptions(predictor="med"),
+    LosslessOptions(predictor="gap"),
     LosslessOptions(correction=False),
     LosslessOptions(joint=True),
     LosslessOptions(colour_transform=False),
