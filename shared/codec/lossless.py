@@ -258,8 +258,8 @@ def encode(
         if pred == planecoder.PRED_MED:
             kind |= PLANE_MED
         data, level = _run_plane(samples, mask_u8, side, top, options, False, pred=pred)
-        if i == 0 and len(planes) == 3 and options.colour_transform:
-            side = level
+        if len(planes) == 3 and options.colour_transform:
+            side = level if i == 0 else np.maximum(side, level)  # chroma: max of the levels so far
         out.append(struct.pack(">B", kind) + table + struct.pack(">I", len(data)) + data)
     return b"".join(out)
 
@@ -404,8 +404,8 @@ def decode(data: bytes, max_pixels: int = MAX_PIXELS) -> Decoded:
         _, level = _run_plane(plane, mask_u8, side, top, options, True, payload, pred)
         if values is not None:
             plane = values[np.clip(plane, 0, top)]
-        if i == 0 and expected == 3 and options.colour_transform:
-            side = level
+        if expected == 3 and options.colour_transform:
+            side = level if i == 0 else np.maximum(side, level)  # chroma: max of the levels so far
         decoded.append(plane)
     if rd.pos != len(rd.data):
         raise CodecError(f"corrupt stream: {len(rd.data) - rd.pos} bytes after the last plane")
