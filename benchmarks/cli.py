@@ -90,3 +90,13 @@ def lossless(
     if not images:
         raise typer.BadParameter(f"no images in {DATA / 'images'}; pass --image")
     run(images=images, out=out)
+
+
+@app.command("wound")
+def wound(
+    out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "wound.json",
+) -> None:
+    """Wound segmentation: Dice/IoU/precision/recall on held-out FUSeg and on Medetec."""
+    from benchmarks.wound import run
+
+    run(data=DATA / "wound", out=out)

@@ -1,0 +1,168 @@
+"""Benchmark ``wound``: segmentation on FUSeg images held out from training (the split in
+``shared/wound/model/split.json``) and on medetec-224: mean Dice, IoU, precision, recall
+(per image, then averaged; an image with neither a true nor a predicted wound scores 1),
+and inference ms per 512x512 image on one core (OpenCV DNN, one thread).
+
+The classical anchor: a colour threshold (CIELAB a* above Otsu's threshold), which
+CLARIFICATIONS/the issue put at Dice ~0.05 on whole FUSeg images.
+
+Area: the simulated rig (``shared/sim/scene.py``) photographs the patient in random poses,
+planar (tilts up to 25 degrees) and a limb (radius 45 mm, axis turned up to 25 degrees), at
+350-500 mm; the distance comes from the laser (``measure`` on the measurement exposure), the
+wound mask is the true one (segmentation is scored above), and the 3-D area
+(:func:`shared.wound.area.measure_wound`) and the naive projected area are compared with the
+true skin area: median and p95 of the absolute relative error.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from shared.wound.segment import MODEL, segment
+
+
+def scores(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    tp = float((pred & truth).sum())
+    fp = float((pred & ~truth).sum())
+    fn = float((~pred & truth).sum())
+    if tp + fp + fn == 0:
+        return {"dice": 1.0, "iou": 1.0, "precision": 1.0, "recall": 1.0}
+    return {
+        "dice": 2 * tp / (2 * tp + fp + fn),
+        "iou": tp / (tp + fp + fn),
+        "precision": tp / (tp + fp) if tp + fp else 0.0,
+        "recall": tp / (tp + fn) if tp + fn else 1.0,
+    }
+
+
+def redness_threshold(image: np.ndarray) -> np.ndarray:
+    """The classical anchor: CIELAB a* (redness) above Otsu's threshold."""
+    a = cv2.cvtColor(image, cv2.COLOR_BGR2LAB)[..., 1]
+    _, mask = cv2.threshold(a, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    return mask > 0
+
+
+def evaluate(pairs: list[tuple[Path, Path]]) -> dict[str, Any]:
+    ours, anchor, times = [], [], []
+    for image_path, label_path in pairs:
+        image = np.asarray(cv2.imread(str(image_path), cv2.IMREAD_COLOR), np.uint8)
+        label = np.asarray(cv2.imread(str(label_path), cv2.IMREAD_GRAYSCALE))
+        truth = np.asarray(label > 0)  # FUSeg 0/255, Medetec 0/1
+        start = time.perf_counter()
+        pred = segment(image)
+        times.append(
+            (time.perf_counter() - start) * 1e3 * (512 * 512) / (image.shape[0] * image.shape[1])
+        )
+        ours.append(scores(pred, truth))
+        anchor.append(scores(redness_threshold(image), truth))
+
+    def mean(rows: list[dict[str, float]]) -> dict[str, float]:
+        return {k: round(float(np.mean([r[k] for r in rows])), 4) for k in rows[0]}
+
+    return {
+        "images": len(pairs),
+        "ours": mean(ours),
+        "redness-otsu": mean(anchor),
+        "ms_per_512px_image": round(float(np.median(times)), 1),
+    }
+
+
+def area_poses(count: int, seed: int) -> dict[str, Any]:
+    from shared.sim.cross import CrossRig
+    from shared.sim.scene import PHOTO, Patient, Wound, capture
+    from shared.vision.rig import Rig, measure
+    from shared.wound.area import measure_wound
+
+    sim = CrossRig()
+    rig = Rig.from_json(sim.rig_json())
+    rng = np.random.default_rng(seed)
+    out: dict[str, Any] = {}
+    for shape in ("plane", "cylinder"):
+        ours, naive = [], []
+        for k in range(count):
+            tilt = (
+                float(rng.uniform(-25, 25)),
+                float(rng.uniform(-25, 25)) if shape == "plane" else 0.0,
+            )
+            wound = Wound(
+                radius_mm=float(rng.uniform(9, 16)), phases=tuple(rng.uniform(0, 6.28, 3)), seed=k
+            )
+            patient = Patient(
+                shape=shape, distance_mm=float(rng.uniform(350, 500)), tilt_deg=tilt, wound=wound
+            )
+            distance = measure(
+                rig, [v.image for v in capture(patient, sim, seed=k).views]
+            ).distance_mm
+            photo = capture(patient, sim, exposure=PHOTO, seed=1000 + k)
+            geometry = measure_wound(
+                rig, [v.image for v in photo.views], photo.views[0].wound_mask, distance
+            )
+            ours.append(abs(geometry.area_mm2 / photo.area_mm2 - 1))
+            naive.append(abs(geometry.projected_area_mm2 / photo.area_mm2 - 1))
+        out[shape] = {
+            "poses": count,
+            "ours_median_pct": round(100 * float(np.median(ours)), 2),
+            "ours_p95_pct": round(100 * float(np.percentile(ours, 95)), 2),
+            "projected_median_pct": round(100 * float(np.median(naive)), 2),
+            "projected_p95_pct": round(100 * float(np.percentile(naive, 95)), 2),
+        }
+    return out
+
+
+def run(data: Path, out: Path, area_count: int = 12) -> None:
+    cv2.setNumThreads(1)
+    split = json.loads((MODEL.parent / "split.json").read_text())
+    fuseg = data / "fuseg-train"
+    held = [
+        (fuseg / "images" / f"{n}.jpg", fuseg / "labels" / f"{n}.png") for n in split["held_out"]
+    ]
+    segment(np.asarray(cv2.imread(str(held[0][0])), np.uint8))  # load the model first
+    medetec = data / "medetec-224"
+    med_pairs = []
+    for sub in ("train", "test"):
+        for img in sorted((medetec / sub / "images").glob("*")):
+            label = next((medetec / sub / "labels").glob(img.stem + ".*"), None)
+            if label is not None:
+                med_pairs.append((img, label))
+    result = {
+        "benchmark": "wound",
+        "date": datetime.now(UTC).isoformat(timespec="seconds"),
+        "fuseg_held_out": evaluate(held),
+        "medetec_224": evaluate(med_pairs),
+        "training_log": json.loads((MODEL.parent / "train-log.json").read_text())[-1],
+        "area": area_poses(area_count, seed=2026),
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print(table(result))
+
+
+def table(result: dict[str, Any]) -> str:
+    lines = [
+        "| data set | images | method | Dice | IoU | precision | recall | ms / 512x512 |",
+        "|---|---:|---|---:|---:|---:|---:|---:|",
+    ]
+    for key, name in (("fuseg_held_out", "FUSeg held out"), ("medetec_224", "Medetec 224")):
+        r = result[key]
+        for method in ("ours", "redness-otsu"):
+            m = r[method]
+            ms = f"{r['ms_per_512px_image']:.0f}" if method == "ours" else "-"
+            cells = " | ".join(f"{m[k]:.3f}" for k in ("dice", "iou", "precision", "recall"))
+            lines.append(f"| {name} | {r['images']} | {method} | {cells} | {ms} |")
+    lines += [
+        "",
+        "| surface | poses | 3-D area median / p95 error | projected area median / p95 |",
+        "|---|---:|---:|---:|",
+    ]
+    for shape, r in result["area"].items():
+        ours = f"{r['ours_median_pct']:.2f} % / {r['ours_p95_pct']:.2f} %"
+        naive = f"{r['projected_median_pct']:.2f} % / {r['projected_p95_pct']:.2f} %"
+        lines.append(f"| {shape} | {r['poses']} | {ours} | {naive} |")
+    return "\n".join(lines)
