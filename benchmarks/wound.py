@@ -116,6 +116,34 @@ def area_poses(count: int, seed: int) -> dict[str, Any]:
     return out
 
 
+def healing_series(trials: int, seed: int) -> dict[str, Any]:
+    """Predicted healing day after 2, 3, 4 and 6 weekly visits on series of known decay
+    (k ~ U(0.02, 0.08) per day, A0 ~ U(200, 1500) mm^2, 8 % log-normal measurement noise):
+    median and p90 absolute error (days) and the 90 % interval's coverage."""
+    from shared.wound.progress import HEALED_MM2, progress
+
+    rng = np.random.default_rng(seed)
+    out: dict[str, Any] = {}
+    for visits in (2, 3, 4, 6):
+        errors, covered, counted = [], 0, 0
+        for _ in range(trials):
+            k, a0 = rng.uniform(0.02, 0.08), rng.uniform(200, 1500)
+            days = 7.0 * np.arange(visits)
+            areas = a0 * np.exp(-k * days) * np.exp(rng.normal(0, 0.08, visits))
+            p = progress(days.tolist(), areas.tolist(), confidence=0.9)
+            truth = np.log(a0 / HEALED_MM2) / k
+            errors.append(abs(p.healing_day - truth) if p.healing_day is not None else np.inf)
+            if p.healing_interval_days is not None:
+                counted += 1
+                covered += p.healing_interval_days[0] <= truth <= p.healing_interval_days[1]
+        out[str(visits)] = {
+            "median_abs_error_days": round(float(np.median(errors)), 1),
+            "p90_abs_error_days": round(float(np.percentile(errors, 90)), 1),
+            "interval_coverage_90": round(covered / counted, 3) if counted else None,
+        }
+    return out
+
+
 def run(data: Path, out: Path, area_count: int = 12) -> None:
     cv2.setNumThreads(1)
     split = json.loads((MODEL.parent / "split.json").read_text())
@@ -138,6 +166,7 @@ def run(data: Path, out: Path, area_count: int = 12) -> None:
         "medetec_224": evaluate(med_pairs),
         "training_log": json.loads((MODEL.parent / "train-log.json").read_text())[-1],
         "area": area_poses(area_count, seed=2026),
+        "healing": healing_series(2000, seed=2026),
     }
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
@@ -165,4 +194,15 @@ def table(result: dict[str, Any]) -> str:
         ours = f"{r['ours_median_pct']:.2f} % / {r['ours_p95_pct']:.2f} %"
         naive = f"{r['projected_median_pct']:.2f} % / {r['projected_p95_pct']:.2f} %"
         lines.append(f"| {shape} | {r['poses']} | {ours} | {naive} |")
+    lines += [
+        "",
+        "| visits | healing day median / p90 abs error | 90 % interval coverage |",
+        "|---:|---:|---:|",
+    ]
+    for visits, r in result.get("healing", {}).items():
+        cov = (
+            "-" if r["interval_coverage_90"] is None else f"{100 * r['interval_coverage_90']:.1f} %"
+        )
+        err = f"{r['median_abs_error_days']:.1f} / {r['p90_abs_error_days']:.1f} days"
+        lines.append(f"| {visits} | {err} | {cov} |")
     return "\n".join(lines)

@@ -36,3 +36,53 @@ def segment(
     tmp.replace(out_mask)
     h, w = mask.shape
     print(json.dumps({"width": w, "height": h, "wound_pixels": int(mask.sum())}))
+
+
+@app.command()
+def report(
+    photos: Annotated[list[Path], typer.Argument(help="photo i is camera i's view")],
+    rig: Annotated[Path, typer.Option(help="RIG.json")],
+    distance_mm: Annotated[float, typer.Option(help="the laser distance of this visit, mm")],
+    out_json: Annotated[Path, typer.Option(help="the measurements")],
+    out_image: Annotated[Path, typer.Option(help="the rendered report (PNG)")],
+    mask: Annotated[
+        Path | None, typer.Option(help="camera 1's wound mask (default: segment)")
+    ] = None,
+    history: Annotated[
+        Path | None, typer.Option(help="earlier visits: JSON [[day, mm2], ...]")
+    ] = None,
+    day: Annotated[float, typer.Option(help="this visit's day (since the first visit)")] = 0.0,
+) -> None:
+    """Measure a visit's wound in 3-D, grade it, put it in its history; JSON + picture."""
+    import cv2
+    import numpy as np
+
+    from shared.vision.rig import Rig
+    from shared.wound.report import analyse, render
+    from shared.wound.segment import SegmentationError, segment
+
+    views = []
+    for path in photos:
+        data = np.fromfile(str(path), dtype=np.uint8) if path.is_file() else None
+        image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None else None
+        if image is None:
+            raise SegmentationError(f"cannot read image {path}")
+        views.append(np.asarray(image, np.uint8))
+    if mask is not None:
+        m = cv2.imread(str(mask), cv2.IMREAD_GRAYSCALE) if mask.is_file() else None
+        if m is None or m.shape != views[0].shape[:2]:
+            raise SegmentationError(f"cannot read mask {mask} of the first photo's size")
+        wound = np.asarray(m > 0)
+    else:
+        wound = segment(views[0])
+    past: list[tuple[float, float]] = []
+    if history is not None:
+        try:
+            past = [(float(d), float(a)) for d, a in json.loads(history.read_text())]
+        except (OSError, ValueError, TypeError) as exc:
+            raise SegmentationError(f"cannot read history {history}: {exc}") from None
+    result = analyse(Rig.load(rig), views, wound, distance_mm, past, day)
+    out_json.write_text(json.dumps(result, indent=2) + "\n")
+    if not cv2.imwrite(str(out_image), render(views[0], wound, result)):
+        raise SegmentationError(f"cannot write {out_image}")
+    print(json.dumps({"area_mm2": result["area_mm2"], "progress": result["progress"]}))

@@ -1,0 +1,117 @@
+"""One visit's wound report: the measurements as JSON and a rendered picture (the photograph
+with the wound outline and tissue colours, beside the area trend with its fitted decay)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.vision.rig import Rig
+from shared.wound import colour
+from shared.wound.area import measure_wound
+from shared.wound.progress import progress
+
+#: Overlay colours (BGR) of the tissue classes.
+TISSUE_BGR = {
+    colour.GRANULATION: (60, 60, 230),
+    colour.SLOUGH: (60, 220, 230),
+    colour.NECROSIS: (40, 40, 40),
+    colour.OTHER: (200, 200, 200),
+}
+TISSUE_NAMES = {colour.GRANULATION: "granulation", colour.SLOUGH: "slough",
+                colour.NECROSIS: "necrosis", colour.OTHER: "other"}  # fmt: skip
+
+
+def analyse(
+    rig: Rig,
+    photos: Sequence[NDArray[np.uint8]],
+    mask: NDArray[np.bool_],
+    distance_mm: float,
+    history: Sequence[tuple[float, float]] = (),
+    day: float = 0.0,
+) -> dict[str, Any]:
+    """Measure the wound (``mask`` in camera 1's photograph) and put it in its history.
+
+    ``history`` holds earlier visits as (day, area mm^2); ``day`` is this visit's.
+    """
+    geometry = measure_wound(rig, photos, mask, distance_mm)
+    cam = rig.cameras[0]
+    px_per_mm = float(np.sqrt(cam.camera_matrix[0, 0] * cam.camera_matrix[1, 1])) / distance_mm
+    tissue = colour.tissue_classes(photos[0], mask)
+    counts = {TISSUE_NAMES[k]: int((tissue == k).sum()) for k in TISSUE_NAMES}
+    total = max(sum(counts.values()), 1)
+    redness = colour.infection_grade(photos[0], mask, px_per_mm)
+    visits = [*history, (day, geometry.area_mm2)]
+    trend = (
+        progress([v[0] for v in visits], [v[1] for v in visits]).to_json()
+        if len(visits) >= 2
+        else None
+    )
+    return {
+        "day": day,
+        "area_mm2": geometry.area_mm2,
+        "projected_area_mm2": geometry.projected_area_mm2,
+        "length_mm": geometry.length_mm,
+        "width_mm": geometry.width_mm,
+        "perimeter_mm": geometry.perimeter_mm,
+        "tissue_fractions": {k: v / total for k, v in counts.items()},
+        "redness": {
+            "delta_a": redness.delta_a,
+            "grade": redness.grade,
+            "erythema_index": redness.erythema_index,
+        },  # fmt: skip
+        "progress": trend,
+        "history": [{"day": d, "area_mm2": a} for d, a in visits],
+    }
+
+
+def render(
+    photo: NDArray[np.uint8], mask: NDArray[np.bool_], result: dict[str, Any]
+) -> NDArray[np.uint8]:
+    """The photograph with tissue overlay and outline, beside the area trend plot."""
+    tissue = colour.tissue_classes(photo, mask)
+    shown = photo.copy()
+    for k, bgr in TISSUE_BGR.items():
+        sel = tissue == k
+        shown[sel] = (0.55 * shown[sel] + 0.45 * np.array(bgr)).astype(np.uint8)
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(shown, contours, -1, (255, 255, 255), 1, cv2.LINE_AA)
+    text = f"area {result['area_mm2']:.0f} mm2  redness grade {result['redness']['grade']}"
+    cv2.putText(
+        shown, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA
+    )
+    return np.hstack([shown, _trend(result, photo.shape[0])])
+
+
+def _trend(result: dict[str, Any], height: int, width: int = 360) -> NDArray[np.uint8]:
+    panel = np.full((height, width, 3), 255, np.uint8)
+    visits = result["history"]
+    days = np.array([v["day"] for v in visits], np.float64)
+    areas = np.array([v["area_mm2"] for v in visits], np.float64)
+    trend = result.get("progress") or {}
+    horizon = max(float(days.max()), float(trend.get("healing_day") or 0.0), 1.0) * 1.05
+    top = float(areas.max()) * 1.1
+    x0, y0, x1, y1 = 40, height - 30, width - 10, 20
+
+    def at(d: float, a: float) -> tuple[int, int]:
+        return int(x0 + (x1 - x0) * d / horizon), int(y0 - (y0 - y1) * a / top)
+
+    cv2.line(panel, (x0, y0), (x1, y0), (0, 0, 0), 1)
+    cv2.line(panel, (x0, y0), (x0, y1), (0, 0, 0), 1)
+    k = trend.get("decay_per_day")
+    if k:
+        fit_t = np.linspace(0, horizon, 60)
+        log_a0 = np.log(areas[0]) if len(areas) < 2 else np.polyfit(days, np.log(areas), 1)[1]
+        pts = np.array([at(t, float(np.exp(log_a0 - k * t))) for t in fit_t], np.int32)
+        cv2.polylines(panel, [pts.reshape(-1, 1, 2)], False, (200, 120, 0), 1, cv2.LINE_AA)
+    for d, a in zip(days, areas, strict=True):
+        cv2.circle(panel, at(float(d), float(a)), 4, (0, 0, 200), -1, cv2.LINE_AA)
+    label = "area mm2 vs day"
+    if trend.get("healing_day") is not None:
+        label += f"; healed ~day {trend['healing_day']:.0f}"
+    cv2.putText(panel, label, (x0, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    return panel

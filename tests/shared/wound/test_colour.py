@@ -1,0 +1,66 @@
+"""Colour analysis on the simulated photograph (tissue truth known): tissue classes agree
+with the truth, normal skin grades 0, added periwound erythema raises the grade."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from shared.sim.scene import PHOTO, Patient, capture
+from shared.wound.colour import (
+    ColourError,
+    infection_grade,
+    tissue_classes,
+    white_balance,
+)
+
+
+@pytest.fixture(scope="module")
+def view():  # type: ignore[no-untyped-def]
+    return capture(Patient(distance_mm=300.0), exposure=PHOTO, seed=4).views[0]
+
+
+def test_tissue_classes_match_the_truth(view) -> None:  # type: ignore[no-untyped-def]
+    got = tissue_classes(view.image, view.wound_mask)
+    inside = view.wound_mask
+    # Sim labels: 1 granulation, 2 slough, 3 necrosis (the same numbering).
+    agree = np.mean(got[inside] == view.tissue[inside])
+    assert agree > 0.9
+    for label in (1, 2, 3):
+        assert np.any(got[inside] == label)
+
+
+def test_redness_grade(view) -> None:  # type: ignore[no-untyped-def]
+    px_per_mm = 900.0 / 300.0
+    normal = infection_grade(view.image, view.wound_mask, px_per_mm)
+    assert normal.grade == 0 and abs(normal.delta_a) < 3
+    # Erythema: redden the skin within ~6 mm of the wound.
+    dist = cv2.distanceTransform((~view.wound_mask).astype(np.uint8), cv2.DIST_L2, 5)
+    red = view.image.astype(np.float64)
+    zone = (dist > 0) & (dist < 6 * px_per_mm)
+    red[zone, 1] *= 0.8
+    red[zone, 0] *= 0.85
+    inflamed = infection_grade(np.clip(red, 0, 255).astype(np.uint8), view.wound_mask, px_per_mm)
+    assert inflamed.grade >= 2 and inflamed.erythema_index > normal.erythema_index
+
+
+def test_white_balance_neutralises_a_cast(view) -> None:  # type: ignore[no-untyped-def]
+    card = np.zeros(view.image.shape[:2], bool)
+    card[10:40, 10:40] = True
+    image = view.image.copy()
+    image[card] = (200, 200, 200)
+    cast = np.clip(image * np.array([0.8, 1.0, 1.15]), 0, 255).astype(np.uint8)
+    fixed = white_balance(cast, card)
+    assert np.ptp(fixed[card].mean(axis=0)) < 2
+    with pytest.raises(ColourError, match="non-empty"):
+        white_balance(cast, np.zeros_like(card))
+
+
+def test_bad_input(view) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ColourError, match="empty"):
+        tissue_classes(view.image, np.zeros(view.image.shape[:2], bool))
+    with pytest.raises(ColourError, match="BGR"):
+        tissue_classes(view.image[..., 0], view.wound_mask)
+    with pytest.raises(ColourError, match="positive"):
+        infection_grade(view.image, view.wound_mask, 0.0)
