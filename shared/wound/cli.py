@@ -52,6 +52,7 @@ def report(
         Path | None, typer.Option(help="earlier visits: JSON [[day, mm2], ...]")
     ] = None,
     day: Annotated[float, typer.Option(help="this visit's day (since the first visit)")] = 0.0,
+    previous: Annotated[Path | None, typer.Option(help="the last visit's report JSON")] = None,
 ) -> None:
     """Measure a visit's wound in 3-D, grade it, put it in its history; JSON + picture."""
     import cv2
@@ -81,7 +82,14 @@ def report(
             past = [(float(d), float(a)) for d, a in json.loads(history.read_text())]
         except (OSError, ValueError, TypeError) as exc:
             raise SegmentationError(f"cannot read history {history}: {exc}") from None
-    result = analyse(Rig.load(rig), views, wound, distance_mm, past, day)
+    before = None
+    if previous is not None:
+        try:
+            before = json.loads(previous.read_text())
+            float(before["redness"]["delta_a"])
+        except (OSError, ValueError, TypeError, KeyError) as exc:
+            raise SegmentationError(f"cannot read the previous report {previous}: {exc}") from None
+    result = analyse(Rig.load(rig), views, wound, distance_mm, past, day, before)
     out_json.write_text(json.dumps(result, indent=2) + "\n")
     if not cv2.imwrite(str(out_image), render(views[0], wound, result)):
         raise SegmentationError(f"cannot write {out_image}")

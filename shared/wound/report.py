@@ -33,10 +33,13 @@ def analyse(
     distance_mm: float,
     history: Sequence[tuple[float, float]] = (),
     day: float = 0.0,
+    previous: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Measure the wound (``mask`` in camera 1's photograph) and put it in its history.
 
-    ``history`` holds earlier visits as (day, area mm^2); ``day`` is this visit's.
+    ``history`` holds earlier visits as (day, area mm^2); ``day`` is this visit's;
+    ``previous`` is the last visit's result (this function's output), for the change of each
+    tissue class (fractions and mm^2) and of the redness.
     """
     geometry = measure_wound(rig, photos, mask, distance_mm)
     cam = rig.cameras[0]
@@ -51,6 +54,20 @@ def analyse(
         if len(visits) >= 2
         else None
     )
+    fractions = {k: v / total for k, v in counts.items()}
+    changes = None
+    if previous is not None:
+        before = previous.get("tissue_fractions", {})
+        changes = {
+            "tissue_fraction": {k: fractions[k] - float(before.get(k, 0.0)) for k in fractions},
+            "tissue_mm2": {
+                k: fractions[k] * geometry.area_mm2
+                - float(before.get(k, 0.0)) * float(previous.get("area_mm2", 0.0))
+                for k in fractions
+            },
+            "redness_delta_a": redness.delta_a - float(previous["redness"]["delta_a"]),
+            "infection_grade": redness.grade - int(previous["redness"]["grade"]),
+        }
     return {
         "day": day,
         "area_mm2": geometry.area_mm2,
@@ -58,13 +75,14 @@ def analyse(
         "length_mm": geometry.length_mm,
         "width_mm": geometry.width_mm,
         "perimeter_mm": geometry.perimeter_mm,
-        "tissue_fractions": {k: v / total for k, v in counts.items()},
+        "tissue_fractions": fractions,
         "redness": {
             "delta_a": redness.delta_a,
             "grade": redness.grade,
             "erythema_index": redness.erythema_index,
         },  # fmt: skip
         "progress": trend,
+        "changes_since_previous": changes,
         "history": [{"day": d, "area_mm2": a} for d, a in visits],
     }
 

@@ -35,6 +35,17 @@ def test_report_cli(tmp_path: Path) -> None:
     assert result["redness"]["grade"] == 0
     assert result["progress"]["par_pct"] > 0 and result["progress"]["healing_day"] > 28
     assert len(result["history"]) == 3
+    # The next visit, compared with this one.
+    again = run_telemed(
+        "wound", "report", *[str(views / f"view-{i}.png") for i in range(1, 5)],
+        "--rig", str(tmp_path / "rig.json"), "--distance-mm", str(truth["distance_mm"]),
+        "--mask", str(views / "mask-1.png"), "--previous", str(out_json), "--day", "35",
+        "--out-json", str(tmp_path / "r2.json"), "--out-image", str(tmp_path / "r2.png"),
+    )  # fmt: skip
+    assert again.returncode == 0, again.stderr
+    changes = json.loads((tmp_path / "r2.json").read_text())["changes_since_previous"]
+    assert abs(sum(changes["tissue_fraction"].values())) < 1e-9  # the same wound again
+    assert changes["infection_grade"] == 0
     picture = cv2.imread(str(out_png))
     assert picture is not None and picture.shape[1] > 640
     bad = run_telemed(
