@@ -144,6 +144,44 @@ def healing_series(trials: int, seed: int) -> dict[str, Any]:
     return out
 
 
+DFU_CLASSES = {1: "fibrin", 2: "granulation", 3: "callus"}
+#: Our colour classes for DFUTissue's labels: fibrin is the yellow slough, callus is neither.
+DFU_TO_OURS = {1: "slough", 2: "granulation", 3: "other"}
+
+
+def tissue_agreement(root: Path) -> dict[str, Any]:
+    """Our colour tissue classes against DFUTissue's per-pixel labels (fibrin, granulation,
+    callus) on all its labelled pixels: per-label share of each of our classes."""
+    from shared.wound.colour import GRANULATION, NECROSIS, OTHER, SLOUGH, tissue_classes
+
+    names = {GRANULATION: "granulation", SLOUGH: "slough", NECROSIS: "necrosis", OTHER: "other"}
+    confusion = {label: dict.fromkeys(names.values(), 0) for label in DFU_CLASSES.values()}
+    images = 0
+    for ann in sorted((root / "Original" / "Annotations").glob("*/*.png")):
+        image = cv2.imread(str(ann).replace("Annotations", "Images"), cv2.IMREAD_COLOR)
+        labels = cv2.imread(str(ann), cv2.IMREAD_UNCHANGED)
+        if image is None or labels is None or labels.shape != image.shape[:2] or not labels.any():
+            continue
+        images += 1
+        ours = tissue_classes(np.asarray(image, np.uint8), np.asarray(labels > 0))
+        for value, label in DFU_CLASSES.items():
+            sel = labels == value
+            for k, name in names.items():
+                confusion[label][name] += int((ours[sel] == k).sum())
+    share = {
+        label: {k: round(v / max(sum(row.values()), 1), 3) for k, v in row.items()}
+        for label, row in confusion.items()
+    }
+    total = sum(sum(row.values()) for row in confusion.values())
+    agree = sum(confusion[label][DFU_TO_OURS[v]] for v, label in DFU_CLASSES.items())
+    return {
+        "images": images,
+        "pixels": total,
+        "agreement": round(agree / max(total, 1), 3),
+        "share": share,
+    }
+
+
 def run(data: Path, out: Path, area_count: int = 12) -> None:
     cv2.setNumThreads(1)
     split = json.loads((MODEL.parent / "split.json").read_text())
@@ -167,6 +205,7 @@ def run(data: Path, out: Path, area_count: int = 12) -> None:
         "training_log": json.loads((MODEL.parent / "train-log.json").read_text())[-1],
         "area": area_poses(area_count, seed=2026),
         "healing": healing_series(2000, seed=2026),
+        "tissue_dfutissue": tissue_agreement(data / "dfutissue"),
     }
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
@@ -205,4 +244,17 @@ def table(result: dict[str, Any]) -> str:
         )
         err = f"{r['median_abs_error_days']:.1f} / {r['p90_abs_error_days']:.1f} days"
         lines.append(f"| {visits} | {err} | {cov} |")
+    tissue = result.get("tissue_dfutissue")
+    if tissue:
+        head = (
+            f"Tissue classes vs DFUTissue ({tissue['images']} images, "
+            f"{tissue['pixels']} labelled px; agreement {100 * tissue['agreement']:.1f} %):"
+        )
+        lines += ["", head, "", "| label | granulation | slough | necrosis | other |"]
+        lines.append("|---|---:|---:|---:|---:|")
+        for label, row in tissue["share"].items():
+            cells = " | ".join(
+                f"{100 * row[k]:.1f} %" for k in ("granulation", "slough", "necrosis", "other")
+            )
+            lines.append(f"| {label} | {cells} |")
     return "\n".join(lines)
