@@ -4,16 +4,15 @@ Quality: every clip in ``../shared/data/video`` is cut into fields (field j from
 frame j, top field first), de-interlaced, and compared with the progressive frames:
 Y-PSNR over the interpolated rows only (the kept rows are exact for every method), and SSIM
 (Gaussian 11x11, sigma 1.5, on the whole frame). Speed: output luma Mpx/s on 1920x1080 (the
-first frames of each clip scaled up), one thread each (numba and OpenCV set to one thread;
-FFmpeg filter graph with ``threads=1``, its time including PyAV's frame conversions), best
-of three runs after a warm-up, on each clip (the speed of motion-adaptive filters depends on
-how much of the picture moves).
+first frames of each clip scaled up), one thread each (our numba kernels are serial,
+OpenCV set to one thread; FFmpeg filter graph with ``threads=1``, its time including PyAV's
+frame conversions), best of three runs after a warm-up, on each clip (the speed of
+motion-adaptive filters depends on how much of the picture moves).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable
 from datetime import UTC, datetime
@@ -123,7 +122,6 @@ def mpx_per_s(run: Callable[[Frames], Frames], frames: Frames, repeat: int = 3) 
 
 def run(clips: list[Path], speed_frames: int, out: Path) -> None:
     cv2.setNumThreads(1)
-    os.environ.setdefault("NUMBA_NUM_THREADS", "1")
     methods = runners()
     quality: dict[str, dict[str, dict[str, float]]] = {}
     for clip in clips:

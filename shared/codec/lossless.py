@@ -190,6 +190,13 @@ def _planes(
     return [(image.astype(np.int32), 65535 if mode == 1 else 255)]
 
 
+def _plane_maxvals(mode: int, options: LosslessOptions) -> list[int]:
+    """Largest sample of each coded plane (RCT chroma carries an offset of 255)."""
+    if mode == 2:
+        return [255, 510, 510] if options.colour_transform else [255, 255, 255]
+    return [65535 if mode == 1 else 255]
+
+
 def encode(
     image: NDArray[np.generic],
     roi: NDArray[np.bool_] | tuple[int, int, int, int] | None = None,
@@ -379,15 +386,10 @@ def decode(data: bytes, max_pixels: int = MAX_PIXELS) -> Decoded:
     expected = 3 if kind_name == "rgb" else 1
     if n_planes != expected:
         raise CodecError(f"{n_planes} planes for a {kind_name} image (need {expected})")
-    template = _planes(
-        np.zeros((1, 1, 3) if expected == 3 else (1, 1), np.uint8 if bits == 8 else np.uint16),
-        mode,
-        options,
-    )
     mask_u8 = mask.astype(np.uint8)
     side = np.zeros((h, w), np.uint8)
     decoded = []
-    for i, (_, maxval) in enumerate(template):
+    for i, maxval in enumerate(_plane_maxvals(mode, options)):
         (kind_of_plane,) = rd.unpack(">B", f"plane {i}'s kind")
         if kind_of_plane & ~(PLANE_PACKED | PLANE_MED):
             raise CodecError(f"unknown kind {kind_of_plane} of plane {i}")

@@ -103,20 +103,6 @@ def encode_bit(  # pragma: no cover - compiled
         st[0] = (low & 0x00FFFFFF) << 8
 
 
-@numba.njit(cache=True, inline="always")
-def encode_direct(
-    st: NDArray[np.int64], out: NDArray[np.uint8], value: int, nbits: int
-) -> None:  # pragma: no cover
-    """``nbits`` equiprobable bits of ``value``, most significant first."""
-    for k in range(nbits - 1, -1, -1):
-        st[1] >>= 1
-        if (value >> k) & 1:
-            st[0] += st[1]
-        while st[1] < _TOP:
-            st[1] <<= 8
-            _shift_low(st, out)
-
-
 @numba.njit(cache=True)
 def finish(st: NDArray[np.int64], out: NDArray[np.uint8]) -> int:  # pragma: no cover
     """Flush the encoder; returns the number of bytes written."""
@@ -178,21 +164,3 @@ def decode_bit(  # pragma: no cover - compiled
             st[3] += 1
         st[0] = ((st[0] << 8) | byte) & 0xFFFFFFFF
     return bit
-
-
-@numba.njit(cache=True, inline="always")
-def decode_direct(
-    st: NDArray[np.int64], data: NDArray[np.uint8], nbits: int
-) -> int:  # pragma: no cover
-    value = 0
-    for _ in range(nbits):
-        st[1] >>= 1
-        bit = 0
-        if st[0] >= st[1]:
-            st[0] -= st[1]
-            bit = 1
-        value = (value << 1) | bit
-        while st[1] < _TOP:
-            st[1] <<= 8
-            st[0] = ((st[0] << 8) | _next_byte(st, data)) & 0xFFFFFFFF
-    return value

@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.vision.calibration import UNDISTORT_CRITERIA
+from shared.vision.calibration import pixel_rays
 
 Texture = Callable[[NDArray[np.float64], NDArray[np.float64]], NDArray[np.float64]]
 F64 = NDArray[np.float64]
@@ -83,11 +83,7 @@ class Camera:
 
 def _camera_rays(k: F64, dist: F64, pixels: F64) -> F64:
     """Camera-frame unit directions (N, 3) through (N, 2) distorted pixels."""
-    norm = cv2.undistortPoints(
-        np.asarray(pixels, np.float64).reshape(-1, 1, 2), k, dist, criteria=UNDISTORT_CRITERIA
-    ).reshape(-1, 2)
-    cam = np.concatenate([norm, np.ones((len(norm), 1))], axis=1)
-    return np.asarray(cam / np.linalg.norm(cam, axis=1, keepdims=True), np.float64)
+    return pixel_rays(k, dist, np.eye(3), pixels)
 
 
 @functools.lru_cache(maxsize=4)
@@ -193,7 +189,6 @@ class Render:
     image: F64
     u: F64
     v: F64
-    extra: dict[str, F64] = field(default_factory=dict)
 
 
 def render(

@@ -11,7 +11,7 @@ Tissue labels: 0 skin, 1 granulation (red), 2 slough (yellow), 3 necrosis (dark)
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -209,7 +209,7 @@ PHOTO = Exposure()
 MEASUREMENT = Exposure(gain=0.1, laser=0.85, ambient=0.005)
 
 
-def _spot(patient: Patient, rig: CrossRig, surface: Surface) -> tuple[float, tuple[float, float]]:
+def _spot(rig: CrossRig, surface: Surface) -> tuple[float, tuple[float, float]]:
     s, u, v = surface.intersect(np.zeros(3), rig.beam[None])
     if np.isnan(s[0]):
         raise ValueError("the laser misses the skin")
@@ -238,13 +238,13 @@ def capture(
     exposure = exposure or MEASUREMENT
     rng = np.random.default_rng(seed)
     times = (time_s, time_s + field_interval_s) if interlaced else (time_s,)
-    distance, spot_uv = _spot(patient, rig, patient.surface(time_s))
+    distance, spot_uv = _spot(rig, patient.surface(time_s))
     views = []
     for cam in rig_cameras(rig):
         fields = []
         for t in times:
             surface = patient.surface(t)
-            _, uv = _spot(patient, rig, surface)
+            _, uv = _spot(rig, surface)
 
             def light(u: F64, v: F64, uv: tuple[float, float] = uv) -> F64:
                 out = exposure.gain * patient.colour(u, v)
@@ -272,8 +272,3 @@ def capture(
             spot_px = np.full(2, np.nan)
         views.append(View(image, spot_px, tissue > SKIN, tissue))
     return Capture(views, distance, patient.wound.area_mm2)
-
-
-def moved(patient: Patient, **changes: object) -> Patient:
-    """A copy of ``patient`` with fields changed (a convenience for pose sweeps)."""
-    return replace(patient, **changes)  # type: ignore[arg-type]

@@ -307,6 +307,23 @@ def calibrate_images(
     return calibrate_points(obj, img, size, names)
 
 
+def pixel_rays(
+    camera_matrix: ArrayLike, dist_coeffs: ArrayLike, rotation: ArrayLike, pixels: ArrayLike
+) -> NDArray[np.float64]:
+    """Unit world directions (N, 3) of the rays through (N, 2) distorted pixels.
+
+    Undistortion is iterated to convergence (:data:`UNDISTORT_CRITERIA`); ``rotation`` is
+    the camera's R (world to camera), so directions come out in the world frame.
+    """
+    k = np.asarray(camera_matrix, np.float64).reshape(3, 3)
+    d = np.asarray(dist_coeffs, np.float64).ravel()
+    r = np.asarray(rotation, np.float64).reshape(3, 3)
+    uv = np.asarray(pixels, np.float64).reshape(-1, 1, 2)
+    xn = cv2.undistortPoints(uv, k, d, criteria=UNDISTORT_CRITERIA).reshape(-1, 2)
+    cam = np.concatenate([xn, np.ones((len(xn), 1))], axis=1) @ r  # R^T applied to each row
+    return np.asarray(cam / np.linalg.norm(cam, axis=1, keepdims=True), np.float64)
+
+
 def pixel_ray(
     camera_matrix: ArrayLike,
     dist_coeffs: ArrayLike,
@@ -318,14 +335,10 @@ def pixel_ray(
 
     ``pixel`` is (x, y) in the distorted image, e.g. the laser spot's sub-pixel centroid.
     """
-    k = np.asarray(camera_matrix, np.float64).reshape(3, 3)
-    d = np.asarray(dist_coeffs, np.float64).ravel()
     r = np.asarray(rotation, np.float64).reshape(3, 3)
     t = np.asarray(translation, np.float64).reshape(3)
-    uv = np.asarray(pixel, np.float64).reshape(1, 1, 2)
-    xn = cv2.undistortPoints(uv, k, d, criteria=UNDISTORT_CRITERIA).reshape(2)
-    direction = r.T @ np.array([xn[0], xn[1], 1.0])
-    return -r.T @ t, direction / np.linalg.norm(direction)
+    direction = pixel_rays(camera_matrix, dist_coeffs, r, pixel)[0]
+    return -r.T @ t, direction
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.errors import InputError
+from shared.vision.calibration import pixel_rays
 from shared.vision.rig import Rig, RigCamera
 
 F64 = NDArray[np.float64]
@@ -58,16 +59,7 @@ def _camera_centre(cam: RigCamera) -> F64:
 
 def _rays(cam: RigCamera, pixels: F64) -> F64:
     """Unit rig-frame directions through (N, 2) pixels of ``cam``."""
-    from shared.vision.calibration import UNDISTORT_CRITERIA
-
-    norm = cv2.undistortPoints(
-        pixels.reshape(-1, 1, 2).astype(np.float64),
-        cam.camera_matrix,
-        cam.dist_coeffs,
-        criteria=UNDISTORT_CRITERIA,
-    ).reshape(-1, 2)
-    d = np.concatenate([norm, np.ones((len(norm), 1))], axis=1) @ cam.rotation
-    return np.asarray(d / np.linalg.norm(d, axis=1, keepdims=True), np.float64)
+    return pixel_rays(cam.camera_matrix, cam.dist_coeffs, cam.rotation, pixels)
 
 
 def _project(cam: RigCamera, points: F64) -> F64:
