@@ -1,0 +1,250 @@
+"""SRTP and SRTCP (RFC 3711) through libsrtp (pylibsrtp), keyed from the device key.
+
+The seed's "pre-authentication with authorization-key pre-distribution", made concrete:
+
+- every robot is enrolled with a 32-byte **device key** ``K`` (the server keeps a copy);
+- a session starts with a fresh random 8-byte **salt**; the SRTP master key and salt of
+  ``(salt, epoch, direction)`` are ``HKDF-SHA256(K, salt, "telemed/srtp/v1" | profile |
+  direction | epoch)``; the three SSRCs of the session (media, RTX, FEC) are derived the same
+  way, so a packet of any other SSRC is refused before decryption;
+- the **key id** ``salt | epoch`` (10 bytes) travels in the clear in every SRTP packet as a
+  one-byte RTP header extension (:data:`KEY_ID_EXTENSION`), covered by the packet's
+  authentication tag; a receiver derives the keys of a key id it has not seen, and a packet
+  that fails authentication never changes its state;
+- the sender **rekeys** by moving to the next epoch on a schedule; a reconnect starts a new
+  salt. Nothing needs a handshake, so a robot that changes access point (a new address)
+  carries on: its packets still authenticate, and the receiver answers the new address.
+
+SRTCP packets carry no header extension; they are tried against the newest key ids known.
+The default profile is AES-128-GCM (RFC 7714); AES_CM_128_HMAC_SHA1_80 is offered for
+receivers that know only that (FFmpeg).
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from collections import Counter, OrderedDict
+from dataclasses import dataclass
+
+import pylibsrtp
+from cryptography.hazmat.primitives import hashes
+from cryptography.hazmat.primitives.kdf.hkdf import HKDF
+
+from shared.protocol.errors import MalformedPacket
+from shared.protocol.rtp import peek_header
+
+#: The RTP header extension id (RFC 8285 one-byte form) of the key id.
+KEY_ID_EXTENSION = 1
+KEY_ID_SIZE = 10
+DEVICE_KEY_SIZE = 32
+
+PROFILES = {
+    "aes-128-gcm": (pylibsrtp.Policy.SRTP_PROFILE_AEAD_AES_128_GCM, 16, 12),
+    "aes-cm-128-hmac-sha1-80": (pylibsrtp.Policy.SRTP_PROFILE_AES128_CM_SHA1_80, 16, 14),
+}
+#: Directions: media from the robot ("sender") and feedback from the server ("receiver").
+SENDER, RECEIVER = "sender", "receiver"
+
+_ERRORS = {
+    "authentication failure": "srtp-auth",
+    "replay check failed (bad index)": "srtp-replay",
+    "replay check failed (index too old)": "srtp-replay",
+    "packet index is too old to consider": "srtp-replay",
+}
+
+
+def _hkdf(device_key: bytes, salt: bytes, info: bytes, size: int) -> bytes:
+    return HKDF(algorithm=hashes.SHA256(), length=size, salt=salt, info=info).derive(device_key)
+
+
+def check_device_key(device_key: bytes) -> bytes:
+    """The device key, checked for length."""
+    if len(device_key) != DEVICE_KEY_SIZE:
+        raise ValueError(f"a device key is {DEVICE_KEY_SIZE} bytes, this one {len(device_key)}")
+    return device_key
+
+
+@dataclass(frozen=True, slots=True)
+class SessionSsrcs:
+    """The SSRCs of one session, derived from the device key and the salt."""
+
+    media: int
+    rtx: int
+    fec: int
+    feedback: int
+
+
+def session_ssrcs(device_key: bytes, salt: bytes) -> SessionSsrcs:
+    """SSRCs (media, RTX, FEC, the receiver's feedback) of the session of ``salt``."""
+    raw = _hkdf(device_key, salt, b"telemed/ssrc/v1", 16)
+    return SessionSsrcs(*struct.unpack("!IIII", raw))
+
+
+def master_key(device_key: bytes, salt: bytes, epoch: int, direction: str, profile: str) -> bytes:
+    """SRTP master key || master salt for one key id and direction."""
+    _, key_len, salt_len = PROFILES[profile]
+    info = f"telemed/srtp/v1/{profile}/{direction}/".encode() + struct.pack("!H", epoch)
+    return _hkdf(device_key, salt, info, key_len + salt_len)
+
+
+def key_id(salt: bytes, epoch: int) -> bytes:
+    """The 10-byte key id carried in :data:`KEY_ID_EXTENSION`."""
+    return salt + struct.pack("!H", epoch & 0xFFFF)
+
+
+def split_key_id(value: bytes) -> tuple[bytes, int]:
+    """(salt, epoch) of a key id."""
+    if len(value) != KEY_ID_SIZE:
+        raise MalformedPacket("srtp-key-id", f"key id of {len(value)} bytes, expected 10")
+    return value[:8], struct.unpack("!H", value[8:])[0]
+
+
+def _session(material: bytes, profile: str, inbound: bool) -> pylibsrtp.Session:
+    policy = pylibsrtp.Policy(
+        key=material,
+        ssrc_type=pylibsrtp.Policy.SSRC_ANY_INBOUND
+        if inbound
+        else pylibsrtp.Policy.SSRC_ANY_OUTBOUND,
+        srtp_profile=PROFILES[profile][0],
+    )
+    policy.window_size = 1024
+    return pylibsrtp.Session(policy)
+
+
+def _reason(exc: pylibsrtp.Error) -> str:
+    return _ERRORS.get(str(exc), "srtp-error")
+
+
+class SrtpEndpoint:
+    """Protects what one side sends and checks what it receives.
+
+    Parameters
+    ----------
+    device_key : bytes
+        The 32-byte pre-shared device key.
+    direction : str
+        :data:`SENDER` (the robot: it picks the salt and epochs) or :data:`RECEIVER`.
+    profile : str
+        A key of :data:`PROFILES`.
+    salt : bytes, optional
+        The sender's session salt (random when omitted).
+
+    Attributes
+    ----------
+    dropped : collections.Counter
+        Refused packets by reason (``srtp-auth``, ``srtp-replay``, ``srtp-key-id`` ...).
+    """
+
+    def __init__(
+        self,
+        device_key: bytes,
+        direction: str,
+        profile: str = "aes-128-gcm",
+        salt: bytes | None = None,
+    ) -> None:
+        if profile not in PROFILES:
+            raise ValueError(f"unknown SRTP profile {profile!r}: one of {', '.join(PROFILES)}")
+        self.device_key = check_device_key(device_key)
+        self.direction = direction
+        self.peer = RECEIVER if direction == SENDER else SENDER
+        self.profile = profile
+        self.dropped: Counter[str] = Counter()
+        self.salt: bytes | None = None
+        self.epoch = 0
+        self._out: pylibsrtp.Session | None = None
+        self._in: OrderedDict[tuple[bytes, int], pylibsrtp.Session] = OrderedDict()
+        if direction == SENDER:
+            self.rekey(salt or os.urandom(8), 0)
+
+    @property
+    def ready(self) -> bool:
+        """Whether outbound keys exist (a receiver needs one authenticated packet first)."""
+        return self._out is not None
+
+    @property
+    def current_key_id(self) -> bytes:
+        if self.salt is None:
+            raise RuntimeError("no key id yet")
+        return key_id(self.salt, self.epoch)
+
+    def rekey(self, salt: bytes, epoch: int) -> None:
+        """Switch the outbound keys to ``(salt, epoch)``."""
+        self.salt, self.epoch = salt, epoch & 0xFFFF
+        material = master_key(self.device_key, salt, self.epoch, self.direction, self.profile)
+        self._out = _session(material, self.profile, inbound=False)
+        if self.direction == SENDER:
+            self._inbound(salt, self.epoch)  # the feedback of this key id
+
+    def next_epoch(self) -> None:
+        """Scheduled rekey (sender): the next epoch of the same salt."""
+        if self.salt is None:
+            raise RuntimeError("no session salt")
+        self.rekey(self.salt, self.epoch + 1)
+
+    def _inbound(self, salt: bytes, epoch: int) -> pylibsrtp.Session:
+        ident = (salt, epoch)
+        session = self._in.get(ident)
+        if session is None:
+            material = master_key(self.device_key, salt, epoch, self.peer, self.profile)
+            session = self._in[ident] = _session(material, self.profile, inbound=True)
+            while len(self._in) > 4:
+                self._in.popitem(last=False)
+        self._in.move_to_end(ident)
+        return session
+
+    def protect(self, packet: bytes) -> bytes:
+        """SRTP-protect a serialized RTP packet (it must carry the current key id)."""
+        assert self._out is not None
+        return self._out.protect(packet)
+
+    def protect_rtcp(self, packet: bytes) -> bytes:
+        assert self._out is not None
+        return self._out.protect_rtcp(packet)
+
+    def unprotect(self, data: bytes) -> tuple[bytes, bytes, int] | None:
+        """Check and decrypt an SRTP packet.
+
+        Returns
+        -------
+        (bytes, bytes, int) or None
+            The plain RTP packet, its salt and epoch; ``None`` (counted in :attr:`dropped`)
+            when it is malformed, carries no key id, fails authentication or is a replay.
+        """
+        try:
+            _, ext = peek_header(data)
+            raw = ext.get(KEY_ID_EXTENSION)
+            if raw is None:
+                raise MalformedPacket("srtp-key-id", "SRTP packet without a key id")
+            salt, epoch = split_key_id(raw)
+        except MalformedPacket as exc:
+            self.dropped[exc.reason] += 1
+            return None
+        fresh = (salt, epoch) not in self._in
+        session = self._inbound(salt, epoch)
+        try:
+            plain = session.unprotect(data)
+        except pylibsrtp.Error as exc:
+            if fresh:
+                del self._in[(salt, epoch)]  # a forged key id must not evict real ones
+            self.dropped[_reason(exc)] += 1
+            return None
+        if self.direction == RECEIVER and (self.salt, self.epoch) != (salt, epoch):
+            self.rekey(salt, epoch)  # answer with the keys of the newest key id seen
+        return plain, salt, epoch
+
+    def unprotect_rtcp(self, data: bytes) -> bytes | None:
+        """Check and decrypt an SRTCP packet against the known key ids, newest first."""
+        if not self._in and self.salt is not None:
+            self._inbound(self.salt, self.epoch)
+        last: pylibsrtp.Error | None = None
+        for ident in reversed(list(self._in)):
+            try:
+                plain = self._in[ident].unprotect_rtcp(data)
+            except pylibsrtp.Error as exc:
+                last = exc
+                continue
+            self._in.move_to_end(ident)
+            return plain
+        self.dropped[_reason(last) if last else "srtp-no-key"] += 1
+        return None
