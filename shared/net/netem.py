@@ -10,13 +10,13 @@ pairs (RTP on PORT, RTCP on PORT+1), so feedback crosses a lossy path too.
 Named profiles model the seed's links (the figures are typical published ones, not
 measurements of a particular hospital):
 
-=========  ==========  ========  =======  =============================================
+=========  ==========  ========  =======  ==============================================
 profile    rate        one-way   jitter   loss
-=========  ==========  ========  =======  =============================================
+=========  ==========  ========  =======  ==============================================
 ``wifi``   30 Mbit/s   3 ms      2 ms     802.11 ward: 1.5 % in bursts of ~3 (GE)
-``wimax``  12 Mbit/s   25 ms     8 ms     802.16e mobile uplink: 3 % in bursts of ~4, 0.5 % reordered
+``wimax``  12 Mbit/s   25 ms     8 ms     802.16e uplink: 3 % in bursts of ~4, 0.5 % reorder
 ``epon``   1 Gbit/s    0.5 ms    0.1 ms   EPON backbone: 0.01 % random
-=========  ==========  ========  =======  =============================================
+=========  ==========  ========  =======  ==============================================
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from __future__ import annotations
 import asyncio
 import random
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 Address = tuple[str, int]
 
@@ -130,7 +130,7 @@ class Link:
 
     def __init__(self, profile: LinkProfile, seed: int | None = None) -> None:
         self.profile = profile
-        self.rng = random.Random(seed)
+        self.rng = random.Random(seed)  # noqa: S311 (a simulation, not a secret)
         self.bad = False
         self._last_step = 0.0
         self._free = 0.0  # when the bottleneck finishes its queue
@@ -192,8 +192,7 @@ class _Port(asyncio.DatagramProtocol):
         self.loop = asyncio.get_running_loop()
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.DatagramTransport)
-        self.transport = transport
+        self.transport = cast(asyncio.DatagramTransport, transport)
 
     def datagram_received(self, data: bytes, addr: Address) -> None:
         now = self.loop.time()

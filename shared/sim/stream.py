@@ -43,7 +43,7 @@ class SyntheticStream:
     _n: int = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        self._rng = random.Random(self.seed)
+        self._rng = random.Random(self.seed)  # noqa: S311 (test data)
         self._n = 0
 
     def sizes(self) -> tuple[int, int]:
