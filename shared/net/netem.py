@@ -22,6 +22,7 @@ profile    rate        one-way   jitter   loss
 from __future__ import annotations
 
 import asyncio
+import functools
 import random
 from dataclasses import dataclass
 from typing import Any, cast
@@ -242,7 +243,8 @@ class Relay:
             target = (self.target[0], self.target[1] + i)
             port = _Port(target, fwd, bwd)
             transport, _ = await loop.create_datagram_endpoint(
-                lambda p=port: p, local_addr=(self.listen[0], self.listen[1] + i)
+                functools.partial(lambda p: p, port),
+                local_addr=(self.listen[0], self.listen[1] + i),
             )
             self.ports.append(port)
             self._transports.append(transport)

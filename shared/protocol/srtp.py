@@ -237,14 +237,16 @@ class SrtpEndpoint:
         """Check and decrypt an SRTCP packet against the known key ids, newest first."""
         if not self._in and self.salt is not None:
             self._inbound(self.salt, self.epoch)
-        last: pylibsrtp.Error | None = None
+        reasons = []
         for ident in reversed(list(self._in)):
             try:
                 plain = self._in[ident].unprotect_rtcp(data)
             except pylibsrtp.Error as exc:
-                last = exc
+                reasons.append(_reason(exc))
                 continue
             self._in.move_to_end(ident)
             return plain
-        self.dropped[_reason(last) if last else "srtp-no-key"] += 1
+        # a replay under one key id is the news; the other key ids' failures are expected
+        reason = "srtp-replay" if "srtp-replay" in reasons else (reasons or ["srtp-no-key"])[0]
+        self.dropped[reason] += 1
         return None

@@ -1,0 +1,153 @@
+"""Sessions end to end in virtual time over emulated links: loss repaired by FEC and NACK,
+hostile packets dropped and counted, the stream carrying on through roaming and rekeys."""
+
+from __future__ import annotations
+
+import os
+import random
+
+import pytest
+
+from shared.net.netem import LinkProfile, bursty
+from shared.protocol.rtp import RtpPacket
+from shared.protocol.session import ReceiverConfig, ReceiverSession, SenderConfig, SenderSession
+from shared.protocol.srtp import KEY_ID_EXTENSION, SENDER, SrtpEndpoint
+from shared.protocol.sync import MediaClock, playout_offsets
+from shared.protocol.stats import ntp_from_unix
+
+from .harness import KEY, simulate
+
+DELAY = 0.02
+
+
+def test_clean_link_delivers_every_frame_intact() -> None:
+    tx, rx, frames = simulate(LinkProfile(delay=DELAY), seconds=4)
+    assert rx["frames_complete"] == tx["frames_sent"] == 120
+    assert rx["frames_corrupt"] == 0 and rx["packets_lost_after_repair"] == 0
+    assert tx["rtx_packets"] == 0 and rx["dropped"] == {}
+    assert 19.0 < rx["latency_ms_p50"] < 25.0  # the 20 ms link, through the SR clock mapping
+
+
+@pytest.mark.parametrize(
+    "link",
+    [LinkProfile(name="random-5", delay=DELAY, loss=0.05), bursty(0.05, 4, delay=DELAY)],
+    ids=lambda p: p.name,
+)
+def test_five_percent_loss_fec_and_nack_deliver_on_time(link: LinkProfile) -> None:
+    tx, rx, _ = simulate(link, seconds=20, seed=11)
+    assert rx["packets_lost_before_repair"] > 0.03 * rx["packets_expected"]
+    assert rx["packets_recovered_fec"] > 0 and rx["packets_recovered_rtx"] > 0
+    assert rx["frames_complete"] >= 0.999 * tx["frames_sent"]
+    assert rx["frames_corrupt"] == 0
+    assert tx["overhead"] <= 0.25
+
+
+def test_fec_alone_and_nack_alone_each_repair() -> None:
+    link = LinkProfile(delay=DELAY, loss=0.03)
+    tx, rx, _ = simulate(link, seconds=6, sender=SenderConfig(nack=False))
+    assert tx["rtx_packets"] == 0 and rx["packets_recovered_fec"] > 0
+    assert rx["packets_lost_after_repair"] < rx["packets_lost_before_repair"]
+    tx, rx, _ = simulate(link, seconds=6, sender=SenderConfig(fec="off"))
+    assert tx["fec_packets"] == 0 and rx["packets_recovered_rtx"] > 0
+    assert rx["frames_complete"] >= 0.99 * tx["frames_sent"]
+
+
+def test_fec_follows_the_reported_loss() -> None:
+    tx_low, _, _ = simulate(LinkProfile(delay=DELAY, loss=0.005), seconds=6)
+    tx_high, _, _ = simulate(LinkProfile(delay=DELAY, loss=0.1), seconds=6)
+    assert tx_high["loss_estimate"] > 0.05 > tx_low["loss_estimate"]
+    assert tx_high["fec_packets"] > 1.5 * tx_low["fec_packets"]
+
+
+def test_tampered_packets_are_dropped_counted_and_repaired() -> None:
+    rng = random.Random(5)
+
+    def tamper(data: bytes) -> bytes:
+        if rng.random() < 0.02:
+            b = bytearray(data)
+            b[rng.randrange(len(b))] ^= 0x40
+            return bytes(b)
+        return data
+
+    tx, rx, _ = simulate(LinkProfile(delay=DELAY), seconds=6, tamper=tamper)
+    assert rx["dropped"].get("srtp-auth", 0) > 10
+    assert rx["frames_complete"] == tx["frames_sent"] and rx["frames_corrupt"] == 0
+
+
+def test_duplicates_from_the_network_are_dropped() -> None:
+    tx, rx, _ = simulate(LinkProfile(delay=DELAY, duplicate=0.05), seconds=4)
+    assert rx["dropped"].get("srtp-replay", 0) > 20  # SRTP's replay window sees them first
+    assert rx["frames_complete"] == tx["frames_sent"]
+
+
+def test_plain_rtp_mode_dedupes_by_sequence() -> None:
+    cfg_tx, cfg_rx = SenderConfig(srtp=False), ReceiverConfig(srtp=False)
+    tx, rx, _ = simulate(LinkProfile(delay=DELAY, duplicate=0.05, loss=0.02), 4, cfg_tx, cfg_rx)
+    assert rx["duplicates"] > 20 and rx["frames_complete"] == tx["frames_sent"]
+
+
+def _pair(now: float) -> tuple[SenderSession, ReceiverSession]:
+    return SenderSession(KEY, SenderConfig(), now), ReceiverSession(KEY, ReceiverConfig(), now)
+
+
+def test_roaming_rekey_reconnect_and_strangers() -> None:
+    now = 1.8e9
+    tx, rx = _pair(now)
+    rx.on_rtcp(tx.report(now), ("10.0.0.5", 5001), now)  # before any key id: held, then used
+    for i in range(10):
+        for d in tx.send_frame(b"frame %d" % i * 100, i == 0, now):
+            rx.on_rtp(d, ("10.0.0.5", 5000), now)
+        now += 0.033
+    assert rx.peer_rtcp == ("10.0.0.5", 5001)
+    tx.config.rekey_interval = 0.0  # the next frame moves to the next epoch
+    for i in range(10, 20):  # the robot moved to another access point: a new address
+        for d in tx.send_frame(b"frame %d" % i * 100, False, now):
+            rx.on_rtp(d, ("10.0.9.7", 6000), now)
+        now += 0.033
+    assert rx.srtp is not None and rx.srtp.epoch >= 1 and rx.counts["address_changes"] == 1
+    # A packet authenticated with the device key but from an SSRC not of this session.
+    stranger = SrtpEndpoint(KEY, SENDER, salt=tx.salt)
+    p = RtpPacket(96, 1, 1, 0x1234, b"x", extensions={KEY_ID_EXTENSION: stranger.current_key_id})
+    rx.on_rtp(stranger.protect(p.serialize()), ("10.0.9.7", 6000), now)
+    # An outsider without the key, and garbage.
+    outsider = SenderSession(os.urandom(32), SenderConfig(), now)
+    for d in outsider.send_frame(b"evil" * 100, True, now):
+        rx.on_rtp(d, ("192.0.2.1", 9), now)
+    rx.on_rtp(b"\x00" * 7, ("192.0.2.1", 9), now)
+    rx.poll(now + 1)
+    # Reconnect: a new sender session (a new salt) on the same receiver.
+    tx2 = SenderSession(KEY, SenderConfig(), now)
+    for i in range(5):
+        for d in tx2.send_frame(b"again %d" % i * 100, i == 0, now):
+            rx.on_rtp(d, ("10.0.9.7", 6002), now)
+        now += 0.033
+    stats = rx.finish(now + 1)
+    assert stats["frames_complete"] == 25 and stats["frames_lost"] == 0
+    assert stats["dropped"]["unknown-ssrc"] == 1
+    assert stats["dropped"]["srtp-auth"] >= 1 and stats["dropped"]["rtp-short"] == 1
+
+
+def test_lip_sync_maps_every_stream_to_capture_time() -> None:
+    """Four cameras and the audio start at random RTP timestamps and clocks; their SRs map
+    frames captured at the same instant to the same wall-clock time."""
+    t0 = 1.8e9
+    rng = random.Random(2)
+    clocks = {}
+    for name, rate in [
+        ("cam1", 90_000),
+        ("cam2", 90_000),
+        ("cam3", 90_000),
+        ("cam4", 90_000),
+        ("audio", 48_000),
+    ]:
+        base = rng.randrange(2**32)
+        sr_at = t0 + rng.uniform(0, 2)
+        clock = MediaClock(rate)
+        clock.update(ntp_from_unix(sr_at), (base + round((sr_at - t0) * rate)) & 0xFFFFFFFF)
+        clocks[name] = (clock, base, rate)
+    capture = t0 + 5.0
+    for clock, base, rate in clocks.values():
+        ts = (base + round(5.0 * rate)) & 0xFFFFFFFF
+        assert abs((clock.capture_time(ts) or 0) - capture) < 0.0005
+    offsets = playout_offsets({"cam1": -0.05, "cam2": -0.02, "audio": -0.01})
+    assert offsets == pytest.approx({"cam1": 0.0, "cam2": 0.03, "audio": 0.04})
