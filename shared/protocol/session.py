@@ -24,7 +24,7 @@ from shared.protocol import rtcp
 from shared.protocol.errors import MalformedPacket
 from shared.protocol.jitter import Frame, JitterBuffer
 from shared.protocol.nack import NackScheduler
-from shared.protocol.payload import fragment_au, parse_fragment
+from shared.protocol.payload import fragment_au, packetize_h264, parse_fragment, split_annexb
 from shared.protocol.rtp import VIDEO_CLOCK_HZ, RtpPacket, parse_rtp, seq_delta
 from shared.protocol.rtx import SendHistory, unwrap_rtx, wrap_rtx
 from shared.protocol.srtp import (
@@ -61,6 +61,9 @@ class SessionConfig:
         SRTP on (off only for interoperability tests with plain-RTP receivers).
     profile : str
         SRTP profile.
+    payload_format : str
+        ``"au"`` (our access-unit format, :mod:`~shared.protocol.payload`) or ``"h264"``
+        (RFC 6184, for standard receivers; the sender side only: access units are Annex B).
     """
 
     payload_type: int = 96
@@ -70,6 +73,7 @@ class SessionConfig:
     mtu: int = 1200
     srtp: bool = True
     profile: str = "aes-128-gcm"
+    payload_format: str = "au"
 
     @property
     def max_payload(self) -> int:
@@ -209,7 +213,10 @@ class SenderSession:
         if key:
             self.key_frame_requested = False
         ts = self.timestamp(now)
-        payloads = fragment_au(au, self._frame, key, self.config.max_payload)
+        if self.config.payload_format == "h264":
+            payloads = packetize_h264(split_annexb(au), self.config.max_payload)
+        else:
+            payloads = fragment_au(au, self._frame, key, self.config.max_payload)
         self._frame += 1
         packets = []
         for i, payload in enumerate(payloads):

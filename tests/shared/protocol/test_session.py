@@ -12,8 +12,8 @@ from shared.net.netem import LinkProfile, bursty
 from shared.protocol.rtp import RtpPacket
 from shared.protocol.session import ReceiverConfig, ReceiverSession, SenderConfig, SenderSession
 from shared.protocol.srtp import KEY_ID_EXTENSION, SENDER, SrtpEndpoint
-from shared.protocol.sync import MediaClock, playout_offsets
 from shared.protocol.stats import ntp_from_unix
+from shared.protocol.sync import MediaClock, playout_offsets
 
 from .harness import KEY, simulate
 
