@@ -100,3 +100,21 @@ def wound(
     from benchmarks.wound import run
 
     run(data=DATA / "wound", out=out)
+
+
+@app.command("transport")
+def transport(
+    seconds: Annotated[float, typer.Option(help="seconds of streaming per point")] = 30.0,
+    mode: Annotated[list[str] | None, typer.Option(help="nack, fec, fec+nack (repeatable)")] = None,
+    point: Annotated[list[str] | None, typer.Option(help="link points (default: all)")] = None,
+    out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "transport.json",
+) -> None:
+    """Four 1080p cameras + audio through the emulator: delivery, loss, overhead, latency."""
+    from benchmarks.transport import MODES, points, run
+
+    modes = mode or list(MODES)
+    names = point or list(points())
+    bad = [m for m in modes if m not in MODES] + [p for p in names if p not in points()]
+    if bad:
+        raise typer.BadParameter(f"unknown mode or point: {', '.join(bad)}")
+    run(seconds, modes, names, out)

@@ -8,6 +8,8 @@ middle work, and so does a robot that changes access point.
 from __future__ import annotations
 
 import asyncio
+import random
+import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -17,6 +19,26 @@ from shared.protocol.session import ReceiverConfig, ReceiverSession, SenderConfi
 from shared.sim.stream import SyntheticStream
 
 Address = tuple[str, int]
+
+
+def free_udp_ports(count: int = 2, host: str = "127.0.0.1") -> int:
+    """An even port P with P .. P+count-1 all free on ``host`` (for RTP/RTCP pairs)."""
+    rng = random.SystemRandom()
+    for _ in range(200):
+        base = rng.randrange(20_000, 60_000, 2)
+        socks = []
+        try:
+            for i in range(count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind((host, base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise OSError(f"no {count} consecutive free UDP ports on {host}")
 
 
 class _Socket(asyncio.DatagramProtocol):

@@ -2,30 +2,14 @@
 
 from __future__ import annotations
 
-import random
-import socket
-
 import pytest
+
+from shared.net.endpoints import free_udp_ports
 
 
 def free_udp_pair(span: int = 12) -> int:
     """A port P with P .. P+span-1 free on 127.0.0.1 (RTP/RTCP pairs, relays beside)."""
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(20_000, 60_000, 2)
-        socks = []
-        try:
-            for i in range(span):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free UDP port range on loopback")
+    return free_udp_ports(span)
 
 
 @pytest.fixture
