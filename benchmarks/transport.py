@@ -127,10 +127,15 @@ def measure(link: LinkProfile, mode: str, seconds: float, port: int, seed: int) 
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent.parent))
 
     def spawn(role: str) -> subprocess.Popen[str]:
-        return subprocess.Popen(  # noqa: S603 (our own interpreter and module)
-            [sys.executable, "-m", "benchmarks.transport", role, json.dumps(cfg)],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        proc = subprocess.Popen(  # noqa: S603 (our own interpreter and module)
+            [sys.executable, "-m", "benchmarks.transport", role],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            text=True, env=env,
         )  # fmt: skip
+        assert proc.stdin is not None
+        proc.stdin.write(json.dumps(cfg))  # on stdin: the session key stays out of `ps`
+        proc.stdin.close()
+        return proc
 
     rx = spawn("receiver")
     em = spawn("netem")
@@ -264,4 +269,4 @@ def run(seconds: float, modes: list[str], names: list[str] | None, out: Path) ->
 
 
 if __name__ == "__main__":
-    worker(sys.argv[1], json.loads(sys.argv[2]))
+    worker(sys.argv[1], json.loads(sys.stdin.read()))

@@ -8,6 +8,7 @@ middle work, and so does a robot that changes access point.
 from __future__ import annotations
 
 import asyncio
+import logging
 import random
 import socket
 import time
@@ -19,6 +20,7 @@ from shared.protocol.session import ReceiverConfig, ReceiverSession, SenderConfi
 from shared.sim.stream import SyntheticStream
 
 Address = tuple[str, int]
+log = logging.getLogger(__name__)
 
 
 def free_udp_ports(count: int = 2, host: str = "127.0.0.1") -> int:
@@ -51,7 +53,12 @@ class _Socket(asyncio.DatagramProtocol):
         self.transport = cast(asyncio.DatagramTransport, transport)
 
     def datagram_received(self, data: bytes, addr: Address) -> None:
-        self.on_datagram(data, addr)
+        try:
+            self.on_datagram(data, addr)
+        except Exception:  # a bug must not stop the session: count it, say it once
+            self.errors += 1
+            if self.errors == 1:
+                log.exception("datagram handler failed (further failures only counted)")
 
     def error_received(self, exc: Exception) -> None:
         self.errors += 1  # e.g. ICMP port unreachable before the peer is up: keep going

@@ -92,8 +92,10 @@ class SenderConfig(SessionConfig):
         Answer NACKs with RTX.
     max_block : int
         Most media packets per FEC block (a frame is split into blocks of at most this).
-    fec_residual : float
-        Target probability that a block is beyond FEC at the estimated loss.
+    fec_residual : float, optional
+        Target probability that a block is beyond FEC at the estimated loss; by default
+        0.1 with NACK (retransmission repairs the rest, cheaper than parity) and 0.001
+        without (FEC alone must do it).
     min_loss : float
         Floor of the loss estimate FEC plans for (bursts hide from a mean).
     rekey_interval : float
@@ -105,7 +107,7 @@ class SenderConfig(SessionConfig):
     fec: str | float = "auto"
     nack: bool = True
     max_block: int = 48
-    fec_residual: float = 0.1
+    fec_residual: float | None = None
     min_loss: float = 0.03
     rekey_interval: float = 600.0
     cname: str = "robot@telemed"
@@ -198,9 +200,10 @@ class SenderSession:
         if mode == "off":
             return 0
         if mode == "auto":
-            return fec_code.parity_count(
-                k, max(self.loss_estimate, self.config.min_loss), self.config.fec_residual
-            )
+            given = self.config.fec_residual
+            residual = given if given is not None else (0.1 if self.config.nack else 0.001)
+            loss = max(self.loss_estimate, self.config.min_loss)
+            return fec_code.parity_count(k, loss, residual)
         return max(1, round(float(mode) * k))
 
     def send_frame(self, au: bytes, key: bool, now: float) -> list[bytes]:
@@ -410,6 +413,8 @@ class ReceiverSession:
         self._next_report = now + config.report_interval
         self._last_pli = 0.0
         self._totals: Counter[str] = Counter()
+        self._jitter = 0.0
+        self._rtt: float | None = None
 
     # --- input -------------------------------------------------------------------------
 
@@ -493,7 +498,7 @@ class ReceiverSession:
             st.base = ext
         deadline = now + self.config.deadline
         if ext > st.highest:
-            if st.highest >= 0:
+            if st.highest >= 0 and self.config.nack:
                 for gap in range(max(st.highest + 1, ext - 1024), ext):
                     st.nack.add(gap, now, deadline)
             st.highest = ext
@@ -524,7 +529,7 @@ class ReceiverSession:
             deadline = now + self.config.deadline
             for r in range(parity.k):
                 st.block_of[base + r] = base
-                if base + r not in st.seen:
+                if base + r not in st.seen and self.config.nack:
                     st.nack.add(base + r, now, deadline)
             if base + parity.k - 1 > st.highest:
                 st.highest = base + parity.k - 1
@@ -697,6 +702,8 @@ class ReceiverSession:
     def finish(self, now: float) -> dict[str, Any]:
         """End of the stream: flush the jitter buffer and return the statistics."""
         if self.stream is not None:
+            self._jitter = self.stream.reception.jitter
+            self._rtt = self.stream.nack.rtt if self.counts["packets_rtx"] else None
             self._close(self.stream, now)
             self.stream = None
         t = self._totals
@@ -721,6 +728,8 @@ class ReceiverSession:
             "duplicates": c["duplicates"],
             "plis_sent": c["plis_sent"],
             "address_changes": c["address_changes"],
+            "jitter_ms": round(self._jitter * 1000 / self.config.clock_hz, 2),
+            "rtt_ms": round(self._rtt * 1000, 1) if self._rtt is not None else None,
             "latency_ms_p50": pct(0.5),
             "latency_ms_p99": pct(0.99),
             "dropped": dict(self.dropped + (self.srtp.dropped if self.srtp else Counter())),
