@@ -126,17 +126,17 @@ def measure(link: LinkProfile, mode: str, seconds: float, port: int, seed: int) 
            "relay": port + 12, "seed": seed, "link": asdict(link)}  # fmt: skip
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent.parent))
 
-    def spawn(role: str) -> subprocess.Popen[str]:
-        proc = subprocess.Popen(  # noqa: S603 (our own interpreter and module)
-            [sys.executable, "-m", "benchmarks.transport", role],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-            text=True, env=env,
-        )  # fmt: skip
-        assert proc.stdin is not None
-        proc.stdin.write(json.dumps(cfg))  # on stdin: the session key stays out of `ps`
-        proc.stdin.close()
-        return proc
+    # The configuration (with the session key) goes in the environment, not the argv `ps`
+    # shows to every user.
+    env["TELEMED_BENCH_CONFIG"] = json.dumps(cfg)
 
+    def spawn(role: str) -> subprocess.Popen[str]:
+        return subprocess.Popen(  # noqa: S603 (our own interpreter and module)
+            [sys.executable, "-m", "benchmarks.transport", role],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        )  # fmt: skip
+
+    before = _udp_buffer_errors()
     rx = spawn("receiver")
     em = spawn("netem")
     time.sleep(1.5)
@@ -147,7 +147,21 @@ def measure(link: LinkProfile, mode: str, seconds: float, port: int, seed: int) 
         if proc.returncode != 0:
             raise RuntimeError(f"{role} failed: {err.strip().splitlines()[-1:]}")
         outs[role] = json.loads(out)
-    return summarise(outs, seconds)
+    fig = summarise(outs, seconds)
+    fig["kernel_udp_buffer_drops"] = _udp_buffer_errors() - before  # whole machine
+    return fig
+
+
+def _udp_buffer_errors() -> int:
+    """The kernel's count of UDP datagrams dropped for full socket buffers (Linux)."""
+    try:
+        lines = [line.split() for line in Path("/proc/net/snmp").read_text().splitlines()]
+    except OSError:
+        return 0
+    udp = [line for line in lines if line and line[0] == "Udp:"]
+    if len(udp) < 2 or "RcvbufErrors" not in udp[0]:
+        return 0
+    return int(udp[1][udp[0].index("RcvbufErrors")])
 
 
 def summarise(outs: dict[str, Any], seconds: float) -> dict[str, Any]:
@@ -269,4 +283,4 @@ def run(seconds: float, modes: list[str], names: list[str] | None, out: Path) ->
 
 
 if __name__ == "__main__":
-    worker(sys.argv[1], json.loads(sys.stdin.read()))
+    worker(sys.argv[1], json.loads(os.environ["TELEMED_BENCH_CONFIG"]))

@@ -71,8 +71,21 @@ class _Socket(asyncio.DatagramProtocol):
 async def _open(local: Address, on_datagram: Callable[[bytes, Address], None]) -> _Socket:
     loop = asyncio.get_running_loop()
     sock = _Socket(on_datagram)
-    await loop.create_datagram_endpoint(lambda: sock, local_addr=local)
+    transport, _ = await loop.create_datagram_endpoint(lambda: sock, local_addr=local)
+    widen_buffers(transport)
     return sock
+
+
+def widen_buffers(transport: asyncio.BaseTransport, size: int = 1 << 21) -> None:
+    """Ask for 2 MiB socket buffers: a key frame of four cameras arrives as one burst
+    (the kernel caps the request at ``net.core.rmem_max``)."""
+    raw = transport.get_extra_info("socket")
+    if raw is not None:
+        for option in (socket.SO_RCVBUF, socket.SO_SNDBUF):
+            try:
+                raw.setsockopt(socket.SOL_SOCKET, option, size)
+            except OSError:
+                pass
 
 
 def _close(*socks: _Socket) -> None:

@@ -165,7 +165,9 @@ class Link:
             return []
         arrival = start + p.delay + (abs(rng.gauss(0.0, p.jitter)) if p.jitter else 0.0)
         if rng.random() >= p.reorder:
-            arrival = max(arrival, self._last_arrival)  # jitter does not reorder
+            # jitter does not reorder; strictly increasing times keep the relay's timers
+            # (asyncio orders equal deadlines arbitrarily) first in, first out
+            arrival = max(arrival, self._last_arrival + 1e-6)
             self._last_arrival = arrival
         times = [arrival]
         if p.duplicate and rng.random() < p.duplicate:
@@ -235,6 +237,8 @@ class Relay:
         self._transports: list[asyncio.DatagramTransport] = []
 
     async def __aenter__(self) -> Relay:
+        from shared.net.endpoints import widen_buffers
+
         loop = asyncio.get_running_loop()
         for i in range(2):
             seed = None if self.seed is None else self.seed * 4 + 2 * i
@@ -246,6 +250,7 @@ class Relay:
                 functools.partial(lambda p: p, port),
                 local_addr=(self.listen[0], self.listen[1] + i),
             )
+            widen_buffers(transport)
             self.ports.append(port)
             self._transports.append(transport)
         return self

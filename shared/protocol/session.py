@@ -371,6 +371,7 @@ class _Stream:
     nack: NackScheduler
     packets: dict[int, RtpPacket] = field(default_factory=dict)
     seen: set[int] = field(default_factory=set)
+    repaired: set[int] = field(default_factory=set)
     blocks: dict[int, fec_code.FecBlockState] = field(default_factory=dict)
     block_of: dict[int, int] = field(default_factory=dict)
     highest: int = -1
@@ -484,11 +485,20 @@ class ReceiverSession:
     def _media(self, st: _Stream, packet: RtpPacket, now: float, how: str) -> None:
         ext = st.extend(packet.sequence)
         if ext in st.seen or ext < st.floor:
-            self.counts["duplicates"] += 1
+            if how == "original" and ext in st.repaired:
+                # repaired before the original showed up (reordering): it was not lost
+                st.repaired.discard(ext)
+                st.originals += 1
+                st.reception.update(packet.sequence, packet.timestamp, now)
+                self.counts["late_originals"] += 1
+            else:
+                self.counts["duplicates"] += 1
             return
         fragment = parse_fragment(packet.payload)
         st.seen.add(ext)
         st.unique += 1
+        if how != "original":
+            st.repaired.add(ext)
         self.counts[f"packets_{how}"] += 1
         if how == "original":
             st.originals += 1
@@ -571,6 +581,7 @@ class ReceiverSession:
                     st.block_of.pop(base + r, None)
         if len(st.seen) > 16384:
             st.seen = {s for s in st.seen if s >= horizon}
+            st.repaired = {s for s in st.repaired if s >= horizon}
             st.packets = {s: p for s, p in st.packets.items() if s >= horizon}
             st.floor = horizon
 
@@ -726,6 +737,7 @@ class ReceiverSession:
             "fec_received": c["fec_received"],
             "rtx_received": c["rtx_received"],
             "duplicates": c["duplicates"],
+            "late_originals": c["late_originals"],
             "plis_sent": c["plis_sent"],
             "address_changes": c["address_changes"],
             "jitter_ms": round(self._jitter * 1000 / self.config.clock_hz, 2),

@@ -97,3 +97,27 @@ async def test_relay_forwards_both_directions_on_both_ports(unused_udp_port_pair
     assert sorted(got["server"]) == [b"rtcp", b"rtp"]
     assert sorted(got["client"]) == [b"re:rtcp", b"re:rtp"]
     assert stats["rtp"]["forward"]["offered"] == stats["rtp"]["backward"]["offered"] == 1
+
+
+async def test_relay_keeps_a_burst_in_order(unused_udp_port_pair: int) -> None:
+    """A frame's packets sent back to back arrive in order (no accidental reordering from
+    timers with equal deadlines)."""
+    loop = asyncio.get_running_loop()
+    target = unused_udp_port_pair
+    got: list[int] = []
+
+    class Sink(asyncio.DatagramProtocol):
+        def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+            got.append(int(data))
+
+    sink, _ = await loop.create_datagram_endpoint(Sink, local_addr=("127.0.0.1", target))
+    async with Relay(("127.0.0.1", target + 4), ("127.0.0.1", target), LinkProfile(delay=0.01)):
+        client, _ = await loop.create_datagram_endpoint(
+            asyncio.DatagramProtocol, local_addr=("127.0.0.1", 0)
+        )
+        for i in range(200):
+            client.sendto(b"%d" % i, ("127.0.0.1", target + 4))
+        await asyncio.sleep(0.2)
+        client.close()
+    sink.close()
+    assert got == list(range(200))
