@@ -29,6 +29,14 @@ def _json(proc: subprocess.Popen[str], timeout: float = 60) -> dict:
     return json.loads(out)
 
 
+def _receiver(port: int, key: Path, duration: str) -> subprocess.Popen[str]:
+    return _telemed("stream", "receive", "--listen", f"127.0.0.1:{port}", "--key-file", str(key), "--duration", duration)  # fmt: skip
+
+
+def _sender(port: int, key: Path, duration: str, *extra: str) -> subprocess.Popen[str]:
+    return _telemed("stream", "send", "--to", f"127.0.0.1:{port}", "--key-file", str(key), "--duration", duration, *extra)  # fmt: skip
+
+
 @pytest.fixture
 def key_file(tmp_path: Path) -> Path:
     path = tmp_path / "device.key"
@@ -39,31 +47,13 @@ def key_file(tmp_path: Path) -> Path:
 def test_send_receive_through_a_lossy_relay(key_file: Path) -> None:
     port = free_udp_pair()
     relay = port + 4
-    rx = _telemed(
-        "stream",
-        "receive",
-        "--listen",
-        f"127.0.0.1:{port}",
-        "--key-file",
-        str(key_file),
-        "--duration",
-        "30",
-    )
+    rx = _receiver(port, key_file, "30")
     em = _telemed(
         "netem", "--listen", f"127.0.0.1:{relay}", "--to", f"127.0.0.1:{port}",
         "--profile", "random-0.05", "--delay-ms", "20", "--duration", "12", "--seed", "4",
     )  # fmt: skip
     time.sleep(1.5)
-    tx = _telemed(
-        "stream",
-        "send",
-        "--to",
-        f"127.0.0.1:{relay}",
-        "--key-file",
-        str(key_file),
-        "--duration",
-        "6",
-    )
+    tx = _sender(relay, key_file, "6")
     sent, got, link = _json(tx), _json(rx), _json(em)
     assert sent["frames_sent"] == 180
     media = sent["packets_sent"] - sent["fec_packets"] - sent["rtx_packets"]
@@ -81,29 +71,9 @@ def test_wrong_key_receives_nothing_and_says_so(key_file: Path, tmp_path: Path) 
     port = free_udp_pair()
     other = tmp_path / "other.key"
     other.write_bytes(os.urandom(32))
-    rx = _telemed(
-        "stream",
-        "receive",
-        "--listen",
-        f"127.0.0.1:{port}",
-        "--key-file",
-        str(other),
-        "--duration",
-        "3",
-    )
+    rx = _receiver(port, other, "3")
     time.sleep(1.0)
-    tx = _telemed(
-        "stream",
-        "send",
-        "--to",
-        f"127.0.0.1:{port}",
-        "--key-file",
-        str(key_file),
-        "--duration",
-        "1",
-        "--drain",
-        "0.2",
-    )
+    tx = _sender(port, key_file, "1", "--drain", "0.2")
     _json(tx)
     got = _json(rx)
     assert got["frames_complete"] == 0 and got["dropped"]["srtp-auth"] > 50
