@@ -30,11 +30,13 @@ def _json(proc: subprocess.Popen[str], timeout: float = 60) -> dict:
 
 
 def _receiver(port: int, key: Path, duration: str) -> subprocess.Popen[str]:
-    return _telemed("stream", "receive", "--listen", f"127.0.0.1:{port}", "--key-file", str(key), "--duration", duration)  # fmt: skip
+    args = ["--listen", f"127.0.0.1:{port}", "--key-file", str(key), "--duration", duration]
+    return _telemed("stream", "receive", *args)
 
 
 def _sender(port: int, key: Path, duration: str, *extra: str) -> subprocess.Popen[str]:
-    return _telemed("stream", "send", "--to", f"127.0.0.1:{port}", "--key-file", str(key), "--duration", duration, *extra)  # fmt: skip
+    args = ["--to", f"127.0.0.1:{port}", "--key-file", str(key), "--duration", duration, *extra]
+    return _telemed("stream", "send", *args)
 
 
 @pytest.fixture
