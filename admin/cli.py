@@ -31,12 +31,14 @@ user_app = typer.Typer(help="Staff accounts.", no_args_is_help=True)
 robot_app = typer.Typer(help="Robots.", no_args_is_help=True)
 patient_app = typer.Typer(help="Patients.", no_args_is_help=True)
 schedule_app = typer.Typer(help="Robot bookings.", no_args_is_help=True)
+visit_app = typer.Typer(help="Visits and their measurements.", no_args_is_help=True)
 for sub, name in (
     (audit_app, "audit"),
     (user_app, "user"),
     (robot_app, "robot"),
     (patient_app, "patient"),
     (schedule_app, "schedule"),
+    (visit_app, "visit"),
 ):
     app.add_typer(sub, name=name)
 
@@ -309,6 +311,43 @@ def schedule_list(
 ) -> None:
     params = {"robot_id": robot} if robot else {}
     _run(workdir, url, user, lambda c: c.call("GET", "/appointments", params=params))
+
+
+@visit_app.command("wound-add")
+def visit_wound_add(
+    visit_id: str,
+    report: Annotated[Path, typer.Argument(help="`telemed wound report --out-json` output")],
+    measured_at: Annotated[str, typer.Option(help="RFC 3339 time of the views")],
+    workdir: Workdir = DEFAULT_WORKDIR,
+    url: Url = None,
+    user: User = "admin",
+) -> None:
+    """Store a wound report as the visit's wound measurement (physician or nurse)."""
+    from shared.errors import InputError
+    from shared.wound.records import measurement
+
+    try:
+        data = json.loads(report.read_text())
+        when = datetime.fromisoformat(measured_at)
+    except OSError as exc:
+        raise InputError(f"cannot read {report}: {exc.strerror}") from None
+    except ValueError as exc:
+        raise InputError(f"bad report or time: {exc}") from None
+    body = measurement(data, when)
+    _run(
+        workdir,
+        url,
+        user,
+        lambda c: c.call("POST", f"/visits/{visit_id}/wound-measurements", json=body),
+    )
+
+
+@visit_app.command("wound-list")
+def visit_wound_list(
+    visit_id: str, workdir: Workdir = DEFAULT_WORKDIR, url: Url = None, user: User = "admin"
+) -> None:
+    """The visit's wound measurements, oldest first."""
+    _run(workdir, url, user, lambda c: c.call("GET", f"/visits/{visit_id}/wound-measurements"))
 
 
 def main() -> None:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import re
 import uuid
 from datetime import date, datetime
-from typing import Annotated, Generic, TypeVar
+from typing import Annotated, Any, Generic, Literal, TypeVar
 
 from pydantic import (
     AfterValidator,
@@ -335,6 +335,58 @@ class VisitPublic(Public):
     comments: str | None = Field(description="null unless the caller is a treating physician")
     created_at: datetime
     updated_at: datetime
+
+
+# --- wound measurements -----------------------------------------------------------------------
+
+Millimetres = Annotated[float, Field(ge=0, le=10_000)]
+Fraction = Annotated[float, Field(ge=0, le=1)]
+TissueName = Literal["granulation", "slough", "necrosis", "other"]
+
+
+class InfectedRegion(Strict):
+    grade: Annotated[int, Field(ge=0, le=3)]
+    area_mm2: Annotated[float, Field(ge=0, le=1e6)]
+    mean_delta_a: Annotated[float, Field(ge=-256, le=256)]
+    peak_delta_a: Annotated[float, Field(ge=-256, le=256)]
+    reach_mm: Millimetres
+    bbox: Annotated[
+        list[Annotated[int, Field(ge=0, le=100_000)]], Field(min_length=4, max_length=4)
+    ]
+
+
+class WoundMeasurementCreate(Strict):
+    """One visit's wound analysis (``telemed wound report``'s JSON maps onto it)."""
+
+    measured_at: Instant
+    area_mm2: Annotated[float, Field(ge=0, le=1e6, description="3-D skin area")]
+    projected_area_mm2: Annotated[float, Field(ge=0, le=1e6)] | None = None
+    length_mm: Millimetres | None = None
+    width_mm: Millimetres | None = None
+    perimeter_mm: Annotated[float, Field(ge=0, le=1e5)] | None = None
+    redness: Annotated[float, Field(ge=-128, le=128, description="wound bed mean a*")] | None = None
+    periwound_delta_a: Annotated[float, Field(ge=-256, le=256)] | None = None
+    infection_grade: Annotated[int, Field(ge=0, le=3)] | None = None
+    tissue_fractions: dict[TissueName, Fraction] | None = None
+    infected_regions: Annotated[list[InfectedRegion], Field(max_length=200)] | None = None
+    method: Annotated[str, StringConstraints(min_length=1, max_length=64)]
+
+
+class WoundMeasurementPublic(Public):
+    id: uuid.UUID
+    encounter_id: uuid.UUID
+    measured_at: datetime
+    area_mm2: float
+    projected_area_mm2: float | None
+    length_mm: float | None
+    width_mm: float | None
+    perimeter_mm: float | None
+    redness: float | None
+    periwound_delta_a: float | None
+    infection_grade: int | None
+    tissue_fractions: dict[str, float] | None
+    infected_regions: list[dict[str, Any]] | None
+    method: str
 
 
 # --- audit -----------------------------------------------------------------------------------

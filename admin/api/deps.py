@@ -100,6 +100,8 @@ def require(*roles: str) -> Any:
 AdminDep = Annotated[Principal, require(Role.admin)]
 #: Staff only: admins, physicians and nurses (robots read their own agenda only).
 StaffDep = Annotated[Principal, require(Role.admin, Role.physician, Role.nurse)]
+#: Clinicians only: physicians and nurses (clinical measurements are not the admin's).
+ClinicianDep = Annotated[Principal, require(Role.physician, Role.nurse)]
 
 
 @dataclass

@@ -100,6 +100,12 @@ class WoundMeasurement(IdMixin, Base):
     redness: Mapped[float | None] = mapped_column(comment="mean CIELAB a* of the wound bed")
     infection_grade: Mapped[int | None]
     tissue_fractions: Mapped[dict[str, float] | None] = mapped_column(JSON)
+    periwound_delta_a: Mapped[float | None] = mapped_column(
+        comment="periwound erythema: ring a* minus far-skin a* (CIELAB)"
+    )
+    infected_regions: Mapped[list[dict[str, Any]] | None] = mapped_column(
+        JSON, comment="graded red regions around the wound"
+    )
     mask_storage_key: Mapped[str | None] = mapped_column(String(512))
     method: Mapped[str] = mapped_column(String(64))
     drawn_by_id: Mapped[uuid.UUID | None] = mapped_column(

@@ -15,6 +15,12 @@ Tissue classes inside the wound mask (the usual red / yellow / black scheme):
 periwound erythema, i.e. the mean a* of the skin in a ring 2-8 mm around the wound minus that
 of the skin 12-24 mm away: grade 0 below 3, 1 from 3, 2 from 8, 3 from 15 (a* units). The
 erythema index ``100 log10(R / G)`` of the ring is reported beside it.
+
+**Infected regions**: the periwound skin (1-12 mm from the wound edge) whose a*, smoothed
+over ~1 mm of skin only, exceeds the far skin's median a* by at least 3, split into connected regions of at
+least 4 mm^2; each region is graded like the whole (0-3 by its mean excess a*) and reported
+with its area (mm^2, in the photograph's plane at the measured distance), peak excess, how far
+it reaches from the wound edge, and its bounding box in pixels.
 """
 
 from __future__ import annotations
@@ -94,6 +100,74 @@ def infection_grade(image: NDArray[np.uint8], mask: NDArray[np.bool_], px_per_mm
     rg = image[ring].astype(np.float64)
     ei = float(np.mean(100 * np.log10(np.maximum(rg[:, 2], 1) / np.maximum(rg[:, 1], 1))))
     return Redness(delta, grade, ei)
+
+
+@dataclass(frozen=True)
+class InfectedRegion:
+    """One red region of periwound skin (see the module docstring)."""
+
+    grade: int
+    area_mm2: float
+    mean_delta_a: float
+    peak_delta_a: float
+    reach_mm: float
+    bbox: tuple[int, int, int, int]  # x, y, width, height, pixels
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "grade": self.grade,
+            "area_mm2": round(self.area_mm2, 2),
+            "mean_delta_a": round(self.mean_delta_a, 2),
+            "peak_delta_a": round(self.peak_delta_a, 2),
+            "reach_mm": round(self.reach_mm, 2),
+            "bbox": list(self.bbox),
+        }
+
+
+def infected_regions(
+    image: NDArray[np.uint8],
+    mask: NDArray[np.bool_],
+    px_per_mm: float,
+    min_area_mm2: float = 4.0,
+) -> list[InfectedRegion]:
+    """Each red region around the wound, graded, worst first (see the module docstring)."""
+    _check(image, mask)
+    if not px_per_mm > 0:
+        raise ColourError("px_per_mm must be positive")
+    dist_mm = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 5) / px_per_mm
+    zone = (dist_mm > 1) & (dist_mm <= 12)
+    far = (dist_mm > 12) & (dist_mm <= 24)
+    if far.sum() < 10:
+        raise ColourError("too little skin around the wound in view to grade its redness")
+    a = lab(image)[..., 1]
+    # Smooth over skin only (normalised convolution): the red wound bed must not bleed out.
+    skin = (dist_mm > 1).astype(np.float32)
+    sigma = max(0.5, px_per_mm)
+    weight = cv2.GaussianBlur(skin, (0, 0), sigma)
+    smooth = cv2.GaussianBlur(a * skin, (0, 0), sigma) / np.maximum(weight, 1e-6)
+    excess = smooth - float(np.median(a[far]))
+    red = (zone & (excess >= GRADE_STEPS[0])).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(red, connectivity=8)
+    out = []
+    for i in range(1, n):
+        area = stats[i, cv2.CC_STAT_AREA] / px_per_mm**2
+        if area < min_area_mm2:
+            continue
+        pixels = labels == i
+        values = excess[pixels]
+        mean = float(values.mean())
+        box = tuple(int(v) for v in stats[i, :4])
+        out.append(
+            InfectedRegion(
+                grade=int(np.searchsorted(GRADE_STEPS, mean, side="right")),
+                area_mm2=float(area),
+                mean_delta_a=mean,
+                peak_delta_a=float(np.percentile(values, 95)),
+                reach_mm=float(dist_mm[pixels].max()),
+                bbox=(box[0], box[1], box[2], box[3]),
+            )
+        )
+    return sorted(out, key=lambda r: (-r.grade, -r.area_mm2))
 
 
 def _check(image: NDArray[np.uint8], mask: NDArray[np.bool_]) -> None:

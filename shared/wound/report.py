@@ -48,6 +48,8 @@ def analyse(
     counts = {TISSUE_NAMES[k]: int((tissue == k).sum()) for k in TISSUE_NAMES}
     total = max(sum(counts.values()), 1)
     redness = colour.infection_grade(photos[0], mask, px_per_mm)
+    regions = colour.infected_regions(photos[0], mask, px_per_mm)
+    bed_a = float(colour.lab(photos[0])[..., 1][mask].mean())
     visits = [*history, (day, geometry.area_mm2)]
     trend = (
         progress([v[0] for v in visits], [v[1] for v in visits]).to_json()
@@ -80,7 +82,9 @@ def analyse(
             "delta_a": redness.delta_a,
             "grade": redness.grade,
             "erythema_index": redness.erythema_index,
+            "wound_bed_a": bed_a,
         },  # fmt: skip
+        "infected_regions": [r.to_json() for r in regions],
         "progress": trend,
         "changes_since_previous": changes,
         "history": [{"day": d, "area_mm2": a} for d, a in visits],

@@ -125,6 +125,13 @@ def cases(w: World) -> list[Case]:
         Case("GET", "/visits", {"admin": 200, "doc1": 200, "doc2": 200, "nurse1": 200}),
         Case("GET", "/visits/{v1}", {"admin": 200, "doc1": 200, "nurse1": 200}),
         Case("PATCH", "/visits/{v1}", only_admin(), body={"duration_s": 1200}),
+        Case(
+            "POST",
+            "/visits/{v1}/wound-measurements",
+            {"doc1": 201, "nurse1": 201, "robot1": 201},
+            body={"measured_at": T0.isoformat(), "area_mm2": 100.0, "method": "matrix"},
+        ),
+        Case("GET", "/visits/{v1}/wound-measurements", {"doc1": 200, "nurse1": 200}),
         Case("GET", "/audit", only_admin()),
     ]
 

@@ -9,12 +9,29 @@ from fastapi import APIRouter, Query
 from sqlalchemy import select
 
 from admin.access import check_patient, sees_comments, visit_filter
-from admin.api.deps import AdminDep, AuditDep, DbDep, PrincipalDep, StaffDep
+from admin.api.deps import AdminDep, AuditDep, ClinicianDep, DbDep, PrincipalDep, StaffDep
 from admin.api.paging import PageDep, fetch_page
 from admin.problems import problem_responses
-from admin.schemas import Instant, Page, VisitCreate, VisitPublic, VisitUpdate
+from admin.schemas import (
+    Instant,
+    Page,
+    VisitCreate,
+    VisitPublic,
+    VisitUpdate,
+    WoundMeasurementCreate,
+    WoundMeasurementPublic,
+)
 from admin.visits import visit_public
-from shared.db import Appointment, Encounter, EncounterStatus, Patient, Robot, Role, User
+from shared.db import (
+    Appointment,
+    Encounter,
+    EncounterStatus,
+    Patient,
+    Robot,
+    Role,
+    User,
+    WoundMeasurement,
+)
 from shared.db.audit import AuditAction
 from shared.errors import AccessDenied, NotFoundError, RuleViolation
 
@@ -151,3 +168,73 @@ async def update_visit(
     )
     await audit.commit()
     return visit_public(visit, sees_comments(principal))
+
+
+@router.post(
+    "/{visit_id}/wound-measurements",
+    status_code=201,
+    response_model=WoundMeasurementPublic,
+    responses=problem_responses(404),
+)
+async def add_wound_measurement(
+    visit_id: uuid.UUID,
+    body: WoundMeasurementCreate,
+    db: DbDep,
+    principal: PrincipalDep,
+    audit: AuditDep,
+) -> WoundMeasurementPublic:
+    """Record a wound analysis: by the visit's robot, or a physician or nurse who may see
+    the visit (an admin schedules, but does not measure)."""
+    if principal.kind == "robot":
+        visit = await db.get(Encounter, visit_id)
+        if visit is None or visit.robot_id != principal.id:
+            raise NotFoundError("no such visit among this robot's")
+        flagged = False
+    elif principal.role in (Role.physician, Role.nurse):
+        visit, flagged = await _visible(db, principal, audit, visit_id)
+    else:
+        raise AccessDenied("wound measurements come from the visit's robot, physician or nurse")
+    data = body.model_dump()
+    if data["infected_regions"] is not None:
+        data["infected_regions"] = [dict(r) for r in data["infected_regions"]]
+    row = WoundMeasurement(id=uuid.uuid4(), encounter_id=visit.id, **data)
+    db.add(row)
+    await db.flush()
+    await audit.record(
+        AuditAction.create,
+        "WoundMeasurement",
+        row.id,
+        patient_id=visit.patient_id,
+        break_glass=flagged,
+    )
+    await audit.commit()
+    return WoundMeasurementPublic.model_validate(row)
+
+
+@router.get(
+    "/{visit_id}/wound-measurements",
+    response_model=list[WoundMeasurementPublic],
+    responses=problem_responses(404),
+)
+async def list_wound_measurements(
+    visit_id: uuid.UUID, db: DbDep, principal: ClinicianDep, audit: AuditDep
+) -> list[WoundMeasurementPublic]:
+    """A visit's wound measurements, oldest first (physicians and nurses who may see it)."""
+    visit, flagged = await _visible(db, principal, audit, visit_id)
+    rows = (
+        await db.scalars(
+            select(WoundMeasurement)
+            .where(WoundMeasurement.encounter_id == visit.id)
+            .order_by(WoundMeasurement.measured_at, WoundMeasurement.id)
+        )
+    ).all()
+    await audit.record(
+        AuditAction.read,
+        "WoundMeasurement",
+        None,
+        patient_id=visit.patient_id,
+        break_glass=flagged,
+        detail={"visit": str(visit.id), "count": len(rows)},
+    )
+    await audit.commit()
+    return [WoundMeasurementPublic.model_validate(r) for r in rows]

@@ -64,3 +64,32 @@ def test_bad_input(view) -> None:  # type: ignore[no-untyped-def]
         tissue_classes(view.image[..., 0], view.wound_mask)
     with pytest.raises(ColourError, match="positive"):
         infection_grade(view.image, view.wound_mask, 0.0)
+
+
+def test_infected_regions_are_found_and_graded_apart(view) -> None:  # type: ignore[no-untyped-def]
+    """Two reddened patches of skin beside the wound: a strong one and a mild one, each its
+    own region with its own grade; normal skin has none."""
+    from shared.wound.colour import infected_regions
+
+    px_per_mm = 900.0 / 300.0
+    assert infected_regions(view.image, view.wound_mask, px_per_mm) == []
+    dist = cv2.distanceTransform((~view.wound_mask).astype(np.uint8), cv2.DIST_L2, 5)
+    ys, xs = np.nonzero(view.wound_mask)
+    cx = int(xs.mean())
+    red = view.image.astype(np.float64)
+    zone = (dist > 0) & (dist < 8 * px_per_mm)
+    cols = np.arange(red.shape[1])[None, :]
+    strong = zone & (cols < cx - 0.15 * (xs.max() - xs.min()))
+    mild = zone & (cols > cx + 0.15 * (xs.max() - xs.min()))
+    red[strong, 1] *= 0.7  # much less green: a* up by ~20
+    red[strong, 0] *= 0.8
+    red[mild, 1] *= 0.92  # a little: a* up by ~5
+    image = np.clip(red, 0, 255).astype(np.uint8)
+    regions = infected_regions(image, view.wound_mask, px_per_mm)
+    assert len(regions) == 2
+    worst, other = regions
+    assert worst.grade >= 2 and other.grade == 1
+    assert worst.bbox[0] < cx < other.bbox[0] + other.bbox[2]
+    for r in regions:
+        assert 5.0 < r.reach_mm <= 12.5 and r.area_mm2 > 20
+        assert r.peak_delta_a >= r.mean_delta_a
