@@ -313,6 +313,32 @@ def schedule_list(
     _run(workdir, url, user, lambda c: c.call("GET", "/appointments", params=params))
 
 
+@visit_app.command("add")
+def visit_add(
+    robot: Annotated[str, typer.Option(help="robot id")],
+    patient: Annotated[str, typer.Option(help="patient id")],
+    physician: Annotated[str, typer.Option(help="physician id")],
+    nurse: Annotated[str, typer.Option(help="nurse id")],
+    start: Annotated[str, typer.Option(help="RFC 3339 start")],
+    appointment: Annotated[str | None, typer.Option(help="the booking it fulfils")] = None,
+    status: Annotated[str, typer.Option(help="planned, in-progress, completed ...")] = "planned",
+    workdir: Workdir = DEFAULT_WORKDIR,
+    url: Url = None,
+    user: User = "admin",
+) -> None:
+    """Record a visit (admin)."""
+    body = {
+        "robot_id": robot,
+        "patient_id": patient,
+        "practitioner_id": physician,
+        "nurse_id": nurse,
+        "period_start": start,
+        "status": status,
+        "appointment_id": appointment,
+    }
+    _run(workdir, url, user, lambda c: c.call("POST", "/visits", json=body))
+
+
 @visit_app.command("wound-add")
 def visit_wound_add(
     visit_id: str,

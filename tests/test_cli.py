@@ -140,6 +140,54 @@ def test_scripting_commands(tmp_path: Path) -> None:
     assert verify.returncode == 0 and json.loads(verify.stdout)["entries"] >= 8
 
 
+def test_wound_report_stored_as_a_visit_measurement(tmp_path: Path) -> None:
+    env = {**ENV, "TELEMED_ADMIN_PASSWORD": "correct-horse-battery"}
+    w = str(tmp_path / "w")
+    assert telemed("admin", "init", "--workdir", w, env=env).returncode == 0
+
+    def made(*args: str, e: dict[str, str] = env) -> dict:
+        proc = telemed(*args, "--workdir", w, env=e)
+        assert proc.returncode == 0, proc.stderr
+        return json.loads(proc.stdout)
+
+    doc_env = {**env, "TELEMED_NEW_PASSWORD": "doctor-passphrase-1"}
+    doc = made("admin", "user", "add", "dr.who", "--role", "physician", "--name", "Dr", e=doc_env)
+    nurse = made("admin", "user", "add", "n.one", "--role", "nurse", "--name", "N")
+    robot = made("admin", "robot", "add", "RB-9", "--name", "r9")["robot"]
+    patient = made("admin", "patient", "add", "MRN-9", "--family", "Doe", "--given", "J")
+    made("admin", "patient", "assign", patient["id"], doc["id"])
+    visit = made(
+        "admin", "visit", "add", "--robot", robot["id"], "--patient", patient["id"],
+        "--physician", doc["id"], "--nurse", nurse["id"], "--start", "2027-01-01T09:00:00Z",
+    )  # fmt: skip
+    report = tmp_path / "report.json"
+    report.write_text(
+        json.dumps(
+            {
+                "area_mm2": 250.0,
+                "tissue_fractions": {"granulation": 0.9, "slough": 0.1},
+                "redness": {"delta_a": 4.0, "grade": 1, "wound_bed_a": 22.0},
+                "infected_regions": [],
+            }
+        )
+    )
+    as_doc = {**env, "TELEMED_ADMIN_PASSWORD": "doctor-passphrase-1"}
+    stored = made(
+        "admin", "visit", "wound-add", visit["id"], str(report),
+        "--measured-at", "2027-01-01T09:10:00+00:00", "--user", "dr.who", e=as_doc,
+    )  # fmt: skip
+    assert stored["area_mm2"] == 250.0 and stored["infection_grade"] == 1
+    listed = made("admin", "visit", "wound-list", visit["id"], "--user", "dr.who", e=as_doc)
+    assert [m["id"] for m in listed] == [stored["id"]]
+    report.write_text("{}")
+    bad = telemed(
+        "admin", "visit", "wound-add", visit["id"], str(report), "--measured-at",
+        "2027-01-01T09:10:00+00:00", "--user", "dr.who", "--workdir", w, env=as_doc,
+    )  # fmt: skip
+    assert bad.returncode != 0 and len(bad.stderr.splitlines()) == 1
+    assert "not a wound report" in bad.stderr
+
+
 @pytest.mark.parametrize(
     "args, message",
     [
