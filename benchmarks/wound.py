@@ -174,11 +174,16 @@ def tissue_agreement(root: Path) -> dict[str, Any]:
     }
     total = sum(sum(row.values()) for row in confusion.values())
     agree = sum(confusion[label][DFU_TO_OURS[v]] for v, label in DFU_CLASSES.items())
+    from shared.wound.tissue import TissueNet
+    from shared.wound.train_tissue import accuracy, load
+
     return {
         "images": images,
         "pixels": total,
         "agreement": round(agree / max(total, 1), 3),
         "share": share,
+        # the trained classifier on the crops it never saw, beside the rules on those pixels
+        "held_out_test": accuracy(TissueNet.load(), load(root, "Test")),
     }
 
 
@@ -257,4 +262,13 @@ def table(result: dict[str, Any]) -> str:
                 f"{100 * row[k]:.1f} %" for k in ("granulation", "slough", "necrosis", "other")
             )
             lines.append(f"| {label} | {cells} |")
+        held = tissue.get("held_out_test")
+        if held:
+            rec = ", ".join(f"{k} {100 * v:.1f} %" for k, v in held["recall"].items())
+            lines += [
+                "",
+                f"Trained tissue classifier on DFUTissue's Test crops ({held['pixels']} px, "
+                f"never trained on): agreement {100 * held['network']:.1f} % (colour rules on "
+                f"the same pixels {100 * held['colour_rules']:.1f} %); recall {rec}.",
+            ]
     return "\n".join(lines)

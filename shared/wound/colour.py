@@ -17,10 +17,13 @@ of the skin 12-24 mm away: grade 0 below 3, 1 from 3, 2 from 8, 3 from 15 (a* un
 erythema index ``100 log10(R / G)`` of the ring is reported beside it.
 
 **Infected regions**: the periwound skin (1-12 mm from the wound edge) whose a*, smoothed
-over ~1 mm of skin only, exceeds the far skin's median a* by at least 3, split into connected regions of at
-least 4 mm^2; each region is graded like the whole (0-3 by its mean excess a*) and reported
-with its area (mm^2, in the photograph's plane at the measured distance), peak excess, how far
-it reaches from the wound edge, and its bounding box in pixels.
+over ~1 mm of skin only, exceeds the far skin's median a* by at least 3, split into connected
+regions of at least 4 mm^2; each region is graded like the whole (0-3 by its mean excess
+a*) and reported with its area (mm^2, in the photograph's plane at the measured distance),
+peak excess, how far it reaches from the wound edge, and its bounding box in pixels.
+
+Tissue classes by these colour rules are the fallback and the simulator's reference; the
+visit report uses the trained classifier of :mod:`shared.wound.tissue`.
 """
 
 from __future__ import annotations

@@ -14,6 +14,7 @@ from shared.vision.rig import Rig
 from shared.wound import colour
 from shared.wound.area import measure_wound
 from shared.wound.progress import progress
+from shared.wound.tissue import classify
 
 #: Overlay colours (BGR) of the tissue classes.
 TISSUE_BGR = {
@@ -44,7 +45,7 @@ def analyse(
     geometry = measure_wound(rig, photos, mask, distance_mm)
     cam = rig.cameras[0]
     px_per_mm = float(np.sqrt(cam.camera_matrix[0, 0] * cam.camera_matrix[1, 1])) / distance_mm
-    tissue = colour.tissue_classes(photos[0], mask)
+    tissue = classify(photos[0], mask)
     counts = {TISSUE_NAMES[k]: int((tissue == k).sum()) for k in TISSUE_NAMES}
     total = max(sum(counts.values()), 1)
     redness = colour.infection_grade(photos[0], mask, px_per_mm)
@@ -95,7 +96,7 @@ def render(
     photo: NDArray[np.uint8], mask: NDArray[np.bool_], result: dict[str, Any]
 ) -> NDArray[np.uint8]:
     """The photograph with tissue overlay and outline, beside the area trend plot."""
-    tissue = colour.tissue_classes(photo, mask)
+    tissue = classify(photo, mask)
     shown = photo.copy()
     for k, bgr in TISSUE_BGR.items():
         sel = tissue == k
