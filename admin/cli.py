@@ -46,6 +46,20 @@ Workdir = Annotated[Path, typer.Option(help="embedded data folder", envvar="TELE
 Url = Annotated[str | None, typer.Option(help="a running service (default: in-process)")]
 User = Annotated[str, typer.Option("--user", help="admin account to sign in as")]
 DEFAULT_WORKDIR = Path("telemed-data")
+RobotId = Annotated[str, typer.Option("--robot", help="robot id")]
+PatientId = Annotated[str, typer.Option("--patient", help="patient id")]
+PhysicianId = Annotated[str, typer.Option("--physician", help="physician's user id")]
+NurseId = Annotated[str, typer.Option("--nurse", help="nurse's user id")]
+
+
+def _who(robot: str, patient: str, physician: str, nurse: str) -> dict[str, str]:
+    """The people and robot of a booking or a visit, as the API names them."""
+    return {
+        "robot_id": robot,
+        "patient_id": patient,
+        "practitioner_id": physician,
+        "nurse_id": nurse,
+    }
 
 
 def _settings(workdir: Path, **overrides: Any) -> AdminSettings:
@@ -275,10 +289,10 @@ def patient_assign(
 
 @schedule_app.command("add")
 def schedule_add(
-    robot: Annotated[str, typer.Option(help="robot id")],
-    patient: Annotated[str, typer.Option(help="patient id")],
-    physician: Annotated[str, typer.Option(help="physician's user id")],
-    nurse: Annotated[str, typer.Option(help="nurse's user id")],
+    robot: RobotId,
+    patient: PatientId,
+    physician: PhysicianId,
+    nurse: NurseId,
     start: Annotated[
         datetime,
         typer.Option(help="start, with offset (RFC 3339)", formats=["%Y-%m-%dT%H:%M:%S%z"]),
@@ -292,10 +306,7 @@ def schedule_add(
 ) -> None:
     """Book a robot for a visit (refused when the robot is booked then)."""
     body = {
-        "robot_id": robot,
-        "patient_id": patient,
-        "practitioner_id": physician,
-        "nurse_id": nurse,
+        **_who(robot, patient, physician, nurse),
         "starts_at": start.isoformat(),
         "ends_at": end.isoformat(),
     }
@@ -315,10 +326,10 @@ def schedule_list(
 
 @visit_app.command("add")
 def visit_add(
-    robot: Annotated[str, typer.Option(help="robot id")],
-    patient: Annotated[str, typer.Option(help="patient id")],
-    physician: Annotated[str, typer.Option(help="physician id")],
-    nurse: Annotated[str, typer.Option(help="nurse id")],
+    robot: RobotId,
+    patient: PatientId,
+    physician: PhysicianId,
+    nurse: NurseId,
     start: Annotated[str, typer.Option(help="RFC 3339 start")],
     appointment: Annotated[str | None, typer.Option(help="the booking it fulfils")] = None,
     status: Annotated[str, typer.Option(help="planned, in-progress, completed ...")] = "planned",
@@ -328,10 +339,7 @@ def visit_add(
 ) -> None:
     """Record a visit (admin)."""
     body = {
-        "robot_id": robot,
-        "patient_id": patient,
-        "practitioner_id": physician,
-        "nurse_id": nurse,
+        **_who(robot, patient, physician, nurse),
         "period_start": start,
         "status": status,
         "appointment_id": appointment,
