@@ -139,6 +139,12 @@ def netem(
     from shared.net.netem import Relay
     from shared.net.netem import profile as named
 
+    if not 0 < duration <= 86400:
+        raise InputError("--duration must be 0-86400 s")
+    if (delay_ms is not None and not 0 <= delay_ms <= 10_000) or (
+        rate_mbps is not None and not rate_mbps > 0
+    ):
+        raise InputError("--delay-ms must be 0-10000 and --rate-mbps positive")
     try:
         link = named(profile)
     except ValueError as exc:

@@ -134,6 +134,10 @@ def test_wrong_key_receives_nothing_and_says_so(key_file: Path, tmp_path: Path) 
             "PORT 1-65534",
         ),
         (
+            ["netem", "--listen", "127.0.0.1:5000", "--to", "127.0.0.1:5002", "--duration", "-1"],
+            "--duration must be",
+        ),
+        (
             [
                 "netem",
                 "--listen",
