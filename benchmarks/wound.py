@@ -51,6 +51,7 @@ def redness_threshold(image: np.ndarray) -> np.ndarray:
 
 def evaluate(pairs: list[tuple[Path, Path]]) -> dict[str, Any]:
     ours, anchor, times = [], [], []
+    pooled = {"ours": np.zeros(3), "redness-otsu": np.zeros(3)}  # tp, fp, fn over all pixels
     for image_path, label_path in pairs:
         image = np.asarray(cv2.imread(str(image_path), cv2.IMREAD_COLOR), np.uint8)
         label = np.asarray(cv2.imread(str(label_path), cv2.IMREAD_GRAYSCALE))
@@ -61,13 +62,23 @@ def evaluate(pairs: list[tuple[Path, Path]]) -> dict[str, Any]:
             (time.perf_counter() - start) * 1e3 * (512 * 512) / (image.shape[0] * image.shape[1])
         )
         ours.append(scores(pred, truth))
-        anchor.append(scores(redness_threshold(image), truth))
+        other = redness_threshold(image)
+        anchor.append(scores(other, truth))
+        for name, mask in (("ours", pred), ("redness-otsu", other)):
+            pooled[name] += ((mask & truth).sum(), (mask & ~truth).sum(), (~mask & truth).sum())
 
     def mean(rows: list[dict[str, float]]) -> dict[str, float]:
         return {k: round(float(np.mean([r[k] for r in rows])), 4) for k in rows[0]}
 
+    def dice(tp_fp_fn: np.ndarray) -> float:
+        tp, fp, fn = tp_fp_fn
+        return round(float(2 * tp / max(2 * tp + fp + fn, 1)), 4)
+
     return {
         "images": len(pairs),
+        # FUSeg's definition (CLARIFICATIONS): Dice pooled over every pixel of the set
+        "pooled_dice": {name: dice(v) for name, v in pooled.items()},
+        # and the mean over images (lower: many wounds are tiny)
         "ours": mean(ours),
         "redness-otsu": mean(anchor),
         "ms_per_512px_image": round(float(np.median(times)), 1),
@@ -219,8 +230,9 @@ def run(data: Path, out: Path, area_count: int = 12) -> None:
 
 def table(result: dict[str, Any]) -> str:
     lines = [
-        "| data set | images | method | Dice | IoU | precision | recall | ms / 512x512 |",
-        "|---|---:|---|---:|---:|---:|---:|---:|",
+        "| data set | images | method | pooled Dice | mean Dice | mean IoU | mean precision "
+        "| mean recall | ms / 512x512 |",
+        "|---|---:|---|---:|---:|---:|---:|---:|---:|",
     ]
     for key, name in (("fuseg_held_out", "FUSeg held out"), ("medetec_224", "Medetec 224")):
         r = result[key]
@@ -228,7 +240,8 @@ def table(result: dict[str, Any]) -> str:
             m = r[method]
             ms = f"{r['ms_per_512px_image']:.0f}" if method == "ours" else "-"
             cells = " | ".join(f"{m[k]:.3f}" for k in ("dice", "iou", "precision", "recall"))
-            lines.append(f"| {name} | {r['images']} | {method} | {cells} | {ms} |")
+            pooled = f"{r['pooled_dice'][method]:.3f}"
+            lines.append(f"| {name} | {r['images']} | {method} | {pooled} | {cells} | {ms} |")
     lines += [
         "",
         "| surface | poses | 3-D area median / p95 error | projected area median / p95 |",
