@@ -128,13 +128,6 @@ class JitterBuffer:
             self.stats.lost -= 1
             self.stats.late += 1
 
-    def frame_of(self, ext_seq: int) -> Frame | None:
-        """The frame holding a sequence number, among those being assembled."""
-        for frame in self.frames.values():
-            if frame.first_seq <= ext_seq < frame.first_seq + frame.count:
-                return frame
-        return None
-
     def pop(self, now: float, flush: bool = False) -> list[tuple[Frame, str]]:
         """Frames leaving the buffer in order, each with its fate: ``complete`` (on time),
         ``late`` or ``lost``. ``flush`` ends the stream: everything left goes."""

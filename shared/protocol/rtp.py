@@ -8,7 +8,7 @@ packet has raise :class:`~shared.protocol.errors.MalformedPacket` with a reason 
 from __future__ import annotations
 
 import struct
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 from shared.protocol.errors import MalformedPacket
 
@@ -25,11 +25,6 @@ _HEADER = struct.Struct("!BBHII")
 def seq_delta(a: int, b: int) -> int:
     """Signed distance ``a - b`` between two 16-bit sequence numbers, in [-32768, 32767]."""
     return ((a - b + 0x8000) & 0xFFFF) - 0x8000
-
-
-def is_rtcp(data: bytes) -> bool:
-    """Whether a datagram is RTCP (payload type 192-223 in the second byte, RFC 5761)."""
-    return len(data) >= 2 and 192 <= data[1] <= 223
 
 
 @dataclass(slots=True)
@@ -80,10 +75,6 @@ class RtpPacket:
             parts.append(bytes(padding - 1) + bytes([padding]))
         return b"".join(parts)
 
-    def with_payload(self, payload: bytes) -> RtpPacket:
-        """A copy carrying another payload."""
-        return replace(self, payload=payload, extensions=dict(self.extensions))
-
 
 def _serialize_extensions(elements: dict[int, bytes]) -> bytes:
     body = bytearray()
@@ -113,16 +104,6 @@ def _parse_extensions(profile: int, body: bytes) -> dict[int, bytes]:
         out[ident] = bytes(body[i + 1 : i + 1 + size])
         i += 1 + size
     return out
-
-
-def header_size(data: bytes) -> int:
-    """Bytes of RTP header (fixed part, CSRCs, extension) of a well-formed packet."""
-    cc = data[0] & 0x0F
-    size = HEADER_SIZE + 4 * cc
-    if data[0] & 0x10:
-        (words,) = struct.unpack_from("!H", data, size + 2)
-        size += 4 + 4 * words
-    return size
 
 
 def _parse_header(

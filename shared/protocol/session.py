@@ -399,6 +399,10 @@ class ReceiverSession:
     """
 
     def __init__(self, device_key: bytes, config: ReceiverConfig, now: float) -> None:
+        if config.payload_format != "au":
+            raise ValueError(
+                "the receiver reads the access-unit format only (H.264 is for players)"
+            )
         self.device_key = device_key
         self.config = config
         self.srtp = SrtpEndpoint(device_key, RECEIVER, config.profile) if config.srtp else None

@@ -6,7 +6,7 @@ The seed's "pre-authentication with authorization-key pre-distribution", made co
 - a session starts with a fresh random 8-byte **salt**; the SRTP master key and salt of
   ``(salt, epoch, direction)`` are ``HKDF-SHA256(K, salt, "telemed/srtp/v1" | profile |
   direction | epoch)``; the three SSRCs of the session (media, RTX, FEC) are derived the same
-  way, so a packet of any other SSRC is refused before decryption;
+  way, so a packet of any other SSRC, even one that authenticates, is dropped;
 - the **key id** ``salt | epoch`` (10 bytes) travels in the clear in every SRTP packet as a
   one-byte RTP header extension (:data:`KEY_ID_EXTENSION`), covered by the packet's
   authentication tag; a receiver derives the keys of a key id it has not seen, and a packet

@@ -1,4 +1,4 @@
-"""Free UDP port pairs on loopback for the transport tests."""
+"""Free UDP port ranges on loopback for the transport tests."""
 
 from __future__ import annotations
 
@@ -7,11 +7,6 @@ import pytest
 from shared.net.endpoints import free_udp_ports
 
 
-def free_udp_pair(span: int = 12) -> int:
-    """A port P with P .. P+span-1 free on 127.0.0.1 (RTP/RTCP pairs, relays beside)."""
-    return free_udp_ports(span)
-
-
 @pytest.fixture
 def unused_udp_port_pair() -> int:
-    return free_udp_pair()
+    return free_udp_ports(12)

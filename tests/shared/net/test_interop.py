@@ -19,12 +19,10 @@ import numpy as np
 import pytest
 
 from shared.codec.x264 import X264Encoder
-from shared.net.endpoints import StreamPlan, receive_stream, send_stream
+from shared.net.endpoints import StreamPlan, free_udp_ports, receive_stream, send_stream
 from shared.protocol.session import ReceiverConfig, SenderConfig, SenderSession
 from shared.protocol.srtp import SENDER, master_key
 from shared.sim.stream import SyntheticStream
-
-from .conftest import free_udp_pair
 
 TSHARK = shutil.which("tshark")
 needs_tshark = pytest.mark.skipif(
@@ -49,7 +47,7 @@ def test_tshark_dissects_the_session_cleanly(tmp_path: Path, srtp: bool) -> None
     """RTP on PORT must dissect cleanly either way; RTCP on PORT+1 too when plain (SRTCP's
     encrypted body is, rightly, not RTCP to tshark)."""
     assert TSHARK is not None, "CI must install tshark"
-    port = free_udp_pair()
+    port = free_udp_ports(12)
     pcap = tmp_path / "session.pcapng"
     capture = subprocess.Popen(
         [
@@ -111,7 +109,7 @@ def test_tshark_dissects_the_session_cleanly(tmp_path: Path, srtp: bool) -> None
 def test_ffmpeg_receives_and_decodes_our_srtp_h264(tmp_path: Path) -> None:
     """FFmpeg's SRTP knows AES_CM_128_HMAC_SHA1_80 only: that profile here (GCM is our
     default); media SSRC only (a standard receiver ignores our FEC/RTX streams)."""
-    port = free_udp_pair()
+    port = free_udp_ports(12)
     key, salt = os.urandom(32), os.urandom(8)
     profile = "aes-cm-128-hmac-sha1-80"
     material = base64.b64encode(master_key(key, salt, 0, SENDER, profile)).decode()

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import free_udp_pair
+from shared.net.endpoints import free_udp_ports
 
 TELEMED = [sys.executable, "-m", "shared.cli_entry"]
 
@@ -47,7 +47,7 @@ def key_file(tmp_path: Path) -> Path:
 
 
 def test_send_receive_through_a_lossy_relay(key_file: Path) -> None:
-    port = free_udp_pair()
+    port = free_udp_ports(12)
     relay = port + 4
     rx = _receiver(port, key_file, "30")
     em = _telemed(
@@ -70,7 +70,7 @@ def test_send_receive_through_a_lossy_relay(key_file: Path) -> None:
 
 
 def test_wrong_key_receives_nothing_and_says_so(key_file: Path, tmp_path: Path) -> None:
-    port = free_udp_pair()
+    port = free_udp_ports(12)
     other = tmp_path / "other.key"
     other.write_bytes(os.urandom(32))
     rx = _receiver(port, other, "3")

@@ -7,7 +7,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from shared.protocol import rtcp
-from shared.protocol.rtp import RtpPacket, is_rtcp, parse_rtp, peek_header, seq_delta
+from shared.protocol.rtp import RtpPacket, parse_rtp, peek_header, seq_delta
 from shared.protocol.stats import ReceptionStats, ntp_from_unix, round_trip_s, unix_from_ntp
 
 packets = st.builds(
@@ -37,7 +37,6 @@ def test_rtp_round_trip_and_aiortc_agrees(packet: RtpPacket, padding: int) -> No
     assert theirs.marker == packet.marker and theirs.payload == packet.payload
     assert tuple(theirs.csrc) == packet.csrc
     assert peek_header(data) == (packet.ssrc, packet.extensions)
-    assert not is_rtcp(data) or packet.payload_type in range(64, 96)
 
 
 def test_seq_delta_wraps() -> None:
