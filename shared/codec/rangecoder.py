@@ -164,3 +164,59 @@ def decode_bit(  # pragma: no cover - compiled
             st[3] += 1
         st[0] = ((st[0] << 8) | byte) & 0xFFFFFFFF
     return bit
+
+
+@numba.njit(cache=True, inline="always")
+def encode_bypass(  # pragma: no cover - compiled
+    st: NDArray[np.int64], out: NDArray[np.uint8], bit: int
+) -> None:
+    """One equiprobable bit (signs, Exp-Golomb suffixes): no model, half the range."""
+    half = st[1] >> 1
+    if bit:
+        st[0] += half
+        st[1] -= half
+    else:
+        st[1] = half
+    while st[1] < _TOP:
+        st[1] <<= 8
+        low = st[0]
+        if low < 0xFF000000 or low >= (1 << 32):
+            carry = low >> 32
+            temp = st[2]
+            while True:
+                if st[4] < out.shape[0]:
+                    out[st[4]] = (temp + carry) & 0xFF
+                st[4] += 1
+                temp = 0xFF
+                st[3] -= 1
+                if st[3] == 0:
+                    break
+            st[2] = (low >> 24) & 0xFF
+        st[3] += 1
+        st[0] = (low & 0x00FFFFFF) << 8
+
+
+@numba.njit(cache=True, inline="always")
+def decode_bypass(  # pragma: no cover - compiled
+    st: NDArray[np.int64], data: NDArray[np.uint8]
+) -> int:
+    """Inverse of :func:`encode_bypass`."""
+    half = st[1] >> 1
+    if st[0] < half:
+        st[1] = half
+        bit = 0
+    else:
+        st[0] -= half
+        st[1] -= half
+        bit = 1
+    while st[1] < _TOP:
+        st[1] <<= 8
+        pos = st[2]
+        st[2] = pos + 1
+        byte = 0
+        if pos < data.shape[0]:
+            byte = data[pos]
+        else:
+            st[3] += 1
+        st[0] = ((st[0] << 8) | byte) & 0xFFFFFFFF
+    return bit
