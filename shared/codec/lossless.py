@@ -423,3 +423,49 @@ def decode(data: bytes, max_pixels: int = MAX_PIXELS) -> Decoded:
     if _crc(image, mask) != crc:
         raise CodecError("corrupt stream: the decoded pixels fail the checksum")
     return Decoded(image, mask)
+
+
+def encode_masked(planes: list[NDArray[np.uint8]], masks: list[NDArray[np.bool_]]) -> bytes:
+    """The samples of 8-bit ``planes`` under ``masks`` (no header: the composite frame's
+    lossless layer, whose masks both sides already hold): per plane length u32 + bytes."""
+    out = []
+    options = LosslessOptions(predictor="gap")
+    for plane, mask in zip(planes, masks, strict=True):
+        if not mask.any():
+            out.append(struct.pack(">I", 0))
+            continue
+        side = np.zeros(plane.shape, np.uint8)
+        data, _ = _run_plane(plane.astype(np.int32), mask.astype(np.uint8), side, 255, options, False)
+        out.append(struct.pack(">I", len(data)) + data)
+    return b"".join(out)
+
+
+def decode_masked(data: bytes, masks: list[NDArray[np.bool_]]) -> list[NDArray[np.uint8]]:
+    """Inverse of :func:`encode_masked`: planes exact under ``masks``, zero elsewhere.
+
+    Raises
+    ------
+    CodecError
+        Truncated or corrupt layer data.
+    """
+    rd = _Reader(bytes(data))
+    options = LosslessOptions(predictor="gap")
+    planes = []
+    for i, mask in enumerate(masks):
+        (n,) = rd.unpack(">I", f"ROI plane {i}'s length")
+        plane = np.zeros(mask.shape, np.int32)
+        if mask.any():
+            if n == 0:
+                raise CodecError(f"corrupt stream: ROI plane {i} is empty but its mask is not")
+            payload = np.frombuffer(rd.take(n, f"ROI plane {i}"), np.uint8).copy()
+            side = np.zeros(mask.shape, np.uint8)
+            _run_plane(plane, mask.astype(np.uint8), side, 255, options, True, payload)
+        elif n:
+            raise CodecError(f"corrupt stream: ROI plane {i} has data but no mask")
+        out = np.where(mask, plane, 0)
+        if np.any((out < 0) | (out > 255)):
+            raise CodecError(f"corrupt stream: ROI plane {i} has samples out of range")
+        planes.append(out.astype(np.uint8))
+    if rd.pos != len(rd.data):
+        raise CodecError(f"corrupt stream: {len(rd.data) - rd.pos} bytes after the ROI layer")
+    return planes

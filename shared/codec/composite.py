@@ -1,0 +1,419 @@
+"""The composite ROI frame (section 4): the lossless ROI layer + a lossy layer for the rest.
+
+One composite unit per picture. The ROI (the wound) is coded exactly by the seed's lossless
+coder (:func:`shared.codec.lossless.encode_masked`, per 4:2:0 plane: luma under the mask,
+chroma where any of its 2x2 luma is in it); the rest by the lossy layer: the seed's coder
+(:mod:`shared.codec.lossy`), whose macroblocks wholly inside the ROI are not coded at all
+and whose references hold the exact ROI samples, or libx264 (live streaming at low CPU),
+whose ROI macroblocks are flattened to grey so they cost next to nothing. The decoder puts
+the exact samples over the lossy picture: the ROI is bit-exact whatever the lossy layer.
+
+Layout (big-endian)::
+
+    magic "TC" | version u8 | codec u8 (0 seed, 1 x264) | frame u32 | flags u8
+    | mask frame u32 (0xFFFFFFFF: no ROI) | width u16 | height u16
+    [flags bit 0: the ROI mask: length u32 + bitmap coded as by the lossless coder]
+    lossless layer: length u32 + bytes | lossy layer: length u32 + bytes | crc32 u32
+
+A mask travels with every key unit and whenever it changes; other units name the unit that
+carried theirs, so a lost unit is detected (:class:`~shared.codec.lossy.MissingReference`)
+and decoding recovers at the next key unit.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.codec import lossless, masks
+from shared.codec.lossless import CodecError
+from shared.codec.lossy import (
+    KIND_I,
+    MissingReference,
+    Overlay,
+    Planes,
+    SeedDecoder,
+    SeedEncoder,
+    _roi_map,
+    chroma_mask,
+)
+from shared.codec.rangecoder import new_decoder, new_model
+
+MAGIC = b"TC"
+VERSION = 1
+CODECS = {"seed": 0, "x264": 1}
+NO_MASK = 0xFFFFFFFF
+FLAG_MASK, FLAG_KEY = 1, 2
+_HEAD = struct.Struct(">2sBBIBIHH")
+Codec = Literal["seed", "x264"]
+
+
+@dataclass(frozen=True)
+class CompositeUnit:
+    """One coded picture: its bytes, the size of each layer, the encoder's reconstruction
+    (``None`` for x264, whose reconstruction stays inside libx264)."""
+
+    data: bytes
+    frame: int
+    key: bool
+    lossless_bytes: int
+    lossy_bytes: int
+    planes: Planes | None
+
+
+@dataclass(frozen=True)
+class CompositeFrame:
+    """A decoded picture (display number ``frame``) and its ROI mask (luma, or None)."""
+
+    frame: int
+    planes: Planes
+    mask: NDArray[np.bool_] | None
+
+
+def _masks_of(mask: NDArray[np.bool_]) -> list[NDArray[np.bool_]]:
+    c = chroma_mask(mask)
+    return [mask, c, c]
+
+
+def _code_mask(mask: NDArray[np.bool_]) -> bytes:
+    return lossless._mask_bytes(mask)
+
+
+def _decode_mask(data: bytes, h: int, w: int) -> NDArray[np.bool_]:
+    coded = np.frombuffer(data, np.uint8).copy()
+    st = new_decoder(coded)
+    bitmap = np.zeros((h, w), np.uint8)
+    masks.code_mask(bitmap, True, st, coded, new_model(masks.MASK_CONTEXTS), masks.template())
+    if st[3] > 2:
+        raise CodecError("corrupt composite unit: the ROI mask is cut short")
+    return bitmap.astype(np.bool_)
+
+
+def _flatten(planes: Planes, roi: NDArray[np.uint8]) -> Planes:
+    """Grey over the macroblocks wholly inside the ROI (the x264 layer need not code them)."""
+    out = [p.copy() for p in planes]
+    for i, p in enumerate(out):
+        s = 16 if i == 0 else 8
+        m = np.kron(roi, np.ones((s, s), np.uint8)).astype(np.bool_)[: p.shape[0], : p.shape[1]]
+        p[m] = 128
+    return out
+
+
+class CompositeEncoder:
+    """Encode 4:2:0 pictures with an optional ROI mask into composite units (coding order).
+
+    Parameters
+    ----------
+    width, height : int
+        Picture size (even).
+    codec : "seed" or "x264"
+        The lossy layer.
+    qp, gop : int
+        Lossy QP and longest GOP.
+    bitrate, fps : float
+        Target bit/s of the lossy layer (``None``: constant QP) and the frame rate.
+    preset : str
+        The x264 preset (x264 layer only).
+    """
+
+    def __init__(
+        self, width: int, height: int, codec: Codec = "seed", qp: int = 27, gop: int = 50,
+        bitrate: float | None = None, fps: float = 30.0, preset: str = "veryfast",
+        bframes: int = 2,
+    ) -> None:  # fmt: skip
+        if codec not in CODECS:
+            raise CodecError(f"--codec is seed or x264, not {codec!r}")
+        self.width, self.height, self.codec = width, height, codec
+        self._seed: SeedEncoder | None = None
+        self._x264 = None
+        if codec == "seed":
+            self._seed = SeedEncoder(width, height, qp, gop, bframes, bitrate, fps)
+        else:
+            from shared.codec.x264 import X264Encoder
+
+            if width % 2 or height % 2:
+                raise CodecError(f"picture size {width}x{height} must be even")
+            self._x264 = X264Encoder(width, height, fps, bitrate, preset=preset, gop=gop, qp=None if bitrate else qp)
+        self._waiting: dict[int, tuple[Planes, NDArray[np.bool_] | None]] = {}
+        self._frame = 0
+        self._sent: NDArray[np.bool_] | None = None
+        self._sent_frame = NO_MASK
+        self._key = False
+
+    def request_key(self) -> None:
+        """Make the next unit a key unit (a receiver lost one)."""
+        self._key = True
+        if self._seed is not None:
+            self._seed.request_key()
+
+    def encode(self, planes: Planes, mask: NDArray[np.bool_] | None = None) -> list[CompositeUnit]:
+        """Take the next picture and its ROI (luma-sized bool mask, or None)."""
+        h, w = self.height, self.width
+        if mask is not None:
+            mask = np.asarray(mask)
+            if mask.shape != (h, w) or mask.dtype != np.bool_:
+                raise CodecError(f"the ROI mask must be a ({h}, {w}) bool array")
+            if not mask.any():
+                mask = None
+        frame = self._frame
+        self._frame += 1
+        if self._seed is not None:
+            overlay = Overlay(tuple(_masks_of(mask)), planes) if mask is not None else None  # type: ignore[arg-type]
+            self._waiting[frame] = (planes, mask)
+            units = self._seed.encode(planes, overlay)
+            return [self._wrap(u.frame, u.kind == KIND_I, u.data, u.planes) for u in units]
+        assert self._x264 is not None
+        want = [(h, w), (h // 2, w // 2), (h // 2, w // 2)]
+        if len(planes) != 3 or any(np.asarray(p).shape != s for p, s in zip(planes, want, strict=True)):
+            raise CodecError(f"a picture is 4:2:0 planes of {w}x{h}, {w // 2}x{h // 2}, {w // 2}x{h // 2}")
+        self._waiting[frame] = (planes, mask)
+        lossy = planes
+        if mask is not None:
+            roi = _roi_map(Overlay(tuple(_masks_of(mask)), planes), -(-h // 16) * 16, -(-w // 16) * 16)  # type: ignore[arg-type]
+            lossy = _flatten(planes, roi)
+        au, key = self._x264.encode_planes(lossy, key=self._key)
+        self._key = False
+        return [self._wrap(frame, key, au, None)]
+
+    def flush(self) -> list[CompositeUnit]:
+        """The units of the pictures still waiting (the seed coder's B pictures)."""
+        if self._seed is None:
+            return []
+        return [self._wrap(u.frame, u.kind == KIND_I, u.data, u.planes) for u in self._seed.flush()]
+
+    def _wrap(self, frame: int, key: bool, lossy: bytes, rec: Planes | None) -> CompositeUnit:
+        planes, mask = self._waiting.pop(frame)
+        flags = FLAG_KEY if key else 0
+        mask_bytes = b""
+        if mask is None:
+            mask_frame = NO_MASK
+        else:
+            if key or self._sent is None or not np.array_equal(mask, self._sent):
+                flags |= FLAG_MASK
+                coded = _code_mask(mask)
+                mask_bytes = struct.pack(">I", len(coded)) + coded
+                self._sent, self._sent_frame = mask, frame
+            mask_frame = self._sent_frame
+        layer = lossless.encode_masked(planes, _masks_of(mask)) if mask is not None else b""
+        head = _HEAD.pack(MAGIC, VERSION, CODECS[self.codec], frame, flags, mask_frame, self.width, self.height)
+        body = head + mask_bytes + struct.pack(">I", len(layer)) + layer + struct.pack(">I", len(lossy)) + lossy
+        data = body + struct.pack(">I", zlib.crc32(body) & 0xFFFFFFFF)
+        return CompositeUnit(data, frame, key, len(layer) + len(mask_bytes), len(lossy), rec)
+
+
+class CompositeDecoder:
+    """Decode composite units in coding order."""
+
+    def __init__(self) -> None:
+        self._seed = SeedDecoder()
+        self._h264 = None
+        self._mask: NDArray[np.bool_] | None = None
+        self._mask_frame = NO_MASK
+
+    def decode(self, data: bytes) -> CompositeFrame:
+        """Decode one unit.
+
+        Raises
+        ------
+        CodecError
+            A damaged unit (the decoder's state is unchanged by it).
+        MissingReference
+            The unit needs a picture or a mask this decoder did not get.
+        """
+        if not isinstance(data, bytes | bytearray | memoryview):
+            raise CodecError("a composite unit must be bytes")
+        data = bytes(data)
+        if len(data) < _HEAD.size + 12:
+            raise CodecError(f"truncated composite unit: {len(data)} bytes")
+        magic, version, codec, frame, flags, mask_frame, w, h = _HEAD.unpack_from(data)
+        if magic != MAGIC:
+            raise CodecError("not a telemed composite unit (bad magic)")
+        if version != VERSION:
+            raise CodecError(f"composite unit version {version} is not supported (this decoder reads {VERSION})")
+        if codec not in CODECS.values():
+            raise CodecError(f"unknown lossy layer codec {codec}")
+        if flags & ~(FLAG_MASK | FLAG_KEY):
+            raise CodecError(f"unknown composite unit flags 0x{flags:02x}")
+        if not (2 <= w <= 8192 and 2 <= h <= 8192) or w % 2 or h % 2:
+            raise CodecError(f"picture size {w}x{h} is not even or outside 2..8192")
+        (crc,) = struct.unpack_from(">I", data, len(data) - 4)
+        if zlib.crc32(data[:-4]) & 0xFFFFFFFF != crc:
+            raise CodecError("corrupt composite unit: checksum mismatch (damaged or truncated)")
+        rd = lossless._Reader(data[:-4])
+        rd.pos = _HEAD.size
+        mask: NDArray[np.bool_] | None = None
+        if flags & FLAG_MASK:
+            (n,) = rd.unpack(">I", "the ROI mask length")
+            mask = _decode_mask(rd.take(n, "the ROI mask"), h, w)
+            if mask_frame != frame:
+                raise CodecError("corrupt composite unit: a mask carried by another unit")
+        elif mask_frame != NO_MASK:
+            if mask_frame != self._mask_frame or self._mask is None or self._mask.shape != (h, w):
+                raise MissingReference(f"the ROI mask of picture {mask_frame} was not received")
+            mask = self._mask
+        (n,) = rd.unpack(">I", "the lossless layer length")
+        layer = rd.take(n, "the lossless layer")
+        (n,) = rd.unpack(">I", "the lossy layer length")
+        lossy = rd.take(n, "the lossy layer")
+        if rd.pos != len(rd.data):
+            raise CodecError("corrupt composite unit: bytes after the lossy layer")
+        overlay = None
+        if mask is not None:
+            ms = _masks_of(mask)
+            exact = lossless.decode_masked(layer, ms)
+            overlay = Overlay(tuple(ms), exact)  # type: ignore[arg-type]
+        elif layer:
+            raise CodecError("corrupt composite unit: a lossless layer without a mask")
+        if codec == CODECS["seed"]:
+            pic = self._seed.decode(lossy, overlay)
+            if pic.frame != frame:
+                raise CodecError("corrupt composite unit: the layers disagree on the picture")
+            planes = pic.planes
+        else:
+            planes = self._decode_h264(lossy, w, h, overlay)
+        if flags & FLAG_MASK:
+            self._mask, self._mask_frame = mask, frame
+        return CompositeFrame(frame, planes, mask)
+
+    def _decode_h264(self, au: bytes, w: int, h: int, overlay: Overlay | None) -> Planes:
+        from shared.codec.x264 import H264Decoder
+
+        if self._h264 is None:
+            self._h264 = H264Decoder()
+        planes = self._h264.decode(au)
+        if planes is None or planes[0].shape != (h, w):
+            raise MissingReference("the H.264 layer gave no picture (no key frame yet, or damaged)")
+        if overlay is not None:
+            for p, m, s in zip(planes, overlay.masks, overlay.samples, strict=True):
+                p[m] = s[m]
+        return planes
+
+
+# ------------------------------------------------------------------------------ images
+
+
+def image_planes(image: NDArray[np.uint8]) -> Planes:
+    """4:2:0 planes of an even-sized gray (H, W) or RGB (H, W, 3) image (BT.601, OpenCV)."""
+    h, w = image.shape[:2]
+    if image.ndim == 2:
+        c = np.full((h // 2, w // 2), 128, np.uint8)
+        return [np.ascontiguousarray(image), c, c.copy()]
+    yuv = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2YUV_I420)
+    n = (h // 2) * (w // 2)
+    rest = yuv[h:].ravel()
+    return [
+        yuv[:h].copy(),
+        rest[:n].reshape(h // 2, w // 2).copy(),
+        rest[n:].reshape(h // 2, w // 2).copy(),
+    ]
+
+
+def planes_image(planes: Planes, rgb: bool) -> NDArray[np.uint8]:
+    """Inverse of :func:`image_planes` (lossy: chroma is subsampled)."""
+    if not rgb:
+        return planes[0].copy()
+    h, w = planes[0].shape
+    yuv = np.concatenate([p.ravel() for p in planes]).reshape(h * 3 // 2, w)
+    return np.ascontiguousarray(cv2.cvtColor(yuv, cv2.COLOR_YUV2RGB_I420))
+
+
+_IMG = struct.Struct(">2sBBBHH")  # magic "TI", version, colour (0 gray, 1 rgb), codec, w, h
+
+
+def encode_image(
+    image: NDArray[np.uint8], qp: int, mask: NDArray[np.bool_] | None = None, codec: Codec = "seed"
+) -> bytes:
+    """Code a still image: lossy everywhere, exact (the lossless coder, RGB) under ``mask``.
+
+    Layout: magic "TI" | version u8 | colour u8 | codec u8 | width u16 | height u16 |
+    lossless image stream (length u32 + bytes; 0 without ROI) | lossy unit (length u32 + bytes).
+    """
+    if image.dtype != np.uint8 or not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
+        raise CodecError("lossy coding takes 8-bit gray or RGB images")
+    h, w = image.shape[:2]
+    if not (1 <= h <= 8192 and 1 <= w <= 8192):
+        raise CodecError(f"image {w}x{h} is outside 1..8192 per side")
+    if mask is not None and (mask.shape != (h, w) or not mask.any()):
+        raise CodecError(f"the ROI mask must be a non-empty ({h}, {w}) mask")
+    even = _even(image)
+    planes = image_planes(even)
+    exact = b""
+    overlay = None
+    if mask is not None:
+        exact = lossless.encode(image, mask)
+        overlay = _image_overlay(even, _even(mask))
+    if codec == "seed":
+        enc = SeedEncoder(even.shape[1], even.shape[0], qp=qp, gop=1, bframes=0)
+        lossy = enc.encode(planes, overlay)[0].data
+    elif codec == "x264":
+        from shared.codec.x264 import X264Encoder
+
+        x = X264Encoder(even.shape[1], even.shape[0], qp=qp, preset="medium", gop=1)
+        if overlay is not None:
+            eh, ew = even.shape[:2]
+            planes = _flatten(planes, _roi_map(overlay, -(-eh // 16) * 16, -(-ew // 16) * 16))
+        lossy, _ = x.encode_planes(planes, key=True)
+    else:
+        raise CodecError(f"--codec is seed or x264, not {codec!r}")
+    head = _IMG.pack(b"TI", VERSION, 1 if image.ndim == 3 else 0, CODECS[codec], w, h)
+    return head + struct.pack(">I", len(exact)) + exact + struct.pack(">I", len(lossy)) + lossy
+
+
+def decode_image(data: bytes) -> tuple[NDArray[np.uint8], NDArray[np.bool_] | None]:
+    """Inverse of :func:`encode_image`: (image, ROI mask or None)."""
+    rd = lossless._Reader(bytes(data))
+    magic, version, colour, codec, w, h = _IMG.unpack(rd.take(_IMG.size, "the image header"))
+    if magic != b"TI":
+        raise CodecError("not a telemed lossy image (bad magic)")
+    if version != VERSION or colour > 1 or codec not in CODECS.values():
+        raise CodecError("unsupported lossy image version, colour mode or codec")
+    (n,) = rd.unpack(">I", "the lossless layer length")
+    exact_data = rd.take(n, "the lossless layer")
+    (n,) = rd.unpack(">I", "the lossy layer length")
+    lossy = rd.take(n, "the lossy layer")
+    if rd.pos != len(rd.data):
+        raise CodecError("corrupt image: bytes after the lossy layer")
+    exact = mask = overlay = None
+    if exact_data:
+        dec = lossless.decode(exact_data)
+        exact, mask = dec.image, dec.mask
+        if exact.shape[:2] != (h, w) or exact.dtype != np.uint8 or (exact.ndim == 3) != bool(colour):
+            raise CodecError("corrupt image: the layers disagree on the image")
+        overlay = _image_overlay(_even(exact.astype(np.uint8)), _even(mask))
+    if codec == CODECS["seed"]:
+        planes = SeedDecoder().decode(lossy, overlay).planes
+    else:
+        from shared.codec.x264 import H264Decoder
+
+        got = H264Decoder().decode(lossy)
+        if got is None:
+            raise CodecError("corrupt image: the H.264 layer does not decode")
+        planes = got
+    if planes[0].shape != (h + h % 2, w + w % 2):
+        raise CodecError("corrupt image: the lossy layer has another size")
+    out = planes_image(planes, bool(colour))[:h, :w]
+    if exact is not None and mask is not None:
+        out[mask] = exact[mask]
+    return out, mask
+
+
+def _even(a: NDArray[np.generic]) -> NDArray[np.generic]:
+    h, w = a.shape[:2]
+    pad = [(0, h % 2), (0, w % 2)] + ([(0, 0)] if a.ndim == 3 else [])
+    return np.pad(a, pad, mode="edge") if (h % 2 or w % 2) else a
+
+
+def _image_overlay(image: NDArray[np.uint8], mask: NDArray[np.bool_]) -> Overlay:
+    """Exact 4:2:0 samples both sides derive from the exact ROI pixels alone: luma under the
+    mask, chroma where all four of its pixels are in it."""
+    only = np.where(mask[..., None] if image.ndim == 3 else mask, image, 0).astype(np.uint8)
+    planes = image_planes(only)
+    h, w = mask.shape
+    c = mask.reshape(h // 2, 2, w // 2, 2).all(axis=(1, 3))
+    return Overlay((mask, c, c.copy()), planes)
