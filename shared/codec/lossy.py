@@ -49,6 +49,8 @@ _HEAD = struct.Struct(">2sBBIIIBBHHI")
 #: Scene cut: the picture's motion-compensated cost over its intra cost above this (the
 #: dev clips: 0.1-2.1 within shots, 2.8-3.9 at cuts).
 SCENE_CUT = 2.5
+#: ... or above 1 and this many times its mean over the last pictures (a sudden change).
+SCENE_JUMP = 2.5
 #: Above this mean cost ratio over the GOP so far, the GOP closes at half length.
 HIGH_MOTION = 1.0
 I_OFFSET, B_OFFSET = -3, 2
@@ -446,27 +448,47 @@ class SeedDecoder:
 
 
 class RateControl:
-    """QP from a target bit rate: the stream QP moves by 6 x log2 of the rate over target,
-    measured on the last second, at most 2 steps per picture, within ``[qp_min, qp_max]``."""
+    """QP from a target bit rate.
 
-    def __init__(self, bitrate: float, fps: float, qp: int = 30, qp_min: int = 12, qp_max: int = 51) -> None:
+    A model per picture type, ``bits = C * 2 ** (-QP / 6)`` (the bits halve per 6 QP),
+    learnt from the pictures coded (exponential average of ``C``); the next stream QP is
+    the one whose expected bits per picture, over the recent mix of I, P and B pictures at
+    their QP offsets, meet the target corrected by the bits over or under spent so far
+    (repaid over about a second). At most 3 QP of change per picture, within
+    ``[qp_min, qp_max]``.
+    """
+
+    def __init__(
+        self, bitrate: float, fps: float, qp: int = 30, qp_min: int = 12, qp_max: int = 51
+    ) -> None:  # fmt: skip
         if bitrate <= 0 or fps <= 0:
             raise CodecError("the target bit rate and the frame rate must be positive")
         self.target = bitrate / fps
-        self.window = max(int(round(fps)), 4)
+        self.fps = fps
         self.qp = float(qp)
         self.qp_min, self.qp_max = qp_min, qp_max
-        self._bits: list[int] = []
+        self._c: dict[int, float] = {}
+        self._kinds: list[int] = []
         self._debt = 0.0
 
-    def update(self, bits: int) -> None:
-        """Account one coded picture of ``bits``."""
-        self._bits = (self._bits + [bits])[-self.window :]
+    def update(self, bits: int, kind: int = KIND_P, qp: int | None = None) -> None:
+        """Account one coded picture of ``bits``, of ``kind``, coded at ``qp``."""
+        q = self.qp if qp is None else qp
+        c = bits * 2.0 ** (q / 6.0)
+        self._c[kind] = c if kind not in self._c else 0.6 * self._c[kind] + 0.4 * c
+        self._kinds = (self._kinds + [kind])[-50:]
         self._debt += bits - self.target
-        recent = sum(self._bits) / len(self._bits)
-        rate = max(recent + self._debt / (4 * self.window), 0.05 * self.target)
-        step = 6.0 * math.log2(rate / self.target) / max(len(self._bits), 4) * 2
-        self.qp = min(max(self.qp + max(min(step, 2.0), -2.0), self.qp_min), self.qp_max)
+        want = self.target - self._debt / max(self.fps, 1.0)
+        want = min(max(want, 0.3 * self.target), 3.0 * self.target)
+        offsets = {KIND_I: I_OFFSET, KIND_P: 0, KIND_B: B_OFFSET}
+        expected = 0.0
+        for k in set(self._kinds):
+            share = self._kinds.count(k) / len(self._kinds)
+            ck = self._c.get(k, self._c[kind])
+            expected += share * ck * 2.0 ** (-offsets[k] / 6.0)
+        ideal = 6.0 * math.log2(max(expected, 1e-9) / want)
+        step = max(min(ideal - self.qp, 3.0), -3.0)
+        self.qp = min(max(self.qp + step, self.qp_min), self.qp_max)
 
     @property
     def current(self) -> int:
@@ -534,7 +556,8 @@ class SeedEncoder:
         self._pending: list[tuple[int, Planes, Overlay | None]] = []
         self._frame = 0
         self._since_key = 0
-        self._ratios: list[float] = []
+        self._ratios: list[float] = []  # this GOP's motion
+        self._history: list[float] = []  # the last pictures' motion
         self._last_luma: NDArray[np.uint8] | None = None
         self._anchor: _Ref | None = None
         self._key_request = False
@@ -556,8 +579,11 @@ class SeedEncoder:
         cut = False
         if self._last_luma is not None:
             ratio = _motion_ratio(self._last_luma, planes[0])
-            cut = ratio > SCENE_CUT
+            recent = self._history[-4:]
+            jump = bool(recent) and ratio > 1.0 and ratio > SCENE_JUMP * sum(recent) / len(recent)
+            cut = ratio > SCENE_CUT or jump
             self._ratios.append(ratio)
+            self._history = (self._history + [ratio])[-4:]
         self._last_luma = planes[0]
         out: list[AccessUnit] = []
         if self._anchor is None or cut or self._key_request or self._gop_over():
@@ -578,7 +604,7 @@ class SeedEncoder:
         limit = self.gop
         if self._ratios and sum(self._ratios) / len(self._ratios) > HIGH_MOTION:
             limit = max(self.gop // 2, 1)
-        return self._since_key + len(self._pending) + 1 >= limit
+        return self._since_key + len(self._pending) >= limit
 
     def _drain(self) -> list[AccessUnit]:
         if not self._pending:
@@ -625,7 +651,7 @@ class SeedEncoder:
                 self._since_key = 1
                 self._ratios = []
         if self.rate is not None:
-            self.rate.update(8 * len(data))
+            self.rate.update(8 * len(data), kind, qp)
         return AccessUnit(data, frame, kind, qp, pic.crop(rec), stats, pic.last_map.copy())
 
 
