@@ -92,6 +92,22 @@ def lossless(
     run(images=images, out=out)
 
 
+@app.command("lossy")
+def lossy(
+    clip: Annotated[list[Path] | None, typer.Option(help="clips (repeatable)")] = None,
+    frames: Annotated[int, typer.Option(help="pictures per clip")] = 100,
+    out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "lossy.json",
+) -> None:
+    """Rate-distortion (BD-rate vs x264 medium), the 50:1 I picture, the composite ROI frame,
+    encode speed: the seed's lossy coder beside x264."""
+    from benchmarks.lossy import run
+
+    clips = clip or sorted((DATA / "video").glob("*.*"))
+    if not clips:
+        raise typer.BadParameter(f"no clips in {DATA / 'video'}; pass --clip")
+    run(clips=clips, frames=frames, out=out)
+
+
 @app.command("wound")
 def wound(
     out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "wound.json",

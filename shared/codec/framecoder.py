@@ -30,12 +30,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.codec import dcplane, intra, motion, residual
-from shared.codec.residual import code_block, estimate_bits
+from shared.codec.residual import block_cost, code_block
 from shared.codec.symbols import bit, signed
 from shared.codec.transform import ZIGZAG, dequantise, forward, inverse, quantise
 
 KIND_I, KIND_P, KIND_B = 0, 1, 2
-SKIP, P16, P8, INTRA, ROI, B_L0, B_L1, B_BI = range(8)
+SKIP, P16, P8, INTRA, ROI, B_L0, B_L1, B_BI, B_DIRECT = range(9)
+N_TYPES = 9
 
 RES = 0
 SKIPC = RES + residual.N_CONTEXTS
@@ -111,6 +112,27 @@ def mv_pred(  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
+def direct_vectors(  # pragma: no cover - compiled
+    kind: int, mvg: NDArray[np.int32], hasg: NDArray[np.uint8], gy0: int, gx0: int,
+    mv: NDArray[np.int32],
+) -> int:
+    """The vectors of a skipped (or B direct) macroblock into ``mv``; returns the lists it
+    predicts from (bit 0: past, bit 1: future). In B pictures a list none of the
+    neighbours uses is left out (H.264's spatial direct rule); neither: both, zero."""
+    lists = 0
+    for lst in range(2 if kind == KIND_B else 1):
+        py, px = mv_pred(mvg, hasg, lst, gy0, gx0, 2, gy0, gx0)
+        for p in range(4):
+            mv[lst, p, 0], mv[lst, p, 1] = py, px
+        gw = hasg.shape[2]
+        seen = (gx0 >= 1 and hasg[lst, gy0, gx0 - 1] == 1) or (gy0 >= 1 and hasg[lst, gy0 - 1, gx0] == 1)
+        seen = seen or (gy0 >= 1 and gx0 + 2 < gw and hasg[lst, gy0 - 1, gx0 + 2] == 1)
+        if seen or kind != KIND_B:
+            lists |= 1 << lst
+    return lists if lists else 3
+
+
+@numba.njit(cache=True)
 def syntax_mb(  # pragma: no cover - compiled
     kind: int,
     dcp: bool,
@@ -148,6 +170,8 @@ def syntax_mb(  # pragma: no cover - compiled
             t = INTRA
         elif kind == KIND_P:
             t = P8 if bit(st, buf, model, TYPEC + 1, 1 if t == P8 else 0, decode) else P16
+        elif bit(st, buf, model, TYPEC + 4, 1 if t == B_DIRECT else 0, decode):
+            t = B_DIRECT
         elif bit(st, buf, model, TYPEC + 2, 1 if t == B_BI else 0, decode):
             t = B_BI
         else:
@@ -159,16 +183,17 @@ def syntax_mb(  # pragma: no cover - compiled
     for j in range(4):
         for i in range(4):
             imode[4 * mby + j, 4 * mbx + i] = -1
-    if t == SKIP:
+    if t == SKIP or t == B_DIRECT:  # the predicted vectors, nothing coded
+        lists = direct_vectors(kind, mvg, hasg, gy0, gx0, mv)
+        info[1] = lists
         for lst in range(2):
-            if lst == 1 and kind != KIND_B:
-                break
-            py, px = mv_pred(mvg, hasg, lst, gy0, gx0, 2, gy0, gx0)
+            if not (lists >> lst) & 1:
+                continue
             for p in range(4):
-                mv[lst, p, 0], mv[lst, p, 1] = py, px
-                mvg[lst, gy0 + p // 2, gx0 + p % 2, 0] = py
-                mvg[lst, gy0 + p // 2, gx0 + p % 2, 1] = px
+                mvg[lst, gy0 + p // 2, gx0 + p % 2, 0] = mv[lst, p, 0]
+                mvg[lst, gy0 + p // 2, gx0 + p % 2, 1] = mv[lst, p, 1]
                 hasg[lst, gy0 + p // 2, gx0 + p % 2] = 1
+    if t == SKIP:
         for j in range(4):
             for i in range(4):
                 nzl[4 * mby + j, 4 * mbx + i] = 0
@@ -202,7 +227,7 @@ def syntax_mb(  # pragma: no cover - compiled
             mv[0, p, 0], mv[0, p, 1] = py + dy, px + dx
             mvg[0, gy, gx, 0], mvg[0, gy, gx, 1] = py + dy, px + dx
             hasg[0, gy, gx] = 1
-    else:  # INTRA
+    elif t == INTRA:
         for b in range(16):
             y4, x4 = 4 * mby + b // 4, 4 * mbx + b % 4
             if y4 == 0 or x4 == 0:
@@ -395,8 +420,10 @@ def reconstruct_mb(  # pragma: no cover - compiled
                 _add_block(rc, cy + 4 * by, cx + 4 * bx, pred, 4 * by, 4 * bx, r, True)
         return
     # inter: luma prediction per partition
-    use0 = t == P16 or t == P8 or t == B_L0 or t == B_BI or t == SKIP
-    use1 = t == B_L1 or t == B_BI or (t == SKIP and kind == KIND_B)
+    use0 = t == P16 or t == P8 or t == B_L0 or t == B_BI
+    use1 = t == B_L1 or t == B_BI
+    if t == SKIP or t == B_DIRECT:
+        use0, use1 = (info[1] & 1) == 1, (info[1] & 2) == 2
     scratch = np.empty((16, 16), np.int32)
     parts = 4 if t == P8 else 1
     size = 8 if t == P8 else 16
@@ -501,6 +528,7 @@ def _inter_levels(  # pragma: no cover - compiled
     cur_y: NDArray[np.uint8], cur_u: NDArray[np.uint8], cur_v: NDArray[np.uint8],
     mby: int, mbx: int, predl: NDArray[np.int32], predu: NDArray[np.int32],
     predv: NDArray[np.int32], qp: int, qpc: int, lv: NDArray[np.int32], info: NDArray[np.int32],
+    model: NDArray[np.int32],
 ) -> int:
     """Levels of an inter macroblock's residual (with decimation); returns estimated bits/16."""
     tmp = np.empty(16, np.int32)
@@ -528,7 +556,7 @@ def _inter_levels(  # pragma: no cover - compiled
             if lv[b, i] != 0:
                 cbp |= 1 << ((b // 8) * 2 + (b % 4) // 2)
                 break
-        bits += estimate_bits(lv[b], 0)
+        bits += block_cost(model, RES, residual.CAT_LUMA, 1, lv[b], 0)
     cy, cx = 8 * mby, 8 * mbx
     cscore = 0
     for c in range(2):
@@ -546,7 +574,7 @@ def _inter_levels(  # pragma: no cover - compiled
             if lv[b, i] != 0:
                 cc = 1
                 break
-        bits += estimate_bits(lv[b], 0)
+        bits += block_cost(model, RES, residual.CAT_CHROMA, 1, lv[b], 0)
     info[2], info[3] = cbp, cc
     return bits + 16 * 5
 
@@ -561,7 +589,7 @@ def _decide_intra(  # pragma: no cover - compiled
     dcq: NDArray[np.int32], dcu: NDArray[np.int32], dcv: NDArray[np.int32],
     unit: int, unitc: int, lam: float,
     info: NDArray[np.int32], modes: NDArray[np.int32], lv: NDArray[np.int32],
-    pred: NDArray[np.int32],
+    pred: NDArray[np.int32], model: NDArray[np.int32],
 ) -> float:
     """Choose the 4x4 modes (rate-distortion per block) and the chroma mode; writes the
     reconstruction into ``rec_*`` as it goes; returns the estimated cost."""
@@ -576,6 +604,8 @@ def _decide_intra(  # pragma: no cover - compiled
     z = np.empty(16, np.int32)
     best_z = np.empty(16, np.int32)
     start = 1 if dcp else 0
+    cat = residual.CAT_LUMA_AC if kind == KIND_I else residual.CAT_LUMA
+    ccat = residual.CAT_CHROMA_AC if kind == KIND_I else residual.CAT_CHROMA
     cost = 0.0
     bits = 0
     for b in range(16):
@@ -613,7 +643,7 @@ def _decide_intra(  # pragma: no cover - compiled
                 v = min(max(p16[i] + r[i], 0), 255)
                 e = np.int32(cur_y[yy + i // 4, xx + i % 4]) - v
                 ssd += e * e
-            eb = estimate_bits(z, start) + (16 if m == mpm else 64)
+            eb = block_cost(model, RES, cat, 1, z, start) + (16 if m == mpm else 64)
             c = ssd + lam * eb / 16.0
             if c < best:
                 best, best_m, best_bits = c, m, eb
@@ -655,7 +685,7 @@ def _decide_intra(  # pragma: no cover - compiled
             n = _residual_levels(cur, cy + 4 * by, cx + 4 * bx, pred, 4 * by, 4 * bx, qpc, 2, start, zz, tmp, w)
             if n:
                 cbpc = 1
-            bits += estimate_bits(zz, start)
+            bits += block_cost(model, RES, ccat, 1, zz, start)
             dequantise(zz, qpc, d)
             if dcp:
                 s = 0
@@ -678,14 +708,16 @@ def _decide_intra(  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def _inter_pred(  # pragma: no cover - compiled
-    t: int, kind: int, y: int, x: int, mv: NDArray[np.int32],
+    t: int, kind: int, info: NDArray[np.int32], y: int, x: int, mv: NDArray[np.int32],
     ref0: NDArray[np.uint8], ref0u: NDArray[np.uint8], ref0v: NDArray[np.uint8],
     ref1: NDArray[np.uint8], ref1u: NDArray[np.uint8], ref1v: NDArray[np.uint8],
     pl: NDArray[np.int32], pu: NDArray[np.int32], pv: NDArray[np.int32], s: NDArray[np.int32],
 ) -> None:
     """Luma (16, 16) and chroma (8, 8) predictions of an inter macroblock type."""
-    use0 = t == P16 or t == P8 or t == B_L0 or t == B_BI or t == SKIP
-    use1 = t == B_L1 or t == B_BI or (t == SKIP and kind == KIND_B)
+    use0 = t == P16 or t == P8 or t == B_L0 or t == B_BI
+    use1 = t == B_L1 or t == B_BI
+    if t == SKIP or t == B_DIRECT:
+        use0, use1 = (info[1] & 1) == 1, (info[1] & 2) == 2
     parts = 4 if t == P8 else 1
     size = 8 if t == P8 else 16
     for p in range(parts):
@@ -814,6 +846,7 @@ def code_picture(  # pragma: no cover - compiled
     dcp: bool,
     dcstep: int,
     lam: float,
+    skip_bias: float,
     unit: int,
     unitc: int,
     mbt: NDArray[np.int32],
@@ -832,7 +865,8 @@ def code_picture(  # pragma: no cover - compiled
     """Encode (or decode) one picture. ``rec_*`` hold the ROI macroblocks' exact samples on
     entry and the reconstruction on exit. With ``dcp`` (an I picture with DC planes)
     ``dcq/dcu/dcv`` hold the DC planes' quantised wavelet coefficients (the encoder's input;
-    the decoder's output), dequantised (``dcstep``) and inverse transformed in place into
+    the decoder's output), dequantised (detail bands by ``dcstep``; the low band is at the
+    fine step) and inverse transformed in place into
     the blocks' DC values, in 1/4 of ``unit`` / ``unitc``. ``stats[t]`` counts macroblocks
     by type.
 
@@ -846,9 +880,11 @@ def code_picture(  # pragma: no cover - compiled
             geo = geo_l if p == 0 else geo_c
             sub = model[DCP + p * dcplane.N_CONTEXTS : DCP + (p + 1) * dcplane.N_CONTEXTS]
             dcplane.code(plane, geo, decode, st, buf, sub)
+            hl, wl = geo[geo.shape[0] - 1, 0], geo[geo.shape[0] - 1, 1]
             for yy in range(plane.shape[0]):
                 for xx in range(plane.shape[1]):
-                    plane[yy, xx] *= dcstep
+                    if yy >= hl or xx >= wl:  # the low band is coded at the fine step
+                        plane[yy, xx] *= dcstep
             dcplane.wavelet(plane, geo, True)
     lam_mv = int(16.0 * np.sqrt(lam))
     info = np.zeros(4, np.int32)
@@ -882,20 +918,20 @@ def code_picture(  # pragma: no cover - compiled
             if not decode:
                 if kind == KIND_I:
                     _decide_intra(kind, dcp, cur_y, cur_u, cur_v, rec_y, rec_u, rec_v, mby, mbx, imode, qp, qpc,
-                                  dcq, dcu, dcv, unit, unitc, lam, info, modes, lv, pred)
+                                  dcq, dcu, dcv, unit, unitc, lam, info, modes, lv, pred, model)
                 else:
                     gy0, gx0 = 2 * mby, 2 * mbx
                     best_j = 1e30
                     # skip
                     info[0] = SKIP
-                    for lst in range(2 if kind == KIND_B else 1):
-                        py, px = mv_pred(mvg, hasg, lst, gy0, gx0, 2, gy0, gx0)
-                        for p in range(4):
-                            cmv[lst, p, 0], cmv[lst, p, 1] = py, px
-                    _inter_pred(SKIP, kind, y, x, cmv, ref0, ref0u, ref0v, ref1, ref1u, ref1v, pl, pu, pv, sc)
-                    best_j = _pred_ssd(cur_y, cur_u, cur_v, y, x, pl, pu, pv) + lam * 1.0
+                    cmv[:, :, :] = 0
+                    info[1] = direct_vectors(kind, mvg, hasg, gy0, gx0, cmv)
+                    direct_lists = info[1]
+                    _inter_pred(SKIP, kind, info, y, x, cmv, ref0, ref0u, ref0v, ref1, ref1u, ref1v, pl, pu, pv, sc)
+                    best_j = _pred_ssd(cur_y, cur_u, cur_v, y, x, pl, pu, pv) + lam * skip_bias
                     best_info[:] = 0
                     best_info[0] = SKIP
+                    best_info[1] = direct_lists
                     best_mv[:, :, :] = cmv
                     best_lv[:, :] = 0
                     skip_mv = cmv.copy()
@@ -911,15 +947,18 @@ def code_picture(  # pragma: no cover - compiled
                         n += 1
                         my, mx, c = motion.search(cur_y, refp, y, x, 16, 16, cands, n, py, px, lam_mv, sc)
                         mvs16[lst, 0], mvs16[lst, 1], costs16[lst] = my, mx, c
-                    types = (P16, P8, B_L0, B_L1, B_BI)
-                    for ti in range(5):
+                    types = (P16, P8, B_L0, B_L1, B_BI, B_DIRECT)
+                    for ti in range(6):
                         t = types[ti]
                         if kind == KIND_P and t > P8:
                             continue
                         if kind == KIND_B and t <= P8:
                             continue
                         cmv[:, :, :] = 0
-                        if t == P8:
+                        info[1] = direct_lists
+                        if t == B_DIRECT:
+                            cmv[:, :, :] = skip_mv
+                        elif t == P8:
                             if costs16[0] < 16 * 16 * 2:
                                 continue  # a good single vector: four will not pay
                             for p in range(4):
@@ -941,11 +980,13 @@ def code_picture(  # pragma: no cover - compiled
                                     continue
                                 for p in range(4):
                                     cmv[lst, p, 0], cmv[lst, p, 1] = mvs16[lst, 0], mvs16[lst, 1]
-                        _inter_pred(t, kind, y, x, cmv, ref0, ref0u, ref0v, ref1, ref1u, ref1v, pl, pu, pv, sc)
-                        bits = _inter_levels(cur_y, cur_u, cur_v, mby, mbx, pl, pu, pv, qp, qpc, lv, info)
+                        _inter_pred(t, kind, info, y, x, cmv, ref0, ref0u, ref0v, ref1, ref1u, ref1v, pl, pu, pv, sc)
+                        bits = _inter_levels(cur_y, cur_u, cur_v, mby, mbx, pl, pu, pv, qp, qpc, lv, info, model)
                         for lst in range(2):
                             if (lst == 0 and t == B_L1) or (lst == 1 and t != B_L1 and t != B_BI):
                                 continue
+                            if t == B_DIRECT:
+                                break
                             for p in range(4 if t == P8 else 1):
                                 bits += 16 * (
                                     motion.mv_bits(cmv[lst, p, 0] - skip_mv[lst, 0, 0])
@@ -966,7 +1007,7 @@ def code_picture(  # pragma: no cover - compiled
                     # intra, when prediction is poor
                     if best_j > lam * 40.0:
                         ji = _decide_intra(kind, dcp, cur_y, cur_u, cur_v, rec_y, rec_u, rec_v, mby, mbx, imode, qp, qpc,
-                                           dcq, dcu, dcv, unit, unitc, lam, info, modes, lv, pred)
+                                           dcq, dcu, dcv, unit, unitc, lam, info, modes, lv, pred, model)
                         if ji < best_j:
                             best_info[:] = info
                             best_lv[:, :] = lv

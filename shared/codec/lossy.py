@@ -24,6 +24,7 @@ ratios); with a target bit rate the QP follows the bits spent.
 from __future__ import annotations
 
 import math
+import os
 import struct
 import zlib
 from collections.abc import Iterator
@@ -61,7 +62,11 @@ DC_DEADZONE = 0.3
 FLAG_DC_PLANES = 2
 FLAG_DEBLOCK = 4
 #: Scale of the reference lambda (0.7 measured best on the dev clips, `telemed bench lossy`).
-LAMBDA_SCALE = 0.7
+LAMBDA_SCALE = float(os.environ.get("TL", "0.7"))
+#: What a skip costs in the encoder's decisions, bits: more than its one flag, measured
+#: best (`telemed bench lossy`): a skipped block's error also propagates to the pictures
+#: predicted from it.
+SKIP_BIAS = float(os.environ.get("TS", "10"))
 
 
 class MissingReference(CodecError):
@@ -190,7 +195,7 @@ class _Picture:
         """Code (or decode into ``rec``) one picture; (payload, MB type counts, overrun).
         ``model`` (the coder's starting state) ends as the final state."""
         grids = framecoder.Grids(self.h16, self.w16)
-        stats = np.zeros(8, np.int64)
+        stats = np.zeros(framecoder.N_TYPES, np.int64)
         qpc = chroma_qp(qp)
         if decode:
             assert data is not None
@@ -203,7 +208,7 @@ class _Picture:
         framecoder.code_picture(
             kind, decode, qp, qpc, cur[0], cur[1], cur[2], rec[0], rec[1], rec[2], roi,
             ref0.luma, ref0.u, ref0.v, ref1.luma, ref1.u, ref1.v, dc[0], dc[1], dc[2],
-            self.geo_l, self.geo_c, dcp, DC_STEP, lagrangian(kind, qp), dc_unit(qp), dc_unit(qpc), grids.mbt, grids.cbp,
+            self.geo_l, self.geo_c, dcp, DC_STEP, lagrangian(kind, qp), SKIP_BIAS, dc_unit(qp), dc_unit(qpc), grids.mbt, grids.cbp,
             grids.cbpc, grids.imode, grids.nzl, grids.nzc, grids.mvg, grids.hasg,
             st, buf, model, stats,
         )  # fmt: skip
@@ -221,8 +226,9 @@ class _Picture:
         """The I picture's DC planes, quantised in the wavelet domain (zerotree quantisation).
 
         Per 4x4 block and plane the DC value ``round(16 x sum / unit)`` (a quarter of
-        H.264's DC step), transformed by the 5/3 wavelet, quantised with step
-        :data:`DC_STEP` (one H.264 DC step) and a dead zone in the detail bands.
+        H.264's DC step), transformed by the 5/3 wavelet; the detail bands quantised with
+        step :data:`DC_STEP` (one H.264 DC step) and a dead zone, the low band kept at the
+        fine step.
         """
         out = []
         for i, p in enumerate(cur):
@@ -233,10 +239,9 @@ class _Picture:
             geo = self.geo_l if i == 0 else self.geo_c
             dcplane.wavelet(c, geo, False)
             hl, wl = geo[-1]
-            f = np.full(c.shape, int(DC_STEP * DC_DEADZONE))
-            f[:hl, :wl] = DC_STEP // 2
-            q = (np.abs(c) + f) // DC_STEP
-            out.append((np.sign(c) * q).astype(np.int32))
+            q = np.sign(c) * ((np.abs(c) + int(DC_STEP * DC_DEADZONE)) // DC_STEP)
+            q[:hl, :wl] = c[:hl, :wl]  # the low band (a few dozen values) at the fine step
+            out.append(q.astype(np.int32))
         return out
 
     def empty_dc(self) -> list[NDArray[np.int32]]:

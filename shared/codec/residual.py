@@ -115,3 +115,61 @@ def estimate_bits(z: NDArray[np.int32], start: int) -> int:  # pragma: no cover 
                     n += 1
                 bits += 24 + 32 * n
     return bits
+
+
+#: -log2(p / 4096) in 1/16 bits for each 12-bit probability (the encoder's rate estimates).
+COST = np.array(
+    [0] + [round(-16 * np.log2(p / 4096)) for p in range(1, 4096)] + [0], np.int64
+)
+
+
+@numba.njit(cache=True, inline="always")
+def _bin_cost(model: NDArray[np.int32], ctx: int, b: int) -> int:  # pragma: no cover
+    p = model[ctx] & 0xFFFF
+    return COST[p] if b == 0 else COST[4096 - p]
+
+
+@numba.njit(cache=True)
+def block_cost(  # pragma: no cover - compiled
+    model: NDArray[np.int32], base: int, cat: int, nb: int, z: NDArray[np.int32], start: int
+) -> int:
+    """The bits (1/16) :func:`code_block` would spend on ``z`` with the model as it is now."""
+    last = -1
+    for i in range(start, 16):
+        if z[ZIGZAG[i]] != 0:
+            last = i
+    if last < 0:
+        return _bin_cost(model, base + CBF + cat * 3 + nb, 0)
+    bits = _bin_cost(model, base + CBF + cat * 3 + nb, 1)
+    for i in range(start, min(last + 1, 15)):
+        s = 1 if z[ZIGZAG[i]] != 0 else 0
+        bits += _bin_cost(model, base + SIG + cat * 16 + i, s)
+        if s:
+            bits += _bin_cost(model, base + LAST + cat * 16 + i, 1 if i == last else 0)
+    gt1, eq1 = 0, 0
+    for i in range(last, start - 1, -1):
+        a = abs(z[ZIGZAG[i]])
+        if a == 0:
+            continue
+        c1 = 0 if gt1 else min(4, 1 + eq1)
+        bits += 16  # sign
+        if a > 1:
+            bits += _bin_cost(model, base + GT1 + cat * 5 + c1, 1)
+            ctx = base + ABS + cat * 5 + min(4, gt1)
+            rest = a - 2
+            for k in range(min(rest, 13)):
+                bits += _bin_cost(model, ctx, 1)
+            if rest < 13:
+                bits += _bin_cost(model, ctx, 0)
+            else:
+                e = rest - 13 + 1
+                n = 0
+                while e > 1:
+                    e >>= 1
+                    n += 1
+                bits += 16 * (2 * n + 1)
+            gt1 += 1
+        else:
+            bits += _bin_cost(model, base + GT1 + cat * 5 + c1, 0)
+            eq1 += 1
+    return bits

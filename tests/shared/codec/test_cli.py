@@ -53,7 +53,8 @@ def test_bad_input_is_one_line(tmp_path: Path) -> None:
     src = DATA / "camera.png"
     cases = [
         (["encode", str(tmp_path / "none.png"), "o", "--lossless"], "no such file"),
-        (["encode", str(src), "o"], "only --lossless"),
+        (["encode", str(src), "o", "--qp", "60"], "--qp must be within 0..51"),
+        (["encode", str(src), "o", "--codec", "vp9"], "--codec must be seed or x264"),
         (["encode", str(src), "o", "--lossless", "--roi-rect", "1,2"], "X,Y,W,H"),
         (["encode", str(src), "o", "--lossless", "--roi-rect", "0,0,999,9"], "not inside"),
         (["encode", str(src), "o", "--lossless", "--predictor", "x"], "gap or med"),
@@ -65,3 +66,95 @@ def test_bad_input_is_one_line(tmp_path: Path) -> None:
         assert proc.returncode == 1, (args, proc.stdout)
         assert message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert not (tmp_path / "x.png").exists()
+
+
+def _y4m(path: Path, frames: int, w: int = 96, h: int = 64) -> list:
+    from shared.vision import y4m
+    from tests.shared.codec.lossy_clips import clip
+
+    pictures = clip(frames, h=h, w=w)
+    header = y4m.Y4MHeader(w, h, (25, 1), "p", (1, 1), "420jpeg")
+    with path.open("wb") as out:
+        y4m.write_header(out, header)
+        for p in pictures:
+            y4m.write_frame(out, header, p)
+    return pictures
+
+
+def test_video_encode_decode_export(tmp_path: Path) -> None:
+    import av
+
+    from shared.vision import y4m
+
+    src = tmp_path / "in.y4m"
+    pictures = _y4m(src, 12)
+    m = np.zeros((64, 96), np.uint8)
+    m[16:48, 20:70] = 255
+    cv2.imwrite(str(tmp_path / "m.png"), m)
+    for codec in ("seed", "x264"):
+        out = tmp_path / f"{codec}.tmv"
+        enc = run_telemed("codec", "encode", str(src), str(out), "--roi-mask", str(tmp_path / "m.png"),
+                          "--codec", codec, "--qp", "30", "--gop", "10")  # fmt: skip
+        assert enc.returncode == 0, enc.stderr
+        info = json.loads(enc.stdout)
+        assert info["frames"] == 12 and info["bytes"] == out.stat().st_size
+        assert info["lossless_bytes"] > 0 and info["lossy_bytes"] > 0
+        back = tmp_path / f"{codec}.y4m"
+        dec = run_telemed("codec", "decode", str(out), str(back))
+        assert dec.returncode == 0, dec.stderr
+        assert json.loads(dec.stdout) == {"width": 96, "height": 64, "frames": 12, "errors": 0, "concealed": 0}
+        with back.open("rb") as stream:
+            _, frames = y4m.read(stream)
+            decoded = list(frames)
+        sel = m > 0
+        assert all(np.array_equal(d[0][sel], p[0][sel]) for d, p in zip(decoded, pictures, strict=True))
+        for suffix in (".mp4", ".mkv"):
+            movie = tmp_path / f"{codec}{suffix}"
+            exp = run_telemed("codec", "export", str(out), str(movie))
+            assert exp.returncode == 0, exp.stderr
+            with av.open(str(movie)) as c:
+                assert c.streams.video[0].codec_context.name == "h264"
+                assert sum(1 for _ in c.decode(video=0)) == 12
+    # a damaged unit in the file: counted, concealed, the rest decodes
+    data = bytearray((tmp_path / "seed.tmv").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (tmp_path / "bad.tmv").write_bytes(bytes(data))
+    dec = run_telemed("codec", "decode", str(tmp_path / "bad.tmv"), str(tmp_path / "bad.y4m"))
+    assert dec.returncode == 0, dec.stderr
+    report = json.loads(dec.stdout)
+    assert report["frames"] == 12 and report["errors"] >= 1 and report["concealed"] >= 1
+
+
+def test_lossy_image_and_video_errors(tmp_path: Path) -> None:
+    src = DATA / "camera.png"
+    out, back = tmp_path / "c.tmi", tmp_path / "c.png"
+    m = np.zeros((256, 256), np.uint8)
+    m[50:150, 60:200] = 255
+    cv2.imwrite(str(tmp_path / "m.png"), m)
+    enc = run_telemed("codec", "encode", str(src), str(out), "--qp", "32", "--roi-mask", str(tmp_path / "m.png"))
+    assert enc.returncode == 0, enc.stderr
+    assert run_telemed("codec", "decode", str(out), str(back)).returncode == 0
+    a, b = cv2.imread(str(src), 0), cv2.imread(str(back), 0)
+    assert np.array_equal(a[m > 0], b[m > 0]) and not np.array_equal(a, b)
+    video = tmp_path / "v.y4m"
+    _y4m(video, 2)
+    (tmp_path / "odd.y4m").write_bytes(b"YUV4MPEG2 W9 H8 F25:1 C420jpeg\n" + b"FRAME\n" + bytes(9 * 8 + 2 * 5 * 4))
+    cases = [
+        (["encode", str(video), "o.tmv", "--lossless"], "--lossless codes images"),
+        (["encode", str(tmp_path / "odd.y4m"), "o.tmv"], "must be even"),
+        (["encode", str(video), "o.tmv", "--roi-mask", str(tmp_path / "m.png")], "ROI mask"),
+        (["export", str(out), str(tmp_path / "x.avi")], "bad magic"),
+        (["decode", str(tmp_path / "none.tmv"), "x.y4m"], "no such file"),
+    ]
+    for args, message in cases:
+        proc = run_telemed("codec", *args)
+        assert proc.returncode == 1, (args, proc.stdout)
+        assert message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    enc = run_telemed("codec", "encode", str(video), str(tmp_path / "v.tmv"))
+    assert enc.returncode == 0
+    for args, message in [
+        (["decode", str(tmp_path / "v.tmv"), str(tmp_path / "v.png")], "decodes to .y4m"),
+        (["export", str(tmp_path / "v.tmv"), str(tmp_path / "v.avi")], ".mp4 or .mkv"),
+    ]:
+        proc = run_telemed("codec", *args)
+        assert proc.returncode == 1 and message in proc.stderr, proc.stderr
