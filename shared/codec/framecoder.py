@@ -847,6 +847,7 @@ def code_picture(  # pragma: no cover - compiled
     dcstep: int,
     lam: float,
     skip_bias: float,
+    intra_bias: float,
     unit: int,
     unitc: int,
     mbt: NDArray[np.int32],
@@ -905,9 +906,9 @@ def code_picture(  # pragma: no cover - compiled
     coarse0 = np.zeros((mbh, mbw, 2), np.int32)
     coarse1 = np.zeros((mbh, mbw, 2), np.int32)
     if not decode and kind != KIND_I:
-        coarse0 = motion.coarse_field(cur_y, ref0, 8)
+        coarse0 = motion.coarse_field(cur_y, ref0, 16)
         if kind == KIND_B:
-            coarse1 = motion.coarse_field(cur_y, ref1, 8)
+            coarse1 = motion.coarse_field(cur_y, ref1, 16)
     for mby in range(mbh):
         for mbx in range(mbw):
             y, x = 16 * mby, 16 * mbx
@@ -1008,7 +1009,7 @@ def code_picture(  # pragma: no cover - compiled
                     if best_j > lam * 40.0:
                         ji = _decide_intra(kind, dcp, cur_y, cur_u, cur_v, rec_y, rec_u, rec_v, mby, mbx, imode, qp, qpc,
                                            dcq, dcu, dcv, unit, unitc, lam, info, modes, lv, pred, model)
-                        if ji < best_j:
+                        if ji + lam * intra_bias < best_j:
                             best_info[:] = info
                             best_lv[:, :] = lv
                     info[:] = best_info

@@ -62,11 +62,13 @@ DC_DEADZONE = 0.3
 FLAG_DC_PLANES = 2
 FLAG_DEBLOCK = 4
 #: Scale of the reference lambda (0.7 measured best on the dev clips, `telemed bench lossy`).
-LAMBDA_SCALE = float(os.environ.get("TL", "0.7"))
+LAMBDA_SCALE = float(os.environ.get("TL", "0.5"))
 #: What a skip costs in the encoder's decisions, bits: more than its one flag, measured
 #: best (`telemed bench lossy`): a skipped block's error also propagates to the pictures
 #: predicted from it.
-SKIP_BIAS = float(os.environ.get("TS", "10"))
+SKIP_BIAS = float(os.environ.get("TS", "20"))
+#: ... and what an intra macroblock costs in P and B pictures beyond its estimate, bits.
+INTRA_BIAS = float(os.environ.get("TI", "0"))
 
 
 class MissingReference(CodecError):
@@ -208,7 +210,7 @@ class _Picture:
         framecoder.code_picture(
             kind, decode, qp, qpc, cur[0], cur[1], cur[2], rec[0], rec[1], rec[2], roi,
             ref0.luma, ref0.u, ref0.v, ref1.luma, ref1.u, ref1.v, dc[0], dc[1], dc[2],
-            self.geo_l, self.geo_c, dcp, DC_STEP, lagrangian(kind, qp), SKIP_BIAS, dc_unit(qp), dc_unit(qpc), grids.mbt, grids.cbp,
+            self.geo_l, self.geo_c, dcp, DC_STEP, lagrangian(kind, qp), SKIP_BIAS, INTRA_BIAS, dc_unit(qp), dc_unit(qpc), grids.mbt, grids.cbp,
             grids.cbpc, grids.imode, grids.nzl, grids.nzc, grids.mvg, grids.hasg,
             st, buf, model, stats,
         )  # fmt: skip

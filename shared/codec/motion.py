@@ -329,8 +329,9 @@ def coarse_field(  # pragma: no cover - compiled
     """Per-macroblock vectors (quarter samples) from a full search at quarter resolution.
 
     Both pictures are reduced 4x (sums of 4x4); each macroblock (4x4 there) is matched over
-    +-``reach`` reduced samples (+-4 ``reach`` luma samples): candidates for the fine search
-    that a local descent from the neighbours' vectors would miss (fast motion).
+    +-``reach`` reduced samples (+-4 ``reach`` luma samples; every other offset, then the
+    neighbours of the best): candidates for the fine search that a local descent from the
+    neighbours' vectors would miss (fast motion).
     """
     h, w = cur.shape
     small = _quarter(cur, 0, 0, h, w)
@@ -342,18 +343,25 @@ def coarse_field(  # pragma: no cover - compiled
         for mx in range(mbw):
             y0, x0 = 4 * my, 4 * mx
             best, by, bx = 1 << 60, 0, 0
-            for dy in range(-reach, reach + 1):
-                if y0 + dy < 0 or y0 + dy + 4 > sh:
-                    continue
-                for dx in range(-reach, reach + 1):
-                    if x0 + dx < 0 or x0 + dx + 4 > sw:
+            # every other offset over the whole reach, then the 8 around the best
+            for stage in range(2):
+                cy, cx = by, bx
+                span = reach if stage == 0 else 1
+                step = 2 if stage == 0 else 1
+                for dy in range(-span, span + 1, step):
+                    yy = cy + dy
+                    if y0 + yy < 0 or y0 + yy + 4 > sh:
                         continue
-                    s = 0
-                    for j in range(4):
-                        for i in range(4):
-                            s += abs(small[y0 + j, x0 + i] - ref[y0 + dy + j, x0 + dx + i])
-                    s += 16 * (abs(dy) + abs(dx))
-                    if s < best:
-                        best, by, bx = s, dy, dx
+                    for dx in range(-span, span + 1, step):
+                        xx = cx + dx
+                        if x0 + xx < 0 or x0 + xx + 4 > sw:
+                            continue
+                        s = 0
+                        for j in range(4):
+                            for i in range(4):
+                                s += abs(small[y0 + j, x0 + i] - ref[y0 + yy + j, x0 + xx + i])
+                        s += 16 * (abs(yy) + abs(xx))
+                        if s < best:
+                            best, by, bx = s, yy, xx
             out[my, mx, 0], out[my, mx, 1] = 16 * by, 16 * bx
     return out
