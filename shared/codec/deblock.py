@@ -15,7 +15,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.codec.framecoder import INTRA, ROI
+from shared.codec.framecoder import I16, INTRA, ROI
 
 ALPHA = np.array(
     [0] * 16
@@ -56,7 +56,7 @@ def _strength(  # pragma: no cover - compiled
     ta, tb = mbt[ya // 4, xa // 4], mbt[yb // 4, xb // 4]
     if ta == ROI or tb == ROI:
         return 0
-    if ta == INTRA or tb == INTRA:
+    if ta == INTRA or tb == INTRA or ta == I16 or tb == I16:
         return 4 if mb_edge else 3
     if nzl[ya, xa] or nzl[yb, xb]:
         return 2

@@ -35,8 +35,8 @@ from shared.codec.symbols import bit, signed
 from shared.codec.transform import ZIGZAG, dequantise, forward, inverse, quantise
 
 KIND_I, KIND_P, KIND_B = 0, 1, 2
-SKIP, P16, P8, INTRA, ROI, B_L0, B_L1, B_BI, B_DIRECT = range(9)
-N_TYPES = 9
+SKIP, P16, P8, INTRA, ROI, B_L0, B_L1, B_BI, B_DIRECT, I16 = range(10)
+N_TYPES = 10
 
 RES = 0
 SKIPC = RES + residual.N_CONTEXTS
@@ -47,7 +47,8 @@ CMODEC = IMODEC + 4
 CBPL = CMODEC + 2
 CBPC = CBPL + 4
 DCP = CBPC + 3
-N_CONTEXTS = DCP + 3 * dcplane.N_CONTEXTS
+I16C = DCP + 3 * dcplane.N_CONTEXTS
+N_CONTEXTS = I16C + 3
 
 #: Decimation scores of a lone +-1 level by the zeros before it (x264's table).
 _DECIMATE = np.array([3, 2, 2, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0], np.int64)
@@ -166,8 +167,8 @@ def syntax_mb(  # pragma: no cover - compiled
             sctx += 1
         if bit(st, buf, model, SKIPC + sctx, 1 if t == SKIP else 0, decode):
             t = SKIP
-        elif bit(st, buf, model, TYPEC, 1 if t == INTRA else 0, decode):
-            t = INTRA
+        elif bit(st, buf, model, TYPEC, 1 if (t == INTRA or t == I16) else 0, decode):
+            t = I16 if bit(st, buf, model, I16C, 1 if t == I16 else 0, decode) else INTRA
         elif kind == KIND_P:
             t = P8 if bit(st, buf, model, TYPEC + 1, 1 if t == P8 else 0, decode) else P16
         elif bit(st, buf, model, TYPEC + 4, 1 if t == B_DIRECT else 0, decode):
@@ -177,7 +178,7 @@ def syntax_mb(  # pragma: no cover - compiled
         else:
             t = B_L1 if bit(st, buf, model, TYPEC + 3, 1 if t == B_L1 else 0, decode) else B_L0
     else:
-        t = INTRA
+        t = I16 if bit(st, buf, model, I16C, 1 if t == I16 else 0, decode) else INTRA
     info[0] = t
     mbt[mby, mbx] = t
     for j in range(4):
@@ -247,6 +248,11 @@ def syntax_mb(  # pragma: no cover - compiled
                 m = r if r < mpm else r + 1
             modes[b] = m
             imode[y4, x4] = m
+    elif t == I16:
+        m = modes[0]
+        m = bit(st, buf, model, I16C + 1, m & 1, decode) | (bit(st, buf, model, I16C + 2, (m >> 1) & 1, decode) << 1)
+        modes[0] = m
+    if t == INTRA or t == I16:
         cm = info[1]
         if bit(st, buf, model, CMODEC, 1 if cm != 0 else 0, decode):
             cm = 2 if bit(st, buf, model, CMODEC + 1, 1 if cm == 2 else 0, decode) else 1
@@ -394,6 +400,19 @@ def reconstruct_mb(  # pragma: no cover - compiled
     p16 = np.empty(16, np.int32)
     d = np.empty(16, np.int32)
     r = np.empty(16, np.int32)
+    if t == I16:
+        intra.predict16(rec_y, y, x, modes[0], y > 0, x > 0, pred)
+        for b in range(16):
+            by, bx = b // 4, b % 4
+            dequantise(lv[b], qp, d)
+            if dcp:
+                s = 0
+                for j in range(4):
+                    for i in range(4):
+                        s += pred[4 * by + j, 4 * bx + i]
+                d[0] = ((dcq[4 * mby + by, 4 * mbx + bx] * unit + 2) >> 2) - 4 * s
+            inverse(d, r)
+            _add_block(rec_y, y + 4 * by, x + 4 * bx, pred, 4 * by, 4 * bx, r, True)
     if t == INTRA:
         for b in range(16):
             by, bx = b // 4, b % 4
@@ -402,6 +421,7 @@ def reconstruct_mb(  # pragma: no cover - compiled
                 dcp, rec_y, y + 4 * by, x + 4 * bx, top, left, tr, modes[b], lv[b], qp,
                 dcq[4 * mby + by, 4 * mbx + bx] if dcp else 0, unit, nb, p16, d, r,
             )
+    if t == INTRA or t == I16:
         cy, cx = 8 * mby, 8 * mbx
         for c in range(2):
             rc = rec_u if c == 0 else rec_v
@@ -606,6 +626,37 @@ def _decide_intra(  # pragma: no cover - compiled
     start = 1 if dcp else 0
     cat = residual.CAT_LUMA_AC if kind == KIND_I else residual.CAT_LUMA
     ccat = residual.CAT_CHROMA_AC if kind == KIND_I else residual.CAT_CHROMA
+    # 16x16 prediction first (it reads only the neighbours outside the macroblock)
+    lv16 = np.zeros((16, 16), np.int32)
+    j16, m16 = 1e30, intra.DC16
+    best_satd = 1 << 60
+    for m in range(4):
+        if not intra.allowed16(m, y > 0, x > 0):
+            continue
+        intra.predict16(rec_y, y, x, m, y > 0, x > 0, pred)
+        sa = motion.satd_block(cur_y, y, x, pred, 0, 0, 16, 16)
+        if sa < best_satd:
+            best_satd, m16 = sa, m
+    intra.predict16(rec_y, y, x, m16, y > 0, x > 0, pred)
+    ssd16, bits16 = 0, 48
+    for b in range(16):
+        by, bx = b // 4, b % 4
+        _residual_levels(cur_y, y + 4 * by, x + 4 * bx, pred, 4 * by, 4 * bx, qp, 2, start, lv16[b], tmp, w)
+        bits16 += block_cost(model, RES, cat, 1, lv16[b], start)
+        dequantise(lv16[b], qp, d)
+        if dcp:
+            s = 0
+            for j in range(4):
+                for i in range(4):
+                    s += pred[4 * by + j, 4 * bx + i]
+            d[0] = ((dcq[4 * mby + by, 4 * mbx + bx] * unit + 2) >> 2) - 4 * s
+        inverse(d, r)
+        for j in range(4):
+            for i in range(4):
+                v = min(max(pred[4 * by + j, 4 * bx + i] + r[4 * j + i], 0), 255)
+                e = np.int32(cur_y[y + 4 * by + j, x + 4 * bx + i]) - v
+                ssd16 += e * e
+    j16 = ssd16 + lam * bits16 / 16.0
     cost = 0.0
     bits = 0
     for b in range(16):
@@ -674,6 +725,7 @@ def _decide_intra(  # pragma: no cover - compiled
             best_s, best_cm = s, cm
     info[1] = best_cm
     cbpc = 0
+    chroma_bits = 0
     for c in range(2):
         rc = rec_u if c == 0 else rec_v
         cur = cur_u if c == 0 else cur_v
@@ -685,7 +737,7 @@ def _decide_intra(  # pragma: no cover - compiled
             n = _residual_levels(cur, cy + 4 * by, cx + 4 * bx, pred, 4 * by, 4 * bx, qpc, 2, start, zz, tmp, w)
             if n:
                 cbpc = 1
-            bits += block_cost(model, RES, ccat, 1, zz, start)
+            chroma_bits += block_cost(model, RES, ccat, 1, zz, start)
             dequantise(zz, qpc, d)
             if dcp:
                 s = 0
@@ -702,8 +754,23 @@ def _decide_intra(  # pragma: no cover - compiled
                 cbp |= 1 << ((b // 8) * 2 + (b % 4) // 2)
                 break
     info[0], info[2], info[3] = INTRA, cbp, cbpc
-    ssd = _ssd_mb(cur_y, cur_u, cur_v, rec_y, rec_u, rec_v, mby, mbx)
-    return ssd + lam * (bits / 16.0 + 8.0)
+    if j16 < cost:
+        info[0] = I16
+        modes[0] = m16
+        cbp = 0
+        for b in range(16):
+            for i in range(16):
+                lv[b, i] = lv16[b, i]
+                if lv16[b, i] != 0:
+                    cbp |= 1 << ((b // 8) * 2 + (b % 4) // 2)
+        info[2] = cbp
+    ssd = 0
+    for j in range(8):
+        for i in range(8):
+            e = np.int32(cur_u[cy + j, cx + i]) - np.int32(rec_u[cy + j, cx + i])
+            f = np.int32(cur_v[cy + j, cx + i]) - np.int32(rec_v[cy + j, cx + i])
+            ssd += e * e + f * f
+    return min(cost, j16) + ssd + lam * (chroma_bits / 16.0 + 8.0)
 
 
 @numba.njit(cache=True)

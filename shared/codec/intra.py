@@ -165,3 +165,58 @@ def predict_chroma(  # pragma: no cover - compiled
         for j in range(8):
             for i in range(8):
                 out[j, i] = p
+
+
+V16, H16, DC16, PLANE16 = range(4)
+
+
+@numba.njit(cache=True, inline="always")
+def allowed16(mode: int, top: bool, left: bool) -> bool:  # pragma: no cover - compiled
+    """Whether the 16x16 ``mode`` has its neighbours."""
+    if mode == V16:
+        return top
+    if mode == H16:
+        return left
+    if mode == PLANE16:
+        return top and left
+    return True
+
+
+@numba.njit(cache=True)
+def predict16(  # pragma: no cover - compiled
+    rec: NDArray[np.uint8], y: int, x: int, mode: int, top: bool, left: bool, out: NDArray[np.int32]
+) -> None:
+    """H.264's 16x16 luma prediction (8.3.3): vertical, horizontal, DC or plane, (16, 16)."""
+    if mode == V16 and top:
+        for j in range(16):
+            for i in range(16):
+                out[j, i] = rec[y - 1, x + i]
+    elif mode == H16 and left:
+        for j in range(16):
+            for i in range(16):
+                out[j, i] = rec[y + j, x - 1]
+    elif mode == PLANE16 and top and left:
+        hh, vv = 0, 0
+        for k in range(8):
+            hh += (k + 1) * (np.int32(rec[y - 1, x + 8 + k]) - np.int32(rec[y - 1, x + 6 - k]))
+            vv += (k + 1) * (np.int32(rec[y + 8 + k, x - 1]) - np.int32(rec[y + 6 - k, x - 1]))
+        a = 16 * (np.int32(rec[y + 15, x - 1]) + np.int32(rec[y - 1, x + 15]))
+        b = (5 * hh + 32) >> 6
+        c = (5 * vv + 32) >> 6
+        for j in range(16):
+            for i in range(16):
+                out[j, i] = min(max((a + b * (i - 7) + c * (j - 7) + 16) >> 5, 0), 255)
+    else:
+        s, n = 0, 0
+        if top:
+            for i in range(16):
+                s += rec[y - 1, x + i]
+            n += 16
+        if left:
+            for j in range(16):
+                s += rec[y + j, x - 1]
+            n += 16
+        p = (s + n // 2) // n if n else 128
+        for j in range(16):
+            for i in range(16):
+                out[j, i] = p
