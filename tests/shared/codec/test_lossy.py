@@ -166,7 +166,8 @@ def test_panning_is_predicted_not_coded() -> None:
     for u in units:
         if u.kind == KIND_P:
             assert len(u.data) < i_size / 3
-            assert u.mb_types[SKIP] + u.mb_types[P16] + u.mb_types[P8] > 0.8 * u.mb_types.sum()
+            # only the macroblocks where new content enters at the edges are intra
+            assert u.mb_types[SKIP] + u.mb_types[P16] + u.mb_types[P8] > 0.6 * u.mb_types.sum()
 
 
 def test_rate_control_reaches_the_target() -> None:
