@@ -35,8 +35,8 @@ from shared.codec.symbols import bit, signed
 from shared.codec.transform import ZIGZAG, dequantise, forward, inverse, quantise
 
 KIND_I, KIND_P, KIND_B = 0, 1, 2
-SKIP, P16, P8, INTRA, ROI, B_L0, B_L1, B_BI, B_DIRECT, I16 = range(10)
-N_TYPES = 10
+SKIP, P16, P8, INTRA, ROI, B_L0, B_L1, B_BI, B_DIRECT, I16, P16X8, P8X16 = range(12)
+N_TYPES = 12
 
 RES = 0
 SKIPC = RES + residual.N_CONTEXTS
@@ -133,6 +133,15 @@ def direct_vectors(  # pragma: no cover - compiled
     return lists if lists else 3
 
 
+@numba.njit(cache=True, inline="always")
+def _half(t: int, k: int, gy0: int, gx0: int) -> tuple[int, int, int, int, int]:  # pragma: no cover
+    """Partition ``k`` of a 16x8 (two rows) or 8x16 (two columns) macroblock: its 8x8-grid
+    corner, width in 8x8 cells, and the two cells it covers (raster in the macroblock)."""
+    if t == P16X8:
+        return gy0 + k, gx0, 2, 2 * k, 2 * k + 1
+    return gy0, gx0 + k, 1, k, k + 2
+
+
 @numba.njit(cache=True)
 def syntax_mb(  # pragma: no cover - compiled
     kind: int,
@@ -170,7 +179,13 @@ def syntax_mb(  # pragma: no cover - compiled
         elif bit(st, buf, model, TYPEC, 1 if (t == INTRA or t == I16) else 0, decode):
             t = I16 if bit(st, buf, model, I16C, 1 if t == I16 else 0, decode) else INTRA
         elif kind == KIND_P:
-            t = P8 if bit(st, buf, model, TYPEC + 1, 1 if t == P8 else 0, decode) else P16
+            split = t == P8 or t == P16X8 or t == P8X16
+            if not bit(st, buf, model, TYPEC + 1, 1 if split else 0, decode):
+                t = P16
+            elif bit(st, buf, model, TYPEC + 6, 1 if t == P8 else 0, decode):
+                t = P8
+            else:
+                t = P8X16 if bit(st, buf, model, TYPEC + 7, 1 if t == P8X16 else 0, decode) else P16X8
         elif bit(st, buf, model, TYPEC + 4, 1 if t == B_DIRECT else 0, decode):
             t = B_DIRECT
         elif bit(st, buf, model, TYPEC + 2, 1 if t == B_BI else 0, decode):
@@ -228,6 +243,17 @@ def syntax_mb(  # pragma: no cover - compiled
             mv[0, p, 0], mv[0, p, 1] = py + dy, px + dx
             mvg[0, gy, gx, 0], mvg[0, gy, gx, 1] = py + dy, px + dx
             hasg[0, gy, gx] = 1
+    elif t == P16X8 or t == P8X16:
+        for k in range(2):
+            gy, gx, w8, c0, c1 = _half(t, k, gy0, gx0)
+            py, px = mv_pred(mvg, hasg, 0, gy, gx, w8, gy0, gx0)
+            dy = signed(st, buf, model, MVDC, 9, 12, mv[0, c0, 0] - py, decode)
+            dx = signed(st, buf, model, MVDC + 10, 9, 12, mv[0, c0, 1] - px, decode)
+            for c in (c0, c1):
+                mv[0, c, 0], mv[0, c, 1] = py + dy, px + dx
+                mvg[0, gy0 + c // 2, gx0 + c % 2, 0] = py + dy
+                mvg[0, gy0 + c // 2, gx0 + c % 2, 1] = px + dx
+                hasg[0, gy0 + c // 2, gx0 + c % 2] = 1
     elif t == INTRA:
         for b in range(16):
             y4, x4 = 4 * mby + b // 4, 4 * mbx + b % 4
@@ -440,13 +466,13 @@ def reconstruct_mb(  # pragma: no cover - compiled
                 _add_block(rc, cy + 4 * by, cx + 4 * bx, pred, 4 * by, 4 * bx, r, True)
         return
     # inter: luma prediction per partition
-    use0 = t == P16 or t == P8 or t == B_L0 or t == B_BI
+    use0 = t == P16 or t == P8 or t == P16X8 or t == P8X16 or t == B_L0 or t == B_BI
     use1 = t == B_L1 or t == B_BI
     if t == SKIP or t == B_DIRECT:
         use0, use1 = (info[1] & 1) == 1, (info[1] & 2) == 2
     scratch = np.empty((16, 16), np.int32)
-    parts = 4 if t == P8 else 1
-    size = 8 if t == P8 else 16
+    parts = 4 if (t == P8 or t == P16X8 or t == P8X16) else 1  # 8x8 cells, each its vector
+    size = 8 if parts == 4 else 16
     for p in range(parts):
         oy, ox = 8 * (p // 2), 8 * (p % 2)
         if use0:
@@ -781,12 +807,12 @@ def _inter_pred(  # pragma: no cover - compiled
     pl: NDArray[np.int32], pu: NDArray[np.int32], pv: NDArray[np.int32], s: NDArray[np.int32],
 ) -> None:
     """Luma (16, 16) and chroma (8, 8) predictions of an inter macroblock type."""
-    use0 = t == P16 or t == P8 or t == B_L0 or t == B_BI
+    use0 = t == P16 or t == P8 or t == P16X8 or t == P8X16 or t == B_L0 or t == B_BI
     use1 = t == B_L1 or t == B_BI
     if t == SKIP or t == B_DIRECT:
         use0, use1 = (info[1] & 1) == 1, (info[1] & 2) == 2
-    parts = 4 if t == P8 else 1
-    size = 8 if t == P8 else 16
+    parts = 4 if (t == P8 or t == P16X8 or t == P8X16) else 1  # 8x8 cells, each its vector
+    size = 8 if parts == 4 else 16
     for p in range(parts):
         oy, ox = 8 * (p // 2), 8 * (p % 2)
         if use0:
@@ -1015,12 +1041,11 @@ def code_picture(  # pragma: no cover - compiled
                         n += 1
                         my, mx, c = motion.search(cur_y, refp, y, x, 16, 16, cands, n, py, px, lam_mv, sc)
                         mvs16[lst, 0], mvs16[lst, 1], costs16[lst] = my, mx, c
-                    types = (P16, P8, B_L0, B_L1, B_BI, B_DIRECT)
-                    for ti in range(6):
+                    types = (P16, P8, P16X8, P8X16, B_L0, B_L1, B_BI, B_DIRECT)
+                    for ti in range(8):
                         t = types[ti]
-                        if kind == KIND_P and t > P8:
-                            continue
-                        if kind == KIND_B and t <= P8:
+                        p_type = t == P16 or t == P8 or t == P16X8 or t == P8X16
+                        if p_type != (kind == KIND_P):
                             continue
                         cmv[:, :, :] = 0
                         info[1] = direct_lists
@@ -1042,6 +1067,24 @@ def code_picture(  # pragma: no cover - compiled
                                 hasg[0, gy0 + p // 2, gx0 + p % 2] = 1
                             for p in range(4):
                                 hasg[0, gy0 + p // 2, gx0 + p % 2] = 0
+                        elif t == P16X8 or t == P8X16:
+                            if costs16[0] < 16 * 16 * 2:
+                                continue
+                            for k in range(2):
+                                gy, gx, w8, c0, c1 = _half(t, k, gy0, gx0)
+                                oy, ox = 8 * (c0 // 2), 8 * (c0 % 2)
+                                bh, bw = (8, 16) if t == P16X8 else (16, 8)
+                                py, px = mv_pred(mvg, hasg, 0, gy, gx, w8, gy0, gx0)
+                                cands[0, 0], cands[0, 1] = mvs16[0, 0], mvs16[0, 1]
+                                cands[1, 0], cands[1, 1] = py, px
+                                my, mx, c = motion.search(cur_y, ref0, y + oy, x + ox, bh, bw, cands, 2, py, px, lam_mv, sc)
+                                for cc in (c0, c1):
+                                    cmv[0, cc, 0], cmv[0, cc, 1] = my, mx
+                                    mvg[0, gy0 + cc // 2, gx0 + cc % 2, 0] = my
+                                    mvg[0, gy0 + cc // 2, gx0 + cc % 2, 1] = mx
+                                    hasg[0, gy0 + cc // 2, gx0 + cc % 2] = 1
+                            for p in range(4):
+                                hasg[0, gy0 + p // 2, gx0 + p % 2] = 0
                         else:
                             for lst in range(2):
                                 if (lst == 0 and t == B_L1) or (lst == 1 and (t == P16 or t == B_L0)):
@@ -1055,7 +1098,11 @@ def code_picture(  # pragma: no cover - compiled
                                 continue
                             if t == B_DIRECT:
                                 break
-                            for p in range(4 if t == P8 else 1):
+                            for p in range(4):
+                                if t == P8X16 and p > 1 or t == P16X8 and p % 2 == 1:
+                                    continue  # the second cell of a partition: the same vector
+                                if t != P8 and t != P16X8 and t != P8X16 and p > 0:
+                                    break
                                 bits += 16 * (
                                     motion.mv_bits(cmv[lst, p, 0] - skip_mv[lst, 0, 0])
                                     + motion.mv_bits(cmv[lst, p, 1] - skip_mv[lst, 0, 1])
