@@ -50,6 +50,12 @@ DCP = CBPC + 3
 I16C = DCP + 3 * dcplane.N_CONTEXTS
 N_CONTEXTS = I16C + 3
 
+#: Intra is tried in P and B pictures where the best 16x16 intra prediction's SATD is
+#: below this many times the best inter prediction's (the rest are left inter: speed).
+INTRA_LOOK = 2.0
+#: Partitions are searched only where the best single vector's cost (SATD + vector
+#: bits) is above this (3 per sample): elsewhere one vector is good enough (speed).
+SPLIT_FROM = 16 * 16 * 3
 #: Decimation scores of a lone +-1 level by the zeros before it (x264's table).
 _DECIMATE = np.array([3, 2, 2, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0], np.int64)
 
@@ -649,6 +655,8 @@ def _decide_intra(  # pragma: no cover - compiled
     w = np.empty(16, np.int32)
     z = np.empty(16, np.int32)
     best_z = np.empty(16, np.int32)
+    pre = np.empty(intra.N_MODES, np.int64)
+    lam_sad = int(4.0 * np.sqrt(lam) * 4.0)  # transform-domain magnitudes are ~4x SATD
     start = 1 if dcp else 0
     cat = residual.CAT_LUMA_AC if kind == KIND_I else residual.CAT_LUMA
     ccat = residual.CAT_CHROMA_AC if kind == KIND_I else residual.CAT_CHROMA
@@ -699,8 +707,24 @@ def _decide_intra(  # pragma: no cover - compiled
         intra.gather(rec_y, yy, xx, top, left, tr, nb)
         dc_level = dcq[y4, x4] if dcp else 0
         best, best_m, best_bits = 1e30, intra.DC, 0
+        # pre-selection by the transformed residual's magnitude; rate-distortion for the
+        # cheapest few (3 in I pictures, 2 in P and B)
         for m in range(intra.N_MODES):
+            pre[m] = 1 << 60
             if not intra.allowed(m, top, left):
+                continue
+            intra.predict4(nb, m, top, left, p16)
+            for j in range(4):
+                for i in range(4):
+                    tmp[4 * j + i] = np.int32(cur_y[yy + j, xx + i]) - p16[4 * j + i]
+            forward(tmp, w)
+            sa = 0
+            for i in range(start, 16):
+                sa += abs(w[i])
+            pre[m] = sa + (lam_sad * (1 if m == mpm else 4) >> 2)
+        chosen = np.argsort(pre)[: 3 if kind == KIND_I else 2]
+        for m in chosen:
+            if pre[m] >= 1 << 60:
                 continue
             intra.predict4(nb, m, top, left, p16)
             for j in range(4):
@@ -805,8 +829,9 @@ def _inter_pred(  # pragma: no cover - compiled
     ref0: NDArray[np.uint8], ref0u: NDArray[np.uint8], ref0v: NDArray[np.uint8],
     ref1: NDArray[np.uint8], ref1u: NDArray[np.uint8], ref1v: NDArray[np.uint8],
     pl: NDArray[np.int32], pu: NDArray[np.int32], pv: NDArray[np.int32], s: NDArray[np.int32],
+    with_chroma: bool,
 ) -> None:
-    """Luma (16, 16) and chroma (8, 8) predictions of an inter macroblock type."""
+    """Luma (16, 16) and (``with_chroma``) chroma (8, 8) predictions of an inter type."""
     use0 = t == P16 or t == P8 or t == P16X8 or t == P8X16 or t == B_L0 or t == B_BI
     use1 = t == B_L1 or t == B_BI
     if t == SKIP or t == B_DIRECT:
@@ -822,7 +847,7 @@ def _inter_pred(  # pragma: no cover - compiled
             for j in range(size):
                 for i in range(size):
                     pl[oy + j, ox + i] = (pl[oy + j, ox + i] + s[oy + j, ox + i] + 1) >> 1 if use0 else s[oy + j, ox + i]
-        for c in range(2):
+        for c in range(2 if with_chroma else 0):
             pc = pu if c == 0 else pv
             r0c = ref0u if c == 0 else ref0v
             r1c = ref1u if c == 0 else ref1v
@@ -1021,7 +1046,7 @@ def code_picture(  # pragma: no cover - compiled
                     cmv[:, :, :] = 0
                     info[1] = direct_vectors(kind, mvg, hasg, gy0, gx0, cmv)
                     direct_lists = info[1]
-                    _inter_pred(SKIP, kind, info, y, x, cmv, ref0, ref0u, ref0v, ref1, ref1u, ref1v, pl, pu, pv, sc)
+                    _inter_pred(SKIP, kind, info, y, x, cmv, ref0, ref0u, ref0v, ref1, ref1u, ref1v, pl, pu, pv, sc, True)
                     best_j = _pred_ssd(cur_y, cur_u, cur_v, y, x, pl, pu, pv) + lam * skip_bias
                     best_info[:] = 0
                     best_info[0] = SKIP
@@ -1041,7 +1066,12 @@ def code_picture(  # pragma: no cover - compiled
                         n += 1
                         my, mx, c = motion.search(cur_y, refp, y, x, 16, 16, cands, n, py, px, lam_mv, sc)
                         mvs16[lst, 0], mvs16[lst, 1], costs16[lst] = my, mx, c
+                    # pass 1: each type's vectors and a SATD cost; pass 2: rate-distortion
+                    # for the two cheapest only
                     types = (P16, P8, P16X8, P8X16, B_L0, B_L1, B_BI, B_DIRECT)
+                    tmv = np.zeros((8, 2, 4, 2), np.int32)
+                    tbits = np.zeros(8, np.int64)
+                    pre = np.full(8, 1 << 60, np.int64)
                     for ti in range(8):
                         t = types[ti]
                         p_type = t == P16 or t == P8 or t == P16X8 or t == P8X16
@@ -1052,7 +1082,7 @@ def code_picture(  # pragma: no cover - compiled
                         if t == B_DIRECT:
                             cmv[:, :, :] = skip_mv
                         elif t == P8:
-                            if costs16[0] < 16 * 16 * 2:
+                            if costs16[0] < SPLIT_FROM:
                                 continue  # a good single vector: four will not pay
                             for p in range(4):
                                 oy, ox = 8 * (p // 2), 8 * (p % 2)
@@ -1068,7 +1098,7 @@ def code_picture(  # pragma: no cover - compiled
                             for p in range(4):
                                 hasg[0, gy0 + p // 2, gx0 + p % 2] = 0
                         elif t == P16X8 or t == P8X16:
-                            if costs16[0] < 16 * 16 * 2:
+                            if costs16[0] < SPLIT_FROM:
                                 continue
                             for k in range(2):
                                 gy, gx, w8, c0, c1 = _half(t, k, gy0, gx0)
@@ -1091,8 +1121,7 @@ def code_picture(  # pragma: no cover - compiled
                                     continue
                                 for p in range(4):
                                     cmv[lst, p, 0], cmv[lst, p, 1] = mvs16[lst, 0], mvs16[lst, 1]
-                        _inter_pred(t, kind, info, y, x, cmv, ref0, ref0u, ref0v, ref1, ref1u, ref1v, pl, pu, pv, sc)
-                        bits = _inter_levels(cur_y, cur_u, cur_v, mby, mbx, pl, pu, pv, qp, qpc, lv, info, model)
+                        mvb = 0
                         for lst in range(2):
                             if (lst == 0 and t == B_L1) or (lst == 1 and t != B_L1 and t != B_BI):
                                 continue
@@ -1103,10 +1132,25 @@ def code_picture(  # pragma: no cover - compiled
                                     continue  # the second cell of a partition: the same vector
                                 if t != P8 and t != P16X8 and t != P8X16 and p > 0:
                                     break
-                                bits += 16 * (
+                                mvb += 16 * (
                                     motion.mv_bits(cmv[lst, p, 0] - skip_mv[lst, 0, 0])
                                     + motion.mv_bits(cmv[lst, p, 1] - skip_mv[lst, 0, 1])
                                 )
+                        _inter_pred(t, kind, info, y, x, cmv, ref0, ref0u, ref0v, ref1, ref1u, ref1v, pl, pu, pv, sc, False)
+                        tmv[ti] = cmv
+                        tbits[ti] = mvb
+                        pre[ti] = motion.satd_block(cur_y, y, x, pl, 0, 0, 16, 16) + (lam_mv * mvb >> 8)
+                    order = np.argsort(pre)
+                    for oi in range(2):
+                        ti = order[oi]
+                        if pre[ti] >= 1 << 60:
+                            break
+                        t = types[ti]
+                        cmv[:, :, :] = tmv[ti]
+                        info[1] = direct_lists
+                        _inter_pred(t, kind, info, y, x, cmv, ref0, ref0u, ref0v, ref1, ref1u, ref1v, pl, pu, pv, sc, True)
+                        bits = _inter_levels(cur_y, cur_u, cur_v, mby, mbx, pl, pu, pv, qp, qpc, lv, info, model)
+                        bits += tbits[ti]
                         ssd = _recon_ssd(cur_y, cur_u, cur_v, y, x, pl, pu, pv, lv, qp, qpc)
                         j = ssd + lam * bits / 16.0
                         if j < best_j:
@@ -1120,7 +1164,15 @@ def code_picture(  # pragma: no cover - compiled
                         if best_mv[0, 0, 0] == skip_mv[0, 0, 0] and best_mv[0, 0, 1] == skip_mv[0, 0, 1]:
                             best_info[0] = SKIP
                     # intra, when prediction is poor
-                    if best_j > lam * 40.0:
+                    try_intra = best_j > lam * 40.0
+                    if try_intra:  # a quick look first: the best 16x16 intra prediction's SATD
+                        sa16 = 1 << 60
+                        for m in range(4):
+                            if intra.allowed16(m, y > 0, x > 0):
+                                intra.predict16(rec_y, y, x, m, y > 0, x > 0, sc)
+                                sa16 = min(sa16, motion.satd_block(cur_y, y, x, sc, 0, 0, 16, 16))
+                        try_intra = sa16 < INTRA_LOOK * pre[order[0]]
+                    if try_intra:
                         ji = _decide_intra(kind, dcp, cur_y, cur_u, cur_v, rec_y, rec_u, rec_v, mby, mbx, imode, qp, qpc,
                                            dcq, dcu, dcv, unit, unitc, lam, info, modes, lv, pred, model)
                         if ji + lam * intra_bias < best_j:
