@@ -17,7 +17,7 @@ from shared.codec.lossy import (
     SeedEncoder,
     parse_unit,
 )
-from shared.codec.framecoder import P8, P16, SKIP
+from shared.codec.framecoder import I16, INTRA
 from tests.shared.codec.lossy_clips import clip, psnr
 
 CF = np.array([[1, 1, 1, 1], [2, 1, -1, -2], [1, -1, -1, 1], [1, -2, 2, -1]])
@@ -167,7 +167,8 @@ def test_panning_is_predicted_not_coded() -> None:
         if u.kind == KIND_P:
             assert len(u.data) < i_size / 3
             # only the macroblocks where new content enters at the edges are intra
-            assert u.mb_types[SKIP] + u.mb_types[P16] + u.mb_types[P8] > 0.6 * u.mb_types.sum()
+            intra = u.mb_types[INTRA] + u.mb_types[I16]
+            assert intra < 0.4 * u.mb_types.sum()
 
 
 def test_rate_control_reaches_the_target() -> None:
