@@ -632,6 +632,80 @@ def _inter_levels(  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
+def _trim_levels(  # pragma: no cover - compiled
+    cur_y: NDArray[np.uint8], cur_u: NDArray[np.uint8], cur_v: NDArray[np.uint8], y: int, x: int,
+    pl: NDArray[np.int32], pu: NDArray[np.int32], pv: NDArray[np.int32], lv: NDArray[np.int32],
+    qp: int, qpc: int, lam: float, model: NDArray[np.int32], info: NDArray[np.int32],
+) -> None:
+    """Rate-distortion trimming of an inter macroblock's levels: the last few +-1 levels of
+    each block are dropped where the bits saved outweigh the error added (a light trellis).
+    Updates the coded block pattern in ``info``."""
+    d = np.empty(16, np.int32)
+    r = np.empty(16, np.int32)
+    res = np.empty(16, np.int32)
+    for b in range(24):
+        if b < 16:
+            cur, p, py, px, q, oy, ox, cat = cur_y, pl, 4 * (b // 4), 4 * (b % 4), qp, y, x, residual.CAT_LUMA
+        else:
+            c = (b - 16) // 4
+            k = (b - 16) % 4
+            cur = cur_u if c == 0 else cur_v
+            p = pu if c == 0 else pv
+            py, px, q, oy, ox, cat = 4 * (k // 2), 4 * (k % 2), qpc, y // 2, x // 2, residual.CAT_CHROMA
+        z = lv[b]
+        nz = 0
+        for i in range(16):
+            if z[i] != 0:
+                nz += 1
+        if nz == 0:
+            continue
+        for j in range(4):
+            for i in range(4):
+                res[4 * j + i] = np.int32(cur[oy + py + j, ox + px + i]) - p[py + j, px + i]
+        best = _block_rd(z, res, q, lam, model, cat, d, r)
+        trials = 0
+        for si in range(15, -1, -1):
+            pos = ZIGZAG[si]
+            if z[pos] == 0:
+                continue
+            if abs(z[pos]) != 1 or trials == 3:
+                break
+            trials += 1
+            keep = z[pos]
+            z[pos] = 0
+            c2 = _block_rd(z, res, q, lam, model, cat, d, r)
+            if c2 < best:
+                best = c2
+            else:
+                z[pos] = keep
+    cbp, cc = 0, 0
+    for b in range(24):
+        for i in range(16):
+            if lv[b, i] != 0:
+                if b < 16:
+                    cbp |= 1 << ((b // 8) * 2 + (b % 4) // 2)
+                else:
+                    cc = 1
+                break
+    info[2], info[3] = cbp, cc
+
+
+@numba.njit(cache=True)
+def _block_rd(  # pragma: no cover - compiled
+    z: NDArray[np.int32], res: NDArray[np.int32], q: int, lam: float, model: NDArray[np.int32],
+    cat: int, d: NDArray[np.int32], r: NDArray[np.int32],
+) -> float:
+    """SSD of the residual ``res`` rebuilt from levels ``z`` + lambda x their bits."""
+    dequantise(z, q, d)
+    inverse(d, r)
+    ssd = 0
+    for i in range(16):
+        e = res[i] - r[i]
+        ssd += e * e
+    return ssd + lam * block_cost(model, RES, cat, 1, z, 0) / 16.0
+
+
+@numba.njit(cache=True)
 def _decide_intra(  # pragma: no cover - compiled
     kind: int,
     dcp: bool,
@@ -1181,6 +1255,10 @@ def code_picture(  # pragma: no cover - compiled
                     info[:] = best_info
                     mv[:, :, :] = best_mv
                     lv[:, :] = best_lv
+                    t = info[0]
+                    if t != SKIP and t != INTRA and t != I16:
+                        _inter_pred(t, kind, info, y, x, mv, ref0, ref0u, ref0v, ref1, ref1u, ref1v, pl, pu, pv, sc, True)
+                        _trim_levels(cur_y, cur_u, cur_v, y, x, pl, pu, pv, lv, qp, qpc, lam, model, info)
             syntax_mb(kind, dcp, decode, st, buf, model, mby, mbx, mbt, cbpg, cbpcg, imode, nzl, nzc,
                       mvg, hasg, info, modes, mv, lv)
             reconstruct_mb(kind, dcp, mby, mbx, info, modes, mv, lv, nzl, nzc, rec_y, rec_u, rec_v,

@@ -61,14 +61,14 @@ DC_STEP = 4
 DC_DEADZONE = 0.3
 FLAG_DC_PLANES = 2
 FLAG_DEBLOCK = 4
-#: Scale of the reference lambda (0.7 measured best on the dev clips, `telemed bench lossy`).
-LAMBDA_SCALE = float(os.environ.get("TL", "0.5"))
+#: Scale of the reference lambda (0.5 measured best on the dev clips, `telemed bench lossy`).
+LAMBDA_SCALE = 0.5
 #: What a skip costs in the encoder's decisions, bits: more than its one flag, measured
 #: best (`telemed bench lossy`): a skipped block's error also propagates to the pictures
 #: predicted from it.
-SKIP_BIAS = float(os.environ.get("TS", "20"))
+SKIP_BIAS = 20.0
 #: ... and what an intra macroblock costs in P and B pictures beyond its estimate, bits.
-INTRA_BIAS = float(os.environ.get("TI", "0"))
+INTRA_BIAS = 0.0
 
 
 class MissingReference(CodecError):
