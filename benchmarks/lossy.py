@@ -302,7 +302,12 @@ def run(clips: list[Path], frames: int, out: Path) -> None:
         results["clips"][path.name] = entry
         print(path.name, json.dumps(entry["bd_rate_vs_x264_medium_pct"]), flush=True)
     first, _ = load(clips[0], 90)
-    results["speed"] = {"seed_640x480": seed_speed(first[:60]), "x264_4x720p": x264_streams(first)}
+    results["speed"] = {
+        "seed_640x480": seed_speed(first[:60]),
+        "seed_1920x1080": seed_speed(first[:10], (1920, 1080)),
+        "x264_4x720p": x264_streams(first),
+        "x264_1x1080p": x264_streams(first, streams=1, size=(1920, 1080), preset="veryfast"),
+    }
     for name in ("seed", "seed-dcplane", "x264-seed-tools"):
         bd = [e["bd_rate_vs_x264_medium_pct"][name] for e in results["clips"].values()]
         results[f"{name}_bd_rate_mean_pct"] = None if None in bd else round(float(np.mean(bd)), 2)

@@ -57,8 +57,9 @@ def _check(dec: SeedDecoder | CompositeDecoder, data: bytes) -> None:
         out = dec.decode(data)
     except CodecError:
         pass
-    else:
-        assert out.planes[0].shape == (48, 64) and out.planes[1].shape == (24, 32)
+    else:  # a mutation may make another valid unit: the picture is the size it says
+        w, h = struct.unpack_from(">HH", data, 18 if data[:2] == b"TV" else 13)
+        assert out.planes[0].shape == (h, w) and out.planes[1].shape == (h // 2, w // 2)
     assert time.perf_counter() - t0 < 2.0
 
 
