@@ -114,7 +114,12 @@ def x264_encode(
     ctx.width, ctx.height, ctx.pix_fmt = w, h, "yuv420p"
     ctx.time_base = Fraction(1, 25)
     ctx.framerate = Fraction(25)
-    options = {"preset": "medium", "qp": str(qp), "g": "1" if intra_only else str(gop), "threads": "1"}
+    options = {
+        "preset": "medium",
+        "qp": str(qp),
+        "g": "1" if intra_only else str(gop),
+        "threads": "1",
+    }
     options.update(extra)
     ctx.options = options
     packets = []
@@ -190,7 +195,14 @@ def intra_at_50(frames: list[Planes]) -> dict[str, Any]:
         best = None
         for qp in range(10, 52):
             if name.startswith("seed"):
-                enc = SeedEncoder(w, h, qp=qp + 3, gop=1, bframes=0, dc_mode="plane" if name == "seed-dcplane" else "block")
+                enc = SeedEncoder(
+                    w,
+                    h,
+                    qp=qp + 3,
+                    gop=1,
+                    bframes=0,
+                    dc_mode="plane" if name == "seed-dcplane" else "block",
+                )
                 u = enc.encode(picture)[0]  # I pictures run at QP - 3
                 bits, rec = 8 * len(u.data), u.planes
             else:
@@ -198,7 +210,11 @@ def intra_at_50(frames: list[Planes]) -> dict[str, Any]:
                 bits = 8 * sum(len(p) for p in packets)
                 rec = h264_decode(packets)[0][0]
             ratio = raw_bits / bits
-            cand = {"qp": qp, "ratio": round(ratio, 1), "psnr_y": round(psnr(rec[0], picture[0]), 2)}
+            cand = {
+                "qp": qp,
+                "ratio": round(ratio, 1),
+                "psnr_y": round(psnr(rec[0], picture[0]), 2),
+            }
             if best is None or abs(math.log(ratio / 50)) < abs(math.log(best["ratio"] / 50)):
                 best = cand
             if ratio > 60:
@@ -224,7 +240,9 @@ def composite_point(frames: list[Planes], fps: float, codec: str) -> dict[str, A
         for i, f in enumerate(frames)
         for c, m in ((0, mask), (1, cm), (2, cm))
     )
-    outside = float(np.mean([psnr(got[i].planes[0][~mask], f[0][~mask]) for i, f in enumerate(frames)]))
+    outside = float(
+        np.mean([psnr(got[i].planes[0][~mask], f[0][~mask]) for i, f in enumerate(frames)])
+    )
     per = fps / len(frames) / 1000
     return {
         "roi_share": round(float(mask.mean()), 3),
@@ -235,9 +253,18 @@ def composite_point(frames: list[Planes], fps: float, codec: str) -> dict[str, A
     }
 
 
+def _scale(planes: Planes, w: int, h: int) -> Planes:
+    """4:2:0 ``planes`` resized to a ``w`` x ``h`` picture (area interpolation)."""
+    out = []
+    for i, p in enumerate(planes):
+        size = (w, h) if i == 0 else (w // 2, h // 2)
+        out.append(np.asarray(cv2.resize(p, size, interpolation=cv2.INTER_AREA), np.uint8))
+    return out
+
+
 def seed_speed(frames: list[Planes], size: tuple[int, int] = (640, 480)) -> dict[str, Any]:
     w, h = size
-    scaled = [[cv2.resize(p, (w // (1 if i == 0 else 2), h // (1 if i == 0 else 2)), interpolation=cv2.INTER_AREA) for i, p in enumerate(f)] for f in frames]
+    scaled = [_scale(f, w, h) for f in frames]
     enc = SeedEncoder(w, h, qp=27, gop=50)
     t0 = time.process_time()
     n = 0
@@ -245,16 +272,26 @@ def seed_speed(frames: list[Planes], size: tuple[int, int] = (640, 480)) -> dict
         n += len(enc.encode(f))
     n += len(enc.flush())
     t = time.process_time() - t0
-    return {"size": f"{w}x{h}", "qp": 27, "frames": len(scaled), "encode_fps_one_core": round(len(scaled) / t, 2)}
+    return {
+        "size": f"{w}x{h}",
+        "qp": 27,
+        "frames": len(scaled),
+        "encode_fps_one_core": round(len(scaled) / t, 2),
+    }
 
 
-def x264_streams(frames: list[Planes], streams: int = 4, size: tuple[int, int] = (1280, 720),
-                 preset: str = "veryfast", seconds_of_video: int = 3) -> dict[str, Any]:  # fmt: skip
+def x264_streams(
+    frames: list[Planes],
+    streams: int = 4,
+    size: tuple[int, int] = (1280, 720),
+    preset: str = "veryfast",
+    seconds_of_video: int = 3,
+) -> dict[str, Any]:
     """``streams`` 720p30 encoders at once through the composite's libx264 layer (no ROI),
     one thread each: wall-clock pictures/s per stream."""
     w, h = size
     n = 30 * seconds_of_video
-    src = [[cv2.resize(p, (w // (1 if i == 0 else 2), h // (1 if i == 0 else 2))) for i, p in enumerate(f)] for f in frames[:n]]
+    src = [_scale(f, w, h) for f in frames[:n]]
     while len(src) < n:
         src += src[: n - len(src)]
     done = [0] * streams
@@ -273,8 +310,15 @@ def x264_streams(frames: list[Planes], streams: int = 4, size: tuple[int, int] =
         t.join()
     wall = time.perf_counter() - t0
     fps = n / wall
-    return {"streams": streams, "size": f"{w}x{h}", "preset": preset, "frames_each": n,
-            "fps_per_stream": round(fps, 1), "real_time": fps >= 30.0, "cores": os.cpu_count()}  # fmt: skip
+    return {
+        "streams": streams,
+        "size": f"{w}x{h}",
+        "preset": preset,
+        "frames_each": n,
+        "fps_per_stream": round(fps, 1),
+        "real_time": fps >= 30.0,
+        "cores": os.cpu_count(),
+    }
 
 
 def run(clips: list[Path], frames: int, out: Path) -> None:

@@ -84,13 +84,20 @@ def _write_bytes(dst: Path, data: bytes) -> None:
 
 @app.command()
 def encode(
-    src: Annotated[Path, typer.Argument(metavar="IN", help="PNG (8-bit gray or RGB, 16-bit gray) or .y4m video")],
+    src: Annotated[
+        Path,
+        typer.Argument(metavar="IN", help="PNG (8-bit gray or RGB, 16-bit gray) or .y4m video"),
+    ],
     dst: Annotated[Path, typer.Argument(metavar="OUT", help="the bitstream to write")],
     lossless: Annotated[bool, typer.Option(help="the lossless ROI coder (images)")] = False,
     qp: Annotated[int, typer.Option(help="lossy QP, 0..51")] = 27,
-    codec: Annotated[str, typer.Option(help="lossy layer: seed (the seed's coder) or x264")] = "seed",
+    codec: Annotated[
+        str, typer.Option(help="lossy layer: seed (the seed's coder) or x264")
+    ] = "seed",
     gop: Annotated[int, typer.Option(help="longest GOP, pictures")] = 50,
-    bitrate: Annotated[float | None, typer.Option(help="target bit/s (video; default constant QP)")] = None,
+    bitrate: Annotated[
+        float | None, typer.Option(help="target bit/s (video; default constant QP)")
+    ] = None,
     roi_mask: Annotated[Path | None, typer.Option(help="ROI: nonzero pixels of a PNG")] = None,
     roi_rect: Annotated[str | None, typer.Option(help="ROI: X,Y,W,H")] = None,
     roi_polygon: Annotated[str | None, typer.Option(help="ROI: X,Y;X,Y;... vertices")] = None,
@@ -196,7 +203,9 @@ def _encode_video(
 def decode(
     src: Annotated[Path, typer.Argument(metavar="IN", help="a bitstream from `encode`")],
     dst: Annotated[Path, typer.Argument(metavar="OUT", help="the image (PNG) or video (.y4m)")],
-    mask_out: Annotated[Path | None, typer.Option(help="also write the ROI mask here (images)")] = None,
+    mask_out: Annotated[
+        Path | None, typer.Option(help="also write the ROI mask here (images)")
+    ] = None,
 ) -> None:
     """Decode a bitstream. Lossless images: the pixels outside the ROI are 0. Videos: a
     picture that cannot be decoded repeats the last good one (counted in the JSON)."""
@@ -219,7 +228,11 @@ def decode(
         if mask_out is not None and mask is not None:
             _write_image(mask_out, mask.astype(np.uint8) * 255)
         h, w = image.shape[:2]
-        print(json.dumps({"width": w, "height": h, "roi_pixels": int(mask.sum()) if mask is not None else 0}))
+        print(
+            json.dumps(
+                {"width": w, "height": h, "roi_pixels": int(mask.sum()) if mask is not None else 0}
+            )
+        )
         return
     decoded = decode_stream(data)
     _write_image(dst, decoded.image)
@@ -235,7 +248,9 @@ def _decode_video(src: Path, dst: Path) -> None:
     from shared.vision import y4m
 
     if dst.suffix.lower() != ".y4m":
-        raise CodecError(f"a video decodes to .y4m, not {dst.suffix!r} (see `telemed codec export`)")
+        raise CodecError(
+            f"a video decodes to .y4m, not {dst.suffix!r} (see `telemed codec export`)"
+        )
     info, pictures, report = container.decode_file(src)
     header = y4m.Y4MHeader(info.width, info.height, info.rate, "p", (1, 1), "420jpeg")
     tmp = dst.with_name(dst.name + ".part")
@@ -250,7 +265,9 @@ def _decode_video(src: Path, dst: Path) -> None:
 
 @app.command()
 def export(
-    src: Annotated[Path, typer.Argument(metavar="IN", help="a video bitstream (.tmv) from `encode`")],
+    src: Annotated[
+        Path, typer.Argument(metavar="IN", help="a video bitstream (.tmv) from `encode`")
+    ],
     dst: Annotated[Path, typer.Argument(metavar="OUT", help="the .mp4 or .mkv to write")],
     crf: Annotated[int, typer.Option(help="x264 constant quality of the export")] = 18,
 ) -> None:

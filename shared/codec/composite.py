@@ -25,7 +25,7 @@ from __future__ import annotations
 import struct
 import zlib
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import cv2
 import numpy as np
@@ -44,6 +44,9 @@ from shared.codec.lossy import (
     chroma_mask,
 )
 from shared.codec.rangecoder import new_decoder, new_model
+
+if TYPE_CHECKING:
+    from shared.codec.x264 import H264Decoder
 
 MAGIC = b"TC"
 VERSION = 1
@@ -76,9 +79,12 @@ class CompositeFrame:
     mask: NDArray[np.bool_] | None
 
 
-def _masks_of(mask: NDArray[np.bool_]) -> list[NDArray[np.bool_]]:
+Masks = tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]
+
+
+def _masks_of(mask: NDArray[np.bool_]) -> Masks:
     c = chroma_mask(mask)
-    return [mask, c, c]
+    return (mask, c, c)
 
 
 def _code_mask(mask: NDArray[np.bool_]) -> bytes:
@@ -139,7 +145,9 @@ class CompositeEncoder:
 
             if width % 2 or height % 2:
                 raise CodecError(f"picture size {width}x{height} must be even")
-            self._x264 = X264Encoder(width, height, fps, bitrate, preset=preset, gop=gop, qp=None if bitrate else qp)
+            self._x264 = X264Encoder(
+                width, height, fps, bitrate, preset=preset, gop=gop, qp=None if bitrate else qp
+            )
         self._waiting: dict[int, tuple[Planes, NDArray[np.bool_] | None]] = {}
         self._frame = 0
         self._sent: NDArray[np.bool_] | None = None
@@ -164,18 +172,23 @@ class CompositeEncoder:
         frame = self._frame
         self._frame += 1
         if self._seed is not None:
-            overlay = Overlay(tuple(_masks_of(mask)), planes) if mask is not None else None  # type: ignore[arg-type]
+            overlay = Overlay(_masks_of(mask), planes) if mask is not None else None
             self._waiting[frame] = (planes, mask)
             units = self._seed.encode(planes, overlay)
             return [self._wrap(u.frame, u.kind == KIND_I, u.data, u.planes) for u in units]
         assert self._x264 is not None
         want = [(h, w), (h // 2, w // 2), (h // 2, w // 2)]
-        if len(planes) != 3 or any(np.asarray(p).shape != s for p, s in zip(planes, want, strict=True)):
-            raise CodecError(f"a picture is 4:2:0 planes of {w}x{h}, {w // 2}x{h // 2}, {w // 2}x{h // 2}")
+        if len(planes) != 3 or any(
+            np.asarray(p).shape != s for p, s in zip(planes, want, strict=True)
+        ):
+            raise CodecError(
+                f"a picture is 4:2:0 planes of {w}x{h}, {w // 2}x{h // 2}, {w // 2}x{h // 2}"
+            )
         self._waiting[frame] = (planes, mask)
         lossy = planes
         if mask is not None:
-            roi = _roi_map(Overlay(tuple(_masks_of(mask)), planes), -(-h // 16) * 16, -(-w // 16) * 16)  # type: ignore[arg-type]
+            h16, w16 = -(-h // 16) * 16, -(-w // 16) * 16
+            roi = _roi_map(Overlay(_masks_of(mask), planes), h16, w16)
             lossy = _flatten(planes, roi)
         au, key = self._x264.encode_planes(lossy, key=self._key)
         self._key = False
@@ -200,9 +213,18 @@ class CompositeEncoder:
                 mask_bytes = struct.pack(">I", len(coded)) + coded
                 self._sent, self._sent_frame = mask, frame
             mask_frame = self._sent_frame
-        layer = lossless.encode_masked(planes, _masks_of(mask)) if mask is not None else b""
-        head = _HEAD.pack(MAGIC, VERSION, CODECS[self.codec], frame, flags, mask_frame, self.width, self.height)
-        body = head + mask_bytes + struct.pack(">I", len(layer)) + layer + struct.pack(">I", len(lossy)) + lossy
+        layer = lossless.encode_masked(planes, list(_masks_of(mask))) if mask is not None else b""
+        head = _HEAD.pack(
+            MAGIC, VERSION, CODECS[self.codec], frame, flags, mask_frame, self.width, self.height
+        )
+        body = (
+            head
+            + mask_bytes
+            + struct.pack(">I", len(layer))
+            + layer
+            + struct.pack(">I", len(lossy))
+            + lossy
+        )
         data = body + struct.pack(">I", zlib.crc32(body) & 0xFFFFFFFF)
         return CompositeUnit(data, frame, key, len(layer) + len(mask_bytes), len(lossy), rec)
 
@@ -212,7 +234,7 @@ class CompositeDecoder:
 
     def __init__(self) -> None:
         self._seed = SeedDecoder()
-        self._h264 = None
+        self._h264: H264Decoder | None = None
         self._mask: NDArray[np.bool_] | None = None
         self._mask_frame = NO_MASK
 
@@ -235,7 +257,9 @@ class CompositeDecoder:
         if magic != MAGIC:
             raise CodecError("not a telemed composite unit (bad magic)")
         if version != VERSION:
-            raise CodecError(f"composite unit version {version} is not supported (this decoder reads {VERSION})")
+            raise CodecError(
+                f"composite unit version {version} is not supported (this decoder reads {VERSION})"
+            )
         if codec not in CODECS.values():
             raise CodecError(f"unknown lossy layer codec {codec}")
         if flags & ~(FLAG_MASK | FLAG_KEY):
@@ -266,8 +290,8 @@ class CompositeDecoder:
         overlay = None
         if mask is not None:
             ms = _masks_of(mask)
-            exact = lossless.decode_masked(layer, ms)
-            overlay = Overlay(tuple(ms), exact)  # type: ignore[arg-type]
+            exact = lossless.decode_masked(layer, list(ms))
+            overlay = Overlay(ms, exact)
         elif layer:
             raise CodecError("corrupt composite unit: a lossless layer without a mask")
         if codec == CODECS["seed"]:
@@ -282,10 +306,10 @@ class CompositeDecoder:
         return CompositeFrame(frame, planes, mask)
 
     def _decode_h264(self, au: bytes, w: int, h: int, overlay: Overlay | None) -> Planes:
-        from shared.codec.x264 import H264Decoder
+        from shared.codec.x264 import H264Decoder as Decoder
 
         if self._h264 is None:
-            self._h264 = H264Decoder()
+            self._h264 = Decoder()
         planes = self._h264.decode(au)
         if planes is None or planes[0].shape != (h, w):
             raise MissingReference("the H.264 layer gave no picture (no key frame yet, or damaged)")
@@ -304,7 +328,7 @@ def image_planes(image: NDArray[np.uint8]) -> Planes:
     if image.ndim == 2:
         c = np.full((h // 2, w // 2), 128, np.uint8)
         return [np.ascontiguousarray(image), c, c.copy()]
-    yuv = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2YUV_I420)
+    yuv = np.asarray(cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2YUV_I420), np.uint8)
     n = (h // 2) * (w // 2)
     rest = yuv[h:].ravel()
     return [
@@ -334,20 +358,22 @@ def encode_image(
     Layout: magic "TI" | version u8 | colour u8 | codec u8 | width u16 | height u16 |
     lossless image stream (length u32 + bytes; 0 without ROI) | lossy unit (length u32 + bytes).
     """
-    if image.dtype != np.uint8 or not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
+    if image.dtype != np.uint8 or not (
+        image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)
+    ):
         raise CodecError("lossy coding takes 8-bit gray or RGB images")
     h, w = image.shape[:2]
     if not (1 <= h <= 8192 and 1 <= w <= 8192):
         raise CodecError(f"image {w}x{h} is outside 1..8192 per side")
     if mask is not None and (mask.shape != (h, w) or not mask.any()):
         raise CodecError(f"the ROI mask must be a non-empty ({h}, {w}) mask")
-    even = _even(image)
+    even = np.asarray(_even(image), np.uint8)
     planes = image_planes(even)
     exact = b""
     overlay = None
     if mask is not None:
         exact = lossless.encode(image, mask)
-        overlay = _image_overlay(even, _even(mask))
+        overlay = _image_overlay(even, np.asarray(_even(mask), np.bool_))
     if codec == "seed":
         enc = SeedEncoder(even.shape[1], even.shape[0], qp=qp, gop=1, bframes=0)
         lossy = enc.encode(planes, overlay)[0].data
@@ -383,9 +409,15 @@ def decode_image(data: bytes) -> tuple[NDArray[np.uint8], NDArray[np.bool_] | No
     if exact_data:
         dec = lossless.decode(exact_data)
         exact, mask = dec.image, dec.mask
-        if exact.shape[:2] != (h, w) or exact.dtype != np.uint8 or (exact.ndim == 3) != bool(colour):
+        if (
+            exact.shape[:2] != (h, w)
+            or exact.dtype != np.uint8
+            or (exact.ndim == 3) != bool(colour)
+        ):
             raise CodecError("corrupt image: the layers disagree on the image")
-        overlay = _image_overlay(_even(exact.astype(np.uint8)), _even(mask))
+        overlay = _image_overlay(
+            np.asarray(_even(exact), np.uint8), np.asarray(_even(mask), np.bool_)
+        )
     if codec == CODECS["seed"]:
         planes = SeedDecoder().decode(lossy, overlay).planes
     else:
@@ -415,5 +447,5 @@ def _image_overlay(image: NDArray[np.uint8], mask: NDArray[np.bool_]) -> Overlay
     only = np.where(mask[..., None] if image.ndim == 3 else mask, image, 0).astype(np.uint8)
     planes = image_planes(only)
     h, w = mask.shape
-    c = mask.reshape(h // 2, 2, w // 2, 2).all(axis=(1, 3))
+    c = np.asarray(mask.reshape(h // 2, 2, w // 2, 2).all(axis=(1, 3)), np.bool_)
     return Overlay((mask, c, c.copy()), planes)

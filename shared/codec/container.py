@@ -54,7 +54,9 @@ def read(stream: BinaryIO) -> tuple[StreamInfo, Iterator[bytes | CodecError]]:
     if magic != MAGIC:
         raise CodecError("not a telemed stream file (bad magic)")
     if version != VERSION:
-        raise CodecError(f"stream file version {version} is not supported (this reader reads {VERSION})")
+        raise CodecError(
+            f"stream file version {version} is not supported (this reader reads {VERSION})"
+        )
     names = {v: k for k, v in CODECS.items()}
     if codec not in names or not (2 <= w <= 8192 and 2 <= h <= 8192) or num == 0 or den == 0:
         raise CodecError("corrupt stream file header (codec, size or frame rate)")
@@ -122,7 +124,11 @@ def decode_file(path: Path) -> tuple[StreamInfo, list[Planes], DecodeReport]:
             report.concealed += 1
         if last is None:
             h, w = info.height, info.width
-            last = [np.zeros((h, w), np.uint8), np.full((h // 2, w // 2), 128, np.uint8), np.full((h // 2, w // 2), 128, np.uint8)]
+            last = [
+                np.zeros((h, w), np.uint8),
+                np.full((h // 2, w // 2), 128, np.uint8),
+                np.full((h // 2, w // 2), 128, np.uint8),
+            ]
         out.append(last)
     report.frames = len(out)
     return info, out, report

@@ -39,7 +39,9 @@ def geometry(h: int, w: int) -> NDArray[np.int64]:
 
 
 @numba.njit(cache=True)
-def _lift(x: NDArray[np.int32], n: int, tmp: NDArray[np.int32], inverse: bool) -> None:  # pragma: no cover
+def _lift(
+    x: NDArray[np.int32], n: int, tmp: NDArray[np.int32], inverse: bool
+) -> None:  # pragma: no cover
     """1-D reversible 5/3 of ``x[:n]``: low half first, then high (in place)."""
     if n < 2:
         return
@@ -67,7 +69,9 @@ def _lift(x: NDArray[np.int32], n: int, tmp: NDArray[np.int32], inverse: bool) -
 
 
 @numba.njit(cache=True)
-def wavelet(plane: NDArray[np.int32], geo: NDArray[np.int64], inverse: bool) -> None:  # pragma: no cover
+def wavelet(
+    plane: NDArray[np.int32], geo: NDArray[np.int64], inverse: bool
+) -> None:  # pragma: no cover
     """Forward (Mallat layout, in place) or inverse 2-D 5/3 over the levels of ``geo``."""
     levels = geo.shape[0] - 1
     n = max(plane.shape[0], plane.shape[1])
@@ -110,7 +114,9 @@ def _band(geo: NDArray[np.int64], lv: int, o: int) -> tuple[int, int, int, int]:
 
 
 @numba.njit(cache=True)
-def _descendants_zero(c: NDArray[np.int32], geo: NDArray[np.int64], dz: NDArray[np.uint8]) -> None:  # pragma: no cover
+def _descendants_zero(
+    c: NDArray[np.int32], geo: NDArray[np.int64], dz: NDArray[np.uint8]
+) -> None:  # pragma: no cover
     """dz[y, x] = 1 where every descendant of the coefficient is zero (encoder side)."""
     levels = geo.shape[0] - 1
     dz[:, :] = 1
@@ -194,7 +200,14 @@ def code(  # pragma: no cover - compiled
                     sig = bit(st, buf, model, ctx, 1 if v != 0 else 0, decode)
                     if not sig:
                         if has_children:
-                            ztr = bit(st, buf, model, _ZTR + (li * 3 + o) * 2 + par, int(dz[yy, xx]), decode)
+                            ztr = bit(
+                                st,
+                                buf,
+                                model,
+                                _ZTR + (li * 3 + o) * 2 + par,
+                                int(dz[yy, xx]),
+                                decode,
+                            )
                             if ztr:
                                 for a in range(2):
                                     for b in range(2):

@@ -49,8 +49,15 @@ def _clip(v: int, lo: int, hi: int) -> int:  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def _strength(  # pragma: no cover - compiled
-    mbt: NDArray[np.int32], nzl: NDArray[np.uint8], mvg: NDArray[np.int32],
-    hasg: NDArray[np.uint8], ya: int, xa: int, yb: int, xb: int, mb_edge: bool,
+    mbt: NDArray[np.int32],
+    nzl: NDArray[np.uint8],
+    mvg: NDArray[np.int32],
+    hasg: NDArray[np.uint8],
+    ya: int,
+    xa: int,
+    yb: int,
+    xb: int,
+    mb_edge: bool,
 ) -> int:
     """Strength of the edge between 4x4 blocks a (ya, xa) and b (yb, xb)."""
     ta, tb = mbt[ya // 4, xa // 4], mbt[yb // 4, xb // 4]
@@ -123,16 +130,24 @@ def _filter_line(  # pragma: no cover - compiled
     p[y - dy, x - dx] = _clip(p0 + d, 0, 255)
     p[y, x] = _clip(q0 - d, 0, 255)
     if ap < beta:
-        p[y - 2 * dy, x - 2 * dx] = p1 + _clip((p2 + ((p0 + q0 + 1) >> 1) - (p1 << 1)) >> 1, -tc0, tc0)
+        p[y - 2 * dy, x - 2 * dx] = p1 + _clip(
+            (p2 + ((p0 + q0 + 1) >> 1) - (p1 << 1)) >> 1, -tc0, tc0
+        )
     if aq < beta:
         p[y + dy, x + dx] = q1 + _clip((q2 + ((p0 + q0 + 1) >> 1) - (q1 << 1)) >> 1, -tc0, tc0)
 
 
 @numba.njit(cache=True)
 def deblock(  # pragma: no cover - compiled
-    rec_y: NDArray[np.uint8], rec_u: NDArray[np.uint8], rec_v: NDArray[np.uint8],
-    mbt: NDArray[np.int32], nzl: NDArray[np.uint8], mvg: NDArray[np.int32],
-    hasg: NDArray[np.uint8], qp: int, qpc: int,
+    rec_y: NDArray[np.uint8],
+    rec_u: NDArray[np.uint8],
+    rec_v: NDArray[np.uint8],
+    mbt: NDArray[np.int32],
+    nzl: NDArray[np.uint8],
+    mvg: NDArray[np.int32],
+    hasg: NDArray[np.uint8],
+    qp: int,
+    qpc: int,
 ) -> None:
     """Filter a reconstructed picture in place (its macroblock grids as coded)."""
     mbh, mbw = mbt.shape

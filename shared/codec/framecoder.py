@@ -120,7 +120,11 @@ def mv_pred(  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def direct_vectors(  # pragma: no cover - compiled
-    kind: int, mvg: NDArray[np.int32], hasg: NDArray[np.uint8], gy0: int, gx0: int,
+    kind: int,
+    mvg: NDArray[np.int32],
+    hasg: NDArray[np.uint8],
+    gy0: int,
+    gx0: int,
     mv: NDArray[np.int32],
 ) -> int:
     """The vectors of a skipped (or B direct) macroblock into ``mv``; returns the lists it
@@ -132,7 +136,9 @@ def direct_vectors(  # pragma: no cover - compiled
         for p in range(4):
             mv[lst, p, 0], mv[lst, p, 1] = py, px
         gw = hasg.shape[2]
-        seen = (gx0 >= 1 and hasg[lst, gy0, gx0 - 1] == 1) or (gy0 >= 1 and hasg[lst, gy0 - 1, gx0] == 1)
+        seen = (gx0 >= 1 and hasg[lst, gy0, gx0 - 1] == 1) or (
+            gy0 >= 1 and hasg[lst, gy0 - 1, gx0] == 1
+        )
         seen = seen or (gy0 >= 1 and gx0 + 2 < gw and hasg[lst, gy0 - 1, gx0 + 2] == 1)
         if seen or kind != KIND_B:
             lists |= 1 << lst
@@ -191,7 +197,11 @@ def syntax_mb(  # pragma: no cover - compiled
             elif bit(st, buf, model, TYPEC + 6, 1 if t == P8 else 0, decode):
                 t = P8
             else:
-                t = P8X16 if bit(st, buf, model, TYPEC + 7, 1 if t == P8X16 else 0, decode) else P16X8
+                t = (
+                    P8X16
+                    if bit(st, buf, model, TYPEC + 7, 1 if t == P8X16 else 0, decode)
+                    else P16X8
+                )
         elif bit(st, buf, model, TYPEC + 4, 1 if t == B_DIRECT else 0, decode):
             t = B_DIRECT
         elif bit(st, buf, model, TYPEC + 2, 1 if t == B_BI else 0, decode):
@@ -282,7 +292,9 @@ def syntax_mb(  # pragma: no cover - compiled
             imode[y4, x4] = m
     elif t == I16:
         m = modes[0]
-        m = bit(st, buf, model, I16C + 1, m & 1, decode) | (bit(st, buf, model, I16C + 2, (m >> 1) & 1, decode) << 1)
+        m = bit(st, buf, model, I16C + 1, m & 1, decode) | (
+            bit(st, buf, model, I16C + 2, (m >> 1) & 1, decode) << 1
+        )
         modes[0] = m
     if t == INTRA or t == I16:
         cm = info[1]
@@ -336,7 +348,9 @@ def syntax_mb(  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, inline="always")
-def _avail4(y: int, x: int, by: int, bx: int, width: int) -> tuple[bool, bool, bool]:  # pragma: no cover
+def _avail4(
+    y: int, x: int, by: int, bx: int, width: int
+) -> tuple[bool, bool, bool]:  # pragma: no cover
     """(top, left, top-right) availability of the 4x4 block (by, bx) of the MB at (y, x)."""
     yy, xx = y + 4 * by, x + 4 * bx
     top = yy > 0
@@ -350,8 +364,14 @@ def _avail4(y: int, x: int, by: int, bx: int, width: int) -> tuple[bool, bool, b
 
 @numba.njit(cache=True)
 def _add_block(  # pragma: no cover - compiled
-    rec: NDArray[np.uint8], yy: int, xx: int, pred: NDArray[np.int32], py: int, px: int,
-    r: NDArray[np.int32], with_residual: bool,
+    rec: NDArray[np.uint8],
+    yy: int,
+    xx: int,
+    pred: NDArray[np.int32],
+    py: int,
+    px: int,
+    r: NDArray[np.int32],
+    with_residual: bool,
 ) -> None:
     for j in range(4):
         for i in range(4):
@@ -450,8 +470,22 @@ def reconstruct_mb(  # pragma: no cover - compiled
             by, bx = b // 4, b % 4
             top, left, tr = _avail4(y, x, by, bx, width)
             intra_luma_block(
-                dcp, rec_y, y + 4 * by, x + 4 * bx, top, left, tr, modes[b], lv[b], qp,
-                dcq[4 * mby + by, 4 * mbx + bx] if dcp else 0, unit, nb, p16, d, r,
+                dcp,
+                rec_y,
+                y + 4 * by,
+                x + 4 * bx,
+                top,
+                left,
+                tr,
+                modes[b],
+                lv[b],
+                qp,
+                dcq[4 * mby + by, 4 * mbx + bx] if dcp else 0,
+                unit,
+                nb,
+                p16,
+                d,
+                r,
             )
     if t == INTRA or t == I16:
         cy, cx = 8 * mby, 8 * mbx
@@ -482,14 +516,20 @@ def reconstruct_mb(  # pragma: no cover - compiled
     for p in range(parts):
         oy, ox = 8 * (p // 2), 8 * (p % 2)
         if use0:
-            motion.luma_pred(ref0, y + oy, x + ox, mv[0, p, 0], mv[0, p, 1], size, size, pred, oy, ox)
+            motion.luma_pred(
+                ref0, y + oy, x + ox, mv[0, p, 0], mv[0, p, 1], size, size, pred, oy, ox
+            )
         if use1:
             dst = scratch if use0 else pred
-            motion.luma_pred(ref1, y + oy, x + ox, mv[1, p, 0], mv[1, p, 1], size, size, dst, oy, ox)
+            motion.luma_pred(
+                ref1, y + oy, x + ox, mv[1, p, 0], mv[1, p, 1], size, size, dst, oy, ox
+            )
             if use0:
                 for j in range(size):
                     for i in range(size):
-                        pred[oy + j, ox + i] = (pred[oy + j, ox + i] + scratch[oy + j, ox + i] + 1) >> 1
+                        pred[oy + j, ox + i] = (
+                            pred[oy + j, ox + i] + scratch[oy + j, ox + i] + 1
+                        ) >> 1
     for b in range(16):
         by, bx = b // 4, b % 4
         coded = t != SKIP and nzl[4 * mby + by, 4 * mbx + bx] == 1
@@ -506,14 +546,20 @@ def reconstruct_mb(  # pragma: no cover - compiled
         for p in range(parts):
             oy, ox = 4 * (p // 2), 4 * (p % 2)
             if use0:
-                motion.chroma_pred(r0c, cy + oy, cx + ox, mv[0, p, 0], mv[0, p, 1], csize, csize, pred, oy, ox)
+                motion.chroma_pred(
+                    r0c, cy + oy, cx + ox, mv[0, p, 0], mv[0, p, 1], csize, csize, pred, oy, ox
+                )
             if use1:
                 dst = scratch if use0 else pred
-                motion.chroma_pred(r1c, cy + oy, cx + ox, mv[1, p, 0], mv[1, p, 1], csize, csize, dst, oy, ox)
+                motion.chroma_pred(
+                    r1c, cy + oy, cx + ox, mv[1, p, 0], mv[1, p, 1], csize, csize, dst, oy, ox
+                )
                 if use0:
                     for j in range(csize):
                         for i in range(csize):
-                            pred[oy + j, ox + i] = (pred[oy + j, ox + i] + scratch[oy + j, ox + i] + 1) >> 1
+                            pred[oy + j, ox + i] = (
+                                pred[oy + j, ox + i] + scratch[oy + j, ox + i] + 1
+                            ) >> 1
         for b in range(4):
             by, bx = b // 2, b % 2
             coded = t != SKIP and nzc[c, 2 * mby + by, 2 * mbx + bx] == 1
@@ -528,8 +574,17 @@ def reconstruct_mb(  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def _residual_levels(  # pragma: no cover - compiled
-    cur: NDArray[np.uint8], yy: int, xx: int, pred: NDArray[np.int32], py: int, px: int,
-    qp: int, deadzone: int, start: int, z: NDArray[np.int32], tmp: NDArray[np.int32],
+    cur: NDArray[np.uint8],
+    yy: int,
+    xx: int,
+    pred: NDArray[np.int32],
+    py: int,
+    px: int,
+    qp: int,
+    deadzone: int,
+    start: int,
+    z: NDArray[np.int32],
+    tmp: NDArray[np.int32],
     w: NDArray[np.int32],
 ) -> int:
     for j in range(4):
@@ -558,28 +613,48 @@ def _decimate_score(z: NDArray[np.int32]) -> int:  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def _ssd_mb(  # pragma: no cover - compiled
-    cur_y: NDArray[np.uint8], cur_u: NDArray[np.uint8], cur_v: NDArray[np.uint8],
-    rec_y: NDArray[np.uint8], rec_u: NDArray[np.uint8], rec_v: NDArray[np.uint8],
-    mby: int, mbx: int,
+    cur_y: NDArray[np.uint8],
+    cur_u: NDArray[np.uint8],
+    cur_v: NDArray[np.uint8],
+    rec_y: NDArray[np.uint8],
+    rec_u: NDArray[np.uint8],
+    rec_v: NDArray[np.uint8],
+    mby: int,
+    mbx: int,
 ) -> int:
     s = 0
     for j in range(16):
         for i in range(16):
-            e = np.int32(cur_y[16 * mby + j, 16 * mbx + i]) - np.int32(rec_y[16 * mby + j, 16 * mbx + i])
+            e = np.int32(cur_y[16 * mby + j, 16 * mbx + i]) - np.int32(
+                rec_y[16 * mby + j, 16 * mbx + i]
+            )
             s += e * e
     for j in range(8):
         for i in range(8):
-            e = np.int32(cur_u[8 * mby + j, 8 * mbx + i]) - np.int32(rec_u[8 * mby + j, 8 * mbx + i])
-            f = np.int32(cur_v[8 * mby + j, 8 * mbx + i]) - np.int32(rec_v[8 * mby + j, 8 * mbx + i])
+            e = np.int32(cur_u[8 * mby + j, 8 * mbx + i]) - np.int32(
+                rec_u[8 * mby + j, 8 * mbx + i]
+            )
+            f = np.int32(cur_v[8 * mby + j, 8 * mbx + i]) - np.int32(
+                rec_v[8 * mby + j, 8 * mbx + i]
+            )
             s += e * e + f * f
     return s
 
 
 @numba.njit(cache=True)
 def _inter_levels(  # pragma: no cover - compiled
-    cur_y: NDArray[np.uint8], cur_u: NDArray[np.uint8], cur_v: NDArray[np.uint8],
-    mby: int, mbx: int, predl: NDArray[np.int32], predu: NDArray[np.int32],
-    predv: NDArray[np.int32], qp: int, qpc: int, lv: NDArray[np.int32], info: NDArray[np.int32],
+    cur_y: NDArray[np.uint8],
+    cur_u: NDArray[np.uint8],
+    cur_v: NDArray[np.uint8],
+    mby: int,
+    mbx: int,
+    predl: NDArray[np.int32],
+    predu: NDArray[np.int32],
+    predv: NDArray[np.int32],
+    qp: int,
+    qpc: int,
+    lv: NDArray[np.int32],
+    info: NDArray[np.int32],
     model: NDArray[np.int32],
 ) -> int:
     """Levels of an inter macroblock's residual (with decimation); returns estimated bits/16."""
@@ -591,7 +666,9 @@ def _inter_levels(  # pragma: no cover - compiled
     qscore = np.zeros(4, np.int64)
     for b in range(16):
         by, bx = b // 4, b % 4
-        _residual_levels(cur_y, y + 4 * by, x + 4 * bx, predl, 4 * by, 4 * bx, qp, 1, 0, lv[b], tmp, w)
+        _residual_levels(
+            cur_y, y + 4 * by, x + 4 * bx, predl, 4 * by, 4 * bx, qp, 1, 0, lv[b], tmp, w
+        )
         qscore[(by // 2) * 2 + bx // 2] += _decimate_score(lv[b])
     for q in range(4):
         if qscore[q] < 4:
@@ -616,7 +693,20 @@ def _inter_levels(  # pragma: no cover - compiled
         cur = cur_u if c == 0 else cur_v
         for b in range(4):
             by, bx = b // 2, b % 2
-            _residual_levels(cur, cy + 4 * by, cx + 4 * bx, pc, 4 * by, 4 * bx, qpc, 1, 0, lv[16 + 4 * c + b], tmp, w)
+            _residual_levels(
+                cur,
+                cy + 4 * by,
+                cx + 4 * bx,
+                pc,
+                4 * by,
+                4 * bx,
+                qpc,
+                1,
+                0,
+                lv[16 + 4 * c + b],
+                tmp,
+                w,
+            )
             cscore += _decimate_score(lv[16 + 4 * c + b])
     if cscore < 7:
         lv[16:, :] = 0
@@ -633,9 +723,20 @@ def _inter_levels(  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def _trim_levels(  # pragma: no cover - compiled
-    cur_y: NDArray[np.uint8], cur_u: NDArray[np.uint8], cur_v: NDArray[np.uint8], y: int, x: int,
-    pl: NDArray[np.int32], pu: NDArray[np.int32], pv: NDArray[np.int32], lv: NDArray[np.int32],
-    qp: int, qpc: int, lam: float, model: NDArray[np.int32], info: NDArray[np.int32],
+    cur_y: NDArray[np.uint8],
+    cur_u: NDArray[np.uint8],
+    cur_v: NDArray[np.uint8],
+    y: int,
+    x: int,
+    pl: NDArray[np.int32],
+    pu: NDArray[np.int32],
+    pv: NDArray[np.int32],
+    lv: NDArray[np.int32],
+    qp: int,
+    qpc: int,
+    lam: float,
+    model: NDArray[np.int32],
+    info: NDArray[np.int32],
 ) -> None:
     """Rate-distortion trimming of an inter macroblock's levels: the last few +-1 levels of
     each block are dropped where the bits saved outweigh the error added (a light trellis).
@@ -645,13 +746,29 @@ def _trim_levels(  # pragma: no cover - compiled
     res = np.empty(16, np.int32)
     for b in range(24):
         if b < 16:
-            cur, p, py, px, q, oy, ox, cat = cur_y, pl, 4 * (b // 4), 4 * (b % 4), qp, y, x, residual.CAT_LUMA
+            cur, p, py, px, q, oy, ox, cat = (
+                cur_y,
+                pl,
+                4 * (b // 4),
+                4 * (b % 4),
+                qp,
+                y,
+                x,
+                residual.CAT_LUMA,
+            )
         else:
             c = (b - 16) // 4
             k = (b - 16) % 4
             cur = cur_u if c == 0 else cur_v
             p = pu if c == 0 else pv
-            py, px, q, oy, ox, cat = 4 * (k // 2), 4 * (k % 2), qpc, y // 2, x // 2, residual.CAT_CHROMA
+            py, px, q, oy, ox, cat = (
+                4 * (k // 2),
+                4 * (k % 2),
+                qpc,
+                y // 2,
+                x // 2,
+                residual.CAT_CHROMA,
+            )
         z = lv[b]
         nz = 0
         for i in range(16):
@@ -692,8 +809,14 @@ def _trim_levels(  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def _block_rd(  # pragma: no cover - compiled
-    z: NDArray[np.int32], res: NDArray[np.int32], q: int, lam: float, model: NDArray[np.int32],
-    cat: int, d: NDArray[np.int32], r: NDArray[np.int32],
+    z: NDArray[np.int32],
+    res: NDArray[np.int32],
+    q: int,
+    lam: float,
+    model: NDArray[np.int32],
+    cat: int,
+    d: NDArray[np.int32],
+    r: NDArray[np.int32],
 ) -> float:
     """SSD of the residual ``res`` rebuilt from levels ``z`` + lambda x their bits."""
     dequantise(z, q, d)
@@ -709,13 +832,28 @@ def _block_rd(  # pragma: no cover - compiled
 def _decide_intra(  # pragma: no cover - compiled
     kind: int,
     dcp: bool,
-    cur_y: NDArray[np.uint8], cur_u: NDArray[np.uint8], cur_v: NDArray[np.uint8],
-    rec_y: NDArray[np.uint8], rec_u: NDArray[np.uint8], rec_v: NDArray[np.uint8],
-    mby: int, mbx: int, imode: NDArray[np.int32], qp: int, qpc: int,
-    dcq: NDArray[np.int32], dcu: NDArray[np.int32], dcv: NDArray[np.int32],
-    unit: int, unitc: int, lam: float,
-    info: NDArray[np.int32], modes: NDArray[np.int32], lv: NDArray[np.int32],
-    pred: NDArray[np.int32], model: NDArray[np.int32],
+    cur_y: NDArray[np.uint8],
+    cur_u: NDArray[np.uint8],
+    cur_v: NDArray[np.uint8],
+    rec_y: NDArray[np.uint8],
+    rec_u: NDArray[np.uint8],
+    rec_v: NDArray[np.uint8],
+    mby: int,
+    mbx: int,
+    imode: NDArray[np.int32],
+    qp: int,
+    qpc: int,
+    dcq: NDArray[np.int32],
+    dcu: NDArray[np.int32],
+    dcv: NDArray[np.int32],
+    unit: int,
+    unitc: int,
+    lam: float,
+    info: NDArray[np.int32],
+    modes: NDArray[np.int32],
+    lv: NDArray[np.int32],
+    pred: NDArray[np.int32],
+    model: NDArray[np.int32],
 ) -> float:
     """Choose the 4x4 modes (rate-distortion per block) and the chroma mode; writes the
     reconstruction into ``rec_*`` as it goes; returns the estimated cost."""
@@ -749,7 +887,9 @@ def _decide_intra(  # pragma: no cover - compiled
     ssd16, bits16 = 0, 48
     for b in range(16):
         by, bx = b // 4, b % 4
-        _residual_levels(cur_y, y + 4 * by, x + 4 * bx, pred, 4 * by, 4 * bx, qp, 2, start, lv16[b], tmp, w)
+        _residual_levels(
+            cur_y, y + 4 * by, x + 4 * bx, pred, 4 * by, 4 * bx, qp, 2, start, lv16[b], tmp, w
+        )
         bits16 += block_cost(model, RES, cat, 1, lv16[b], start)
         dequantise(lv16[b], qp, d)
         if dcp:
@@ -828,7 +968,9 @@ def _decide_intra(  # pragma: no cover - compiled
         imode[y4, x4] = best_m
         for i in range(16):
             lv[b, i] = best_z[i]
-        intra_luma_block(dcp, rec_y, yy, xx, top, left, tr, best_m, lv[b], qp, dc_level, unit, nb, p16, d, r)
+        intra_luma_block(
+            dcp, rec_y, yy, xx, top, left, tr, best_m, lv[b], qp, dc_level, unit, nb, p16, d, r
+        )
         cost += best
         bits += best_bits
     # chroma: the mode with the smallest SATD over both planes
@@ -858,7 +1000,9 @@ def _decide_intra(  # pragma: no cover - compiled
         for b in range(4):
             by, bx = b // 2, b % 2
             zz = lv[16 + 4 * c + b]
-            n = _residual_levels(cur, cy + 4 * by, cx + 4 * bx, pred, 4 * by, 4 * bx, qpc, 2, start, zz, tmp, w)
+            n = _residual_levels(
+                cur, cy + 4 * by, cx + 4 * bx, pred, 4 * by, 4 * bx, qpc, 2, start, zz, tmp, w
+            )
             if n:
                 cbpc = 1
             chroma_bits += block_cost(model, RES, ccat, 1, zz, start)
@@ -899,10 +1043,22 @@ def _decide_intra(  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def _inter_pred(  # pragma: no cover - compiled
-    t: int, kind: int, info: NDArray[np.int32], y: int, x: int, mv: NDArray[np.int32],
-    ref0: NDArray[np.uint8], ref0u: NDArray[np.uint8], ref0v: NDArray[np.uint8],
-    ref1: NDArray[np.uint8], ref1u: NDArray[np.uint8], ref1v: NDArray[np.uint8],
-    pl: NDArray[np.int32], pu: NDArray[np.int32], pv: NDArray[np.int32], s: NDArray[np.int32],
+    t: int,
+    kind: int,
+    info: NDArray[np.int32],
+    y: int,
+    x: int,
+    mv: NDArray[np.int32],
+    ref0: NDArray[np.uint8],
+    ref0u: NDArray[np.uint8],
+    ref0v: NDArray[np.uint8],
+    ref1: NDArray[np.uint8],
+    ref1u: NDArray[np.uint8],
+    ref1v: NDArray[np.uint8],
+    pl: NDArray[np.int32],
+    pu: NDArray[np.int32],
+    pv: NDArray[np.int32],
+    s: NDArray[np.int32],
     with_chroma: bool,
 ) -> None:
     """Luma (16, 16) and (``with_chroma``) chroma (8, 8) predictions of an inter type."""
@@ -920,16 +1076,24 @@ def _inter_pred(  # pragma: no cover - compiled
             motion.luma_pred(ref1, y + oy, x + ox, mv[1, p, 0], mv[1, p, 1], size, size, s, oy, ox)
             for j in range(size):
                 for i in range(size):
-                    pl[oy + j, ox + i] = (pl[oy + j, ox + i] + s[oy + j, ox + i] + 1) >> 1 if use0 else s[oy + j, ox + i]
+                    pl[oy + j, ox + i] = (
+                        (pl[oy + j, ox + i] + s[oy + j, ox + i] + 1) >> 1
+                        if use0
+                        else s[oy + j, ox + i]
+                    )
         for c in range(2 if with_chroma else 0):
             pc = pu if c == 0 else pv
             r0c = ref0u if c == 0 else ref0v
             r1c = ref1u if c == 0 else ref1v
             cy, cx, cs = y // 2 + oy // 2, x // 2 + ox // 2, size // 2
             if use0:
-                motion.chroma_pred(r0c, cy, cx, mv[0, p, 0], mv[0, p, 1], cs, cs, pc, oy // 2, ox // 2)
+                motion.chroma_pred(
+                    r0c, cy, cx, mv[0, p, 0], mv[0, p, 1], cs, cs, pc, oy // 2, ox // 2
+                )
             if use1:
-                motion.chroma_pred(r1c, cy, cx, mv[1, p, 0], mv[1, p, 1], cs, cs, s, oy // 2, ox // 2)
+                motion.chroma_pred(
+                    r1c, cy, cx, mv[1, p, 0], mv[1, p, 1], cs, cs, s, oy // 2, ox // 2
+                )
                 for j in range(cs):
                     for i in range(cs):
                         a = pc[oy // 2 + j, ox // 2 + i]
@@ -939,8 +1103,14 @@ def _inter_pred(  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def _pred_ssd(  # pragma: no cover - compiled
-    cur_y: NDArray[np.uint8], cur_u: NDArray[np.uint8], cur_v: NDArray[np.uint8], y: int, x: int,
-    pl: NDArray[np.int32], pu: NDArray[np.int32], pv: NDArray[np.int32],
+    cur_y: NDArray[np.uint8],
+    cur_u: NDArray[np.uint8],
+    cur_v: NDArray[np.uint8],
+    y: int,
+    x: int,
+    pl: NDArray[np.int32],
+    pu: NDArray[np.int32],
+    pv: NDArray[np.int32],
 ) -> int:
     s = 0
     for j in range(16):
@@ -957,9 +1127,17 @@ def _pred_ssd(  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def _recon_ssd(  # pragma: no cover - compiled
-    cur_y: NDArray[np.uint8], cur_u: NDArray[np.uint8], cur_v: NDArray[np.uint8], y: int, x: int,
-    pl: NDArray[np.int32], pu: NDArray[np.int32], pv: NDArray[np.int32], lv: NDArray[np.int32],
-    qp: int, qpc: int,
+    cur_y: NDArray[np.uint8],
+    cur_u: NDArray[np.uint8],
+    cur_v: NDArray[np.uint8],
+    y: int,
+    x: int,
+    pl: NDArray[np.int32],
+    pu: NDArray[np.int32],
+    pv: NDArray[np.int32],
+    lv: NDArray[np.int32],
+    qp: int,
+    qpc: int,
 ) -> int:
     """SSD of prediction + dequantised residual (what the decoder will show)."""
     d = np.empty(16, np.int32)
@@ -993,8 +1171,14 @@ def _recon_ssd(  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def _candidates(  # pragma: no cover - compiled
-    mvg: NDArray[np.int32], hasg: NDArray[np.uint8], lst: int, gy: int, gx: int,
-    py: int, px: int, out: NDArray[np.int32],
+    mvg: NDArray[np.int32],
+    hasg: NDArray[np.uint8],
+    lst: int,
+    gy: int,
+    gx: int,
+    py: int,
+    px: int,
+    out: NDArray[np.int32],
 ) -> int:
     gh, gw = hasg.shape[1], hasg.shape[2]
     n = 0
@@ -1110,8 +1294,32 @@ def code_picture(  # pragma: no cover - compiled
                 continue
             if not decode:
                 if kind == KIND_I:
-                    _decide_intra(kind, dcp, cur_y, cur_u, cur_v, rec_y, rec_u, rec_v, mby, mbx, imode, qp, qpc,
-                                  dcq, dcu, dcv, unit, unitc, lam, info, modes, lv, pred, model)
+                    _decide_intra(
+                        kind,
+                        dcp,
+                        cur_y,
+                        cur_u,
+                        cur_v,
+                        rec_y,
+                        rec_u,
+                        rec_v,
+                        mby,
+                        mbx,
+                        imode,
+                        qp,
+                        qpc,
+                        dcq,
+                        dcu,
+                        dcv,
+                        unit,
+                        unitc,
+                        lam,
+                        info,
+                        modes,
+                        lv,
+                        pred,
+                        model,
+                    )
                 else:
                     gy0, gx0 = 2 * mby, 2 * mbx
                     best_j = 1e30
@@ -1120,7 +1328,25 @@ def code_picture(  # pragma: no cover - compiled
                     cmv[:, :, :] = 0
                     info[1] = direct_vectors(kind, mvg, hasg, gy0, gx0, cmv)
                     direct_lists = info[1]
-                    _inter_pred(SKIP, kind, info, y, x, cmv, ref0, ref0u, ref0v, ref1, ref1u, ref1v, pl, pu, pv, sc, True)
+                    _inter_pred(
+                        SKIP,
+                        kind,
+                        info,
+                        y,
+                        x,
+                        cmv,
+                        ref0,
+                        ref0u,
+                        ref0v,
+                        ref1,
+                        ref1u,
+                        ref1v,
+                        pl,
+                        pu,
+                        pv,
+                        sc,
+                        True,
+                    )
                     best_j = _pred_ssd(cur_y, cur_u, cur_v, y, x, pl, pu, pv) + lam * skip_bias
                     best_info[:] = 0
                     best_info[0] = SKIP
@@ -1138,7 +1364,9 @@ def code_picture(  # pragma: no cover - compiled
                         co = coarse0 if lst == 0 else coarse1
                         cands[n, 0], cands[n, 1] = co[mby, mbx, 0], co[mby, mbx, 1]
                         n += 1
-                        my, mx, c = motion.search(cur_y, refp, y, x, 16, 16, cands, n, py, px, lam_mv, sc)
+                        my, mx, c = motion.search(
+                            cur_y, refp, y, x, 16, 16, cands, n, py, px, lam_mv, sc
+                        )
                         mvs16[lst, 0], mvs16[lst, 1], costs16[lst] = my, mx, c
                     # pass 1: each type's vectors and a SATD cost; pass 2: rate-distortion
                     # for the two cheapest only
@@ -1160,10 +1388,14 @@ def code_picture(  # pragma: no cover - compiled
                                 continue  # a good single vector: four will not pay
                             for p in range(4):
                                 oy, ox = 8 * (p // 2), 8 * (p % 2)
-                                py, px = mv_pred(mvg, hasg, 0, gy0 + p // 2, gx0 + p % 2, 1, gy0, gx0)
+                                py, px = mv_pred(
+                                    mvg, hasg, 0, gy0 + p // 2, gx0 + p % 2, 1, gy0, gx0
+                                )
                                 cands[0, 0], cands[0, 1] = mvs16[0, 0], mvs16[0, 1]
                                 cands[1, 0], cands[1, 1] = py, px
-                                my, mx, c = motion.search(cur_y, ref0, y + oy, x + ox, 8, 8, cands, 2, py, px, lam_mv, sc)
+                                my, mx, c = motion.search(
+                                    cur_y, ref0, y + oy, x + ox, 8, 8, cands, 2, py, px, lam_mv, sc
+                                )
                                 cmv[0, p, 0], cmv[0, p, 1] = my, mx
                                 # later partitions predict from this one
                                 mvg[0, gy0 + p // 2, gx0 + p % 2, 0] = my
@@ -1181,7 +1413,20 @@ def code_picture(  # pragma: no cover - compiled
                                 py, px = mv_pred(mvg, hasg, 0, gy, gx, w8, gy0, gx0)
                                 cands[0, 0], cands[0, 1] = mvs16[0, 0], mvs16[0, 1]
                                 cands[1, 0], cands[1, 1] = py, px
-                                my, mx, c = motion.search(cur_y, ref0, y + oy, x + ox, bh, bw, cands, 2, py, px, lam_mv, sc)
+                                my, mx, c = motion.search(
+                                    cur_y,
+                                    ref0,
+                                    y + oy,
+                                    x + ox,
+                                    bh,
+                                    bw,
+                                    cands,
+                                    2,
+                                    py,
+                                    px,
+                                    lam_mv,
+                                    sc,
+                                )
                                 for cc in (c0, c1):
                                     cmv[0, cc, 0], cmv[0, cc, 1] = my, mx
                                     mvg[0, gy0 + cc // 2, gx0 + cc % 2, 0] = my
@@ -1191,7 +1436,9 @@ def code_picture(  # pragma: no cover - compiled
                                 hasg[0, gy0 + p // 2, gx0 + p % 2] = 0
                         else:
                             for lst in range(2):
-                                if (lst == 0 and t == B_L1) or (lst == 1 and (t == P16 or t == B_L0)):
+                                if (lst == 0 and t == B_L1) or (
+                                    lst == 1 and (t == P16 or t == B_L0)
+                                ):
                                     continue
                                 for p in range(4):
                                     cmv[lst, p, 0], cmv[lst, p, 1] = mvs16[lst, 0], mvs16[lst, 1]
@@ -1210,10 +1457,30 @@ def code_picture(  # pragma: no cover - compiled
                                     motion.mv_bits(cmv[lst, p, 0] - skip_mv[lst, 0, 0])
                                     + motion.mv_bits(cmv[lst, p, 1] - skip_mv[lst, 0, 1])
                                 )
-                        _inter_pred(t, kind, info, y, x, cmv, ref0, ref0u, ref0v, ref1, ref1u, ref1v, pl, pu, pv, sc, False)
+                        _inter_pred(
+                            t,
+                            kind,
+                            info,
+                            y,
+                            x,
+                            cmv,
+                            ref0,
+                            ref0u,
+                            ref0v,
+                            ref1,
+                            ref1u,
+                            ref1v,
+                            pl,
+                            pu,
+                            pv,
+                            sc,
+                            False,
+                        )
                         tmv[ti] = cmv
                         tbits[ti] = mvb
-                        pre[ti] = motion.satd_block(cur_y, y, x, pl, 0, 0, 16, 16) + (lam_mv * mvb >> 8)
+                        pre[ti] = motion.satd_block(cur_y, y, x, pl, 0, 0, 16, 16) + (
+                            lam_mv * mvb >> 8
+                        )
                     order = np.argsort(pre)
                     for oi in range(2):
                         ti = order[oi]
@@ -1222,8 +1489,28 @@ def code_picture(  # pragma: no cover - compiled
                         t = types[ti]
                         cmv[:, :, :] = tmv[ti]
                         info[1] = direct_lists
-                        _inter_pred(t, kind, info, y, x, cmv, ref0, ref0u, ref0v, ref1, ref1u, ref1v, pl, pu, pv, sc, True)
-                        bits = _inter_levels(cur_y, cur_u, cur_v, mby, mbx, pl, pu, pv, qp, qpc, lv, info, model)
+                        _inter_pred(
+                            t,
+                            kind,
+                            info,
+                            y,
+                            x,
+                            cmv,
+                            ref0,
+                            ref0u,
+                            ref0v,
+                            ref1,
+                            ref1u,
+                            ref1v,
+                            pl,
+                            pu,
+                            pv,
+                            sc,
+                            True,
+                        )
+                        bits = _inter_levels(
+                            cur_y, cur_u, cur_v, mby, mbx, pl, pu, pv, qp, qpc, lv, info, model
+                        )
                         bits += tbits[ti]
                         ssd = _recon_ssd(cur_y, cur_u, cur_v, y, x, pl, pu, pv, lv, qp, qpc)
                         j = ssd + lam * bits / 16.0
@@ -1235,7 +1522,10 @@ def code_picture(  # pragma: no cover - compiled
                             best_lv[:, :] = lv
                     # skip-like result: same vector as skip and nothing coded
                     if best_info[0] == P16 and best_info[2] == 0 and best_info[3] == 0:
-                        if best_mv[0, 0, 0] == skip_mv[0, 0, 0] and best_mv[0, 0, 1] == skip_mv[0, 0, 1]:
+                        if (
+                            best_mv[0, 0, 0] == skip_mv[0, 0, 0]
+                            and best_mv[0, 0, 1] == skip_mv[0, 0, 1]
+                        ):
                             best_info[0] = SKIP
                     # intra, when prediction is poor
                     try_intra = best_j > lam * 40.0
@@ -1247,8 +1537,32 @@ def code_picture(  # pragma: no cover - compiled
                                 sa16 = min(sa16, motion.satd_block(cur_y, y, x, sc, 0, 0, 16, 16))
                         try_intra = sa16 < INTRA_LOOK * pre[order[0]]
                     if try_intra:
-                        ji = _decide_intra(kind, dcp, cur_y, cur_u, cur_v, rec_y, rec_u, rec_v, mby, mbx, imode, qp, qpc,
-                                           dcq, dcu, dcv, unit, unitc, lam, info, modes, lv, pred, model)
+                        ji = _decide_intra(
+                            kind,
+                            dcp,
+                            cur_y,
+                            cur_u,
+                            cur_v,
+                            rec_y,
+                            rec_u,
+                            rec_v,
+                            mby,
+                            mbx,
+                            imode,
+                            qp,
+                            qpc,
+                            dcq,
+                            dcu,
+                            dcv,
+                            unit,
+                            unitc,
+                            lam,
+                            info,
+                            modes,
+                            lv,
+                            pred,
+                            model,
+                        )
                         if ji + lam * intra_bias < best_j:
                             best_info[:] = info
                             best_lv[:, :] = lv
@@ -1257,11 +1571,77 @@ def code_picture(  # pragma: no cover - compiled
                     lv[:, :] = best_lv
                     t = info[0]
                     if t != SKIP and t != INTRA and t != I16:
-                        _inter_pred(t, kind, info, y, x, mv, ref0, ref0u, ref0v, ref1, ref1u, ref1v, pl, pu, pv, sc, True)
-                        _trim_levels(cur_y, cur_u, cur_v, y, x, pl, pu, pv, lv, qp, qpc, lam, model, info)
-            syntax_mb(kind, dcp, decode, st, buf, model, mby, mbx, mbt, cbpg, cbpcg, imode, nzl, nzc,
-                      mvg, hasg, info, modes, mv, lv)
-            reconstruct_mb(kind, dcp, mby, mbx, info, modes, mv, lv, nzl, nzc, rec_y, rec_u, rec_v,
-                           ref0, ref0u, ref0v, ref1, ref1u, ref1v, qp, qpc, dcq, dcu, dcv,
-                           unit, unitc, pred)
+                        _inter_pred(
+                            t,
+                            kind,
+                            info,
+                            y,
+                            x,
+                            mv,
+                            ref0,
+                            ref0u,
+                            ref0v,
+                            ref1,
+                            ref1u,
+                            ref1v,
+                            pl,
+                            pu,
+                            pv,
+                            sc,
+                            True,
+                        )
+                        _trim_levels(
+                            cur_y, cur_u, cur_v, y, x, pl, pu, pv, lv, qp, qpc, lam, model, info
+                        )
+            syntax_mb(
+                kind,
+                dcp,
+                decode,
+                st,
+                buf,
+                model,
+                mby,
+                mbx,
+                mbt,
+                cbpg,
+                cbpcg,
+                imode,
+                nzl,
+                nzc,
+                mvg,
+                hasg,
+                info,
+                modes,
+                mv,
+                lv,
+            )
+            reconstruct_mb(
+                kind,
+                dcp,
+                mby,
+                mbx,
+                info,
+                modes,
+                mv,
+                lv,
+                nzl,
+                nzc,
+                rec_y,
+                rec_u,
+                rec_v,
+                ref0,
+                ref0u,
+                ref0v,
+                ref1,
+                ref1u,
+                ref1v,
+                qp,
+                qpc,
+                dcq,
+                dcu,
+                dcv,
+                unit,
+                unitc,
+                pred,
+            )
             stats[info[0]] += 1

@@ -435,7 +435,9 @@ def encode_masked(planes: list[NDArray[np.uint8]], masks: list[NDArray[np.bool_]
             out.append(struct.pack(">I", 0))
             continue
         side = np.zeros(plane.shape, np.uint8)
-        data, _ = _run_plane(plane.astype(np.int32), mask.astype(np.uint8), side, 255, options, False)
+        data, _ = _run_plane(
+            plane.astype(np.int32), mask.astype(np.uint8), side, 255, options, False
+        )
         out.append(struct.pack(">I", len(data)) + data)
     return b"".join(out)
 

@@ -24,7 +24,6 @@ ratios); with a target bit rate the QP follows the bits spent.
 from __future__ import annotations
 
 import math
-import os
 import struct
 import zlib
 from collections.abc import Iterator
@@ -105,7 +104,7 @@ def chroma_mask(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
     h, w = mask.shape
     m = np.zeros(((h + 1) // 2 * 2, (w + 1) // 2 * 2), np.bool_)
     m[:h, :w] = mask
-    return m.reshape(m.shape[0] // 2, 2, m.shape[1] // 2, 2).any(axis=(1, 3))
+    return np.asarray(m.reshape(m.shape[0] // 2, 2, m.shape[1] // 2, 2).any(axis=(1, 3)), np.bool_)
 
 
 def overlay_for(mask: NDArray[np.bool_], planes: Planes) -> Overlay:
@@ -167,7 +166,7 @@ def _inherit(model: NDArray[np.int32] | None) -> NDArray[np.int32]:
     picture needs its reference anyway, so this adds no dependency), I pictures fresh."""
     if model is None:
         return new_model(framecoder.N_CONTEXTS)
-    return (model & 0xFFFF) | (np.minimum(model >> 16, INHERIT_COUNT) << 16)
+    return np.asarray((model & 0xFFFF) | (np.minimum(model >> 16, INHERIT_COUNT) << 16), np.int32)
 
 
 class _Picture:
@@ -210,12 +209,14 @@ class _Picture:
         framecoder.code_picture(
             kind, decode, qp, qpc, cur[0], cur[1], cur[2], rec[0], rec[1], rec[2], roi,
             ref0.luma, ref0.u, ref0.v, ref1.luma, ref1.u, ref1.v, dc[0], dc[1], dc[2],
-            self.geo_l, self.geo_c, dcp, DC_STEP, lagrangian(kind, qp), SKIP_BIAS, INTRA_BIAS, dc_unit(qp), dc_unit(qpc), grids.mbt, grids.cbp,
-            grids.cbpc, grids.imode, grids.nzl, grids.nzc, grids.mvg, grids.hasg,
-            st, buf, model, stats,
+            self.geo_l, self.geo_c, dcp, DC_STEP, lagrangian(kind, qp), SKIP_BIAS, INTRA_BIAS,
+            dc_unit(qp), dc_unit(qpc), grids.mbt, grids.cbp, grids.cbpc, grids.imode,
+            grids.nzl, grids.nzc, grids.mvg, grids.hasg, st, buf, model, stats,
         )  # fmt: skip
         if deblocking:
-            deblock.deblock(rec[0], rec[1], rec[2], grids.mbt, grids.nzl, grids.mvg, grids.hasg, qp, qpc)
+            deblock.deblock(
+                rec[0], rec[1], rec[2], grids.mbt, grids.nzl, grids.mvg, grids.hasg, qp, qpc
+            )
         self.last_map = grids.mbt
         if decode:
             return b"", stats, int(st[3])
@@ -280,14 +281,18 @@ class _Picture:
 
     def crop(self, rec: Planes) -> Planes:
         h, w = self.height, self.width
-        return [rec[0][:h, :w].copy(), rec[1][: h // 2, : w // 2].copy(), rec[2][: h // 2, : w // 2].copy()]
+        return [
+            rec[0][:h, :w].copy(),
+            rec[1][: h // 2, : w // 2].copy(),
+            rec[2][: h // 2, : w // 2].copy(),
+        ]
 
 
 def lagrangian(kind: int, qp: int) -> float:
     """The encoder's rate-distortion trade-off (SSD per bit): H.264's reference lambda
     ``0.85 * 2 ** ((QP - 12) / 3)``, scaled by :data:`LAMBDA_SCALE` and 1.4x for B."""
     lam = LAMBDA_SCALE * 0.85 * 2.0 ** ((qp - 12) / 3.0)
-    return lam * (1.4 if kind == KIND_B else 1.0)
+    return float(lam * (1.4 if kind == KIND_B else 1.0))
 
 
 def _pack_header(
@@ -296,7 +301,9 @@ def _pack_header(
 ) -> bytes:  # fmt: skip
     flags = (FLAG_ROI if roi.any() else 0) | (FLAG_DC_PLANES if dc_planes else 0)
     flags |= FLAG_DEBLOCK if deblocked else 0
-    head = _HEAD.pack(MAGIC, VERSION, kind, frame, ref0, ref1, qp, flags, width, height, len(payload))
+    head = _HEAD.pack(
+        MAGIC, VERSION, kind, frame, ref0, ref1, qp, flags, width, height, len(payload)
+    )
     if flags & FLAG_ROI:
         packed = zlib.compress(np.packbits(roi.ravel()).tobytes(), 9)
         head += struct.pack(">H", len(packed)) + packed
@@ -334,19 +341,25 @@ def parse_unit(data: bytes) -> UnitHeader:
         raise CodecError("an access unit must be bytes")
     data = bytes(data)
     if len(data) < _HEAD.size + 4:
-        raise CodecError(f"truncated access unit: {len(data)} bytes, the header alone is {_HEAD.size + 4}")
+        raise CodecError(
+            f"truncated access unit: {len(data)} bytes, the header alone is {_HEAD.size + 4}"
+        )
     magic, version, kind, frame, ref0, ref1, qp, flags, w, h, n = _HEAD.unpack_from(data)
     if magic != MAGIC:
         raise CodecError("not a telemed video access unit (bad magic)")
     if version != VERSION:
-        raise CodecError(f"access unit version {version} is not supported (this decoder reads {VERSION})")
+        raise CodecError(
+            f"access unit version {version} is not supported (this decoder reads {VERSION})"
+        )
     if kind not in KIND_NAMES:
         raise CodecError(f"unknown picture type {kind}")
     if not (2 <= w <= MAX_SIDE and 2 <= h <= MAX_SIDE) or w % 2 or h % 2:
         raise CodecError(f"picture size {w}x{h} is not even or outside 2..{MAX_SIDE}")
     if qp > QP_MAX:
         raise CodecError(f"QP {qp} is above {QP_MAX}")
-    if flags & ~(FLAG_ROI | FLAG_DC_PLANES | FLAG_DEBLOCK) or (flags & FLAG_DC_PLANES and kind != KIND_I):
+    if flags & ~(FLAG_ROI | FLAG_DC_PLANES | FLAG_DEBLOCK) or (
+        flags & FLAG_DC_PLANES and kind != KIND_I
+    ):
         raise CodecError(f"unknown access unit flags 0x{flags:02x}")
     (crc,) = struct.unpack_from(">I", data, len(data) - 4)
     if zlib.crc32(data[:-4]) & 0xFFFFFFFF != crc:
@@ -371,9 +384,22 @@ def parse_unit(data: bytes) -> UnitHeader:
         pos += m
     if pos + n != len(data) - 4:
         raise CodecError(
-            f"corrupt access unit: payload length {n} does not match the {len(data) - 4 - pos} bytes present"
+            f"corrupt access unit: payload length {n} does not match "
+            f"the {len(data) - 4 - pos} bytes present"
         )
-    return UnitHeader(kind, frame, ref0, ref1, qp, w, h, roi, bool(flags & FLAG_DC_PLANES), bool(flags & FLAG_DEBLOCK), data[pos : pos + n])
+    return UnitHeader(
+        kind,
+        frame,
+        ref0,
+        ref1,
+        qp,
+        w,
+        h,
+        roi,
+        bool(flags & FLAG_DC_PLANES),
+        bool(flags & FLAG_DEBLOCK),
+        data[pos : pos + n],
+    )
 
 
 @dataclass(frozen=True)
@@ -427,7 +453,9 @@ class SeedDecoder:
         dc = pic.empty_dc() if u.dc_planes else None
         payload = np.frombuffer(u.payload, np.uint8).copy()
         model = _inherit(ref1.model if u.kind == KIND_B else ref0.model)
-        _, _, overrun = pic.run(u.kind, u.qp, True, rec, rec, u.roi, ref0, ref1, dc, model, u.deblocked, payload)
+        _, _, overrun = pic.run(
+            u.kind, u.qp, True, rec, rec, u.roi, ref0, ref1, dc, model, u.deblocked, payload
+        )
         if overrun >= 1 << 20:
             raise CodecError("corrupt access unit: a coded value is out of range")
         if overrun > 2:
@@ -449,7 +477,10 @@ class SeedDecoder:
         ref = self._refs.get(frame)
         if ref is None:
             raise MissingReference(f"picture {frame} is referenced but was not decoded")
-        if ref.luma.shape[1] != pic.h16 + 2 * motion.PAD or ref.luma.shape[2] != pic.w16 + 2 * motion.PAD:
+        if (
+            ref.luma.shape[1] != pic.h16 + 2 * motion.PAD
+            or ref.luma.shape[2] != pic.w16 + 2 * motion.PAD
+        ):
             raise MissingReference(f"picture {frame} has another size than this unit")
         return ref
 
@@ -504,8 +535,12 @@ class RateControl:
 
 def _motion_ratio(prev: NDArray[np.uint8], cur: NDArray[np.uint8]) -> float:
     """Motion-compensated cost over intra cost on quarter-size luma (1: as bad as intra)."""
-    a = cv2.resize(prev, (prev.shape[1] // 4, prev.shape[0] // 4), interpolation=cv2.INTER_AREA).astype(np.int16)
-    b = cv2.resize(cur, (cur.shape[1] // 4, cur.shape[0] // 4), interpolation=cv2.INTER_AREA).astype(np.int16)
+    a = cv2.resize(
+        prev, (prev.shape[1] // 4, prev.shape[0] // 4), interpolation=cv2.INTER_AREA
+    ).astype(np.int16)
+    b = cv2.resize(
+        cur, (cur.shape[1] // 4, cur.shape[0] // 4), interpolation=cv2.INTER_AREA
+    ).astype(np.int16)
     r = 3
     h, w = b.shape
     if h <= 2 * r + 8 or w <= 2 * r + 8:
@@ -578,8 +613,12 @@ class SeedEncoder:
         that are ready (B pictures wait for their future anchor)."""
         h, w = self.pic.height, self.pic.width
         want = [(h, w), (h // 2, w // 2), (h // 2, w // 2)]
-        if len(planes) != 3 or any(np.asarray(p).shape != s for p, s in zip(planes, want, strict=True)):
-            raise CodecError(f"a picture is 4:2:0 planes of {w}x{h}, {w // 2}x{h // 2}, {w // 2}x{h // 2}")
+        if len(planes) != 3 or any(
+            np.asarray(p).shape != s for p, s in zip(planes, want, strict=True)
+        ):
+            raise CodecError(
+                f"a picture is 4:2:0 planes of {w}x{h}, {w // 2}x{h // 2}, {w // 2}x{h // 2}"
+            )
         planes = [np.ascontiguousarray(p, dtype=np.uint8) for p in planes]
         frame = self._frame
         self._frame += 1
@@ -633,8 +672,18 @@ class SeedEncoder:
     ) -> AccessUnit:  # fmt: skip
         pic = self.pic
         base = self.rate.current if self.rate is not None else self.qp
-        qp = min(max(base + (I_OFFSET if kind == KIND_I else B_OFFSET if kind == KIND_B else 0), 0), QP_MAX)
-        cur = [_pad_to(p, s[0], s[1]) for p, s in zip(planes, [(pic.h16, pic.w16), (pic.h16 // 2, pic.w16 // 2), (pic.h16 // 2, pic.w16 // 2)], strict=True)]
+        qp = min(
+            max(base + (I_OFFSET if kind == KIND_I else B_OFFSET if kind == KIND_B else 0), 0),
+            QP_MAX,
+        )
+        cur = [
+            _pad_to(p, s[0], s[1])
+            for p, s in zip(
+                planes,
+                [(pic.h16, pic.w16), (pic.h16 // 2, pic.w16 // 2), (pic.h16 // 2, pic.w16 // 2)],
+                strict=True,
+            )
+        ]
         roi = _roi_map(overlay, pic.h16, pic.w16)
         rec = pic.prefill(overlay, roi)
         if kind == KIND_I:
@@ -649,9 +698,23 @@ class SeedEncoder:
             ref0, ref1 = past, future
             dc = None
         model = _inherit(ref1.model if kind == KIND_B else ref0.model)
-        payload, stats, _ = pic.run(kind, qp, False, cur, rec, roi, ref0, ref1, dc, model, self.deblocking)
+        payload, stats, _ = pic.run(
+            kind, qp, False, cur, rec, roi, ref0, ref1, dc, model, self.deblocking
+        )
         rec = pic.finish(rec, overlay)
-        data = _pack_header(kind, frame, max(ref0.frame, 0), max(ref1.frame, 0), qp, pic.width, pic.height, roi, payload, dc is not None, self.deblocking)
+        data = _pack_header(
+            kind,
+            frame,
+            max(ref0.frame, 0),
+            max(ref1.frame, 0),
+            qp,
+            pic.width,
+            pic.height,
+            roi,
+            payload,
+            dc is not None,
+            self.deblocking,
+        )
         if kind != KIND_B:
             self._anchor = _make_ref(frame, rec, model)
             if kind == KIND_I:

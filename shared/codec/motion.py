@@ -79,8 +79,12 @@ def half_planes(f: NDArray[np.uint8]) -> NDArray[np.uint8]:  # pragma: no cover 
             v = f[y0, x] - 5 * f[y1, x] + 20 * f[y2, x] + 20 * f[y3, x] - 5 * f[y4, x] + f[y5, x]
             out[2, y, x] = min(max((v + 16) >> 5, 0), 255)
             m = (
-                mid[y0, x] - 5 * mid[y1, x] + 20 * mid[y2, x] + 20 * mid[y3, x]
-                - 5 * mid[y4, x] + mid[y5, x]
+                mid[y0, x]
+                - 5 * mid[y1, x]
+                + 20 * mid[y2, x]
+                + 20 * mid[y3, x]
+                - 5 * mid[y4, x]
+                + mid[y5, x]
             )
             out[3, y, x] = min(max((m + 512) >> 10, 0), 255)
     return out
@@ -205,7 +209,14 @@ def sad_int(  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def satd_block(  # pragma: no cover - compiled
-    cur: NDArray[np.uint8], y: int, x: int, pred: NDArray[np.int32], oy: int, ox: int, bh: int, bw: int
+    cur: NDArray[np.uint8],
+    y: int,
+    x: int,
+    pred: NDArray[np.int32],
+    oy: int,
+    ox: int,
+    bh: int,
+    bw: int,
 ) -> int:
     """Sum of 4x4 Hadamard-transformed differences / 2 over a (bh, bw) block."""
     total = 0
@@ -214,13 +225,20 @@ def satd_block(  # pragma: no cover - compiled
         for bx in range(0, bw, 4):
             for j in range(4):
                 for i in range(4):
-                    d[4 * j + i] = np.int32(cur[y + by + j, x + bx + i]) - pred[oy + by + j, ox + bx + i]
+                    d[4 * j + i] = (
+                        np.int32(cur[y + by + j, x + bx + i]) - pred[oy + by + j, ox + bx + i]
+                    )
             for j in range(4):
                 a0 = d[4 * j] + d[4 * j + 1]
                 a1 = d[4 * j] - d[4 * j + 1]
                 a2 = d[4 * j + 2] + d[4 * j + 3]
                 a3 = d[4 * j + 2] - d[4 * j + 3]
-                d[4 * j], d[4 * j + 1], d[4 * j + 2], d[4 * j + 3] = a0 + a2, a1 + a3, a0 - a2, a1 - a3
+                d[4 * j], d[4 * j + 1], d[4 * j + 2], d[4 * j + 3] = (
+                    a0 + a2,
+                    a1 + a3,
+                    a0 - a2,
+                    a1 - a3,
+                )
             s = 0
             for i in range(4):
                 a0 = d[i] + d[4 + i]
@@ -310,7 +328,9 @@ def search(  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def _quarter(p: NDArray[np.uint8], y0: int, x0: int, h: int, w: int) -> NDArray[np.int32]:  # pragma: no cover
+def _quarter(
+    p: NDArray[np.uint8], y0: int, x0: int, h: int, w: int
+) -> NDArray[np.int32]:  # pragma: no cover
     out = np.zeros((h // 4, w // 4), np.int32)
     for y in range(h // 4):
         for x in range(w // 4):

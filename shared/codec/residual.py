@@ -118,9 +118,7 @@ def estimate_bits(z: NDArray[np.int32], start: int) -> int:  # pragma: no cover 
 
 
 #: -log2(p / 4096) in 1/16 bits for each 12-bit probability (the encoder's rate estimates).
-COST = np.array(
-    [0] + [round(-16 * np.log2(p / 4096)) for p in range(1, 4096)] + [0], np.int64
-)
+COST = np.array([0] + [round(-16 * np.log2(p / 4096)) for p in range(1, 4096)] + [0], np.int64)
 
 
 @numba.njit(cache=True, inline="always")
@@ -157,7 +155,7 @@ def block_cost(  # pragma: no cover - compiled
             bits += _bin_cost(model, base + GT1 + cat * 5 + c1, 1)
             ctx = base + ABS + cat * 5 + min(4, gt1)
             rest = a - 2
-            for k in range(min(rest, 13)):
+            for _ in range(min(rest, 13)):
                 bits += _bin_cost(model, ctx, 1)
             if rest < 13:
                 bits += _bin_cost(model, ctx, 0)

@@ -39,7 +39,9 @@ V = _V6[:, _CLASS].astype(np.int64)
 #: H.264's zig-zag scan of a 4x4 frame block: scan index -> raster position.
 ZIGZAG = np.array([0, 1, 4, 8, 5, 2, 3, 6, 9, 12, 13, 10, 7, 11, 14, 15], np.int64)
 #: H.264's chroma QP for a luma QP >= 30 (Table 8-15); below 30 they are equal.
-_QPC = np.array([29, 30, 31, 32, 32, 33, 34, 34, 35, 35, 36, 36, 37, 37, 37, 38, 38, 38, 39, 39, 39, 39])
+_QPC = np.array(
+    [29, 30, 31, 32, 32, 33, 34, 34, 35, 35, 36, 36, 37, 37, 37, 38, 38, 38, 39, 39, 39, 39]
+)
 QP_MAX = 51
 
 

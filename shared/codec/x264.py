@@ -78,7 +78,9 @@ class X264Encoder:
         frame = av.VideoFrame.from_ndarray(rgb, format="rgb24").reformat(format="yuv420p")
         return self._encode(frame, key)
 
-    def encode_planes(self, planes: list[NDArray[np.uint8]], key: bool = False) -> tuple[bytes, bool]:
+    def encode_planes(
+        self, planes: list[NDArray[np.uint8]], key: bool = False
+    ) -> tuple[bytes, bool]:
         """One 4:2:0 picture (Y (H, W), Cb, Cr (H/2, W/2)) -> (Annex B access unit, is key)."""
         return self._encode(planes_to_frame(planes), key)
 
@@ -97,7 +99,7 @@ def planes_to_frame(planes: list[NDArray[np.uint8]]) -> av.VideoFrame:
     h, w = planes[0].shape
     frame = av.VideoFrame(w, h, "yuv420p")
     for plane, data in zip(frame.planes, planes, strict=True):
-        view = np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)
+        view = np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)  # type: ignore[call-overload]
         view[: data.shape[0], : data.shape[1]] = data
     return frame
 
@@ -108,7 +110,11 @@ def frame_to_planes(frame: av.VideoFrame) -> list[NDArray[np.uint8]]:
     h, w = frame.height, frame.width
     n = (h // 2) * (w // 2)
     rest = yuv[h:].ravel()
-    return [yuv[:h].copy(), rest[:n].reshape(h // 2, w // 2).copy(), rest[n:].reshape(h // 2, w // 2).copy()]
+    return [
+        yuv[:h].copy(),
+        rest[:n].reshape(h // 2, w // 2).copy(),
+        rest[n:].reshape(h // 2, w // 2).copy(),
+    ]
 
 
 class H264Decoder:

@@ -93,8 +93,11 @@ def test_video_encode_decode_export(tmp_path: Path) -> None:
     cv2.imwrite(str(tmp_path / "m.png"), m)
     for codec in ("seed", "x264"):
         out = tmp_path / f"{codec}.tmv"
-        enc = run_telemed("codec", "encode", str(src), str(out), "--roi-mask", str(tmp_path / "m.png"),
-                          "--codec", codec, "--qp", "30", "--gop", "10")  # fmt: skip
+        mask = str(tmp_path / "m.png")
+        enc = run_telemed(
+            "codec", "encode", str(src), str(out), "--roi-mask", mask,
+            "--codec", codec, "--qp", "30", "--gop", "10",
+        )  # fmt: skip
         assert enc.returncode == 0, enc.stderr
         info = json.loads(enc.stdout)
         assert info["frames"] == 12 and info["bytes"] == out.stat().st_size
@@ -102,12 +105,20 @@ def test_video_encode_decode_export(tmp_path: Path) -> None:
         back = tmp_path / f"{codec}.y4m"
         dec = run_telemed("codec", "decode", str(out), str(back))
         assert dec.returncode == 0, dec.stderr
-        assert json.loads(dec.stdout) == {"width": 96, "height": 64, "frames": 12, "errors": 0, "concealed": 0}
+        assert json.loads(dec.stdout) == {
+            "width": 96,
+            "height": 64,
+            "frames": 12,
+            "errors": 0,
+            "concealed": 0,
+        }
         with back.open("rb") as stream:
             _, frames = y4m.read(stream)
             decoded = list(frames)
         sel = m > 0
-        assert all(np.array_equal(d[0][sel], p[0][sel]) for d, p in zip(decoded, pictures, strict=True))
+        assert all(
+            np.array_equal(d[0][sel], p[0][sel]) for d, p in zip(decoded, pictures, strict=True)
+        )
         for suffix in (".mp4", ".mkv"):
             movie = tmp_path / f"{codec}{suffix}"
             exp = run_telemed("codec", "export", str(out), str(movie))
@@ -131,14 +142,18 @@ def test_lossy_image_and_video_errors(tmp_path: Path) -> None:
     m = np.zeros((256, 256), np.uint8)
     m[50:150, 60:200] = 255
     cv2.imwrite(str(tmp_path / "m.png"), m)
-    enc = run_telemed("codec", "encode", str(src), str(out), "--qp", "32", "--roi-mask", str(tmp_path / "m.png"))
+    enc = run_telemed(
+        "codec", "encode", str(src), str(out), "--qp", "32", "--roi-mask", str(tmp_path / "m.png")
+    )
     assert enc.returncode == 0, enc.stderr
     assert run_telemed("codec", "decode", str(out), str(back)).returncode == 0
     a, b = cv2.imread(str(src), 0), cv2.imread(str(back), 0)
     assert np.array_equal(a[m > 0], b[m > 0]) and not np.array_equal(a, b)
     video = tmp_path / "v.y4m"
     _y4m(video, 2)
-    (tmp_path / "odd.y4m").write_bytes(b"YUV4MPEG2 W9 H8 F25:1 C420jpeg\n" + b"FRAME\n" + bytes(9 * 8 + 2 * 5 * 4))
+    (tmp_path / "odd.y4m").write_bytes(
+        b"YUV4MPEG2 W9 H8 F25:1 C420jpeg\n" + b"FRAME\n" + bytes(9 * 8 + 2 * 5 * 4)
+    )
     cases = [
         (["encode", str(video), "o.tmv", "--lossless"], "--lossless codes images"),
         (["encode", str(tmp_path / "odd.y4m"), "o.tmv"], "must be even"),

@@ -51,7 +51,9 @@ def test_roi_is_exact_and_the_rest_lossy(codec: str) -> None:
     assert all(u.lossless_bytes > 0 and u.lossy_bytes > 0 for u in units)
     if codec == "seed":  # the encoder's reconstruction is the decoder's
         for u in units:
-            assert all(np.array_equal(a, b) for a, b in zip(u.planes, out[u.frame].planes, strict=True))
+            assert all(
+                np.array_equal(a, b) for a, b in zip(u.planes, out[u.frame].planes, strict=True)
+            )
 
 
 def test_roi_blocks_are_not_coded_twice() -> None:

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from shared.codec import dcplane, intra, transform
+from shared.codec.framecoder import I16, INTRA
 from shared.codec.lossless import CodecError
 from shared.codec.lossy import (
     KIND_B,
@@ -17,7 +18,6 @@ from shared.codec.lossy import (
     SeedEncoder,
     parse_unit,
 )
-from shared.codec.framecoder import I16, INTRA
 from tests.shared.codec.lossy_clips import clip, psnr
 
 CF = np.array([[1, 1, 1, 1], [2, 1, -1, -2], [1, -1, -1, 1], [1, -2, 2, -1]])
@@ -71,7 +71,9 @@ def test_core_transform_is_h264s() -> None:
 @pytest.mark.parametrize("qp", [0, 12, 24, 36, 48])
 def test_quantiser_error_follows_the_step(qp: int) -> None:
     rng = np.random.default_rng(qp)
-    err = [np.mean((_chain(x, qp) - x) ** 2) for x in rng.integers(-60, 60, (400, 16)).astype(np.int32)]
+    err = [
+        np.mean((_chain(x, qp) - x) ** 2) for x in rng.integers(-60, 60, (400, 16)).astype(np.int32)
+    ]
     step = 0.625 * 2 ** (qp / 6)  # H.264's Qstep
     assert np.mean(err) < max(step**2 / 12 * 1.25, 0.05)
     assert transform.chroma_qp(qp) <= qp and transform.chroma_qp(51) == 39
@@ -91,7 +93,11 @@ def test_intra_modes() -> None:
     intra.predict4(nb, intra.DDL, True, True, out)
     assert out[0] == (10 + 40 + 30 + 2) >> 2 and out[15] == (80 + 3 * 90 + 2) >> 2
     intra.predict4(nb, intra.DDR, True, True, out)
-    assert out[0] == (10 + 100 + 1 + 2) >> 2 and out[5] == out[0] and out[1] == (50 + 2 * 10 + 20 + 2) >> 2
+    assert (
+        out[0] == (10 + 100 + 1 + 2) >> 2
+        and out[5] == out[0]
+        and out[1] == (50 + 2 * 10 + 20 + 2) >> 2
+    )
     # every mode stays within the neighbours' range
     for m in range(intra.N_MODES):
         intra.predict4(nb, m, True, True, out)
