@@ -14,7 +14,7 @@ core (our numba kernels are serial; x264 and FFmpeg's decoder with one thread). 
 
 BD-rate (``bjontegaard``, Akima) of each against x264 medium on PSNR-Y. Also: the I
 picture at 50:1 (the seed's claim: 12 bit/px of 4:2:0 over 50 = 0.24 bit/px; the QP whose
-size is nearest, PSNR there), the composite (an elliptical ROI of ~20 % of the picture:
+size is nearest, PSNR there), the composite (an elliptical ROI of 31 % of the picture:
 ROI exact, PSNR-Y outside it, bits of each layer), and the speed musts: the seed coder's
 encode rate at 640x480 on one core, and four 720p streams through the libx264 layer at once.
 """
@@ -186,8 +186,10 @@ def bd_rate(anchor: list[dict[str, Any]], test: list[dict[str, Any]]) -> float |
 
 
 def intra_at_50(frames: list[Planes]) -> dict[str, Any]:
-    """The I picture nearest 50:1 (0.24 bit/px of 4:2:0): its QP, ratio and PSNR-Y."""
-    picture = frames[0]
+    """The I picture nearest 50:1 (0.24 bit/px of 4:2:0): its QP, ratio and PSNR-Y, on the
+    clip's most detailed picture (the largest luma standard deviation; a clip may open
+    on black)."""
+    picture = max(frames, key=lambda f: float(np.std(f[0])))
     h, w = picture[0].shape
     raw_bits = 12 * h * w
     out: dict[str, Any] = {}

@@ -44,6 +44,7 @@ from shared.codec.lossy import (
     chroma_mask,
 )
 from shared.codec.rangecoder import new_decoder, new_model
+from shared.codec.x264 import split_i420
 
 if TYPE_CHECKING:
     from shared.codec.x264 import H264Decoder
@@ -329,13 +330,7 @@ def image_planes(image: NDArray[np.uint8]) -> Planes:
         c = np.full((h // 2, w // 2), 128, np.uint8)
         return [np.ascontiguousarray(image), c, c.copy()]
     yuv = np.asarray(cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2YUV_I420), np.uint8)
-    n = (h // 2) * (w // 2)
-    rest = yuv[h:].ravel()
-    return [
-        yuv[:h].copy(),
-        rest[:n].reshape(h // 2, w // 2).copy(),
-        rest[n:].reshape(h // 2, w // 2).copy(),
-    ]
+    return split_i420(yuv, h, w)
 
 
 def planes_image(planes: Planes, rgb: bool) -> NDArray[np.uint8]:

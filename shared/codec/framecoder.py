@@ -612,36 +612,6 @@ def _decimate_score(z: NDArray[np.int32]) -> int:  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def _ssd_mb(  # pragma: no cover - compiled
-    cur_y: NDArray[np.uint8],
-    cur_u: NDArray[np.uint8],
-    cur_v: NDArray[np.uint8],
-    rec_y: NDArray[np.uint8],
-    rec_u: NDArray[np.uint8],
-    rec_v: NDArray[np.uint8],
-    mby: int,
-    mbx: int,
-) -> int:
-    s = 0
-    for j in range(16):
-        for i in range(16):
-            e = np.int32(cur_y[16 * mby + j, 16 * mbx + i]) - np.int32(
-                rec_y[16 * mby + j, 16 * mbx + i]
-            )
-            s += e * e
-    for j in range(8):
-        for i in range(8):
-            e = np.int32(cur_u[8 * mby + j, 8 * mbx + i]) - np.int32(
-                rec_u[8 * mby + j, 8 * mbx + i]
-            )
-            f = np.int32(cur_v[8 * mby + j, 8 * mbx + i]) - np.int32(
-                rec_v[8 * mby + j, 8 * mbx + i]
-            )
-            s += e * e + f * f
-    return s
-
-
-@numba.njit(cache=True)
 def _inter_levels(  # pragma: no cover - compiled
     cur_y: NDArray[np.uint8],
     cur_u: NDArray[np.uint8],
@@ -1293,34 +1263,9 @@ def code_picture(  # pragma: no cover - compiled
                 stats[ROI] += 1
                 continue
             if not decode:
-                if kind == KIND_I:
-                    _decide_intra(
-                        kind,
-                        dcp,
-                        cur_y,
-                        cur_u,
-                        cur_v,
-                        rec_y,
-                        rec_u,
-                        rec_v,
-                        mby,
-                        mbx,
-                        imode,
-                        qp,
-                        qpc,
-                        dcq,
-                        dcu,
-                        dcv,
-                        unit,
-                        unitc,
-                        lam,
-                        info,
-                        modes,
-                        lv,
-                        pred,
-                        model,
-                    )
-                else:
+                best_j = 1e30
+                try_intra = True
+                if kind != KIND_I:
                     gy0, gx0 = 2 * mby, 2 * mbx
                     best_j = 1e30
                     # skip
@@ -1536,63 +1481,63 @@ def code_picture(  # pragma: no cover - compiled
                                 intra.predict16(rec_y, y, x, m, y > 0, x > 0, sc)
                                 sa16 = min(sa16, motion.satd_block(cur_y, y, x, sc, 0, 0, 16, 16))
                         try_intra = sa16 < INTRA_LOOK * pre[order[0]]
-                    if try_intra:
-                        ji = _decide_intra(
-                            kind,
-                            dcp,
-                            cur_y,
-                            cur_u,
-                            cur_v,
-                            rec_y,
-                            rec_u,
-                            rec_v,
-                            mby,
-                            mbx,
-                            imode,
-                            qp,
-                            qpc,
-                            dcq,
-                            dcu,
-                            dcv,
-                            unit,
-                            unitc,
-                            lam,
-                            info,
-                            modes,
-                            lv,
-                            pred,
-                            model,
-                        )
-                        if ji + lam * intra_bias < best_j:
-                            best_info[:] = info
-                            best_lv[:, :] = lv
-                    info[:] = best_info
-                    mv[:, :, :] = best_mv
-                    lv[:, :] = best_lv
-                    t = info[0]
-                    if t != SKIP and t != INTRA and t != I16:
-                        _inter_pred(
-                            t,
-                            kind,
-                            info,
-                            y,
-                            x,
-                            mv,
-                            ref0,
-                            ref0u,
-                            ref0v,
-                            ref1,
-                            ref1u,
-                            ref1v,
-                            pl,
-                            pu,
-                            pv,
-                            sc,
-                            True,
-                        )
-                        _trim_levels(
-                            cur_y, cur_u, cur_v, y, x, pl, pu, pv, lv, qp, qpc, lam, model, info
-                        )
+                if try_intra:
+                    ji = _decide_intra(
+                        kind,
+                        dcp,
+                        cur_y,
+                        cur_u,
+                        cur_v,
+                        rec_y,
+                        rec_u,
+                        rec_v,
+                        mby,
+                        mbx,
+                        imode,
+                        qp,
+                        qpc,
+                        dcq,
+                        dcu,
+                        dcv,
+                        unit,
+                        unitc,
+                        lam,
+                        info,
+                        modes,
+                        lv,
+                        pred,
+                        model,
+                    )
+                    if kind == KIND_I or ji + lam * intra_bias < best_j:
+                        best_info[:] = info
+                        best_lv[:, :] = lv
+                info[:] = best_info
+                mv[:, :, :] = best_mv
+                lv[:, :] = best_lv
+                t = info[0]
+                if t != SKIP and t != INTRA and t != I16:
+                    _inter_pred(
+                        t,
+                        kind,
+                        info,
+                        y,
+                        x,
+                        mv,
+                        ref0,
+                        ref0u,
+                        ref0v,
+                        ref1,
+                        ref1u,
+                        ref1v,
+                        pl,
+                        pu,
+                        pv,
+                        sc,
+                        True,
+                    )
+                    _trim_levels(
+                        cur_y, cur_u, cur_v, y, x, pl, pu, pv, lv, qp, qpc, lam, model, info
+                    )
             syntax_mb(
                 kind,
                 dcp,

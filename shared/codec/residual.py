@@ -92,31 +92,6 @@ def code_block(  # pragma: no cover - compiled
     return 1
 
 
-@numba.njit(cache=True)
-def estimate_bits(z: NDArray[np.int32], start: int) -> int:  # pragma: no cover - compiled
-    """Approximate coded size of a block, in 1/16 bits (the encoder's rate estimate)."""
-    bits = 16
-    last = -1
-    for i in range(start, 16):
-        if z[ZIGZAG[i]] != 0:
-            last = i
-    if last < 0:
-        return 8
-    for i in range(start, last + 1):
-        a = abs(z[ZIGZAG[i]])
-        if a == 0:
-            bits += 14
-        else:
-            bits += 48
-            if a > 1:
-                n = 0
-                while a > 1:
-                    a >>= 1
-                    n += 1
-                bits += 24 + 32 * n
-    return bits
-
-
 #: -log2(p / 4096) in 1/16 bits for each 12-bit probability (the encoder's rate estimates).
 COST = np.array([0] + [round(-16 * np.log2(p / 4096)) for p in range(1, 4096)] + [0], np.int64)
 

@@ -104,10 +104,8 @@ def planes_to_frame(planes: list[NDArray[np.uint8]]) -> av.VideoFrame:
     return frame
 
 
-def frame_to_planes(frame: av.VideoFrame) -> list[NDArray[np.uint8]]:
-    """The Y, Cb, Cr planes of a decoded yuv420p frame."""
-    yuv = np.asarray(frame.to_ndarray(format="yuv420p"), np.uint8)
-    h, w = frame.height, frame.width
+def split_i420(yuv: NDArray[np.uint8], h: int, w: int) -> list[NDArray[np.uint8]]:
+    """Y, Cb, Cr of a (3H/2, W) I420 buffer (as FFmpeg and OpenCV lay 4:2:0 out)."""
     n = (h // 2) * (w // 2)
     rest = yuv[h:].ravel()
     return [
@@ -115,6 +113,13 @@ def frame_to_planes(frame: av.VideoFrame) -> list[NDArray[np.uint8]]:
         rest[:n].reshape(h // 2, w // 2).copy(),
         rest[n:].reshape(h // 2, w // 2).copy(),
     ]
+
+
+def frame_to_planes(frame: av.VideoFrame) -> list[NDArray[np.uint8]]:
+    """The Y, Cb, Cr planes of a decoded yuv420p frame."""
+    yuv = np.asarray(frame.to_ndarray(format="yuv420p"), np.uint8)
+    h, w = frame.height, frame.width
+    return split_i420(yuv, h, w)
 
 
 class H264Decoder:
