@@ -250,3 +250,16 @@ def test_encoder_refuses_what_it_cannot_code() -> None:
     enc = SeedEncoder(100, 76)
     with pytest.raises(CodecError, match="4:2:0"):
         enc.encode([np.zeros((76, 100), np.uint8)])
+
+
+def test_a_receiver_can_ask_for_a_key_picture() -> None:
+    frames = clip(9)
+    enc = SeedEncoder(100, 76, qp=30)
+    kinds = {}
+    for i, f in enumerate(frames):
+        if i == 5:
+            enc.request_key()  # the receiver lost a picture (its PLI)
+        kinds.update({u.frame: u.kind for u in enc.encode(f)})
+    kinds.update({u.frame: u.kind for u in enc.flush()})
+    assert kinds[0] == KIND_I and kinds[5] == KIND_I
+    assert [f for f, k in kinds.items() if k == KIND_I] == [0, 5]
