@@ -62,6 +62,9 @@ FLAG_DC_PLANES = 2
 FLAG_DEBLOCK = 4
 #: Scale of the reference lambda (0.5 measured best on the dev clips, `telemed bench lossy`).
 LAMBDA_SCALE = 0.5
+#: ... and again for B pictures (nothing predicts from them; 2.0 measured ~0.8 BD-rate
+#: points better than 1.4 on both clips).
+B_LAMBDA = 2.0
 #: What a skip costs in the encoder's decisions, bits: more than its one flag, measured
 #: best (`telemed bench lossy`): a skipped block's error also propagates to the pictures
 #: predicted from it.
@@ -290,9 +293,9 @@ class _Picture:
 
 def lagrangian(kind: int, qp: int) -> float:
     """The encoder's rate-distortion trade-off (SSD per bit): H.264's reference lambda
-    ``0.85 * 2 ** ((QP - 12) / 3)``, scaled by :data:`LAMBDA_SCALE` and 1.4x for B."""
+    ``0.85 * 2 ** ((QP - 12) / 3)``, scaled by :data:`LAMBDA_SCALE` and :data:`B_LAMBDA` for B."""
     lam = LAMBDA_SCALE * 0.85 * 2.0 ** ((qp - 12) / 3.0)
-    return float(lam * (1.4 if kind == KIND_B else 1.0))
+    return float(lam * (B_LAMBDA if kind == KIND_B else 1.0))
 
 
 def _pack_header(
