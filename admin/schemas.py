@@ -8,11 +8,10 @@ from __future__ import annotations
 import re
 import uuid
 from datetime import date, datetime
-from typing import Annotated, Any, Generic, Literal, TypeVar
+from typing import Annotated, Any, Generic, TypeVar
 
 from pydantic import (
     AfterValidator,
-    AwareDatetime,
     BaseModel,
     BeforeValidator,
     ConfigDict,
@@ -28,6 +27,10 @@ from shared.db import (
     EncounterStatus,
     RobotStatus,
     Role,
+)
+from shared.records.bodies import (
+    Instant,
+    Strict,
 )
 from shared.security.passwords import MIN_PASSWORD_LENGTH
 
@@ -62,25 +65,6 @@ def _iso_date_only(value: object) -> object:
 
 _ISO_DATE = re.compile(r"^\d{4}-\d{2}-\d{2}$")
 BirthDate = Annotated[date, BeforeValidator(_iso_date_only), AfterValidator(_not_future)]
-
-_RFC3339 = re.compile(r"^\d{4}-\d{2}-\d{2}[Tt ]\d{2}:\d{2}")
-
-
-def _rfc3339_only(value: object) -> object:
-    """Refuse numbers (pydantic would read them as Unix times): dates are RFC 3339 text."""
-    if isinstance(value, str) and _RFC3339.match(value):
-        return value
-    if isinstance(value, datetime):
-        return value
-    raise ValueError("expected an RFC 3339 date-time with an offset, e.g. 2027-03-01T09:00:00Z")
-
-
-#: A point in time: RFC 3339 with an offset (naive times and Unix numbers are refused).
-Instant = Annotated[AwareDatetime, BeforeValidator(_rfc3339_only)]
-
-
-class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
 
 
 class Public(BaseModel):
@@ -338,38 +322,6 @@ class VisitPublic(Public):
 
 
 # --- wound measurements -----------------------------------------------------------------------
-
-Millimetres = Annotated[float, Field(ge=0, le=10_000)]
-Fraction = Annotated[float, Field(ge=0, le=1)]
-TissueName = Literal["granulation", "slough", "necrosis", "other"]
-
-
-class InfectedRegion(Strict):
-    grade: Annotated[int, Field(ge=0, le=3)]
-    area_mm2: Annotated[float, Field(ge=0, le=1e6)]
-    mean_delta_a: Annotated[float, Field(ge=-256, le=256)]
-    peak_delta_a: Annotated[float, Field(ge=-256, le=256)]
-    reach_mm: Millimetres
-    bbox: Annotated[
-        list[Annotated[int, Field(ge=0, le=100_000)]], Field(min_length=4, max_length=4)
-    ]
-
-
-class WoundMeasurementCreate(Strict):
-    """One visit's wound analysis (``telemed wound report``'s JSON maps onto it)."""
-
-    measured_at: Instant
-    area_mm2: Annotated[float, Field(ge=0, le=1e6, description="3-D skin area")]
-    projected_area_mm2: Annotated[float, Field(ge=0, le=1e6)] | None = None
-    length_mm: Millimetres | None = None
-    width_mm: Millimetres | None = None
-    perimeter_mm: Annotated[float, Field(ge=0, le=1e5)] | None = None
-    redness: Annotated[float, Field(ge=-128, le=128, description="wound bed mean a*")] | None = None
-    periwound_delta_a: Annotated[float, Field(ge=-256, le=256)] | None = None
-    infection_grade: Annotated[int, Field(ge=0, le=3)] | None = None
-    tissue_fractions: dict[TissueName, Fraction] | None = None
-    infected_regions: Annotated[list[InfectedRegion], Field(max_length=200)] | None = None
-    method: Annotated[str, StringConstraints(min_length=1, max_length=64)]
 
 
 class WoundMeasurementPublic(Public):

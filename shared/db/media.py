@@ -50,10 +50,18 @@ class MediaSegment(IdMixin, Base):
 
 
 class MediaFrame(Base):
-    """Index of one frame in a segment (for seeking and the previous-visit comparison)."""
+    """Index of one frame in a segment (for seeking and the previous-visit comparison).
+
+    A frame is stored once per stream of a visit (``encounter_id``, ``stream``,
+    ``frame_index``): a unit the robot sends again after a reconnect is recognised by its
+    index and SHA-256 (over the access unit exactly as the robot's encoder produced it).
+    """
 
     __tablename__ = "media_frame"
-    __table_args__ = (UniqueConstraint("segment_id", "frame_index"),)
+    __table_args__ = (
+        UniqueConstraint("segment_id", "frame_index"),
+        UniqueConstraint("encounter_id", "stream", "frame_index"),
+    )
 
     id: Mapped[int] = mapped_column(
         BigInteger().with_variant(Integer, "sqlite"), primary_key=True, autoincrement=True
@@ -61,8 +69,14 @@ class MediaFrame(Base):
     segment_id: Mapped[uuid.UUID] = mapped_column(
         ForeignKey("media_segment.id", ondelete="CASCADE"), index=True
     )
-    frame_index: Mapped[int]
-    captured_at: Mapped[datetime]
+    encounter_id: Mapped[uuid.UUID] = mapped_column(ForeignKey("encounter.id"), index=True)
+    stream: Mapped[str] = mapped_column(String(32), comment="camera-1 .. camera-4, audio, sensors")
+    frame_index: Mapped[int] = mapped_column(comment="source frame index")
+    captured_at: Mapped[datetime] = mapped_column(comment="robot capture time, server clock")
+    sha256: Mapped[str] = mapped_column(String(64), comment="of the access unit")
+    live: Mapped[bool] = mapped_column(
+        default=True, comment="arrived over RTP in time (else uploaded from the robot's spool)"
+    )
     rtp_timestamp: Mapped[int | None] = mapped_column(BigInteger, comment="90 kHz clock")
     byte_offset: Mapped[int] = mapped_column(BigInteger)
     size_bytes: Mapped[int]

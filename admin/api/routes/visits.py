@@ -8,20 +8,19 @@ from typing import Annotated
 from fastapi import APIRouter, Query
 from sqlalchemy import select
 
-from admin.access import check_patient, sees_comments, visit_filter
-from admin.api.deps import AdminDep, AuditDep, ClinicianDep, DbDep, PrincipalDep, StaffDep
 from admin.api.paging import PageDep, fetch_page
-from admin.problems import problem_responses
 from admin.schemas import (
     Instant,
     Page,
     VisitCreate,
     VisitPublic,
     VisitUpdate,
-    WoundMeasurementCreate,
     WoundMeasurementPublic,
 )
 from admin.visits import visit_public
+from shared.api.access import check_patient, sees_comments, visit_filter
+from shared.api.deps import AdminDep, AuditDep, ClinicianDep, DbDep, PrincipalDep, StaffDep
+from shared.api.problems import problem_responses
 from shared.db import (
     Appointment,
     Encounter,
@@ -34,6 +33,7 @@ from shared.db import (
 )
 from shared.db.audit import AuditAction
 from shared.errors import AccessDenied, NotFoundError, RuleViolation
+from shared.records.bodies import WoundMeasurementCreate
 
 router = APIRouter(
     prefix="/visits", tags=["visits"], responses=problem_responses(400, 401, 403, 422)

@@ -1,0 +1,1 @@
+"""Records bodies and their rules shared by the services."""
