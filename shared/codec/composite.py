@@ -35,6 +35,7 @@ from shared.codec import lossless, masks
 from shared.codec.lossless import CodecError
 from shared.codec.lossy import (
     KIND_I,
+    OVERRUN_SLACK,
     MissingReference,
     Overlay,
     Planes,
@@ -43,7 +44,7 @@ from shared.codec.lossy import (
     _roi_map,
     chroma_mask,
 )
-from shared.codec.rangecoder import new_decoder, new_model
+from shared.codec.rangecoder import min_bytes_read, new_decoder, new_model
 from shared.codec.x264 import split_i420
 
 if TYPE_CHECKING:
@@ -93,11 +94,17 @@ def _code_mask(mask: NDArray[np.bool_]) -> bytes:
 
 
 def _decode_mask(data: bytes, h: int, w: int) -> NDArray[np.bool_]:
+    floor = min_bytes_read(h * w, masks.MASK_CONTEXTS) - OVERRUN_SLACK  # a decision per pixel
+    if len(data) < floor:
+        raise CodecError(
+            f"truncated composite unit: the ROI mask of a {w}x{h} picture needs at least "
+            f"{floor} bytes, it has {len(data)}"
+        )
     coded = np.frombuffer(data, np.uint8).copy()
     st = new_decoder(coded)
     bitmap = np.zeros((h, w), np.uint8)
     masks.code_mask(bitmap, True, st, coded, new_model(masks.MASK_CONTEXTS), masks.template())
-    if st[3] > 2:
+    if st[3] > OVERRUN_SLACK:
         raise CodecError("corrupt composite unit: the ROI mask is cut short")
     return bitmap.astype(np.bool_)
 

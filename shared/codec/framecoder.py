@@ -154,6 +154,14 @@ def _half(t: int, k: int, gy0: int, gx0: int) -> tuple[int, int, int, int, int]:
     return gy0, gx0 + k, 1, k, k + 2
 
 
+#: The fewest adaptive decisions a macroblock of an I picture codes (:func:`syntax_mb`): the
+#: I16 flag, two I16 mode bits (a 4x4-predicted macroblock has 16 mode flags), the chroma
+#: mode flag, four luma coded-block bits and the chroma one. With
+#: :func:`shared.codec.rangecoder.min_bytes_read` it gives the least payload an I picture
+#: of a given size can have.
+I_MB_MIN_DECISIONS = 1 + 2 + 1 + 4 + 1
+
+
 @numba.njit(cache=True)
 def syntax_mb(  # pragma: no cover - compiled
     kind: int,

@@ -15,9 +15,12 @@ coding of four, bit 3 no colour transform (RGB planes coded as they are; else JP
 reversible colour transform, RCT).
 
 Decoding checks everything before it allocates: the magic, the version, a known mode, the
-dimensions against ``max_pixels``, every length against the bytes present; a truncated
-or corrupted payload shows up as the range decoder running off the end, a sample out of
-range, or the CRC, and raises :class:`CodecError` naming which.
+dimensions against ``max_pixels``, every length against the bytes present, and the bytes
+present against the least the claimed picture can code to (each coded pixel, and each pixel
+of an ROI bitmap, costs at least one adaptive decision: :func:`~shared.codec.rangecoder.
+min_bytes_read`), so a few bytes claiming a huge picture are refused before the decoder
+allocates for it; a truncated or corrupted payload shows up as the range decoder running
+off the end, a sample out of range, or the CRC, and raises :class:`CodecError` naming which.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.codec import masks, planecoder
-from shared.codec.rangecoder import finish, new_decoder, new_encoder, new_model
+from shared.codec.rangecoder import finish, min_bytes_read, new_decoder, new_encoder, new_model
 from shared.errors import InputError
 
 MAGIC = b"TMLS"
@@ -333,6 +336,27 @@ class _Reader:
         s = struct.Struct(fmt)
         return s.unpack(self.take(s.size, what))
 
+    def left(self) -> int:
+        return len(self.data) - self.pos
+
+
+def plane_floor(coded: int) -> int:
+    """The fewest bytes a plane of ``coded`` ROI pixels codes to (one decision each at
+    least, a fresh model of :func:`planecoder.model_size` contexts)."""
+    return min_bytes_read(coded, planecoder.model_size())
+
+
+def _check_planes_fit(rd: _Reader, w: int, h: int, coded: int, n_planes: int) -> None:
+    """Refuse, before allocating the planes, a stream too short for ``n_planes`` planes of
+    ``coded`` pixels (what follows the ROI: checksum, plane count, per plane kind, length
+    and data)."""
+    need = 4 + 1 + n_planes * (1 + 4 + plane_floor(coded))
+    if rd.left() < need:
+        raise CodecError(
+            f"truncated stream: a {w}x{h} image with {coded} coded pixels needs at least "
+            f"{need} more bytes, {rd.left()} left"
+        )
+
 
 def decode(data: bytes, max_pixels: int = MAX_PIXELS) -> Decoded:
     """Decode a stream written by :func:`encode`.
@@ -358,16 +382,26 @@ def decode(data: bytes, max_pixels: int = MAX_PIXELS) -> Decoded:
     options = LosslessOptions.from_flags(flags)
     if not (1 <= w < MAX_SIDE and 1 <= h < MAX_SIDE) or w * h > max_pixels:
         raise CodecError(f"image {w}x{h} exceeds the decoder's limit ({max_pixels} pixels)")
+    kind_name, bits = MODES[mode]
+    expected = 3 if kind_name == "rgb" else 1
     (kind,) = rd.unpack(">B", "the ROI kind")
     if kind == ROI_WHOLE:
+        _check_planes_fit(rd, w, h, w * h, expected)
         mask = np.ones((h, w), np.bool_)
     elif kind == ROI_RECT:
         x0, y0, rw, rh = rd.unpack(">IIII", "the ROI rectangle")
         if not (rw > 0 and rh > 0 and x0 + rw <= w and y0 + rh <= h):
             raise CodecError(f"ROI rectangle ({x0}, {y0}, {rw}, {rh}) is outside the image")
+        _check_planes_fit(rd, w, h, rw * rh, expected)
         mask = masks.rectangle_mask((h, w), x0, y0, rw, rh)
     elif kind == ROI_BITMAP:
         (n,) = rd.unpack(">I", "the ROI bitmap length")
+        floor = min_bytes_read(w * h, masks.MASK_CONTEXTS)
+        if n < floor:
+            raise CodecError(
+                f"truncated stream: the ROI bitmap of a {w}x{h} image needs at least "
+                f"{floor} bytes, it has {n}"
+            )
         coded = np.frombuffer(rd.take(n, "the ROI bitmap"), np.uint8).copy()
         model = new_model(masks.MASK_CONTEXTS)
         st = new_decoder(coded)
@@ -378,16 +412,16 @@ def decode(data: bytes, max_pixels: int = MAX_PIXELS) -> Decoded:
         mask = bitmap.astype(np.bool_)
         if not mask.any():
             raise CodecError("corrupt stream: the ROI bitmap is empty")
+        _check_planes_fit(rd, w, h, int(np.count_nonzero(mask)), expected)
     else:
         raise CodecError(f"unknown ROI kind {kind}")
     (crc,) = rd.unpack(">I", "the checksum")
     (n_planes,) = rd.unpack(">B", "the plane count")
-    kind_name, bits = MODES[mode]
-    expected = 3 if kind_name == "rgb" else 1
     if n_planes != expected:
         raise CodecError(f"{n_planes} planes for a {kind_name} image (need {expected})")
     mask_u8 = mask.astype(np.uint8)
     side = np.zeros((h, w), np.uint8)
+    floor = plane_floor(int(np.count_nonzero(mask)))
     decoded = []
     for i, maxval in enumerate(_plane_maxvals(mode, options)):
         (kind_of_plane,) = rd.unpack(">B", f"plane {i}'s kind")
@@ -400,6 +434,8 @@ def decode(data: bytes, max_pixels: int = MAX_PIXELS) -> Decoded:
         pred = planecoder.PRED_MED if kind_of_plane & PLANE_MED else planecoder.PRED_GAP
         values = _value_table(rd, maxval, i) if kind_of_plane & PLANE_PACKED else None
         (n,) = rd.unpack(">I", f"plane {i}'s length")
+        if n < floor:
+            raise CodecError(f"truncated stream: plane {i} needs at least {floor} bytes, has {n}")
         payload = np.frombuffer(rd.take(n, f"plane {i}"), np.uint8).copy()  # numba: writable
         plane = np.zeros((h, w), np.int32)
         top = maxval if values is None else int(values.size) - 1
@@ -455,10 +491,17 @@ def decode_masked(data: bytes, masks: list[NDArray[np.bool_]]) -> list[NDArray[n
     planes = []
     for i, mask in enumerate(masks):
         (n,) = rd.unpack(">I", f"ROI plane {i}'s length")
-        plane = np.zeros(mask.shape, np.int32)
-        if mask.any():
+        coded = int(np.count_nonzero(mask))
+        if coded:
             if n == 0:
                 raise CodecError(f"corrupt stream: ROI plane {i} is empty but its mask is not")
+            if n < plane_floor(coded):
+                raise CodecError(
+                    f"truncated stream: ROI plane {i} of {coded} pixels needs at least "
+                    f"{plane_floor(coded)} bytes, has {n}"
+                )
+        plane = np.zeros(mask.shape, np.int32)
+        if coded:
             payload = np.frombuffer(rd.take(n, f"ROI plane {i}"), np.uint8).copy()
             side = np.zeros(mask.shape, np.uint8)
             _run_plane(plane, mask.astype(np.uint8), side, 255, options, True, payload)

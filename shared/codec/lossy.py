@@ -3,7 +3,9 @@
 A stream is a sequence of **access units**, one picture each, in coding order. Every unit
 carries everything needed to parse it (size, type, QP, which pictures it references, the
 ROI macroblocks) and a CRC-32, so a damaged or truncated unit is refused with a specific
-:class:`CodecError` and the decoder goes on with the next; a unit whose reference is
+:class:`CodecError` and the decoder goes on with the next (an I unit whose payload is shorter
+than the least its picture size can code to is refused before anything is allocated for
+the picture); a unit whose reference is
 missing raises :class:`MissingReference` (the receiver asks for a key frame), and decoding
 recovers at the next I picture.
 
@@ -35,7 +37,7 @@ from numpy.typing import NDArray
 
 from shared.codec import dcplane, deblock, framecoder, motion
 from shared.codec.lossless import CodecError
-from shared.codec.rangecoder import finish, new_decoder, new_encoder, new_model
+from shared.codec.rangecoder import finish, min_bytes_read, new_decoder, new_encoder, new_model
 from shared.codec.transform import QP_MAX, chroma_qp, dc_unit
 
 Planes = list[NDArray[np.uint8]]
@@ -46,6 +48,8 @@ KIND_NAMES = {KIND_I: "I", KIND_P: "P", KIND_B: "B"}
 FLAG_ROI = 1
 MAX_SIDE = 8192
 _HEAD = struct.Struct(">2sBBIIIBBHHI")
+#: Bytes the picture decoder may read past the end of a payload and still accept it.
+OVERRUN_SLACK = 2
 #: Scene cut: the picture's motion-compensated cost over its intra cost above this (the
 #: dev clips: 0.1-2.1 within shots, 2.8-3.9 at cuts).
 SCENE_CUT = 2.5
@@ -390,6 +394,15 @@ def parse_unit(data: bytes) -> UnitHeader:
             f"corrupt access unit: payload length {n} does not match "
             f"the {len(data) - 4 - pos} bytes present"
         )
+    if kind == KIND_I:
+        coded = mbh * mbw - int(np.count_nonzero(roi))
+        decisions = coded * framecoder.I_MB_MIN_DECISIONS
+        floor = min_bytes_read(decisions, framecoder.N_CONTEXTS) - OVERRUN_SLACK
+        if n < floor:
+            raise CodecError(
+                f"truncated access unit: an I picture of {w}x{h} with {coded} coded "
+                f"macroblocks needs at least {floor} payload bytes, it has {n}"
+            )
     return UnitHeader(
         kind,
         frame,
@@ -461,7 +474,7 @@ class SeedDecoder:
         )
         if overrun >= 1 << 20:
             raise CodecError("corrupt access unit: a coded value is out of range")
-        if overrun > 2:
+        if overrun > OVERRUN_SLACK:
             raise CodecError("corrupt access unit: the payload ends before the picture does")
         rec = pic.finish(rec, overlay)
         if u.kind != KIND_B:

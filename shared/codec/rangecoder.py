@@ -16,9 +16,18 @@ A model is one int32 array, a context per element: the probability in the low 16
 the number of bits seen (capped at 255) above them. (Keeping the count in a separate uint8
 array made every coded bit ~15x slower: the narrow stores defeat the CPU's store-to-load
 forwarding on the coder state.)
+
+A decoder can tell from a stream's length alone that it is too short for what its header
+claims (:func:`min_bytes_read`): every adaptive decision narrows the range by at least a
+fixed factor once its context has adapted, and the decoder reads a byte each time the
+range shrinks by 256, so a stream shorter than that floor would run off its end. The
+decoders check it before they allocate for the picture a header claims.
 """
 
 from __future__ import annotations
+
+import functools
+import math
 
 import numba
 import numpy as np
@@ -33,6 +42,75 @@ SHIFTS = np.minimum(np.floor(np.log2(np.arange(256) + 2)).astype(np.int32), MAX_
     np.int32
 )
 COUNT_LIMIT = 255
+_RANGE_BITS = 32
+
+
+def _adapt(p: NDArray[np.int64], shift: int) -> NDArray[np.int64]:
+    """Every probability one decision (a 0 or a 1) can move the probabilities ``p`` to."""
+    zero = p + ((PROB_ONE - p) >> shift)
+    one = p - (p >> shift)
+    return np.asarray(np.clip(np.concatenate([zero, one]), 1, PROB_ONE - 1), np.int64)
+
+
+@functools.cache
+def min_decision_bits() -> float:
+    """The least information one decision carries once its context has seen
+    :data:`COUNT_LIMIT` bits, whatever the bits were.
+
+    Returns
+    -------
+    float
+        A lower bound, in bits, on ``-log2`` of the factor by which such a decision narrows
+        the decoder's range (about 0.0092: the adapted probabilities stay within 26..4070
+        of 4096).
+
+    Notes
+    -----
+    The probabilities a context can hold are enumerated exactly: from 1/2 through the
+    adaptation shifts of its first :data:`COUNT_LIMIT` bits (both outcomes each time), then
+    closed under the final shift. A 0 leaves ``(range >> 12) * p <= range * p / 4096``; a
+    1 leaves ``range - (range >> 12) * p <= range * (1 - p / 4096) + p``, and the range is
+    at least 2**24 before every decision.
+    """
+    p = np.array([PROB_ONE // 2], np.int64)
+    for count in range(COUNT_LIMIT):
+        p = np.unique(_adapt(p, int(SHIFTS[count])))
+    shift = int(SHIFTS[COUNT_LIMIT])
+    while True:
+        grown = np.unique(np.concatenate([p, _adapt(p, shift)]))
+        if grown.size == p.size:
+            break
+        p = grown
+    floor_range = float(_TOP)
+    narrowest = max(
+        float(p.max()) / PROB_ONE,
+        float(((PROB_ONE - p) / PROB_ONE + p / floor_range).max()),
+    )
+    return -math.log2(narrowest)
+
+
+def min_bytes_read(decisions: int, contexts: int) -> int:
+    """A floor on the bytes a decoder reads to decode ``decisions`` adaptive decisions with a
+    fresh model of ``contexts`` contexts (:func:`new_model`).
+
+    Parameters
+    ----------
+    decisions : int
+        Decisions the stream must hold at least (e.g. one per coded pixel).
+    contexts : int
+        Size of the model: the first :data:`COUNT_LIMIT` decisions of each context are
+        counted as free (they may be cheaper than :func:`min_decision_bits`).
+
+    Returns
+    -------
+    int
+        The decoder reads at least this many bytes (its initial 5, then one per 8 bits of
+        narrowing beyond the first 8), so a shorter stream cannot decode without running
+        off its end: a decoder may refuse it before decoding anything.
+    """
+    adapted = max(0, decisions - contexts * COUNT_LIMIT)
+    bits = adapted * min_decision_bits() * (1 - 1e-9)  # float rounding never tightens it
+    return 5 + max(0, math.floor((bits - (_RANGE_BITS - 24)) / 8))
 
 
 def new_model(size: int) -> NDArray[np.int32]:
