@@ -10,15 +10,23 @@ import uuid
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
+import jwt
 import pytest
 from cryptography import x509
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from shared.errors import AuthenticationError, ConfigurationError
 from shared.security.envelope import SealError, seal, unseal
 from shared.security.keys import AUDIT_KEY_FILE, Keyring
 from shared.security.passwords import PasswordPolicy, Passwords
 from shared.security.tls import ensure_local_tls
-from shared.security.tokens import issue_access_token, verify_access_token
+from shared.security.tokens import (
+    ALGORITHM,
+    AUDIENCE,
+    ISSUER,
+    issue_access_token,
+    verify_access_token,
+)
 
 
 def test_envelope_round_trip_and_binding() -> None:
@@ -62,9 +70,34 @@ def test_tokens(tmp_path: Path) -> None:
     )
     with pytest.raises(AuthenticationError, match="expired"):
         verify_access_token(keys.verify_key, old)
-    header, payload, sig = tok.split(".")
     with pytest.raises(AuthenticationError, match="not valid"):
-        verify_access_token(keys.verify_key, f"{header}.{payload}.{sig[:-2]}AA")
+        verify_access_token(keys.verify_key, _tampered(tok))
+
+
+def _tampered(token: str) -> str:
+    """``token`` with its signature changed."""
+    header, payload, sig = token.split(".")
+    return f"{header}.{payload}.{sig[:-2]}AA"
+
+
+def test_tampering_always_changes_the_signature() -> None:
+    """A token whose signature's last byte is 0 (1 in 256: its base64url ends in "AA"):
+    tampering must still change the signature (issue 13: the suite failed by chance)."""
+    key = Ed25519PrivateKey.from_private_bytes(bytes(range(32)))  # seeded: the same token
+    claims = {
+        "iss": ISSUER,
+        "aud": AUDIENCE,
+        "sub": "user:00000000-0000-4000-8000-000000000001",
+        "role": "nurse",
+        "iat": 1_700_000_000,
+        "exp": 4_000_000_000,
+        "jti": "000000000000001e",
+    }
+    token = jwt.encode(claims, key, algorithm=ALGORITHM)
+    assert token.endswith("AA")
+    assert verify_access_token(key.public_key(), token).role == "nurse"
+    with pytest.raises(AuthenticationError, match="not valid"):
+        verify_access_token(key.public_key(), _tampered(token))
 
 
 def test_passwords() -> None:
