@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import os
 import secrets
 import ssl
@@ -75,9 +76,13 @@ def test_tokens(tmp_path: Path) -> None:
 
 
 def _tampered(token: str) -> str:
-    """``token`` with its signature changed."""
+    """``token`` with one bit of its decoded signature flipped (editing the base64url text
+    may not change the signature: the last character's low bits carry nothing)."""
     header, payload, sig = token.split(".")
-    return f"{header}.{payload}.{sig[:-2]}AA"
+    raw = bytearray(base64.urlsafe_b64decode(sig + "=" * (-len(sig) % 4)))
+    raw[-1] ^= 0x01
+    flipped = base64.urlsafe_b64encode(bytes(raw)).rstrip(b"=").decode()
+    return f"{header}.{payload}.{flipped}"
 
 
 def test_tampering_always_changes_the_signature() -> None:
