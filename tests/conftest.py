@@ -22,6 +22,7 @@ import asyncpg
 import httpx
 import pytest
 from fastapi import FastAPI
+from hypothesis import settings as hypothesis_settings
 
 from admin.app import create_app
 from admin.config import AdminSettings
@@ -32,6 +33,10 @@ PG_URL = os.environ.get(
     "TELEMED_TEST_POSTGRES_URL", "postgresql+asyncpg://postgres@127.0.0.1:5432/postgres"
 )
 REQUIRE_PG = os.environ.get("TELEMED_REQUIRE_POSTGRES") == "1"
+# Property tests run the same examples on every run (Hypothesis' "ci" profile: derandomised,
+# no example database, no too-slow health check on a loaded machine), so a test fails for a
+# change, never by chance. HYPOTHESIS_PROFILE=default explores new examples (a fuzzing run).
+hypothesis_settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 BACKENDS = ("sqlite", "postgresql")
 TEST_PASSWORD = "correct-horse-battery-staple"
 

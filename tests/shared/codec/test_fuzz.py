@@ -1,5 +1,6 @@
 """Fuzzing the lossless decoder: random, truncated, corrupted and hostile streams raise
-CodecError (never another exception), in bounded time; past crashers stay as tests."""
+CodecError (never another exception), in bounded time (CPU time: wall-clock time on a loaded
+machine says nothing about the decoder); past crashers stay as tests."""
 
 from __future__ import annotations
 
@@ -81,7 +82,7 @@ def test_every_truncation_and_every_bit_flip_of_a_payload_byte_is_caught() -> No
 
 def test_hostile_headers_are_refused_before_any_work() -> None:
     header = struct.pack(">4sBBBII", MAGIC, VERSION, 0, 0, 60_000, 60_000)
-    start = time.perf_counter()
+    start = time.process_time()
     with pytest.raises(CodecError, match="exceeds the decoder's limit"):
         decode(header + bytes(64))
     with pytest.raises(CodecError, match="version 9"):
@@ -96,7 +97,7 @@ def test_hostile_headers_are_refused_before_any_work() -> None:
     big = struct.pack(">4sBBBII", MAGIC, VERSION, 0, 0, 2048, 2048) + b"\x00" + bytes(4) + b"\x01"
     with pytest.raises(CodecError, match="truncated"):
         decode(big + struct.pack(">I", 0))
-    assert time.perf_counter() - start < 5.0
+    assert time.process_time() - start < 5.0
 
 
 def test_corpus_is_there() -> None:

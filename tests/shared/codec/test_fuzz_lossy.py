@@ -1,7 +1,7 @@
 """Fuzzing the lossy and composite decoders: mutated units (checksums made right again, so
 the range decoder itself meets the garbage), truncations and random bytes raise CodecError
-or give a picture of the right size, never another exception, in bounded time; the decoder
-stays usable."""
+or give a picture of the right size, never another exception, in bounded time (CPU time,
+which a loaded machine does not stretch); the decoder stays usable."""
 
 from __future__ import annotations
 
@@ -52,7 +52,7 @@ def _reseal(data: bytearray) -> bytes:
 
 
 def _check(dec: SeedDecoder | CompositeDecoder, data: bytes) -> None:
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     try:
         out = dec.decode(data)
     except CodecError:
@@ -60,7 +60,7 @@ def _check(dec: SeedDecoder | CompositeDecoder, data: bytes) -> None:
     else:  # a mutation may make another valid unit: the picture is the size it says
         w, h = struct.unpack_from(">HH", data, 18 if data[:2] == b"TV" else 13)
         assert out.planes[0].shape == (h, w) and out.planes[1].shape == (h // 2, w // 2)
-    assert time.perf_counter() - t0 < 2.0
+    assert time.process_time() - t0 < 2.0
 
 
 def _primed(kind: type, upto: int = 1) -> SeedDecoder | CompositeDecoder:
