@@ -3,7 +3,9 @@
 Timestamps are always timezone-aware UTC in Python. PostgreSQL stores them as
 ``timestamptz``; SQLite has no time zones, so :class:`UTCDateTime` stores naive UTC text
 (``YYYY-MM-DD HH:MM:SS.ffffff``, which sorts and compares lexically) and re-attaches UTC
-when reading.
+when reading. Both refuse, with a :class:`ValueError`, naive values and instants outside
+:data:`EARLIEST` .. :data:`LATEST` (:func:`check_instant`; the APIs' date-time fields check
+the same range, so such input is a 422 there).
 """
 
 from __future__ import annotations
@@ -25,13 +27,48 @@ NAMING_CONVENTION = {
 }
 
 
+#: The earliest and latest instants the records hold (UTC): any birth, visit or booking fits,
+#: and no time-zone conversion near them can overflow Python's years 1..9999.
+EARLIEST = datetime(1900, 1, 1, tzinfo=UTC)
+LATEST = datetime(2200, 12, 31, 23, 59, 59, 999999, tzinfo=UTC)
+
+
 def utcnow() -> datetime:
     """The current time, timezone-aware UTC."""
     return datetime.now(UTC)
 
 
+def check_instant(value: datetime) -> datetime:
+    """Refuse a naive ``value`` or one outside :data:`EARLIEST` .. :data:`LATEST`.
+
+    Parameters
+    ----------
+    value : datetime
+        A timezone-aware instant, in any offset.
+
+    Returns
+    -------
+    datetime
+        ``value`` unchanged.
+
+    Raises
+    ------
+    ValueError
+        Naive, or out of range; the message names the range, never the value (it may reach
+        a log).
+    """
+    if value.tzinfo is None or value.utcoffset() is None:
+        raise ValueError("naive datetime: timestamps must carry a time zone")
+    if not EARLIEST <= value <= LATEST:  # aware comparison: no conversion, no overflow
+        raise ValueError(
+            f"timestamp outside the supported range: {EARLIEST:%Y-%m-%d} to {LATEST:%Y-%m-%d} (UTC)"
+        )
+    return value
+
+
 class UTCDateTime(TypeDecorator[datetime]):
-    """A timezone-aware UTC ``datetime`` on every backend; naive input is refused."""
+    """A timezone-aware UTC ``datetime`` on every backend; naive or out-of-range input is
+    refused (:func:`check_instant`)."""
 
     impl = DateTime(timezone=True)
     cache_ok = True
@@ -39,9 +76,7 @@ class UTCDateTime(TypeDecorator[datetime]):
     def process_bind_param(self, value: datetime | None, dialect: Dialect) -> datetime | None:
         if value is None:
             return None
-        if value.tzinfo is None or value.utcoffset() is None:
-            raise ValueError("naive datetime: timestamps must carry a time zone")
-        value = value.astimezone(UTC)
+        value = check_instant(value).astimezone(UTC)
         if dialect.name == "sqlite":
             return value.replace(tzinfo=None)
         return value

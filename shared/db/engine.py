@@ -29,7 +29,13 @@ SUPPORTED_DRIVERS = ("sqlite+aiosqlite", "postgresql+asyncpg")
 
 
 def make_engine(url: str, **kwargs: Any) -> AsyncEngine:
-    """Create the async engine for ``url`` (``sqlite+aiosqlite`` or ``postgresql+asyncpg``)."""
+    """Create the async engine for ``url`` (``sqlite+aiosqlite`` or ``postgresql+asyncpg``).
+
+    SQL parameters are always hidden (``hide_parameters``): they hold names, MRNs and
+    clinical values, and would otherwise appear in every database error's message (and so
+    in the services' logs) and in echoed statements.
+    """
+    kwargs["hide_parameters"] = True
     try:
         parsed = make_url(url)
     except Exception as exc:  # sqlalchemy.exc.ArgumentError

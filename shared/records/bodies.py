@@ -10,7 +10,17 @@ import re
 from datetime import datetime
 from typing import Annotated, Literal
 
-from pydantic import AwareDatetime, BaseModel, BeforeValidator, ConfigDict, Field, StringConstraints
+from pydantic import (
+    AfterValidator,
+    AwareDatetime,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    StringConstraints,
+)
+
+from shared.db.base import check_instant
 
 _RFC3339 = re.compile(r"^\d{4}-\d{2}-\d{2}[Tt ]\d{2}:\d{2}")
 
@@ -24,8 +34,9 @@ def _rfc3339_only(value: object) -> object:
     raise ValueError("expected an RFC 3339 date-time with an offset, e.g. 2027-03-01T09:00:00Z")
 
 
-#: A point in time: RFC 3339 with an offset (naive times and Unix numbers are refused).
-Instant = Annotated[AwareDatetime, BeforeValidator(_rfc3339_only)]
+#: A point in time: RFC 3339 with an offset (naive times and Unix numbers are refused), within
+#: the range the records hold (:func:`shared.db.base.check_instant`: else a 422, not a 500).
+Instant = Annotated[AwareDatetime, BeforeValidator(_rfc3339_only), AfterValidator(check_instant)]
 
 
 class Strict(BaseModel):
