@@ -76,13 +76,14 @@ def init(
     username: Annotated[str, typer.Option(help="first admin's username")] = "admin",
 ) -> None:
     """Create the database, keys, TLS material and the first admin (never prompts)."""
-    from admin.setup import initialise
+    from admin.setup import initialise, prepare_workdir
 
     password = os.environ.get("TELEMED_ADMIN_PASSWORD")
     generated = password is None
     if generated:
         password = secrets.token_urlsafe(18)
     assert password is not None
+    prepare_workdir(_settings(workdir))  # umask 0o077, workdir 0700, warns when wider
     created = asyncio.run(initialise(_settings(workdir), username, password))
     result: dict[str, Any] = {
         "workdir": str(workdir.resolve()),
@@ -108,10 +109,12 @@ def serve(
     import uvicorn
 
     from admin.app import create_app
+    from admin.setup import prepare_workdir
     from shared.security.tls import ensure_local_tls
 
     settings = _settings(workdir, host=host, port=port, tls=tls)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    prepare_workdir(settings)  # umask 0o077, workdir 0700, warns when wider
     certfile = keyfile = None
     if settings.tls:
         if settings.tls_cert_file and settings.tls_key_file:

@@ -12,10 +12,21 @@ from shared.db.audit import AuditAction, append_audit, verify_audit
 from shared.db.engine import make_engine, make_sessionmaker
 from shared.db.migrate import upgrade
 from shared.errors import ConfigurationError
+from shared.security import atrest
 from shared.security.auditchain import ChainReport
 from shared.security.keys import Keyring
 from shared.security.passwords import MIN_PASSWORD_LENGTH, Passwords
 from shared.security.tls import ensure_local_tls
+
+
+def prepare_workdir(settings: AdminSettings) -> list[str]:
+    """At ``admin init`` and ``admin serve``: the process's files private (umask 0o077), the
+    workdir created 0700, and a loud warning (log and stderr) about a workdir or database
+    file other users can access (:func:`shared.security.atrest.prepare_workdir`).
+
+    Returns the warnings.
+    """
+    return atrest.prepare_workdir(settings.workdir, settings.resolved_database_url)
 
 
 async def initialise(settings: AdminSettings, username: str, password: str) -> bool:
@@ -27,7 +38,7 @@ async def initialise(settings: AdminSettings, username: str, password: str) -> b
         raise ConfigurationError(
             f"TELEMED_ADMIN_PASSWORD must have at least {MIN_PASSWORD_LENGTH} characters"
         )
-    settings.workdir.mkdir(parents=True, exist_ok=True)
+    settings.workdir.mkdir(mode=atrest.PRIVATE_DIR, parents=True, exist_ok=True)
     keys = Keyring.load(settings.keys_dir, create=True)
     ensure_local_tls(settings.tls_dir, (settings.host,))
     url = settings.resolved_database_url

@@ -1,6 +1,8 @@
 """The async engine and session factory, with the per-backend rules the records rely on.
 
-SQLite (embedded default): foreign keys on, WAL journal, a busy timeout, every transaction
+SQLite (embedded default): the database file created 0600 (SQLite gives its ``-wal`` and
+``-shm`` the same mode), foreign keys on, WAL journal with ``synchronous = FULL`` (a commit,
+and so every audit entry, survives a power loss), a busy timeout, every transaction
 opened with ``BEGIN IMMEDIATE`` (writers are serialised before they read), and one
 connection per process, so a service's concurrent requests queue in the event loop rather
 than in SQLite's sleeping busy handler (other processes, e.g. the CLI, still use the latter). That
@@ -11,6 +13,8 @@ exclusion constraint and an advisory lock do the same (see :mod:`shared.db.sched
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import Any
 
 from sqlalchemy import event
@@ -46,6 +50,9 @@ def make_engine(url: str, **kwargs: Any) -> AsyncEngine:
             f"use one of {', '.join(SUPPORTED_DRIVERS)}"
         )
     if parsed.drivername.startswith("sqlite"):
+        path = sqlite_file(url)
+        if path is not None:
+            _create_private(path)
         # One connection per process: concurrent requests queue for it in the event loop
         # (cheap) instead of in SQLite's busy handler, which sleeps up to 100 ms a retry.
         kwargs.setdefault("pool_size", 1)
@@ -70,13 +77,44 @@ def _configure_sqlite(engine: AsyncEngine) -> None:
         cursor = dbapi_connection.cursor()
         cursor.execute("PRAGMA foreign_keys = ON")
         cursor.execute("PRAGMA journal_mode = WAL")
-        cursor.execute("PRAGMA synchronous = NORMAL")
+        cursor.execute("PRAGMA synchronous = FULL")
         cursor.execute(f"PRAGMA busy_timeout = {SQLITE_BUSY_TIMEOUT_MS}")
         cursor.close()
 
     @event.listens_for(engine.sync_engine, "begin")
     def _on_begin(conn: Any) -> None:
         conn.exec_driver_sql("BEGIN IMMEDIATE")
+
+
+def sqlite_file(url: str) -> Path | None:
+    """The database file of a SQLite ``url``; ``None`` for another database, in memory, or
+    a URL that is not valid (:func:`make_engine` says why)."""
+    try:
+        parsed = make_url(url)
+    except Exception:  # sqlalchemy.exc.ArgumentError
+        return None
+    if not parsed.drivername.startswith("sqlite") or parsed.database in (None, "", ":memory:"):
+        return None
+    return Path(parsed.database)
+
+
+def database_files(url: str) -> list[Path]:
+    """The files a SQLite ``url``'s data lives in (the database, its ``-wal`` and ``-shm``);
+    none for PostgreSQL."""
+    path = sqlite_file(url)
+    if path is None:
+        return []
+    return [path, path.with_name(path.name + "-wal"), path.with_name(path.name + "-shm")]
+
+
+def _create_private(path: Path) -> None:
+    """Create a missing database file with mode 0600, whatever the umask (an empty file is
+    an empty SQLite database); SQLite reports a missing folder itself, on connecting."""
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except OSError:
+        return
+    os.close(fd)
 
 
 def make_sessionmaker(engine: AsyncEngine) -> async_sessionmaker[AsyncSession]:
