@@ -10,11 +10,11 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
-from admin.api.authn import BearerAuthMiddleware
 from admin.api.deps import AppContext
 from admin.api.routes import appointments, audit, auth, health, patients, robots, users, visits
 from admin.config import AdminSettings
-from admin.problems import Problem, install_problem_handlers
+from shared.api.authn import BearerAuthMiddleware
+from shared.api.problems import Problem, install_problem_handlers
 from shared.db.audit import AuditWriter
 from shared.db.engine import make_engine, make_sessionmaker
 from shared.security.keys import Keyring
@@ -23,6 +23,11 @@ from shared.security.passwords import Passwords
 logger = logging.getLogger(__name__)
 
 API_VERSION = "1.0.0"
+
+#: Paths reachable without an access token: health, the token endpoints, the API docs.
+PUBLIC_PATHS = frozenset(
+    {"/health", "/openapi.json", "/docs", "/docs/oauth2-redirect", "/auth/token", "/auth/refresh"}
+)
 
 
 def create_app(settings: AdminSettings | None = None, keys: Keyring | None = None) -> FastAPI:
@@ -54,7 +59,7 @@ def create_app(settings: AdminSettings | None = None, keys: Keyring | None = Non
     install_problem_handlers(app)
     for module in (health, auth, users, robots, patients, appointments, visits, audit):
         app.include_router(module.router)
-    app.add_middleware(BearerAuthMiddleware, verify_key=keys.verify_key)
+    app.add_middleware(BearerAuthMiddleware, verify_key=keys.verify_key, public_paths=PUBLIC_PATHS)
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema:

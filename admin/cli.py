@@ -15,13 +15,14 @@ from collections.abc import Awaitable, Callable
 from datetime import datetime
 from pathlib import Path
 from typing import Annotated, Any
+from urllib.parse import urlsplit
 
 import typer
 
 from admin.client import AdminClient, connect
 from admin.config import AdminSettings
 from shared.db import Role
-from shared.errors import AuditChainError, ConfigurationError
+from shared.errors import AuditChainError, ConfigurationError, InputError
 
 app = typer.Typer(
     help="The admin service: users, robots, patients, schedules.", no_args_is_help=True
@@ -50,6 +51,9 @@ RobotId = Annotated[str, typer.Option("--robot", help="robot id")]
 PatientId = Annotated[str, typer.Option("--patient", help="patient id")]
 PhysicianId = Annotated[str, typer.Option("--physician", help="physician's user id")]
 NurseId = Annotated[str, typer.Option("--nurse", help="nurse's user id")]
+#: Where a robot reaches the services unless ``robot add`` is told otherwise.
+DEFAULT_ADMIN_URL = "https://127.0.0.1:8443"
+DEFAULT_SERVER_URL = "https://127.0.0.1:8444"
 
 
 def _who(robot: str, patient: str, physician: str, nurse: str) -> dict[str, str]:
@@ -122,6 +126,9 @@ def serve(
         else:
             files = ensure_local_tls(settings.tls_dir, (settings.host,))
             certfile, keyfile = str(files.cert), str(files.key)
+    # The file server sends physicians here for sign-in unless told otherwise.
+    scheme = "https" if settings.tls else "http"
+    _record_url(settings.workdir, f"{scheme}://{settings.host}:{settings.port}")
     # Workers are separate processes: they rebuild the settings from the environment.
     os.environ["TELEMED_WORKDIR"] = str(settings.workdir)
     os.environ["TELEMED_ADMIN_TLS"] = str(settings.tls).lower()
@@ -136,6 +143,15 @@ def serve(
         ssl_certfile=certfile,
         ssl_keyfile=keyfile,
     )
+
+
+def _record_url(workdir: Path, url: str) -> None:
+    """Write the admin service's URL to ``WORKDIR/admin-url`` (``telemed server serve`` reads
+    it when no ``--admin-url`` is given)."""
+    try:
+        (workdir / "admin-url").write_text(url + "\n")
+    except OSError as exc:
+        raise ConfigurationError(f"cannot write {workdir / 'admin-url'}: {exc.strerror}") from None
 
 
 @audit_app.command("verify")
@@ -157,9 +173,27 @@ def audit_verify(workdir: Workdir = DEFAULT_WORKDIR) -> None:
         raise AuditChainError(f"audit trail broken: {len(report.problems)} problem(s)")
 
 
-def _run(
+def _call(
     workdir: Path, url: str | None, user: str, action: Callable[[AdminClient], Awaitable[Any]]
-) -> None:
+) -> Any:
+    """Sign in as ``user`` (password from ``TELEMED_ADMIN_PASSWORD``) and run ``action``.
+
+    Parameters
+    ----------
+    workdir : Path
+        The embedded data folder (its ``tls/ca.pem`` is trusted for ``url``).
+    url : str or None
+        A running service, or ``None`` for the in-process one on ``workdir``.
+    user : str
+        The account to sign in as.
+    action : callable
+        What to do with the signed-in client.
+
+    Returns
+    -------
+    Any
+        What ``action`` returned (the API's JSON).
+    """
     password = os.environ.get("TELEMED_ADMIN_PASSWORD")
     if not password:
         raise ConfigurationError("set TELEMED_ADMIN_PASSWORD to the admin's password")
@@ -170,7 +204,14 @@ def _run(
             await client.login(user, password)
             return await action(client)
 
-    _print(asyncio.run(go()))
+    return asyncio.run(go())
+
+
+def _run(
+    workdir: Path, url: str | None, user: str, action: Callable[[AdminClient], Awaitable[Any]]
+) -> None:
+    """:func:`_call`, printing the result as JSON."""
+    _print(_call(workdir, url, user, action))
 
 
 @user_app.command("add")
@@ -221,18 +262,115 @@ def user_deactivate(
     _run(workdir, url, user, lambda c: c.call("PATCH", f"/users/{user_id}", json={"active": False}))
 
 
+def _service_url(option: str, value: str) -> str:
+    """``value`` if it is an absolute http(s) URL; otherwise an :class:`InputError`."""
+    parts = urlsplit(value)
+    if parts.scheme not in ("https", "http") or not parts.netloc:
+        raise InputError(f"{option} must be an https:// (or http://) URL, not {value!r}")
+    return value
+
+
+def _reserve_credentials_file(path: Path) -> int:
+    """Create ``path`` (mode 0600, never an existing file) and return its descriptor.
+
+    Raises
+    ------
+    InputError
+        The file exists already, or cannot be created.
+    """
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600)
+    except FileExistsError:
+        raise InputError(f"{path} exists already; not overwriting credentials") from None
+    except OSError as exc:
+        raise InputError(f"cannot create {path}: {exc.strerror}") from None
+    os.fchmod(fd, 0o600)  # whatever the umask
+    return fd
+
+
+def _write_credentials(fd: int, path: Path, credentials: dict[str, str]) -> None:
+    """Write ``credentials`` as JSON to ``fd`` (the new file ``path``), durably; close ``fd``.
+
+    A failed write removes ``path`` rather than leave half a credentials file.
+    """
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as out:
+            json.dump(credentials, out, indent=2)
+            out.write("\n")
+            out.flush()
+            os.fsync(out.fileno())
+    except OSError as exc:
+        path.unlink(missing_ok=True)
+        raise InputError(f"cannot write {path}: {exc.strerror}") from None
+
+
 @robot_app.command("add")
 def robot_add(
     serial_number: str,
     name: Annotated[str, typer.Option(help="display name")],
     location: Annotated[str | None, typer.Option()] = None,
+    credentials_out: Annotated[
+        Path | None,
+        typer.Option(
+            "--credentials-out",
+            help="also write the robot's credentials file here (JSON, mode 0600, new file)",
+        ),
+    ] = None,
+    admin_url: Annotated[
+        str, typer.Option(help="the admin service, as the robot reaches it (credentials file)")
+    ] = DEFAULT_ADMIN_URL,
+    server_url: Annotated[
+        str, typer.Option(help="the file server, as the robot reaches it (credentials file)")
+    ] = DEFAULT_SERVER_URL,
     workdir: Workdir = DEFAULT_WORKDIR,
     url: Url = None,
     user: User = "admin",
 ) -> None:
-    """Enrol a robot; prints its client secret and device key once."""
+    """Enrol a robot; prints its client secret and device key once.
+
+    With ``--credentials-out FILE`` the robot's credentials file is written too: JSON with
+    ``robot_id``, ``serial_number``, ``client_secret``, ``device_key_hex``, ``ca_pem`` (the
+    CA in ``WORKDIR/tls/ca.pem`` that signed the services' certificate), ``admin_url`` and
+    ``server_url``. The file is created with mode 0600 and never overwritten; it is claimed
+    before the robot is enrolled, so a refusal enrols nothing.
+    """
     body = {"serial_number": serial_number, "display_name": name, "location": location}
-    _run(workdir, url, user, lambda c: c.call("POST", "/robots", json=body))
+    if credentials_out is None:
+        _run(workdir, url, user, lambda c: c.call("POST", "/robots", json=body))
+        return
+    urls = {
+        "admin_url": _service_url("--admin-url", admin_url),
+        "server_url": _service_url("--server-url", server_url),
+    }
+    ca_file = _settings(workdir).tls_dir / "ca.pem"
+    try:
+        ca_pem = ca_file.read_text(encoding="ascii")
+    except OSError as exc:
+        raise ConfigurationError(f"cannot read the CA {ca_file}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        ca_pem = ""
+    if "-----BEGIN CERTIFICATE-----" not in ca_pem:
+        raise ConfigurationError(f"{ca_file} is not a PEM certificate")
+    fd = _reserve_credentials_file(credentials_out)
+    try:
+        enrolled = _call(workdir, url, user, lambda c: c.call("POST", "/robots", json=body))
+    except BaseException:
+        os.close(fd)
+        credentials_out.unlink(missing_ok=True)
+        raise
+    _print(enrolled)
+    _write_credentials(
+        fd,
+        credentials_out,
+        {
+            "robot_id": str(enrolled["robot"]["id"]),
+            "serial_number": str(enrolled["robot"]["serial_number"]),
+            "client_secret": str(enrolled["client_secret"]),
+            "device_key_hex": str(enrolled["device_key_hex"]),
+            "ca_pem": ca_pem,
+            **urls,
+        },
+    )
 
 
 @robot_app.command("list")
@@ -360,7 +498,6 @@ def visit_wound_add(
     user: User = "admin",
 ) -> None:
     """Store a wound report as the visit's wound measurement (physician or nurse)."""
-    from shared.errors import InputError
     from shared.wound.records import measurement
 
     try:

@@ -28,10 +28,8 @@ from shared.db import (
     RobotStatus,
     Role,
 )
-from shared.records.bodies import (
-    Instant,
-    Strict,
-)
+from shared.records.bodies import Instant as Instant
+from shared.records.bodies import Strict
 from shared.security.passwords import MIN_PASSWORD_LENGTH
 
 T = TypeVar("T")

@@ -1,5 +1,5 @@
 """``python -m file_server``."""
 
-from shared.placeholder import not_yet
+from file_server.cli import app
 
-not_yet("file server", "transport and storage issues")
+app(prog_name="file_server")

@@ -15,10 +15,32 @@ class FileServerSettings(ServiceSettings):
 
     Attributes
     ----------
-    rtp_port_base : int
-        First UDP port of the media sessions (RTP on even ports, RTCP on the next).
-    storage_dir : Path or None
-        Blob store root (a RAID-backed volume); default ``<workdir>/storage``.
+    port : int
+        HTTPS port of the API and the control channel.
+    tls : bool
+        Serve HTTPS (default) with ``tls_cert_file`` / ``tls_key_file``, or the local CA's
+        server certificate under ``<workdir>/tls``.
+    admin_url : str or None
+        The admin service physicians sign in at (default: the URL ``telemed admin serve``
+        recorded in the workdir).
+    media_host : str
+        Address the UDP media sessions bind to.
+    media_first_port, media_last_port : int
+        The UDP port range of the sessions (one even/odd pair per stream).
+    media_announce : str or None
+        ``HOST:FIRST-LAST`` told to robots instead of the bound range (NAT, containers, an
+        emulated link in between); the range has the same length.
+    storage_url : str or None
+        Blob store: a directory (the RAID volume; default ``<workdir>/storage``) or
+        ``s3://bucket/prefix?endpoint=URL&region=R``.
+    storage_floor_bytes : int
+        Free space below which new visits are refused (bytes); what is stored is kept.
+    segment_frames, segment_seconds : int, float
+        A stream's units are sealed into an object after this many units or seconds.
+    deadline_ms : float
+        A frame is live when complete within this many ms of its first packet.
+    max_visits : int
+        Visits ingested at once (each takes up to five port pairs).
     """
 
     model_config = SettingsConfigDict(
@@ -26,9 +48,22 @@ class FileServerSettings(ServiceSettings):
     )
 
     port: int = Field(default=8444, ge=1, le=65535)
-    rtp_port_base: int = Field(default=50000, ge=1024, le=65000)
-    storage_dir: Path | None = None
+    tls: bool = True
+    tls_cert_file: Path | None = None
+    tls_key_file: Path | None = None
+    admin_url: str | None = None
+    media_host: str = "127.0.0.1"
+    media_first_port: int = Field(default=50000, ge=1024, le=65534)
+    media_last_port: int = Field(default=50199, ge=1025, le=65535)
+    media_announce: str | None = None
+    storage_url: str | None = None
+    storage_floor_bytes: int = Field(default=256 << 20, ge=0)
+    segment_frames: int = Field(default=32, ge=1, le=4096)
+    segment_seconds: float = Field(default=0.5, gt=0, le=60)
+    deadline_ms: float = Field(default=200.0, gt=0, le=10_000)
+    max_visits: int = Field(default=16, ge=1, le=1000)
 
     @property
-    def resolved_storage_dir(self) -> Path:
-        return self.storage_dir or self.workdir / "storage"
+    def resolved_storage(self) -> str:
+        """The blob store's location (a path or an ``s3://`` URL)."""
+        return self.storage_url or str(self.workdir / "storage")

@@ -1,5 +1,5 @@
-"""``python -m physician_client``."""
+"""``python -m physician_client`` is ``telemed physician``."""
 
-from shared.placeholder import not_yet
+from physician_client.cli import main
 
-not_yet("physician client", "live and previous-visit views")
+main()

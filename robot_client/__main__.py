@@ -1,5 +1,5 @@
 """``python -m robot_client``."""
 
-from shared.placeholder import not_yet
+from robot_client.cli import app
 
-not_yet("robot daemon", "capture, vision and streaming issues")
+app(prog_name="robot_client")

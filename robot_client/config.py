@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
+from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
 from shared.config import ServiceSettings
@@ -14,19 +13,27 @@ class RobotSettings(ServiceSettings):
 
     Attributes
     ----------
-    admin_url, server_url : str
-        The admin API (agenda, sign-in) and the file server (control channel, media).
-    serial_number : str or None
-        The robot's client id; its secret and device key live in ``<workdir>/keys``.
-    ca_file : Path or None
-        CA bundle trusted for the hospital's servers (default: the system's).
+    admin_url, server_url : str or None
+        Override the credentials file's admin service (agenda, sign-in) and file server
+        (control channel, media, uploads).
+    visit_seconds : float
+        How long a simulated visit captures.
+    spool_max_bytes : int
+        Bound of the local encrypted spool.
+    retry_s : float
+        How long the daemon keeps trying an unreachable server after a capture ends.
+    upload_batch_bytes : int
+        Bytes of units per spool upload request.
     """
 
     model_config = SettingsConfigDict(
         env_prefix="TELEMED_ROBOT_", env_file=".env", extra="ignore", populate_by_name=True
     )
 
-    admin_url: str = "https://127.0.0.1:8443"
-    server_url: str = "https://127.0.0.1:8444"
-    serial_number: str | None = None
-    ca_file: Path | None = None
+    admin_url: str | None = None
+    server_url: str | None = None
+    visit_seconds: float = Field(default=30.0, gt=0, le=24 * 3600)
+    spool_max_bytes: int = Field(default=8 << 30, ge=1 << 20)
+    retry_s: float = Field(default=600.0, ge=1)
+    upload_batch_bytes: int = Field(default=4 << 20, ge=1 << 16)
+    agenda_wait_s: float = Field(default=60.0, ge=0, description="--once: wait for a booking")

@@ -223,16 +223,17 @@ def test_bad_database_url_is_one_line(tmp_path: Path) -> None:
     )
 
 
-def test_unbuilt_services_say_so(tmp_path: Path) -> None:
+def test_services_run_as_modules(tmp_path: Path) -> None:
+    """Each service package runs as ``python -m``; a bad call is one line and exit 2."""
     for pkg in ("robot_client", "file_server", "physician_client"):
-        proc = subprocess.run(
-            [sys.executable, "-m", pkg],
-            capture_output=True,  # noqa: S603
+        proc = subprocess.run(  # noqa: S603
+            [sys.executable, "-m", pkg, "--help"],
+            capture_output=True,
             text=True,
             timeout=60,
             check=False,
         )
-        assert proc.returncode == 2 and "not built yet" in proc.stderr
+        assert proc.returncode == 0 and "Usage" in proc.stdout, (pkg, proc.stderr)
 
 
 def test_settings_from_environment_and_dotenv(
@@ -245,6 +246,6 @@ def test_settings_from_environment_and_dotenv(
     assert s.resolved_database_url == "sqlite+aiosqlite:////srv/telemed/telemed.db"
     monkeypatch.setenv("TELEMED_DATABASE_URL", "postgresql+asyncpg://t@db/t")
     assert AdminSettings().resolved_database_url == "postgresql+asyncpg://t@db/t"
-    assert FileServerSettings().resolved_storage_dir == Path("/srv/telemed/storage")
+    assert FileServerSettings().resolved_storage == "/srv/telemed/storage"
     defaults = AdminSettings(_env_file=None, workdir=Path("x"))
     assert defaults.host == "127.0.0.1" and defaults.tls is True

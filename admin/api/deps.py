@@ -1,33 +1,41 @@
-"""Request dependencies: the unit of work, the signed-in principal, the audit recorder.
+"""The admin service's context and its dependency.
 
-Routes commit explicitly (``await db.commit()``) once their work and its audit entry are
-both staged; anything raised before that rolls the whole request back.
+The request dependencies every service shares (database session, principal, role checks,
+audit recorder) are in :mod:`shared.api.deps`; they read the same ``app.state.ctx``, which
+satisfies :class:`shared.api.deps.ServiceContext`.
 """
 
 from __future__ import annotations
 
-import uuid
-from collections.abc import AsyncIterator
-from dataclasses import dataclass, field
-from typing import Annotated, Any
+from dataclasses import dataclass
+from typing import Annotated
 
 from fastapi import Depends, Request
 from sqlalchemy.ext.asyncio import AsyncSession, async_sessionmaker
 
 from admin.config import AdminSettings
-from shared.db import Robot, Role, User
-from shared.db.audit import AuditAction, AuditOutcome, AuditWriter, append_audit
-from shared.errors import AccessDenied, AuthenticationError
+from shared.db.audit import AuditWriter
 from shared.security.keys import Keyring
 from shared.security.passwords import Passwords
-from shared.security.tokens import Claims
-
-ROBOT_ROLE = "robot"
 
 
 @dataclass
 class AppContext:
-    """What the running service holds (``app.state.ctx``)."""
+    """What the running admin service holds (``app.state.ctx``).
+
+    Attributes
+    ----------
+    settings : AdminSettings
+        The service's options.
+    keys : Keyring
+        Token signing, audit chain and key-encryption keys.
+    passwords : Passwords
+        Password hashing with the configured cost.
+    sessions : async_sessionmaker of AsyncSession
+        Database sessions.
+    audit_writer : AuditWriter
+        Group commit of the audit entries of reads.
+    """
 
     settings: AdminSettings
     keys: Keyring
@@ -36,152 +44,10 @@ class AppContext:
     audit_writer: AuditWriter
 
 
-@dataclass(frozen=True)
-class Principal:
-    """Who is calling: a staff account or a robot."""
-
-    kind: str  # "user" or "robot"
-    id: uuid.UUID
-    role: str  # Role value, or "robot"
-
-    @property
-    def is_admin(self) -> bool:
-        return self.role == Role.admin
-
-    def has_role(self, *roles: str) -> bool:
-        return self.role in roles
-
-
 def get_ctx(request: Request) -> AppContext:
+    """The running admin service's context."""
     ctx: AppContext = request.app.state.ctx
     return ctx
 
 
 CtxDep = Annotated[AppContext, Depends(get_ctx)]
-
-
-async def get_db(ctx: CtxDep) -> AsyncIterator[AsyncSession]:
-    async with ctx.sessions() as session:
-        yield session
-
-
-DbDep = Annotated[AsyncSession, Depends(get_db)]
-
-
-async def get_principal(request: Request, db: DbDep) -> Principal:
-    claims: Claims | None = request.state.claims if hasattr(request.state, "claims") else None
-    if claims is None:  # the middleware guarantees it; kept for defence in depth
-        raise AuthenticationError("a bearer access token is required", code="token_missing")
-    if claims.subject_kind == "robot":
-        robot = await db.get(Robot, claims.subject_id)
-        if robot is None or not robot.active:
-            raise AuthenticationError("robot is not enrolled or deactivated", code="inactive")
-        return Principal("robot", robot.id, ROBOT_ROLE)
-    user = await db.get(User, claims.subject_id)
-    if user is None or not user.active:
-        raise AuthenticationError("account is deactivated", code="inactive")
-    return Principal("user", user.id, user.role.value)
-
-
-PrincipalDep = Annotated[Principal, Depends(get_principal)]
-
-
-def require(*roles: str) -> Any:
-    """A dependency admitting only principals with one of ``roles``."""
-
-    async def _check(principal: PrincipalDep) -> Principal:
-        if not principal.has_role(*roles):
-            raise AccessDenied(f"this operation needs the role {' or '.join(roles)}")
-        return principal
-
-    return Depends(_check)
-
-
-AdminDep = Annotated[Principal, require(Role.admin)]
-#: Staff only: admins, physicians and nurses (robots read their own agenda only).
-StaffDep = Annotated[Principal, require(Role.admin, Role.physician, Role.nurse)]
-#: Clinicians only: physicians and nurses (clinical measurements are not the admin's).
-ClinicianDep = Annotated[Principal, require(Role.physician, Role.nurse)]
-
-
-@dataclass
-class AuditRecorder:
-    """Audit entries of the current request.
-
-    Entries of changes (and of refusals) are appended to the request's own transaction;
-    entries of successful reads wait, and :meth:`commit` writes them through the service's
-    :class:`~shared.db.audit.AuditWriter` after the transaction and before the response.
-    Routes therefore finish with ``await audit.commit()``.
-    """
-
-    db: AsyncSession
-    ctx: AppContext
-    principal: Principal | None
-    request_id: str | None
-    source_ip: str | None
-    deferred: list[dict[str, Any]] = field(default_factory=list)
-
-    async def record(
-        self,
-        action: AuditAction,
-        entity_type: str,
-        entity_id: Any = None,
-        *,
-        patient_id: uuid.UUID | None = None,
-        outcome: AuditOutcome = AuditOutcome.success,
-        break_glass: bool = False,
-        reason: str | None = None,
-        detail: dict[str, Any] | None = None,
-    ) -> None:
-        p = self.principal
-        entry: dict[str, Any] = {
-            "actor_kind": p.kind if p else "anonymous",
-            "actor_id": p.id if p else None,
-            "actor_role": p.role if p else None,
-            "action": action,
-            "entity_type": entity_type,
-            "entity_id": None if entity_id is None else str(entity_id),
-            "patient_id": patient_id,
-            "outcome": outcome,
-            "break_glass": break_glass,
-            "reason": reason,
-            "request_id": self.request_id,
-            "source_ip": self.source_ip,
-            "detail": detail,
-        }
-        if action == AuditAction.read and outcome == AuditOutcome.success:
-            self.deferred.append(entry)
-        else:
-            await append_audit(self.db, self.ctx.keys.audit_key, **entry)
-
-    async def commit(self) -> None:
-        """Commit the request's transaction, then make its read entries durable."""
-        await self.db.commit()
-        entries, self.deferred = self.deferred, []
-        await self.ctx.audit_writer.append(entries)
-
-
-def _recorder(
-    request: Request, db: AsyncSession, ctx: AppContext, principal: Principal | None
-) -> AuditRecorder:
-    return AuditRecorder(
-        db=db,
-        ctx=ctx,
-        principal=principal,
-        request_id=getattr(request.state, "request_id", None),
-        source_ip=request.client.host if request.client else None,
-    )
-
-
-async def get_audit(
-    request: Request, db: DbDep, ctx: CtxDep, principal: PrincipalDep
-) -> AuditRecorder:
-    return _recorder(request, db, ctx, principal)
-
-
-async def get_anonymous_audit(request: Request, db: DbDep, ctx: CtxDep) -> AuditRecorder:
-    return _recorder(request, db, ctx, None)
-
-
-AuditDep = Annotated[AuditRecorder, Depends(get_audit)]
-AnonymousAuditDep = Annotated[AuditRecorder, Depends(get_anonymous_audit)]

@@ -1,5 +1,8 @@
 """``telemed stream send|receive`` (one camera session of a synthetic stream) and
-``telemed netem`` (the network emulator between two port pairs)."""
+``telemed netem`` (the network emulator between two port pairs, or two ranges of them).
+
+This is the composition root of :mod:`shared.net`: the synthetic test stream
+(:mod:`shared.sim.stream`) enters here and nowhere else in the package."""
 
 from __future__ import annotations
 
@@ -26,6 +29,26 @@ def parse_address(text: str, what: str) -> tuple[str, int]:
             f"{what} must be HOST:PORT with PORT 1-65534 (RTCP is PORT+1), got {text!r}"
         )
     return host, int(port)
+
+
+def parse_port_range(text: str, what: str) -> tuple[str, int, int]:
+    """``HOST:PORT`` (one pair: PORT, PORT+1) or ``HOST:FIRST-LAST`` (a range of pairs:
+    FIRST even, LAST odd) -> (host, first port, number of pairs)."""
+    host, sep, ports = text.rpartition(":")
+    first, dash, last = ports.partition("-")
+    if not dash:
+        h, port = parse_address(text, what)
+        return h, port, 1
+    host = host.strip("[]")
+    if not sep or not host or not first.isdigit() or not last.isdigit():
+        raise InputError(f"{what} must be HOST:PORT or HOST:FIRST-LAST, got {text!r}")
+    lo, hi = int(first), int(last)
+    if not 0 < lo < hi <= 65535 or lo % 2 or hi % 2 == 0:
+        raise InputError(
+            f"{what} range must be FIRST-LAST of RTP/RTCP pairs (FIRST even, LAST odd, "
+            f"1-65535), got {text!r}"
+        )
+    return host, lo, (hi - lo + 1) // 2
 
 
 def read_key(path: Path) -> bytes:
@@ -122,8 +145,13 @@ def receive(
 
 @netem_app.callback(invoke_without_command=True)
 def netem(
-    listen: Annotated[str, typer.Option(help="HOST:PORT the sender sends to (and PORT+1)")],
-    to: Annotated[str, typer.Option(help="HOST:PORT of the receiver (and PORT+1)")],
+    listen: Annotated[
+        str,
+        typer.Option(help="HOST:PORT the sender sends to (and PORT+1), or HOST:FIRST-LAST"),
+    ],
+    to: Annotated[
+        str, typer.Option(help="HOST:PORT of the receiver (and PORT+1), or HOST:FIRST-LAST")
+    ],
     duration: Annotated[float, typer.Option(help="seconds to run")],
     profile: Annotated[
         str, typer.Option(help="wifi, wimax, epon, none, random-P, bursty-P-B")
@@ -132,8 +160,8 @@ def netem(
     rate_mbps: Annotated[float | None, typer.Option(help="override the bottleneck rate")] = None,
     seed: Annotated[int | None, typer.Option(help="random seed")] = None,
 ) -> None:
-    """Relay a session's two ports through emulated links (both directions); prints the
-    per-link counts at the end."""
+    """Relay a session's two ports, or a range of session port pairs, through emulated
+    links (both directions, every port its own); prints the per-link counts at the end."""
     from dataclasses import replace
 
     from shared.net.netem import Relay
@@ -153,10 +181,16 @@ def netem(
         link = replace(link, delay=delay_ms / 1000)
     if rate_mbps is not None:
         link = replace(link, rate_bps=rate_mbps * 1e6)
-    a, b = parse_address(listen, "--listen"), parse_address(to, "--to")
+    a_host, a_port, pairs = parse_port_range(listen, "--listen")
+    b_host, b_port, b_pairs = parse_port_range(to, "--to")
+    if pairs != b_pairs:
+        raise InputError(
+            f"--listen relays {2 * pairs} ports and --to {2 * b_pairs}: give the same count"
+        )
+    a, b = (a_host, a_port), (b_host, b_port)
 
     async def run() -> dict[str, Any]:
-        async with Relay(a, b, link, seed=seed) as relay:
+        async with Relay(a, b, link, seed=seed, pairs=pairs) as relay:
             await asyncio.sleep(duration)
             return relay.stats()
 

@@ -116,13 +116,19 @@ class ControlClient:
                     fut.set_exception(ConnectionError("control channel closed"))
             self._pending.clear()
 
-    async def request(self, kind: type[Any], timeout: float = 30.0, **fields: Any) -> Any:  # noqa: ASYNC109
-        """Send a request of ``kind`` and return its reply; raises :class:`ControlRefused`
+    async def request(
+        self,
+        message_type: type[Any],
+        /,
+        timeout: float = 30.0,  # noqa: ASYNC109 (a per-request reply deadline)
+        **fields: Any,
+    ) -> Any:
+        """Send a request of ``message_type`` and return its reply; raises :class:`ControlRefused`
         for an error reply and ``ConnectionError`` when the channel drops."""
         if self._ws is None or self.closed.is_set():
             raise ConnectionError("control channel closed")
         self._next_id += 1
-        message = kind(id=self._next_id, **fields)
+        message = message_type(id=self._next_id, **fields)
         fut: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
         self._pending[message.id] = fut
         try:

@@ -5,7 +5,9 @@ copies arrive (none when lost, two when duplicated). It has a bottleneck rate wi
 drop-tail queue, a one-way delay, jitter (order-preserving, like a real path: packets do not
 overtake unless *reordered*), random loss, Gilbert-Elliott burst loss, reordering and
 duplication. :class:`Relay` puts one link in each direction between a session's two port
-pairs (RTP on PORT, RTCP on PORT+1), so feedback crosses a lossy path too.
+pairs (RTP on PORT, RTCP on PORT+1), so feedback crosses a lossy path too; with ``pairs``
+it relays a whole range of session ports (the file server's), every port its own links, in
+one event loop.
 
 Named profiles model the seed's links (the figures are typical published ones, not
 measurements of a particular hospital):
@@ -27,7 +29,7 @@ import random
 from dataclasses import dataclass
 from typing import Any, cast
 
-Address = tuple[str, int]
+from shared.net.udp import Address, widen_buffers
 
 
 @dataclass(frozen=True, slots=True)
@@ -215,10 +217,26 @@ class _Port(asyncio.DatagramProtocol):
 
 
 class Relay:
-    """Relays a session's port pair ``listen`` / ``listen+1`` to ``target`` / ``target+1``
-    through emulated links (one per direction and port, all of ``profile``).
+    """Relays ``pairs`` session port pairs: ``listen + 2j`` / ``listen + 2j + 1`` to
+    ``target + 2j`` / ``target + 2j + 1`` (RTP / RTCP), each direction of each port through
+    its own emulated link (all of ``forward`` one way, ``backward`` the other).
 
     Use ``async with Relay(...)``; :meth:`stats` gives the per-link counts.
+
+    Parameters
+    ----------
+    listen : (str, int)
+        Where the senders send: the first RTP port of the range.
+    target : (str, int)
+        The receivers: the first RTP port of theirs.
+    forward : LinkProfile
+        Sender -> receiver.
+    backward : LinkProfile, optional
+        Receiver -> sender (``forward`` by default).
+    seed : int, optional
+        Random seed (reproducible runs; each link derives its own).
+    pairs : int
+        Port pairs relayed (1: one session, ``listen`` and ``listen + 1``).
     """
 
     def __init__(
@@ -228,39 +246,65 @@ class Relay:
         forward: LinkProfile,
         backward: LinkProfile | None = None,
         seed: int | None = None,
+        pairs: int = 1,
     ) -> None:
+        if pairs < 1:
+            raise ValueError(f"pairs must be >= 1, got {pairs}")
         self.listen, self.target = listen, target
         self.forward_profile = forward
         self.backward_profile = backward or forward
         self.seed = seed
+        self.pairs = pairs
         self.ports: list[_Port] = []
         self._transports: list[asyncio.DatagramTransport] = []
 
     async def __aenter__(self) -> Relay:
-        from shared.net.endpoints import widen_buffers
-
         loop = asyncio.get_running_loop()
-        for i in range(2):
-            seed = None if self.seed is None else self.seed * 4 + 2 * i
-            fwd = Link(self.forward_profile, seed)
-            bwd = Link(self.backward_profile, None if seed is None else seed + 1)
-            target = (self.target[0], self.target[1] + i)
-            port = _Port(target, fwd, bwd)
-            transport, _ = await loop.create_datagram_endpoint(
-                functools.partial(lambda p: p, port),
-                local_addr=(self.listen[0], self.listen[1] + i),
-            )
-            widen_buffers(transport)
-            self.ports.append(port)
-            self._transports.append(transport)
+        try:
+            for i in range(2 * self.pairs):
+                seed = None if self.seed is None else self.seed * 4 * self.pairs + 2 * i
+                fwd = Link(self.forward_profile, seed)
+                bwd = Link(self.backward_profile, None if seed is None else seed + 1)
+                target = (self.target[0], self.target[1] + i)
+                port = _Port(target, fwd, bwd)
+                transport, _ = await loop.create_datagram_endpoint(
+                    functools.partial(lambda p: p, port),
+                    local_addr=(self.listen[0], self.listen[1] + i),
+                )
+                widen_buffers(transport)
+                self.ports.append(port)
+                self._transports.append(transport)
+        except BaseException:
+            await self.__aexit__()
+            raise
         return self
 
     async def __aexit__(self, *exc: object) -> None:
         for t in self._transports:
             t.close()
 
-    def stats(self) -> dict[str, Any]:
+    def pair_stats(self, j: int) -> dict[str, Any]:
+        """Counts of pair ``j``: ``{"rtp"|"rtcp": {"forward"|"backward": counts}}``."""
         return {
             name: {"forward": p.forward.stats(), "backward": p.backward.stats()}
-            for name, p in zip(("rtp", "rtcp"), self.ports, strict=True)
+            for name, p in zip(("rtp", "rtcp"), self.ports[2 * j : 2 * j + 2], strict=True)
         }
+
+    def stats(self) -> dict[str, Any]:
+        """Per-link counts. One pair: ``{"rtp": ..., "rtcp": ...}``; a range: the same
+        summed over its pairs, plus ``"pairs"``: each pair's counts by its listen RTP
+        port."""
+        if self.pairs == 1:
+            return self.pair_stats(0)
+        each = {str(self.listen[1] + 2 * j): self.pair_stats(j) for j in range(self.pairs)}
+        total: dict[str, Any] = {}
+        for name in ("rtp", "rtcp"):
+            total[name] = {}
+            for way in ("forward", "backward"):
+                summed: dict[str, int] = {}
+                for counts in each.values():
+                    for key, value in counts[name][way].items():
+                        summed[key] = summed.get(key, 0) + value
+                total[name][way] = summed
+        total["pairs"] = each
+        return total

@@ -9,13 +9,17 @@ deadline (:mod:`~shared.protocol.jitter`), asks for a key frame (PLI) when one i
 reports reception (RR) so the sender can adapt.
 
 Every method takes the current time (seconds, the Unix clock) and returns the datagrams to
-send; the asyncio shells in :mod:`shared.net` own the sockets and the timers.
+send; the asyncio shells in :mod:`shared.net` own the sockets and the timers. Completed
+frames leave the receiver through a callback (:class:`ReceivedFrame`), in frame order.
 """
 
 from __future__ import annotations
 
+import logging
 import os
+import random
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,7 +29,7 @@ from shared.protocol.errors import MalformedPacket
 from shared.protocol.jitter import Frame, JitterBuffer
 from shared.protocol.nack import NackScheduler
 from shared.protocol.payload import fragment_au, packetize_h264, parse_fragment, split_annexb
-from shared.protocol.rtp import VIDEO_CLOCK_HZ, RtpPacket, parse_rtp, seq_delta
+from shared.protocol.rtp import VIDEO_CLOCK_HZ, RtpPacket, parse_rtp, peek_header, seq_delta
 from shared.protocol.rtx import SendHistory, unwrap_rtx, wrap_rtx
 from shared.protocol.srtp import (
     KEY_ID_EXTENSION,
@@ -39,6 +43,8 @@ from shared.protocol.srtp import (
 )
 from shared.protocol.stats import ReceptionStats, ntp_from_unix, round_trip_s
 from shared.protocol.sync import MediaClock
+
+log = logging.getLogger(__name__)
 
 #: Bytes an RTP packet spends besides its payload: header 12, key-id extension 16, SRTP tag
 #: 16 (GCM), and the larger of RTX's OSN (2) and FEC's header + symbol header (12 + 7).
@@ -130,6 +136,10 @@ class ReceiverConfig(SessionConfig):
         Seconds between receiver reports.
     tail_wait : float
         Seconds of silence after which the missing tail of an open frame is NACKed.
+    keep_frames : bool
+        Test-only (virtual-time runs): also keep every frame leaving the jitter buffer, with
+        its fate, in :attr:`ReceiverSession.frames` (unbounded; services take frames through
+        the ``on_frame`` callback instead).
     """
 
     deadline: float = 0.2
@@ -206,8 +216,36 @@ class SenderSession:
             return fec_code.parity_count(k, loss, residual)
         return max(1, round(float(mode) * k))
 
-    def send_frame(self, au: bytes, key: bool, now: float) -> list[bytes]:
-        """RTP datagrams (media, then FEC) of one access unit captured at ``now``."""
+    def send_frame(
+        self,
+        au: bytes,
+        key: bool,
+        now: float,
+        frame: int | None = None,
+        capture_time: float | None = None,
+    ) -> list[bytes]:
+        """RTP datagrams (media, then FEC) of one access unit.
+
+        Parameters
+        ----------
+        au : bytes
+            The access unit.
+        key : bool
+            A decoder refresh point (clears :attr:`key_frame_requested`).
+        now : float
+            Unix seconds, the time of sending.
+        frame : int, optional
+            The source frame index; the payload carries ``frame & 0xFFFF``. By default the
+            session numbers frames itself (one more than the previous frame).
+        capture_time : float, optional
+            Unix seconds on this clock at which the frame was captured: its RTP timestamp
+            (``now`` when omitted).
+
+        Returns
+        -------
+        list of bytes
+            The datagrams for the RTP socket.
+        """
         if self.srtp is not None and now - self._rekeyed >= self.config.rekey_interval:
             self.srtp.next_epoch()
             self.epoch = self.srtp.epoch
@@ -215,11 +253,13 @@ class SenderSession:
             self.counts["rekeys"] += 1
         if key:
             self.key_frame_requested = False
-        ts = self.timestamp(now)
+        ts = self.timestamp(now if capture_time is None else capture_time)
+        if frame is not None:
+            self._frame = frame
         if self.config.payload_format == "h264":
             payloads = packetize_h264(split_annexb(au), self.config.max_payload)
         else:
-            payloads = fragment_au(au, self._frame, key, self.config.max_payload)
+            payloads = fragment_au(au, self._frame & 0xFFFF, key, self.config.max_payload)
         self._frame += 1
         packets = []
         for i, payload in enumerate(payloads):
@@ -358,6 +398,81 @@ class SenderSession:
         }
 
 
+@dataclass(frozen=True, slots=True)
+class ReceivedFrame:
+    """One access unit as the receiver hands it out.
+
+    Attributes
+    ----------
+    data : bytes
+        The access unit exactly as the sender's caller gave it.
+    index : int
+        The source frame index (the payload's 16-bit frame number, extended around the
+        stream's first index).
+    key : bool
+        A decoder refresh point.
+    rtp_timestamp : int
+        The frame's RTP timestamp.
+    capture_time : float or None
+        Unix seconds on the sender's clock at which it was captured, through the RTCP
+        sender report's NTP/RTP pair (``None`` before the first sender report).
+    arrival : float
+        Unix seconds on the receiver's clock at which it completed.
+    on_time : bool
+        Completed within the deadline (``complete``); ``False``: ``late``.
+    """
+
+    data: bytes
+    index: int
+    key: bool
+    rtp_timestamp: int
+    capture_time: float | None
+    arrival: float
+    on_time: bool
+
+
+class Reservoir:
+    """A uniform random sample of at most ``size`` values (Vitter's algorithm R): bounded
+    memory for the percentiles of a stream of any length, exact while it is shorter.
+
+    Parameters
+    ----------
+    size : int
+        Values kept.
+    seed : int
+        Random seed of the sampling (reproducible statistics).
+    """
+
+    def __init__(self, size: int = 4096, seed: int = 0) -> None:
+        self.size = size
+        self.values: list[float] = []
+        self.seen = 0
+        self._rng = random.Random(seed)  # noqa: S311 (sampling, not a secret)
+
+    def __len__(self) -> int:
+        return len(self.values)
+
+    def add(self, value: float) -> None:
+        """Offer one value."""
+        self.seen += 1
+        if len(self.values) < self.size:
+            self.values.append(value)
+            return
+        slot = self._rng.randrange(self.seen)
+        if slot < self.size:
+            self.values[slot] = value
+
+    def quantile(self, q: float) -> float | None:
+        """The ``q`` quantile (0-1) of the sample; ``None`` when empty."""
+        if not self.values:
+            return None
+        ordered = sorted(self.values)
+        return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
+
+
+FrameCallback = Callable[[ReceivedFrame], None]
+
+
 @dataclass(slots=True)
 class _Stream:
     """The receiver's state of one sender session (one salt)."""
@@ -396,23 +511,54 @@ class ReceiverSession:
         The enrolled robot's device key.
     config : ReceiverConfig
     now : float
+        Start time, Unix seconds.
+    salt : bytes, optional
+        The session's 8-byte salt, announced on the control channel: only packets of this
+        salt are accepted (the others are dropped as ``unexpected-salt`` before anything
+        else looks at them). Without it, the first authenticated salt starts the stream and
+        a new one replaces it (a reconnect).
+    first_index : int
+        The stream's first frame index: 16-bit frame numbers extend around it.
+    on_frame : callable, optional
+        Called with every frame that completes (on time or late), once, in frame order
+        (a frame completed after it was given up comes when it completes). Frames that
+        never complete are counted, not handed out. An exception from it is logged once
+        and counted (``consumer_errors``); the session carries on.
     """
 
-    def __init__(self, device_key: bytes, config: ReceiverConfig, now: float) -> None:
+    def __init__(
+        self,
+        device_key: bytes,
+        config: ReceiverConfig,
+        now: float,
+        *,
+        salt: bytes | None = None,
+        first_index: int = 0,
+        on_frame: FrameCallback | None = None,
+    ) -> None:
         if config.payload_format != "au":
             raise ValueError(
                 "the receiver reads the access-unit format only (H.264 is for players)"
             )
+        if salt is not None and len(salt) != 8:
+            raise ValueError(f"a session salt is 8 bytes, this one {len(salt)}")
+        if first_index < 0:
+            raise ValueError(f"first_index must be >= 0, got {first_index}")
         self.device_key = device_key
         self.config = config
         self.srtp = SrtpEndpoint(device_key, RECEIVER, config.profile) if config.srtp else None
+        self.expected_salt = salt
+        self.on_frame = on_frame
         self.stream: _Stream | None = None
         self.peer_rtp: Any = None
         self.peer_rtcp: Any = None
         self.bye = False
+        #: Set when a frame completed (the shell may :meth:`poll` at once, not at its timer).
+        self.frame_completed = False
         self.counts: Counter[str] = Counter()
         self.dropped: Counter[str] = Counter()
-        self.latency: list[float] = []
+        #: Frame latency (completion minus capture), seconds: a bounded sample.
+        self.latency = Reservoir()
         self.frames: list[tuple[Frame, str]] = []
         self._pending_rtcp: list[tuple[bytes, Any]] = []
         self._next_report = now + config.report_interval
@@ -420,11 +566,18 @@ class ReceiverSession:
         self._totals: Counter[str] = Counter()
         self._jitter = 0.0
         self._rtt: float | None = None
+        self._origin = first_index
+        if salt is not None:
+            if self.srtp is not None:
+                self.srtp.rekey(salt, 0)  # SRs may come first; feedback needs no RTP first
+            self.stream = self._new_stream(salt)
 
     # --- input -------------------------------------------------------------------------
 
     def on_rtp(self, data: bytes, addr: Any, now: float) -> None:
         """One datagram from the RTP socket."""
+        if self.expected_salt is not None and not self._expected(data):
+            return
         if self.srtp is not None:
             checked = self.srtp.unprotect(data)
             if checked is None:
@@ -463,6 +616,33 @@ class ReceiverSession:
                 self._parity(stream, packet, now)
         except MalformedPacket as exc:
             self.dropped[exc.reason] += 1
+        self._prune(stream)  # bounded state with FEC off too
+
+    def _expected(self, data: bytes) -> bool:
+        """Whether a datagram carries the announced salt (read from the clear header, so a
+        foreign session never touches the SRTP state or the peer address)."""
+        try:
+            _, extensions = peek_header(data)
+            salt, _ = split_key_id(extensions.get(KEY_ID_EXTENSION, b""))
+        except MalformedPacket as exc:
+            self.dropped[exc.reason] += 1
+            return False
+        if salt != self.expected_salt:
+            self.dropped["unexpected-salt"] += 1
+            return False
+        return True
+
+    def _new_stream(self, salt: bytes) -> _Stream:
+        cfg = self.config
+        return _Stream(
+            salt,
+            session_ssrcs(self.device_key, salt),
+            cfg,
+            ReceptionStats(cfg.clock_hz),
+            MediaClock(cfg.clock_hz),
+            JitterBuffer(cfg.deadline, origin=self._origin),
+            NackScheduler(hold=cfg.nack_hold),
+        )
 
     def _stream_for(self, salt: bytes, now: float) -> _Stream:
         stream = self.stream
@@ -471,16 +651,7 @@ class ReceiverSession:
         if stream is not None:  # the robot reconnected with a new session: close the old
             self._close(stream, now)
             self.counts["sessions"] += 1
-        cfg = self.config
-        self.stream = _Stream(
-            salt,
-            session_ssrcs(self.device_key, salt),
-            cfg,
-            ReceptionStats(cfg.clock_hz),
-            MediaClock(cfg.clock_hz),
-            JitterBuffer(cfg.deadline),
-            NackScheduler(hold=cfg.nack_hold),
-        )
+        self.stream = self._new_stream(salt)
         for data, addr in self._pending_rtcp:  # SRs that came before the first key id
             self.on_rtcp(data, addr, now)
         self._pending_rtcp.clear()
@@ -525,11 +696,38 @@ class ReceiverSession:
             self._recover(st, base, now)
 
     def _completed(self, st: _Stream, frame: Frame, now: float) -> None:
+        self.frame_completed = True
         capture = st.clock.capture_time(frame.timestamp)
         if capture is not None:
-            self.latency.append(now - capture)
+            self.latency.add(now - capture)
         for s in range(frame.first_seq, frame.first_seq + frame.count):
             st.packets.pop(s, None)
+
+    def _deliver(self, st: _Stream, frame: Frame, fate: str) -> None:
+        """A frame leaves the jitter buffer: to :attr:`frames` (test runs) and, when it
+        completed, to the ``on_frame`` callback."""
+        if self.config.keep_frames:
+            self.frames.append((frame, fate))
+        if fate == "lost" or frame.completed is None:
+            return
+        self.counts["frames_delivered"] += 1
+        if self.on_frame is None:
+            return
+        received = ReceivedFrame(
+            frame.data,
+            frame.number,
+            frame.key,
+            frame.timestamp,
+            st.clock.capture_time(frame.timestamp),
+            frame.completed,
+            fate == "complete",
+        )
+        try:
+            self.on_frame(received)
+        except Exception:  # the consumer's bug must not stop the session: count, say once
+            self.counts["consumer_errors"] += 1
+            if self.counts["consumer_errors"] == 1:
+                log.exception("frame consumer failed (further failures only counted)")
 
     def _parity(self, st: _Stream, packet: RtpPacket, now: float) -> None:
         parity = fec_code.parse_parity(packet.payload)
@@ -551,7 +749,6 @@ class ReceiverSession:
             raise MalformedPacket("fec-block", "FEC packets of one block disagree on its shape")
         block.parity[parity.index] = parity.symbol
         self._recover(st, base, now)
-        self._prune(st)
 
     def _recover(self, st: _Stream, base: int, now: float) -> None:
         block = st.blocks.get(base)
@@ -578,11 +775,11 @@ class ReceiverSession:
 
     def _prune(self, st: _Stream) -> None:
         horizon = st.highest - 8192
-        if len(st.blocks) > 512:
-            for base in [b for b in st.blocks if b < horizon]:
-                block = st.blocks.pop(base)
-                for r in range(block.k):
-                    st.block_of.pop(base + r, None)
+        while len(st.blocks) > 512:  # the oldest first (seconds past any deadline)
+            base = next(iter(st.blocks))
+            block = st.blocks.pop(base)
+            for r in range(block.k):
+                st.block_of.pop(base + r, None)
         if len(st.seen) > 16384:
             st.seen = {s for s in st.seen if s >= horizon}
             st.repaired = {s for s in st.repaired if s >= horizon}
@@ -621,8 +818,9 @@ class ReceiverSession:
     # --- output ------------------------------------------------------------------------
 
     def poll(self, now: float) -> list[bytes]:
-        """Due feedback (NACK, PLI, RR) for the RTCP socket; moves finished frames to
-        :attr:`frames` (when ``keep_frames``) and counts them."""
+        """Due feedback (NACK, PLI, RR) for the RTCP socket; hands the frames that leave
+        the jitter buffer to ``on_frame`` and counts them."""
+        self.frame_completed = False
         st = self.stream
         if st is None:
             return []
@@ -638,8 +836,7 @@ class ReceiverSession:
                     )
                 )
         for frame, fate in st.jitter.pop(now):
-            if self.config.keep_frames:
-                self.frames.append((frame, fate))
+            self._deliver(st, frame, fate)
             if fate == "lost" and now - self._last_pli > 0.1:
                 self._last_pli = now
                 out.append(rtcp.PictureLossIndication(st.ssrcs.feedback, st.ssrcs.media))
@@ -649,6 +846,19 @@ class ReceiverSession:
             out.append(
                 rtcp.ReceiverReport(st.ssrcs.feedback, [st.reception.report(st.ssrcs.media, now)])
             )
+        return self._feedback(out)
+
+    def key_frame_request(self, now: float) -> list[bytes]:
+        """A PLI now (a physician asked for a key frame), for the RTCP socket; empty
+        before the stream is known or while there is no path to the sender yet."""
+        st = self.stream
+        if st is None:
+            return []
+        self._last_pli = now
+        self.counts["plis_sent"] += 1
+        return self._feedback([rtcp.PictureLossIndication(st.ssrcs.feedback, st.ssrcs.media)])
+
+    def _feedback(self, out: list[rtcp.RtcpPacket]) -> list[bytes]:
         if not out:
             return []
         if self.peer_rtcp is None or (self.srtp is not None and not self.srtp.ready):
@@ -699,33 +909,71 @@ class ReceiverSession:
 
     def _close(self, st: _Stream, now: float) -> None:
         for frame, fate in st.jitter.pop(now, flush=True):
-            if self.config.keep_frames:
-                self.frames.append((frame, fate))
+            self._deliver(st, frame, fate)
+        self._totals.update(self._figures(st))
+        self._jitter = st.reception.jitter
+        self._rtt = st.nack.rtt if self.counts["packets_rtx"] else None
+        following = st.jitter.next_number
+        if following is not None:
+            self._origin = following  # a reconnect carries on from here
+
+    @staticmethod
+    def _figures(st: _Stream) -> Counter[str]:
         js = st.jitter.stats
         expected = st.highest - st.base + 1 if st.base >= 0 else 0
-        self._totals.update(
+        return Counter(
             {
                 "frames_complete": js.complete,
                 "frames_late": js.late,
                 "frames_lost": js.lost,
+                "frames_skipped": js.gaps,
                 "packets_expected": expected,
                 "packets_lost_before_repair": expected - st.originals,
                 "packets_lost_after_repair": expected - st.unique,
             }
         )
 
-    def finish(self, now: float) -> dict[str, Any]:
-        """End of the stream: flush the jitter buffer and return the statistics."""
+    def delivery(self) -> dict[str, int]:
+        """What the ``on_frame`` side saw: frames handed out, frame numbers the sender
+        skipped (gaps at the source, not lost), consumer exceptions."""
+        skipped = self._totals["frames_skipped"]
         if self.stream is not None:
-            self._jitter = self.stream.reception.jitter
-            self._rtt = self.stream.nack.rtt if self.counts["packets_rtx"] else None
+            skipped += self.stream.jitter.stats.gaps
+        return {
+            "frames_delivered": self.counts["frames_delivered"],
+            "frames_skipped": skipped,
+            "consumer_errors": self.counts["consumer_errors"],
+        }
+
+    def finish(self, now: float) -> dict[str, Any]:
+        """End of the stream: flush the jitter buffer (complete frames still held go to
+        ``on_frame``) and return the statistics (:meth:`stats`)."""
+        if self.stream is not None:
             self._close(self.stream, now)
             self.stream = None
-        t = self._totals
-        lat = sorted(self.latency)
+        return self.stats()
+
+    def stats(self) -> dict[str, Any]:
+        """The statistics so far (frames still in the jitter buffer are not yet counted).
+
+        Returns
+        -------
+        dict
+            ``frames_complete``, ``frames_late``, ``frames_lost``,
+            ``packets_lost_before_repair``, ``packets_lost_after_repair``,
+            ``packets_expected`` ..., latencies in ms, ``dropped`` by reason.
+        """
+        t = self._totals.copy()
+        jitter, rtt = self._jitter, self._rtt
+        st = self.stream
+        if st is not None:
+            t.update(self._figures(st))
+            jitter = st.reception.jitter
+            rtt = st.nack.rtt if self.counts["packets_rtx"] else None
 
         def pct(q: float) -> float | None:
-            return round(lat[min(len(lat) - 1, int(q * len(lat)))] * 1000, 2) if lat else None
+            value = self.latency.quantile(q)
+            return None if value is None else round(value * 1000, 2)
 
         c = self.counts
         return {
@@ -744,8 +992,8 @@ class ReceiverSession:
             "late_originals": c["late_originals"],
             "plis_sent": c["plis_sent"],
             "address_changes": c["address_changes"],
-            "jitter_ms": round(self._jitter * 1000 / self.config.clock_hz, 2),
-            "rtt_ms": round(self._rtt * 1000, 1) if self._rtt is not None else None,
+            "jitter_ms": round(jitter * 1000 / self.config.clock_hz, 2),
+            "rtt_ms": round(rtt * 1000, 1) if rtt is not None else None,
             "latency_ms_p50": pct(0.5),
             "latency_ms_p99": pct(0.99),
             "dropped": dict(self.dropped + (self.srtp.dropped if self.srtp else Counter())),

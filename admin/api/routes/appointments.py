@@ -9,10 +9,7 @@ from fastapi import APIRouter, Query
 from sqlalchemy import select
 
 from admin import bookings
-from admin.access import appointment_filter
-from admin.api.deps import AdminDep, AuditDep, DbDep, PrincipalDep
 from admin.api.paging import PageDep, fetch_page
-from admin.problems import problem_responses
 from admin.schemas import (
     AppointmentBooked,
     AppointmentCreate,
@@ -22,6 +19,9 @@ from admin.schemas import (
     Instant,
     Page,
 )
+from shared.api.access import appointment_filter
+from shared.api.deps import AdminDep, AuditDep, DbDep, PrincipalDep
+from shared.api.problems import problem_responses
 from shared.db import Appointment, AppointmentStatus
 from shared.db.audit import AuditAction
 from shared.errors import NotFoundError

@@ -7,10 +7,10 @@ import uuid
 from fastapi import APIRouter
 from sqlalchemy import select
 
-from admin.api.deps import AdminDep, AuditDep, DbDep
 from admin.api.paging import PageDep, fetch_page
-from admin.problems import problem_responses
 from admin.schemas import AuditEventPublic, Page
+from shared.api.deps import AdminDep, AuditDep, DbDep
+from shared.api.problems import problem_responses
 from shared.db import AuditEvent
 from shared.db.audit import AuditAction
 

@@ -8,17 +8,10 @@ from fastapi import APIRouter, Form
 from sqlalchemy import select
 
 from admin import signin
-from admin.api.deps import (
-    ROBOT_ROLE,
-    AnonymousAuditDep,
-    AuditDep,
-    CtxDep,
-    DbDep,
-    Principal,
-    PrincipalDep,
-)
-from admin.problems import problem_responses
+from admin.api.deps import CtxDep
 from admin.schemas import Me, RefreshRequest, TokenPair
+from shared.api.deps import ROBOT_ROLE, AnonymousAuditDep, AuditDep, DbDep, Principal, PrincipalDep
+from shared.api.problems import problem_responses
 from shared.db import Robot, SubjectKind, User, utcnow
 from shared.db.audit import AuditAction, AuditOutcome
 from shared.errors import AuthenticationError

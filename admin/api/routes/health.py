@@ -6,7 +6,7 @@ from fastapi import APIRouter
 from pydantic import BaseModel
 from sqlalchemy import text
 
-from admin.api.deps import DbDep
+from shared.api.deps import DbDep
 
 router = APIRouter(tags=["health"])
 

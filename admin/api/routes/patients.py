@@ -10,10 +10,8 @@ from fastapi import APIRouter, Query
 from sqlalchemy import delete, or_, select
 from sqlalchemy.exc import IntegrityError
 
-from admin.access import check_patient, patient_filter, sees_comments, visit_filter
-from admin.api.deps import AdminDep, AuditDep, CtxDep, DbDep, PrincipalDep, StaffDep, require
+from admin.api.deps import CtxDep
 from admin.api.paging import PageDep, fetch_page
-from admin.problems import problem_responses
 from admin.schemas import (
     BreakGlassPublic,
     BreakGlassRequest,
@@ -26,6 +24,9 @@ from admin.schemas import (
     VisitPublic,
 )
 from admin.visits import visit_public
+from shared.api.access import check_patient, patient_filter, sees_comments, visit_filter
+from shared.api.deps import AdminDep, AuditDep, DbDep, PrincipalDep, StaffDep, require
+from shared.api.problems import problem_responses
 from shared.db import BreakGlassGrant, CareTeamMember, Encounter, Patient, Role, User, utcnow
 from shared.db.audit import AuditAction
 from shared.errors import ConflictError, NotFoundError, RuleViolation

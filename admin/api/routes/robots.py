@@ -11,10 +11,8 @@ from sqlalchemy import or_, select
 from sqlalchemy.exc import IntegrityError
 
 from admin import signin
-from admin.access import appointment_filter
-from admin.api.deps import AdminDep, AuditDep, CtxDep, DbDep, PrincipalDep
+from admin.api.deps import CtxDep
 from admin.api.paging import PageDep, fetch_page
-from admin.problems import problem_responses
 from admin.schemas import (
     AppointmentPublic,
     Instant,
@@ -24,6 +22,9 @@ from admin.schemas import (
     RobotPublic,
     RobotUpdate,
 )
+from shared.api.access import appointment_filter
+from shared.api.deps import AdminDep, AuditDep, DbDep, PrincipalDep
+from shared.api.problems import problem_responses
 from shared.db import Appointment, AppointmentStatus, Robot, RobotStatus, utcnow
 from shared.db.audit import AuditAction
 from shared.errors import AccessDenied, ConflictError, NotFoundError

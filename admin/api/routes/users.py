@@ -10,10 +10,11 @@ from sqlalchemy import or_, select
 from sqlalchemy.exc import IntegrityError
 
 from admin import signin
-from admin.api.deps import AdminDep, AuditDep, CtxDep, DbDep
+from admin.api.deps import CtxDep
 from admin.api.paging import PageDep, fetch_page
-from admin.problems import problem_responses
 from admin.schemas import Page, UserCreate, UserPublic, UserUpdate
+from shared.api.deps import AdminDep, AuditDep, DbDep
+from shared.api.problems import problem_responses
 from shared.db import Role, User
 from shared.db.audit import AuditAction
 from shared.errors import ConflictError, NotFoundError, RuleViolation

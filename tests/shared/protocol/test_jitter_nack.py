@@ -62,3 +62,64 @@ def test_nack_waits_for_fec_then_retries_until_the_deadline() -> None:
     n.add(9, 0.1, deadline=0.15)
     n.due(0.2, lambda r: r)
     assert n.given_up == 1
+
+
+def _push_frame(jb: JitterBuffer, number: int, seq: int, now: float, au: bytes = b"x" * 40) -> int:
+    """Push every fragment of frame ``number`` (16 bits on the wire) from sequence ``seq``;
+    returns the next sequence number."""
+    for part in _frags(number & 0xFFFF, au):
+        jb.push(part, seq, number, now)
+        seq += 1
+    return seq
+
+
+def test_frame_numbers_extend_around_the_origin() -> None:
+    jb = JitterBuffer(origin=70_000)
+    seq = _push_frame(jb, 70_000, 100, 0.0)
+    seq = _push_frame(jb, 70_001, seq, 0.01)
+    assert [(f.number, fate) for f, fate in jb.pop(0.02)] == [
+        (70_000, "complete"),
+        (70_001, "complete"),
+    ]
+    # the first number nearest the origin, never negative; an old fragment stays old
+    jb = JitterBuffer()
+    seq = _push_frame(jb, 65_535, 100, 0.0)
+    assert [f.number for f, _ in jb.pop(0.01)] == [65_535]
+    jb = JitterBuffer()
+    _push_frame(jb, 0, 100, 0.0)
+    jb.push(_frags(0xFFFF, b"y" * 20)[0], 90, 0, 0.01)  # a straggler from before frame 0
+    assert jb.stats.duplicates == 1 and [f.number for f, _ in jb.pop(0.02)] == [0]
+
+
+def test_skipped_frame_numbers_are_a_gap_not_a_loss() -> None:
+    """Frames 0 and 3 adjacent in sequence space: 1 and 2 were never sent. Frame 6 starts
+    after a missing sequence number: 4 and 5 may be lost, so they wait for the deadline,
+    and count once each."""
+    jb = JitterBuffer(deadline=0.1)
+    seq = _push_frame(jb, 0, 10, 0.0)
+    seq = _push_frame(jb, 3, seq, 0.01)
+    out = jb.pop(0.02)
+    assert [(f.number, fate) for f, fate in out] == [(0, "complete"), (3, "complete")]
+    assert jb.stats.gaps == 2 and jb.stats.lost == 0
+    _push_frame(jb, 6, seq + 1, 0.03)
+    assert jb.pop(0.05) == []
+    out = jb.pop(0.2)  # frame 6's deadline passed
+    assert [(f.number, fate) for f, fate in out] == [(4, "lost"), (5, "lost"), (6, "complete")]
+    assert jb.pop(0.3) == []
+    assert (jb.stats.lost, jb.stats.complete, jb.stats.gaps) == (2, 3, 2)
+
+
+def test_a_frame_completed_after_its_deadline_leaves_once_as_late() -> None:
+    jb = JitterBuffer(deadline=0.1)
+    f0, f1 = _frags(0, b"a" * 40), _frags(1, b"b" * 40)
+    for i, part in enumerate(f0[:-1]):
+        jb.push(part, i, 0, 0.0)
+    base = len(f0)
+    for i, part in enumerate(f1):
+        jb.push(part, base + i, 1, 0.01)
+    assert [(f.number, fate) for f, fate in jb.pop(0.2)] == [(0, "lost"), (1, "complete")]
+    jb.push(f0[-1], len(f0) - 1, 0, 0.25)  # the retransmission arrives after all
+    out = jb.pop(0.26)
+    assert [(f.number, fate) for f, fate in out] == [(0, "late")]
+    assert out[0][0].data == b"a" * 40 and jb.pop(0.3) == []
+    assert (jb.stats.complete, jb.stats.late, jb.stats.lost) == (1, 1, 0)

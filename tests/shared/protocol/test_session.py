@@ -3,6 +3,7 @@ hostile packets dropped and counted, the stream carrying on through roaming and 
 
 from __future__ import annotations
 
+import logging
 import os
 import random
 
@@ -10,7 +11,14 @@ import pytest
 
 from shared.net.netem import LinkProfile, bursty
 from shared.protocol.rtp import RtpPacket
-from shared.protocol.session import ReceiverConfig, ReceiverSession, SenderConfig, SenderSession
+from shared.protocol.session import (
+    ReceivedFrame,
+    ReceiverConfig,
+    ReceiverSession,
+    Reservoir,
+    SenderConfig,
+    SenderSession,
+)
 from shared.protocol.srtp import KEY_ID_EXTENSION, SENDER, SrtpEndpoint
 from shared.protocol.stats import ntp_from_unix
 from shared.protocol.sync import MediaClock, playout_offsets
@@ -151,3 +159,71 @@ def test_lip_sync_maps_every_stream_to_capture_time() -> None:
         assert abs((clock.capture_time(ts) or 0) - capture) < 0.0005
     offsets = playout_offsets({"cam1": -0.05, "cam2": -0.02, "audio": -0.01})
     assert offsets == pytest.approx({"cam1": 0.0, "cam2": 0.03, "audio": 0.04})
+
+
+def test_caller_indices_capture_times_and_the_announced_salt() -> None:
+    """The sender numbers frames with the caller's index (mod 2^16) and stamps its capture
+    time; the receiver of an announced salt extends the numbers around ``first_index``,
+    maps capture times through the SR, and drops another session of the same robot before
+    it touches anything."""
+    now = 1.8e9
+    salt = os.urandom(8)
+    got: list[ReceivedFrame] = []
+    tx = SenderSession(KEY, SenderConfig(), now, salt=salt)
+    rx = ReceiverSession(
+        KEY, ReceiverConfig(), now, salt=salt, first_index=70_000, on_frame=got.append
+    )
+    stale = SenderSession(KEY, SenderConfig(), now)  # the same robot, another session
+    rx.on_rtcp(tx.report(now), ("10.0.0.5", 5001), now)  # used at once: the salt is known
+    assert rx.peer_rtcp == ("10.0.0.5", 5001)
+    indices, captured, strays = [70_000, 70_001, 70_003, 70_004, 70_010], [], 0
+    for index in indices:
+        captured.append(now - 0.01)
+        for d in tx.send_frame(b"%d" % index * 500, index == 70_000, now, index, now - 0.01):
+            rx.on_rtp(d, ("10.0.0.5", 5000), now)
+        for d in stale.send_frame(b"stale" * 100, True, now):
+            rx.on_rtp(d, ("192.0.2.9", 7000), now)
+            strays += 1
+        rx.poll(now)
+        now += 0.033
+    assert [f.index for f in got] == indices
+    assert [f.data for f in got] == [b"%d" % i * 500 for i in indices]
+    assert got[0].key and not any(f.key for f in got[1:]) and all(f.on_time for f in got)
+    for frame, when in zip(got, captured, strict=True):
+        assert frame.capture_time is not None and abs(frame.capture_time - when) < 1e-4
+    assert rx.peer_rtp == ("10.0.0.5", 5000) and rx.counts["address_changes"] == 0
+    stats = rx.finish(now)
+    assert stats["dropped"] == {"unexpected-salt": strays}
+    assert stats["frames_complete"] == 5 and stats["frames_lost"] == 0
+    assert rx.delivery() == {"frames_delivered": 5, "frames_skipped": 6, "consumer_errors": 0}
+
+
+def test_a_failing_consumer_is_counted_once_logged_and_ignored(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    now = 1.8e9
+
+    def broken(frame: ReceivedFrame) -> None:
+        raise RuntimeError("queue full")
+
+    tx = SenderSession(KEY, SenderConfig(), now)
+    rx = ReceiverSession(KEY, ReceiverConfig(), now, on_frame=broken)
+    caplog.set_level(logging.ERROR)
+    for i in range(5):
+        for d in tx.send_frame(b"f%d" % i * 300, i == 0, now):
+            rx.on_rtp(d, ("10.0.0.5", 5000), now)
+        rx.poll(now)
+        now += 0.033
+    stats = rx.finish(now)
+    assert stats["frames_complete"] == 5 and rx.delivery()["consumer_errors"] == 5
+    assert len([r for r in caplog.records if "consumer failed" in r.getMessage()]) == 1
+
+
+def test_the_latency_sample_is_bounded() -> None:
+    sample = Reservoir(size=100, seed=1)
+    for i in range(10_000):
+        sample.add(i / 10_000)
+    assert len(sample) == 100 and sample.seen == 10_000
+    median = sample.quantile(0.5)
+    assert median is not None and 0.35 < median < 0.65
+    assert Reservoir().quantile(0.5) is None

@@ -23,7 +23,7 @@ from sqlalchemy import ColumnElement, exists, or_, select, true
 from sqlalchemy.ext.asyncio import AsyncSession
 from sqlalchemy.orm import InstrumentedAttribute
 
-from admin.api.deps import AuditRecorder, Principal
+from shared.api.deps import ROBOT_ROLE, AuditRecorder, Principal
 from shared.db import Appointment, BreakGlassGrant, CareTeamMember, Encounter, Patient, Role, utcnow
 from shared.db.audit import AuditAction, AuditOutcome
 from shared.errors import AccessDenied
@@ -34,7 +34,17 @@ PatientRef = ColumnElement[uuid.UUID] | InstrumentedAttribute[uuid.UUID] | uuid.
 
 @dataclass(frozen=True)
 class PatientGrant:
-    """Why access to one patient is allowed."""
+    """Why access to one patient is allowed.
+
+    Attributes
+    ----------
+    patient_id : uuid.UUID
+        The patient.
+    break_glass : bool
+        Allowed only by a live emergency grant (the access is flagged in the audit trail).
+    reason : str or None
+        The grant's stated reason.
+    """
 
     patient_id: uuid.UUID
     break_glass: bool = False
@@ -42,12 +52,14 @@ class PatientGrant:
 
 
 def in_care_team(user_id: uuid.UUID, patient: PatientRef) -> ColumnElement[bool]:
+    """Whether physician ``user_id`` is on the care team of ``patient`` (an SQL condition)."""
     return exists().where(
         CareTeamMember.patient_id == patient, CareTeamMember.practitioner_id == user_id
     )
 
 
 def escorted_by(nurse_id: uuid.UUID, patient: PatientRef) -> ColumnElement[bool]:
+    """Whether nurse ``nurse_id`` escorts an appointment or a visit of ``patient`` (SQL)."""
     return or_(
         exists().where(Appointment.patient_id == patient, Appointment.nurse_id == nurse_id),
         exists().where(Encounter.patient_id == patient, Encounter.nurse_id == nurse_id),
@@ -66,6 +78,7 @@ def patient_filter(p: Principal) -> ColumnElement[bool]:
 
 
 def appointment_filter(p: Principal) -> ColumnElement[bool]:
+    """Rows of :class:`Appointment` the principal may list (a robot: its own agenda)."""
     if p.role == Role.admin:
         return true()
     if p.role == Role.physician:
@@ -75,12 +88,13 @@ def appointment_filter(p: Principal) -> ColumnElement[bool]:
         )
     if p.role == Role.nurse:
         return Appointment.nurse_id == p.id
-    if p.role == "robot":
+    if p.role == ROBOT_ROLE:
         return Appointment.robot_id == p.id
     return Appointment.id.is_(None)
 
 
 def visit_filter(p: Principal) -> ColumnElement[bool]:
+    """Rows of :class:`Encounter` (visits) the principal may list."""
     if p.role == Role.admin:
         return true()
     if p.role == Role.physician:
@@ -101,6 +115,7 @@ def sees_comments(p: Principal) -> bool:
 async def live_break_glass(
     db: AsyncSession, user_id: uuid.UUID, patient_id: uuid.UUID
 ) -> BreakGlassGrant | None:
+    """The unexpired emergency grant of ``user_id`` on ``patient_id`` lasting longest, if any."""
     row = await db.execute(
         select(BreakGlassGrant)
         .where(
@@ -125,6 +140,21 @@ async def audit_denial(
     """Record a refused access: the request's staged work is dropped, the denial committed.
 
     (One transaction, not a side one: on SQLite a second writer would wait for this one.)
+
+    Parameters
+    ----------
+    db : AsyncSession
+        The request's session; rolled back, then the denial committed on it.
+    audit : AuditRecorder
+        The request's recorder.
+    action : AuditAction
+        What was attempted.
+    entity_type : str
+        The kind of record.
+    entity_id : object
+        The record's id.
+    patient_id : uuid.UUID or None
+        The patient whose data it is.
     """
     await db.rollback()
     await audit.record(
@@ -141,7 +171,33 @@ async def check_patient(
     action: AuditAction = AuditAction.read,
     entity_type: str = "Patient",
 ) -> PatientGrant:
-    """Allow ``p`` to reach ``patient_id``'s data or raise :class:`AccessDenied` (audited)."""
+    """Allow ``p`` to reach ``patient_id``'s data or raise :class:`AccessDenied` (audited).
+
+    Parameters
+    ----------
+    db : AsyncSession
+        The request's session.
+    audit : AuditRecorder
+        The request's recorder (a denial is recorded and committed).
+    p : Principal
+        The caller.
+    patient_id : uuid.UUID
+        The patient.
+    action : AuditAction, optional
+        What is attempted (recorded on denial).
+    entity_type : str, optional
+        The kind of record reached (recorded on denial).
+
+    Returns
+    -------
+    PatientGrant
+        Why it is allowed (care team, escort, admin, or a break-glass grant).
+
+    Raises
+    ------
+    AccessDenied
+        Neither the role, the care team, an escort, nor a live grant allows it.
+    """
     if p.role == Role.admin:
         return PatientGrant(patient_id)
     allowed = False

@@ -1,8 +1,10 @@
-"""RFC 9457 problem details for every error the admin API answers.
+"""RFC 9457 problem details for every error the HTTP services answer.
 
 Each error is ``application/problem+json`` with ``type``, ``title``, ``status``, ``detail`` and,
 where useful, extra members: ``errors`` (validation: one entry per field, naming it),
-``conflicting_appointment_id`` (booking conflicts), ``error`` (OAuth2 error code).
+``conflicting_appointment_id`` (booking conflicts), ``error`` (OAuth2 error code). The
+``type`` is ``urn:telemed:problem:<slug>``, the slug of the :class:`~shared.errors.TelemedError`
+or of the HTTP status; a service installs the handlers with :func:`install_problem_handlers`.
 """
 
 from __future__ import annotations
@@ -23,7 +25,9 @@ from shared.errors import AuthenticationError, TelemedError
 
 logger = logging.getLogger(__name__)
 
+#: The media type of every error body.
 PROBLEM_MEDIA_TYPE = "application/problem+json"
+#: Every problem ``type`` URI starts with this.
 TYPE_PREFIX = "urn:telemed:problem:"
 
 _HTTP_SLUGS = {
@@ -42,13 +46,25 @@ _HTTP_SLUGS = {
 
 
 class FieldError(BaseModel):
+    """One invalid input of a validation problem.
+
+    Attributes
+    ----------
+    field : str
+        Where the value was, dotted (``body.starts_at``, ``query.limit``).
+    message : str
+        What is wrong with it.
+    type : str
+        The validator's error type (``missing``, ``string_too_long`` ...).
+    """
+
     field: str
     message: str
     type: str
 
 
 class Problem(BaseModel):
-    """The problem details object (RFC 9457 section 3)."""
+    """The problem details object (RFC 9457 section 3); extra members are allowed."""
 
     model_config = ConfigDict(extra="allow")
 
@@ -69,6 +85,30 @@ def problem_response(
     headers: dict[str, str] | None = None,
     **extra: Any,
 ) -> JSONResponse:
+    """A problem JSON response.
+
+    Parameters
+    ----------
+    status : int
+        HTTP status code.
+    title : str
+        Short summary of the problem type.
+    detail : str or None
+        What went wrong with this request.
+    slug : str
+        Last part of the problem ``type`` URI (after :data:`TYPE_PREFIX`).
+    request : Request, optional
+        The request; its path becomes ``instance``.
+    headers : dict of str to str, optional
+        Extra response headers (``WWW-Authenticate``, ``Allow``).
+    **extra : Any
+        Extension members; those that are ``None`` are left out.
+
+    Returns
+    -------
+    JSONResponse
+        ``application/problem+json`` with ``status``.
+    """
     body: dict[str, Any] = {
         "type": TYPE_PREFIX + slug,
         "title": title,
@@ -163,7 +203,14 @@ def _unexpected(request: Request, exc: Exception) -> JSONResponse:
 
 
 def install_problem_handlers(app: FastAPI) -> None:
-    """Route every error through problem JSON."""
+    """Route every error of ``app`` through problem JSON.
+
+    Parameters
+    ----------
+    app : FastAPI
+        The service; handlers are added for :class:`~shared.errors.TelemedError`, HTTP
+        errors, request validation, database refusals and, last, any exception (500).
+    """
     app.add_exception_handler(TelemedError, _telemed_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
@@ -173,7 +220,18 @@ def install_problem_handlers(app: FastAPI) -> None:
 
 
 def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
-    """OpenAPI ``responses`` entries documenting problem JSON for ``statuses``."""
+    """OpenAPI ``responses`` entries documenting problem JSON for ``statuses``.
+
+    Parameters
+    ----------
+    *statuses : int
+        HTTP status codes.
+
+    Returns
+    -------
+    dict
+        ``{status: {"description": ..., "content": {problem media type: Problem schema}}}``.
+    """
     return {
         status: {
             "description": _HTTP_SLUGS.get(status, "error").replace("-", " "),

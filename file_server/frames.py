@@ -1,0 +1,358 @@
+"""One stored frame of a visit, back from the blob store: its unit, its pixels, its ROI.
+
+A segment object holds the concatenation of its access units (sealed with
+``object_id = str(segment.id)`` and ``visit_id = str(segment.encounter_id)``); a
+:class:`~shared.db.MediaFrame` row names one unit's byte range in that plaintext and the
+SHA-256 of the unit as the robot's encoder produced it. Every unit read is checked against
+that digest (and the whole plaintext against the segment's), so damaged bytes raise
+:class:`~file_server.storage.base.IntegrityError` and are never decoded or returned.
+
+The units of a camera stream are in coding order (= index order: the robot codes without B
+pictures), so decoding frame ``K`` takes the units from the latest key unit at or before
+``K`` up to ``K``. Decoding runs in a worker thread.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import struct
+import uuid
+from collections import OrderedDict
+from dataclasses import dataclass
+from datetime import datetime
+from fractions import Fraction
+from io import BytesIO
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from sqlalchemy import select
+from sqlalchemy.ext.asyncio import AsyncSession
+
+from file_server.storage.base import BlobMissing, BlobStore, IntegrityError
+from file_server.storage.sealing import open_object
+from shared.codec.composite import CompositeDecoder, planes_image
+from shared.codec.lossless import CodecError
+from shared.codec.lossy import MissingReference, Planes
+from shared.db import MediaFrame, MediaSegment
+from shared.errors import NotFoundError, TelemedError
+from shared.vision.y4m import Y4MHeader, write_frame, write_header
+
+#: The camera streams of a visit.
+CAMERA_STREAMS = ("camera-1", "camera-2", "camera-3", "camera-4")
+#: Most units decoded for one frame (a key unit at least every GOP; a guard, not a limit
+#: any real stream reaches).
+MAX_DECODE_UNITS = 4096
+_FRAME_NUMBER = struct.Struct(">I")  # the composite header's frame number, at byte 4
+
+
+class FrameNotDecodable(TelemedError):
+    """A stored frame cannot be decoded: a unit it depends on is missing or not a picture."""
+
+    status = 409
+    title = "Frame not decodable"
+    slug = "not-decodable"
+
+
+@dataclass(frozen=True)
+class DecodedFrame:
+    """One decoded picture of a camera stream.
+
+    Attributes
+    ----------
+    planes : list of ndarray
+        The 4:2:0 planes (Y, U, V), uint8.
+    mask : ndarray of bool
+        Luma-sized: True where the ROI was coded exactly (all False for a lossy-only frame).
+    exact : bool
+        Whether any sample was coded exactly.
+    captured_at : datetime
+        Capture time (server clock, UTC).
+    key_index : int
+        Index of the key unit decoding started from.
+    """
+
+    planes: Planes
+    mask: NDArray[np.bool_]
+    exact: bool
+    captured_at: datetime
+    key_index: int
+
+
+async def _frame_row(db: AsyncSession, visit_id: uuid.UUID, stream: str, index: int) -> MediaFrame:
+    row = await db.scalar(
+        select(MediaFrame).where(
+            MediaFrame.encounter_id == visit_id,
+            MediaFrame.stream == stream,
+            MediaFrame.frame_index == index,
+        )
+    )
+    if row is None:
+        raise NotFoundError(f"the visit holds no frame {index} of {stream}")
+    return row
+
+
+async def _segment_plaintext(
+    db: AsyncSession, store: BlobStore, kek: bytes, segment_id: uuid.UUID
+) -> bytes:
+    """The opened, checked plaintext of one segment object.
+
+    Raises
+    ------
+    IntegrityError
+        The row or the object is missing, the object fails authentication, or its plaintext
+        is not the one the segment's row names.
+    """
+    seg = await db.get(MediaSegment, segment_id)
+    if seg is None:
+        raise IntegrityError(f"segment {segment_id} is indexed but has no record")
+    try:
+        sealed = await store.get(seg.storage_key)
+    except BlobMissing as exc:
+        raise IntegrityError(f"the object of segment {seg.id} is missing from storage") from exc
+    try:
+        plaintext = await asyncio.to_thread(
+            open_object, kek, str(seg.id), str(seg.encounter_id), sealed
+        )
+    except IntegrityError as exc:
+        raise IntegrityError(f"the object of segment {seg.id} is damaged: {exc}") from exc
+    if len(plaintext) != seg.size_bytes or hashlib.sha256(plaintext).hexdigest() != seg.sha256:
+        raise IntegrityError(f"segment {seg.id} does not match its recorded size and SHA-256")
+    return plaintext
+
+
+def _slice_unit(plaintext: bytes, row: MediaFrame) -> bytes:
+    end = row.byte_offset + row.size_bytes
+    if row.byte_offset < 0 or end > len(plaintext):
+        raise IntegrityError(
+            f"frame {row.frame_index} of {row.stream} lies outside its segment's bytes"
+        )
+    unit = plaintext[row.byte_offset : end]
+    if hashlib.sha256(unit).hexdigest() != row.sha256:
+        raise IntegrityError(
+            f"frame {row.frame_index} of {row.stream} does not match its recorded SHA-256"
+        )
+    return unit
+
+
+async def _load_units(
+    db: AsyncSession, store: BlobStore, kek: bytes, rows: list[MediaFrame]
+) -> list[bytes]:
+    """The checked units of ``rows``, each segment object read and opened once."""
+    plaintexts: dict[uuid.UUID, bytes] = {}
+    units = []
+    for row in rows:
+        if row.segment_id not in plaintexts:
+            plaintexts[row.segment_id] = await _segment_plaintext(db, store, kek, row.segment_id)
+        units.append(_slice_unit(plaintexts[row.segment_id], row))
+    return units
+
+
+async def load_unit(
+    db: AsyncSession,
+    store: BlobStore,
+    kek: bytes,
+    visit_id: uuid.UUID,
+    stream: str,
+    index: int,
+) -> tuple[MediaFrame, bytes]:
+    """One stored access unit, exactly as the robot's encoder produced it.
+
+    Parameters
+    ----------
+    db : AsyncSession
+        A database session.
+    store : BlobStore
+        The blob store holding the segment objects.
+    kek : bytes
+        The key-encryption key (``keys/kek.key``).
+    visit_id : uuid.UUID
+        The visit (encounter id).
+    stream : str
+        ``camera-1`` .. ``camera-4``, ``audio`` or ``sensors``.
+    index : int
+        The unit's source frame index (the manifest's ``index``).
+
+    Returns
+    -------
+    tuple of (MediaFrame, bytes)
+        The frame's index row and the unit's bytes (their SHA-256 checked).
+
+    Raises
+    ------
+    NotFoundError
+        The visit holds no such unit.
+    IntegrityError
+        The object is missing or damaged, or the unit's digest does not match.
+    """
+    row = await _frame_row(db, visit_id, stream, index)
+    (unit,) = await _load_units(db, store, kek, [row])
+    return row, unit
+
+
+def _frame_number(unit: bytes) -> int:
+    if len(unit) < 8:
+        raise FrameNotDecodable("a stored unit is too short to be a composite picture")
+    return int(_FRAME_NUMBER.unpack_from(unit, 4)[0])
+
+
+def _decode_run(units: list[bytes]) -> tuple[Planes, NDArray[np.bool_] | None]:
+    """Decode ``units`` (a key unit first) in order; the last picture and its mask."""
+    numbers = [_frame_number(u) for u in units]
+    for a, b in zip(numbers, numbers[1:], strict=False):
+        if b != a + 1:
+            raise FrameNotDecodable(
+                "a unit between the key unit and this frame was never stored "
+                f"(coded picture {a + 1} is missing)"
+            )
+    decoder = CompositeDecoder()
+    picture = None
+    for unit in units:
+        picture = decoder.decode(unit)
+    assert picture is not None
+    return picture.planes, picture.mask
+
+
+async def decode_frame(
+    db: AsyncSession,
+    store: BlobStore,
+    kek: bytes,
+    visit_id: uuid.UUID,
+    stream: str,
+    index: int,
+) -> DecodedFrame:
+    """Decode frame ``index`` of a camera stream from the latest key unit at or before it.
+
+    Parameters
+    ----------
+    db, store, kek, visit_id, stream, index
+        As for :func:`load_unit`.
+
+    Returns
+    -------
+    DecodedFrame
+        The planes, the exact-ROI mask and when the frame was captured.
+
+    Raises
+    ------
+    NotFoundError
+        The visit holds no such frame.
+    FrameNotDecodable
+        No key unit precedes it, a unit it depends on is missing, or the units are not
+        composite pictures.
+    IntegrityError
+        A unit's object is missing or damaged (nothing is decoded from damaged bytes).
+    """
+    target = await _frame_row(db, visit_id, stream, index)
+    same_stream = (MediaFrame.encounter_id == visit_id, MediaFrame.stream == stream)
+    key_index = await db.scalar(
+        select(MediaFrame.frame_index)
+        .where(*same_stream, MediaFrame.is_keyframe, MediaFrame.frame_index <= index)
+        .order_by(MediaFrame.frame_index.desc())
+        .limit(1)
+    )
+    if key_index is None:
+        raise FrameNotDecodable(f"no key unit of {stream} at or before frame {index}")
+    rows = list(
+        (
+            await db.scalars(
+                select(MediaFrame)
+                .where(
+                    *same_stream,
+                    MediaFrame.frame_index >= key_index,
+                    MediaFrame.frame_index <= index,
+                )
+                .order_by(MediaFrame.frame_index)
+                .limit(MAX_DECODE_UNITS + 1)
+            )
+        ).all()
+    )
+    if len(rows) > MAX_DECODE_UNITS:
+        raise FrameNotDecodable(f"frame {index} is more than {MAX_DECODE_UNITS} units past a key")
+    units = await _load_units(db, store, kek, rows)
+    try:
+        planes, mask = await asyncio.to_thread(_decode_run, units)
+    except MissingReference as exc:
+        raise FrameNotDecodable(f"frame {index} of {stream} cannot be decoded: {exc}") from exc
+    except CodecError as exc:  # digests matched, so this is not damage in storage
+        raise FrameNotDecodable(f"frame {index} of {stream} is not a picture: {exc}") from exc
+    h, w = planes[0].shape
+    if mask is None:
+        mask = np.zeros((h, w), np.bool_)
+    return DecodedFrame(planes, mask, bool(mask.any()), target.captured_at, int(key_index))
+
+
+class FrameCache:
+    """The last few decoded frames, in memory only (a frame and its mask are asked for one
+    after the other; decoding from the key unit is the costly part).
+
+    Entries are decoded from checked units and stored media never changes once indexed, so
+    an entry stays right; callers check access before every lookup.
+
+    Parameters
+    ----------
+    capacity : int, optional
+        Frames kept (least recently used dropped first).
+    """
+
+    def __init__(self, capacity: int = 8) -> None:
+        self.capacity = capacity
+        self._items: OrderedDict[tuple[uuid.UUID, str, int], DecodedFrame] = OrderedDict()
+
+    def get(self, visit_id: uuid.UUID, stream: str, index: int) -> DecodedFrame | None:
+        """The cached frame, or ``None``."""
+        key = (visit_id, stream, index)
+        frame = self._items.get(key)
+        if frame is not None:
+            self._items.move_to_end(key)
+        return frame
+
+    def put(self, visit_id: uuid.UUID, stream: str, index: int, frame: DecodedFrame) -> None:
+        """Keep ``frame``, dropping the least recently used beyond the capacity."""
+        self._items[(visit_id, stream, index)] = frame
+        self._items.move_to_end((visit_id, stream, index))
+        while len(self._items) > self.capacity:
+            self._items.popitem(last=False)
+
+
+def to_y4m(planes: Planes, fps: float = 30.0) -> bytes:
+    """One-frame YUV4MPEG2 of 4:2:0 ``planes`` (``C420jpeg``, as :mod:`shared.vision.y4m`).
+
+    Parameters
+    ----------
+    planes : list of ndarray
+        Y, U, V (uint8; chroma half the luma size each way).
+    fps : float, optional
+        The stream's frame rate, written as a ratio.
+
+    Returns
+    -------
+    bytes
+        Header line, ``FRAME`` line and the planes, exactly.
+    """
+    h, w = planes[0].shape
+    rate = Fraction(fps if fps > 0 else 30.0).limit_denominator(1001)
+    header = Y4MHeader(w, h, (rate.numerator, rate.denominator), "p", (1, 1), "420jpeg")
+    out = BytesIO()
+    write_header(out, header)
+    write_frame(out, header, [np.asarray(p, np.uint8) for p in planes])
+    return out.getvalue()
+
+
+def _png(image: NDArray[np.uint8]) -> bytes:
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:  # pragma: no cover - OpenCV encodes any uint8 image as PNG
+        raise ValueError("PNG encoding failed")
+    return bytes(buf.tobytes())
+
+
+def to_png(planes: Planes) -> bytes:
+    """The picture as an RGB PNG (BT.601, as :func:`shared.codec.composite.planes_image`)."""
+    rgb = planes_image(planes, rgb=True)
+    return _png(np.ascontiguousarray(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)))
+
+
+def mask_png(mask: NDArray[np.bool_]) -> bytes:
+    """The exact-ROI mask as an 8-bit gray PNG: 255 inside the ROI, 0 elsewhere."""
+    return _png(np.where(mask, 255, 0).astype(np.uint8))

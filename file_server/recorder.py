@@ -1,0 +1,352 @@
+"""Units of a visit's streams, sealed into short segments that never lose an acknowledged unit.
+
+A stream's units wait in memory (bounded) until the stream has ``segment_frames`` of them or
+the oldest is ``segment_seconds`` old; then the :class:`Recorder`'s one flusher seals each due
+stream's units into one object (:mod:`file_server.storage.sealing`), puts the objects
+(atomic and durable), and commits their ``media_segment`` / ``media_frame`` rows in one
+transaction. Only then are the units acknowledged. A crash between the put and the commit
+leaves an object no row names (swept at start-up); it never leaves a row without its object.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import logging
+import time
+import uuid
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+
+from sqlalchemy import insert, select
+from sqlalchemy.exc import IntegrityError as DbIntegrityError
+from sqlalchemy.ext.asyncio import AsyncSession, async_sessionmaker
+
+from file_server.storage.base import BlobStore, StorageFull
+from file_server.storage.sealing import seal_object
+from shared.db import MediaFrame, MediaKind, MediaSegment
+
+log = logging.getLogger(__name__)
+
+#: Called with (visit id, stream, stored indices) once units are durable.
+OnStored = Callable[[uuid.UUID, str, list[int]], Awaitable[None]]
+#: Called with (visit id, reason) when units could not be stored (e.g. the volume is full).
+OnRefused = Callable[[uuid.UUID, str], Awaitable[None]]
+
+
+@dataclass(slots=True)
+class Unit:
+    """One access unit of a stream, as the robot's encoder produced it."""
+
+    index: int
+    data: bytes
+    key: bool
+    captured_at: datetime
+    rtp_timestamp: int | None
+    live: bool
+    sha256: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.sha256:
+            self.sha256 = hashlib.sha256(self.data).hexdigest()
+
+
+@dataclass(slots=True)
+class StreamBuffer:
+    """The units of one stream waiting to be sealed, and what the stream already holds."""
+
+    visit_id: uuid.UUID
+    stream: str
+    kind: MediaKind
+    codec: str
+    stored: dict[int, str] = field(default_factory=dict)  # index -> sha256
+    pending: dict[int, Unit] = field(default_factory=dict)
+    pending_bytes: int = 0
+    oldest: float | None = None
+    next_sequence: int = 0
+    waiters: list[asyncio.Future[None]] = field(default_factory=list)
+
+    def offer(self, unit: Unit) -> str:
+        """``"new"``, ``"duplicate"`` (already held with the same bytes) or ``"conflict"``
+        (the index is held with other bytes)."""
+        known = self.stored.get(unit.index)
+        if known is None and unit.index in self.pending:
+            known = self.pending[unit.index].sha256
+        if known is not None:
+            return "duplicate" if known == unit.sha256 else "conflict"
+        self.pending[unit.index] = unit
+        self.pending_bytes += len(unit.data)
+        if self.oldest is None:
+            self.oldest = time.monotonic()
+        return "new"
+
+    def take(self) -> list[Unit]:
+        units = [self.pending[i] for i in sorted(self.pending)]
+        self.pending.clear()
+        self.pending_bytes = 0
+        self.oldest = None
+        return units
+
+
+class Recorder:
+    """Seals the streams' buffered units into segments and indexes them.
+
+    Parameters
+    ----------
+    sessions : async_sessionmaker
+    store : BlobStore
+    kek : bytes
+        The key-encryption key wrapping each object's data key.
+    on_stored, on_refused : callables
+        Acknowledgement and refusal hooks (the ingest tells the robot).
+    segment_frames : int
+        Units per segment at most.
+    segment_seconds : float
+        Seconds the oldest buffered unit may wait.
+    max_buffer_bytes : int
+        Bytes buffered over all streams at most; beyond it units are refused (the robot keeps
+        them in its spool and uploads them later).
+    """
+
+    def __init__(
+        self,
+        sessions: async_sessionmaker[AsyncSession],
+        store: BlobStore,
+        kek: bytes,
+        on_stored: OnStored,
+        on_refused: OnRefused,
+        *,
+        segment_frames: int = 32,
+        segment_seconds: float = 0.5,
+        max_buffer_bytes: int = 256 << 20,
+    ) -> None:
+        self.sessions = sessions
+        self.store = store
+        self.kek = kek
+        self.on_stored = on_stored
+        self.on_refused = on_refused
+        self.segment_frames = segment_frames
+        self.segment_seconds = segment_seconds
+        self.max_buffer_bytes = max_buffer_bytes
+        self.streams: dict[tuple[uuid.UUID, str], StreamBuffer] = {}
+        self.counts = {
+            "units_stored": 0,
+            "units_duplicate": 0,
+            "units_refused": 0,
+            "bytes_stored": 0,
+            "segments": 0,
+        }
+        self._wake = asyncio.Event()
+        self._task: asyncio.Task[None] | None = None
+        self._closing = False
+
+    # --- streams -----------------------------------------------------------------------
+
+    async def stream(
+        self, visit_id: uuid.UUID, stream: str, kind: MediaKind, codec: str
+    ) -> StreamBuffer:
+        """The buffer of one stream, loading what the database already holds of it."""
+        buf = self.streams.get((visit_id, stream))
+        if buf is not None:
+            return buf
+        async with self.sessions() as db:
+            rows = await db.execute(
+                select(MediaFrame.frame_index, MediaFrame.sha256).where(
+                    MediaFrame.encounter_id == visit_id, MediaFrame.stream == stream
+                )
+            )
+            stored = {int(i): str(s) for i, s in rows}
+            seqs = await db.scalars(
+                select(MediaSegment.sequence)
+                .where(MediaSegment.encounter_id == visit_id, MediaSegment.stream == stream)
+                .order_by(MediaSegment.sequence.desc())
+                .limit(1)
+            )
+            last = seqs.first()
+        buf = self.streams.setdefault(
+            (visit_id, stream),
+            StreamBuffer(visit_id, stream, kind, codec, stored, next_sequence=(last or 0) + 1),
+        )
+        return buf
+
+    def buffered_bytes(self) -> int:
+        return sum(b.pending_bytes for b in self.streams.values())
+
+    def add(self, buf: StreamBuffer, unit: Unit) -> str:
+        """Buffer one unit (no I/O); returns :meth:`StreamBuffer.offer`'s verdict, or
+        ``"refused"`` when the buffers are full."""
+        if self.buffered_bytes() + len(unit.data) > self.max_buffer_bytes:
+            self.counts["units_refused"] += 1
+            return "refused"
+        verdict = buf.offer(unit)
+        if verdict == "duplicate":
+            self.counts["units_duplicate"] += 1
+        if len(buf.pending) >= self.segment_frames:
+            self._wake.set()
+        return verdict
+
+    async def flush(self, buf: StreamBuffer) -> None:
+        """Seal what ``buf`` holds now and wait until it is durable (or refused)."""
+        if not buf.pending:
+            return
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        buf.waiters.append(fut)
+        buf.oldest = 0.0  # due at once
+        self._wake.set()
+        await fut
+
+    # --- the flusher -------------------------------------------------------------------
+
+    def start(self) -> None:
+        if self._task is None:
+            self._task = asyncio.create_task(self._run(), name="recorder")
+
+    async def aclose(self) -> None:
+        """Seal everything still buffered, then stop."""
+        self._closing = True
+        self._wake.set()
+        if self._task is not None:
+            await self._task
+            self._task = None
+
+    async def _run(self) -> None:
+        while True:
+            try:
+                await asyncio.wait_for(self._wake.wait(), timeout=0.05)
+            except TimeoutError:
+                pass
+            self._wake.clear()
+            closing = self._closing
+            due = [b for b in self.streams.values() if b.pending and (closing or self._due(b))]
+            if due:
+                try:
+                    await self._seal(due)
+                except Exception:  # never let one failure stop ingest; units stay unacked
+                    log.exception("sealing %d segment(s) failed", len(due))
+            if closing and not any(b.pending for b in self.streams.values()):
+                return
+
+    def _due(self, buf: StreamBuffer) -> bool:
+        if len(buf.pending) >= self.segment_frames:
+            return True
+        return buf.oldest is not None and time.monotonic() - buf.oldest >= self.segment_seconds
+
+    async def _seal(self, due: list[StreamBuffer]) -> None:
+        batches = [(buf, buf.take(), buf.waiters) for buf in due]
+        for buf in due:
+            buf.waiters = []
+        written: list[tuple[StreamBuffer, list[Unit], MediaSegment]] = []
+        refused: list[tuple[StreamBuffer, str]] = []
+        results = await asyncio.gather(
+            *(self._put(buf, units) for buf, units, _ in batches), return_exceptions=True
+        )
+        for (buf, units, _), result in zip(batches, results, strict=True):
+            if isinstance(result, MediaSegment):
+                written.append((buf, units, result))
+            elif isinstance(result, StorageFull):
+                refused.append((buf, "storage-full"))
+                self.counts["units_refused"] += len(units)
+            else:
+                log.error("storing a segment of %s failed: %r", buf.stream, result)
+                refused.append((buf, "storage-error"))
+                self.counts["units_refused"] += len(units)
+        if written:
+            await self._index(written)
+        for buf, units, seg in written:
+            indices = [u.index for u in units if buf.stored.get(u.index) == u.sha256]
+            self.counts["units_stored"] += len(indices)
+            self.counts["bytes_stored"] += seg.size_bytes
+            self.counts["segments"] += 1
+            await self.on_stored(buf.visit_id, buf.stream, indices)
+        for buf, reason in refused:
+            await self.on_refused(buf.visit_id, reason)
+        for _, _, waiters in batches:
+            for fut in waiters:
+                if not fut.done():
+                    fut.set_result(None)
+
+    async def _put(self, buf: StreamBuffer, units: list[Unit]) -> MediaSegment:
+        seg_id = uuid.uuid4()
+        plaintext = b"".join(u.data for u in units)
+        sealed = await asyncio.to_thread(
+            seal_object, self.kek, str(seg_id), str(buf.visit_id), plaintext
+        )
+        sequence = buf.next_sequence
+        buf.next_sequence += 1
+        key = f"visits/{buf.visit_id}/{buf.stream}/{sequence:08d}-{seg_id.hex}.tso"
+        await self.store.put(key, sealed)
+        return MediaSegment(
+            id=seg_id,
+            encounter_id=buf.visit_id,
+            kind=buf.kind,
+            stream=buf.stream,
+            sequence=sequence,
+            codec=buf.codec,
+            container="tso",
+            starts_at=units[0].captured_at,
+            ends_at=units[-1].captured_at,
+            storage_key=key,
+            size_bytes=len(plaintext),
+            sha256=hashlib.sha256(plaintext).hexdigest(),
+        )
+
+    async def _index(self, written: list[tuple[StreamBuffer, list[Unit], MediaSegment]]) -> None:
+        rows = []
+        for _, units, seg in written:
+            offset = 0
+            for u in units:
+                rows.append(
+                    {
+                        "segment_id": seg.id,
+                        "encounter_id": seg.encounter_id,
+                        "stream": seg.stream,
+                        "frame_index": u.index,
+                        "captured_at": u.captured_at,
+                        "rtp_timestamp": u.rtp_timestamp,
+                        "byte_offset": offset,
+                        "size_bytes": len(u.data),
+                        "is_keyframe": u.key,
+                        "sha256": u.sha256,
+                        "live": u.live,
+                    }
+                )
+                offset += len(u.data)
+        try:
+            async with self.sessions() as db:
+                db.add_all([seg for _, _, seg in written])
+                await db.flush()
+                await db.execute(insert(MediaFrame), rows)
+                await db.commit()
+        except DbIntegrityError:
+            # another process stored some of these units first: index one segment at a time
+            for item in written:
+                await self._index_one(*item)
+            return
+        for buf, units, _ in written:
+            for u in units:
+                buf.stored[u.index] = u.sha256
+
+    async def _index_one(self, buf: StreamBuffer, units: list[Unit], seg: MediaSegment) -> None:
+        async with self.sessions() as db:
+            rows = await db.execute(
+                select(MediaFrame.frame_index, MediaFrame.sha256).where(
+                    MediaFrame.encounter_id == buf.visit_id, MediaFrame.stream == buf.stream
+                )
+            )
+            held = {int(i): str(s) for i, s in rows}
+        buf.stored.update(held)
+        fresh = [u for u in units if u.index not in held]
+        if not fresh:
+            await self.store.delete(seg.storage_key)
+            return
+        # re-seal only the fresh units so the object holds exactly what its rows name
+        await self.store.delete(seg.storage_key)
+        seg2 = await self._put(buf, fresh)
+        await self._index([(buf, fresh, seg2)])
+        units[:] = fresh
+
+
+def utc(ts: float) -> datetime:
+    """Unix seconds -> aware UTC datetime."""
+    return datetime.fromtimestamp(ts, UTC)

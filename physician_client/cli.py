@@ -1,0 +1,298 @@
+"""``telemed physician``: sign in to a hospital, read a visit, export a decoded frame.
+
+::
+
+    telemed physician login --url URL --user NAME [--ca-file PEM] [--hospital NAME]
+    telemed physician show VISIT_ID [--hospital NAME]
+    telemed physician frame VISIT_ID --camera N --index K OUT [--mask-out MASK.png]
+                            [--hospital NAME]
+    telemed physician logout [--hospital NAME]
+
+The password comes from ``TELEMED_PASSWORD`` or a prompt, never the command line. Later
+commands reuse the saved sign-in (:mod:`physician_client.session`); without ``--hospital``
+the one hospital signed in to, or the first. ``login`` without ``--hospital`` renews the
+sign-in to the same server, else replaces the one named ``default`` (so signing in to a
+moved or restarted server never leaves a stale sign-in first in line). Results are JSON on
+standard output; errors are one line on standard error with a non-zero exit status. Exported
+frames are plaintext files the physician asked for (the file server audits each export).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import getpass
+import json
+import os
+import sys
+import uuid
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import Annotated, Any, TypeVar
+
+import typer
+
+from physician_client.client import PhysicianClient, Unreachable, check_url, sign_in
+from physician_client.config import PhysicianSettings
+from physician_client.session import DEFAULT_HOSPITAL, NotSignedIn, SessionStore
+from shared.errors import ConfigurationError, InputError, TelemedError
+
+T = TypeVar("T")
+
+app = typer.Typer(
+    name="physician",
+    help="The physician's client: sign in to a hospital, read visits, export frames.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+#: The environment variable holding the password for ``login``.
+PASSWORD_ENV = "TELEMED_PASSWORD"  # noqa: S105 - a variable name, not a password
+
+Hospital = Annotated[
+    str | None,
+    typer.Option(
+        "--hospital",
+        metavar="NAME",
+        help="the saved sign-in to use (default: the only or the first one)",
+    ),
+]
+
+
+def _print(obj: Any) -> None:
+    print(json.dumps(obj, indent=2, default=str))
+
+
+def _settings() -> PhysicianSettings:
+    return PhysicianSettings()
+
+
+def _store(settings: PhysicianSettings | None = None) -> SessionStore:
+    s = settings or _settings()
+    return SessionStore(
+        s.resolved_home, use_keyring=s.use_keyring, keyring_timeout_s=s.keyring_timeout_s
+    )
+
+
+def _required(value: T | None, what: str) -> T:
+    if value is None or value == "":
+        raise InputError(f"{what} is required")
+    return value
+
+
+def _visit_id(value: str | None) -> str:
+    text = _required(value, "VISIT_ID")
+    try:
+        return str(uuid.UUID(text))
+    except ValueError as exc:
+        raise InputError(f"VISIT_ID must be a visit id (a UUID), not {text!r}") from exc
+
+
+def _camera(value: str | None) -> str:
+    text = _required(value, "--camera N (1..4)").strip()
+    if text.lower().startswith("camera-"):
+        text = text[len("camera-") :]
+    if text not in ("1", "2", "3", "4"):
+        raise InputError(f"--camera must be 1, 2, 3 or 4, not {value!r}")
+    return f"camera-{text}"
+
+
+def _index(value: str | None) -> int:
+    text = _required(value, "--index K (a manifest index)").strip()
+    if not text.isdigit() or len(text) > 18:
+        raise InputError(f"--index must be a manifest frame index (0, 1, ...), not {value!r}")
+    return int(text)
+
+
+def _password() -> str:
+    password = os.environ.get(PASSWORD_ENV)
+    if password:
+        return password
+    if not sys.stdin.isatty():
+        raise ConfigurationError(f"set {PASSWORD_ENV} or run in a terminal to be asked")
+    password = getpass.getpass("Password: ")
+    if not password:
+        raise InputError("no password given")
+    return password
+
+
+def _read_ca(path: Path | None) -> str | None:
+    if path is None:
+        return None
+    try:
+        text = path.read_text(encoding="ascii")
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = getattr(exc, "strerror", None) or str(exc)
+        raise InputError(f"cannot read the CA file {path}: {reason}") from exc
+    if "-----BEGIN CERTIFICATE-----" not in text:
+        raise InputError(f"the CA file {path} holds no PEM certificate")
+    return text
+
+
+def _write(path: Path, data: bytes) -> None:
+    try:
+        path.write_bytes(data)
+    except OSError as exc:
+        raise InputError(f"cannot write {path}: {exc.strerror or exc}") from exc
+
+
+def _signed_in(hospital: str | None, action: Callable[[PhysicianClient], Awaitable[T]]) -> T:
+    """Run ``action`` with the saved sign-in's client; renewed tokens are saved."""
+    settings = _settings()
+    store = _store(settings)
+    session = store.load(hospital)
+
+    async def go() -> T:
+        async with PhysicianClient(
+            session, on_refresh=store.save, timeout_s=settings.http_timeout_s
+        ) as client:
+            return await action(client)
+
+    return asyncio.run(go())
+
+
+@app.command()
+def login(
+    url: Annotated[
+        str | None, typer.Option("--url", metavar="URL", help="the hospital's file server")
+    ] = None,
+    user: Annotated[str | None, typer.Option("--user", metavar="NAME", help="your account")] = None,
+    ca_file: Annotated[
+        Path | None,
+        typer.Option("--ca-file", metavar="PEM", help="the hospital's CA certificate"),
+    ] = None,
+    hospital: Annotated[
+        str | None,
+        typer.Option(
+            "--hospital",
+            metavar="NAME",
+            help="a name for this sign-in (default: the one to this server, else 'default')",
+        ),
+    ] = None,
+) -> None:
+    """Sign in (password from TELEMED_PASSWORD or a prompt) and save the session."""
+    server_url = _required(url, "--url URL (the hospital's file server)")
+    username = _required(user, "--user NAME")
+    if hospital is not None and not hospital.strip():
+        raise InputError("--hospital must not be empty")
+    ca_pem = _read_ca(ca_file)
+    password = _password()
+    settings = _settings()
+    store = _store(settings)
+    if hospital is None:  # signing in again to a known server renews that sign-in
+        hospital = store.find(check_url(server_url)) or DEFAULT_HOSPITAL
+    session = asyncio.run(
+        sign_in(
+            server_url,
+            username,
+            password,
+            ca_pem=ca_pem,
+            hospital=hospital,
+            timeout_s=settings.http_timeout_s,
+        )
+    )
+    where = store.save(session)
+    _print(
+        {
+            "hospital": session.hospital,
+            "server_url": session.server_url,
+            "admin_url": session.admin_url,
+            "username": session.username,
+            "tokens_stored_in": where,
+        }
+    )
+
+
+@app.command()
+def show(
+    visit_id: Annotated[str | None, typer.Argument(metavar="VISIT_ID")] = None,
+    hospital: Hospital = None,
+) -> None:
+    """The visit: its streams, distance, wound and sensor measurements, previous visit."""
+    vid = _visit_id(visit_id)
+    _print(_signed_in(hospital, lambda c: c.visit(vid)))
+
+
+@app.command()
+def frame(
+    visit_id: Annotated[str | None, typer.Argument(metavar="VISIT_ID")] = None,
+    out: Annotated[
+        Path | None, typer.Argument(metavar="OUT", help="a .y4m (the planes) or .png (RGB)")
+    ] = None,
+    camera: Annotated[str | None, typer.Option("--camera", metavar="N", help="camera 1..4")] = None,
+    index: Annotated[
+        str | None, typer.Option("--index", metavar="K", help="the manifest's frame index")
+    ] = None,
+    mask_out: Annotated[
+        Path | None,
+        typer.Option("--mask-out", metavar="MASK.png", help="the exact-ROI mask (255/0)"),
+    ] = None,
+    hospital: Hospital = None,
+) -> None:
+    """Export one decoded frame (OUT .y4m: the decoded planes exactly; .png: RGB)."""
+    vid = _visit_id(visit_id)
+    stream = _camera(camera)
+    k = _index(index)
+    target = _required(out, "OUT (a .y4m or .png file)")
+    fmt = target.suffix.lower().lstrip(".")
+    if fmt not in ("y4m", "png"):
+        raise InputError(f"OUT must end in .y4m or .png, not {target.name!r}")
+    if mask_out is not None and mask_out.suffix.lower() != ".png":
+        raise InputError(f"--mask-out must end in .png, not {mask_out.name!r}")
+
+    async def fetch(client: PhysicianClient) -> tuple[Any, bytes | None]:
+        got = await client.frame(vid, stream, k, fmt)
+        mask = await client.roi_mask(vid, stream, k) if mask_out is not None else None
+        return got, mask
+
+    got, mask = _signed_in(hospital, fetch)
+    _write(target, got.data)
+    if mask_out is not None and mask is not None:
+        _write(mask_out, mask)
+    _print(
+        {
+            "visit": vid,
+            "stream": stream,
+            "index": k,
+            "out": str(target),
+            "format": fmt,
+            "bytes": len(got.data),
+            "roi_exact": got.exact,
+            "captured_at": got.captured_at,
+            "mask_out": None if mask_out is None else str(mask_out),
+        }
+    )
+
+
+@app.command()
+def logout(hospital: Hospital = None) -> None:
+    """End the sign-in at the hospital and forget it here."""
+    store = _store()
+    name = store.pick(hospital)
+    revoked = False
+    try:
+        revoked = _signed_in(name, lambda c: c.logout())
+    except (NotSignedIn, Unreachable):
+        revoked = False  # forgotten here all the same; it ends at its idle timeout
+    store.delete(name)
+    _print({"hospital": name, "logged_out": True, "revoked": revoked})
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m physician_client``: the command group alone, errors in one line."""
+    try:
+        app(args=argv, prog_name="python -m physician_client", standalone_mode=True)
+    except TelemedError as exc:
+        print(f"telemed physician: error: {exc}", file=sys.stderr)
+        sys.exit(exc.exit_code)
+    except KeyboardInterrupt:
+        sys.exit(130)
+    except Exception as exc:  # a bug, not bad input: still one line unless debugging
+        if os.environ.get("TELEMED_DEBUG"):
+            raise
+        print(
+            f"telemed physician: internal error: {type(exc).__name__}: {exc} "
+            "(set TELEMED_DEBUG=1 for the traceback)",
+            file=sys.stderr,
+        )
+        sys.exit(70)

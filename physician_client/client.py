@@ -1,0 +1,395 @@
+"""The physician's HTTP client of the hospital: sign-in at the admin service, records at the
+file server.
+
+Sign-in: the file server names its admin service (``GET {server}/auth/config`` ->
+``{"admin_url": ...}``); the password grant goes there (``POST {admin}/auth/token``, form
+``grant_type=password``). The access token is presented to the file server; shortly before
+it expires, or when a request comes back 401, it is renewed once through
+``POST {admin}/auth/refresh`` (JSON ``{"refresh_token": ...}``; the refresh token rotates and
+the new pair is handed to ``on_refresh`` to be saved). ``POST {admin}/auth/logout`` ends the
+sign-in. Both services are trusted through the same CA (the hospital's, or the system's).
+
+Every failure is a :class:`~shared.errors.TelemedError` with a one-line message: the
+service's problem ``detail`` (:class:`ApiError`), an unreachable service
+(:class:`Unreachable`), or a sign-in that has ended
+(:class:`~physician_client.session.NotSignedIn`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ssl
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any
+from urllib.parse import urlsplit
+
+import httpx
+
+from physician_client.session import DEFAULT_HOSPITAL, NotSignedIn, Session
+from shared.errors import InputError, TelemedError
+
+#: Renew the access token when it has less than this many seconds left.
+REFRESH_MARGIN_S = 30.0
+#: The media type of a one-frame YUV4MPEG2 answer.
+Y4M_MEDIA_TYPE = "video/x-yuv4mpeg"
+
+
+class ApiError(TelemedError):
+    """A hospital service refused a request; ``http_status`` and ``problem_type`` say how."""
+
+    def __init__(self, detail: str, http_status: int, problem_type: str | None = None) -> None:
+        super().__init__(detail)
+        self.http_status = http_status
+        self.problem_type = problem_type
+
+
+class Unreachable(TelemedError):
+    """A hospital service could not be reached (network, TLS, timeout)."""
+
+    title = "Service unreachable"
+    slug = "unreachable"
+
+
+@dataclass(frozen=True)
+class FrameData:
+    """One exported frame as the file server sent it.
+
+    Attributes
+    ----------
+    data : bytes
+        The PNG or one-frame y4m.
+    media_type : str
+        Its media type.
+    exact : bool
+        Whether the frame has an exactly coded ROI.
+    captured_at : str or None
+        Capture time (ISO-8601 UTC).
+    """
+
+    data: bytes
+    media_type: str
+    exact: bool
+    captured_at: str | None
+
+
+def check_url(url: str, what: str = "--url") -> str:
+    """``url`` without a trailing slash, if it is an absolute http(s) URL.
+
+    Raises
+    ------
+    InputError
+        Another scheme, no host, or a query or fragment.
+    """
+    parts = urlsplit(url.strip())
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        raise InputError(f"{what} must be an https:// URL of the service, not {url!r}")
+    if parts.query or parts.fragment:
+        raise InputError(f"{what} must not carry a query or fragment: {url!r}")
+    return url.strip().rstrip("/")
+
+
+def tls_verify(ca_pem: str | None) -> ssl.SSLContext | bool:
+    """What httpx verifies servers with: the hospital CA in ``ca_pem``, else the system's.
+
+    Raises
+    ------
+    InputError
+        ``ca_pem`` holds no usable certificate.
+    """
+    if ca_pem is None:
+        return True
+    try:
+        return ssl.create_default_context(cadata=ca_pem)
+    except (ssl.SSLError, ValueError) as exc:
+        raise InputError(f"the CA file holds no usable PEM certificate: {exc}") from exc
+
+
+def _problem(resp: httpx.Response, url: str) -> ApiError:
+    """The error for a refused request: the problem's detail, in one line."""
+    detail, kind = "", None
+    try:
+        body = resp.json()
+        if isinstance(body, dict):
+            detail = str(body.get("detail") or body.get("title") or "")
+            kind = body.get("type")
+            errors = body.get("errors") or []
+            if errors:
+                detail += " (" + "; ".join(
+                    f"{e.get('field')}: {e.get('message')}" for e in errors if isinstance(e, dict)
+                ) + ")"  # fmt: skip
+    except ValueError:
+        detail = resp.text[:200]
+    detail = " ".join((detail or resp.reason_phrase or "error").split())
+    return ApiError(f"{url}: HTTP {resp.status_code}: {detail}", resp.status_code, kind)
+
+
+async def _send(http: httpx.AsyncClient, method: str, url: str, **kwargs: Any) -> httpx.Response:
+    try:
+        return await http.request(method, url, **kwargs)
+    except httpx.TimeoutException as exc:
+        raise Unreachable(f"{url}: no answer in time ({type(exc).__name__})") from exc
+    except httpx.TransportError as exc:
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        raise Unreachable(f"cannot reach {url}: {reason}") from exc
+
+
+def _tokens(body: Any, now: float) -> dict[str, Any]:
+    """The token fields of a ``TokenPair`` answer, expiries as Unix seconds."""
+    try:
+        return {
+            "access_token": str(body["access_token"]),
+            "access_expires_at": now + float(body["expires_in"]),
+            "refresh_token": str(body["refresh_token"]),
+            "refresh_expires_at": now + float(body["refresh_expires_in"]),
+        }
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ApiError("the admin service answered the sign-in without tokens", 502) from exc
+
+
+async def sign_in(
+    server_url: str,
+    username: str,
+    password: str,
+    *,
+    ca_pem: str | None = None,
+    hospital: str | None = None,
+    timeout_s: float = 60.0,
+    transport: httpx.AsyncBaseTransport | None = None,
+) -> Session:
+    """Sign in at the admin service the file server names.
+
+    Parameters
+    ----------
+    server_url : str
+        The hospital's file server.
+    username, password : str
+        The account (the password is sent once and never kept).
+    ca_pem : str, optional
+        The hospital's CA certificate(s) (PEM); default: the system's trust store.
+    hospital : str, optional
+        The sign-in's name; default: :data:`~physician_client.session.DEFAULT_HOSPITAL`.
+    timeout_s : float, optional
+        Per-request timeout.
+    transport : httpx.AsyncBaseTransport, optional
+        A transport to use instead of the network (tests).
+
+    Returns
+    -------
+    Session
+        The new sign-in (not yet saved).
+
+    Raises
+    ------
+    ApiError
+        Wrong username or password, a deactivated or locked account, or a service fault.
+    Unreachable
+        A service did not answer.
+    """
+    server = check_url(server_url)
+    name = hospital or DEFAULT_HOSPITAL
+    async with httpx.AsyncClient(
+        verify=tls_verify(ca_pem), timeout=timeout_s, transport=transport
+    ) as http:
+        url = f"{server}/auth/config"
+        resp = await _send(http, "GET", url)
+        if resp.status_code != 200:
+            raise _problem(resp, url)
+        try:
+            admin_url = check_url(str(resp.json()["admin_url"]), "the server's admin_url")
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ApiError(f"{url} names no admin service for sign-in", 502) from exc
+        url = f"{admin_url}/auth/token"
+        now = time.time()
+        resp = await _send(
+            http,
+            "POST",
+            url,
+            data={"grant_type": "password", "username": username, "password": password},
+        )
+        if resp.status_code != 200:
+            raise _problem(resp, url)
+        tokens = _tokens(resp.json(), now)
+    return Session(
+        hospital=name,
+        server_url=server,
+        admin_url=admin_url,
+        username=username,
+        ca_pem=ca_pem,
+        **tokens,
+    )
+
+
+class PhysicianClient:
+    """The signed-in client of one hospital (an async context manager).
+
+    Parameters
+    ----------
+    session : Session
+        The sign-in; its tokens are replaced when they are renewed.
+    on_refresh : callable, optional
+        Called with the session after each renewal (to save the rotated tokens).
+    timeout_s : float, optional
+        Per-request timeout.
+    transport : httpx.AsyncBaseTransport, optional
+        A transport to use instead of the network (tests).
+    """
+
+    def __init__(
+        self,
+        session: Session,
+        *,
+        on_refresh: Callable[[Session], object] | None = None,
+        timeout_s: float = 60.0,
+        transport: httpx.AsyncBaseTransport | None = None,
+    ) -> None:
+        self.session = session
+        self.on_refresh = on_refresh
+        self._http = httpx.AsyncClient(
+            verify=tls_verify(session.ca_pem), timeout=timeout_s, transport=transport
+        )
+        self._lock = asyncio.Lock()
+
+    async def __aenter__(self) -> PhysicianClient:
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        """Close the connections."""
+        await self._http.aclose()
+
+    # --- tokens --------------------------------------------------------------------------
+
+    async def refresh(self) -> None:
+        """Renew the access token (the refresh token rotates).
+
+        Raises
+        ------
+        NotSignedIn
+            The sign-in has ended (expired, idle too long, revoked, account deactivated).
+        """
+        s = self.session
+        if s.refresh_expires_at <= time.time():
+            raise NotSignedIn(
+                f"the sign-in to {s.hospital!r} has expired: run `telemed physician login` again"
+            )
+        url = f"{s.admin_url}/auth/refresh"
+        now = time.time()
+        resp = await _send(self._http, "POST", url, json={"refresh_token": s.refresh_token})
+        if resp.status_code in (400, 401):
+            reason = _problem(resp, url)
+            raise NotSignedIn(
+                f"the sign-in to {s.hospital!r} has ended ({reason.detail}): "
+                "run `telemed physician login` again"
+            )
+        if resp.status_code != 200:
+            raise _problem(resp, url)
+        tokens = _tokens(resp.json(), now)
+        s.access_token, s.access_expires_at = tokens["access_token"], tokens["access_expires_at"]
+        s.refresh_token = tokens["refresh_token"]
+        s.refresh_expires_at = tokens["refresh_expires_at"]
+        if self.on_refresh is not None:
+            self.on_refresh(s)
+
+    async def _fresh_token(self, stale: str | None = None) -> str:
+        """A current access token; renewed if near expiry or equal to ``stale`` (a 401)."""
+        async with self._lock:
+            s = self.session
+            if s.access_token == stale or s.access_expires_at - time.time() < REFRESH_MARGIN_S:
+                await self.refresh()
+            return self.session.access_token
+
+    async def request(
+        self,
+        method: str,
+        path: str,
+        *,
+        headers: dict[str, str] | None = None,
+        params: dict[str, str] | None = None,
+    ) -> httpx.Response:
+        """A request to the file server (``path`` from its root) with a current token; a 401
+        is retried once after renewing the token.
+
+        Raises
+        ------
+        ApiError
+            Any answer other than 2xx.
+        """
+        url = f"{self.session.server_url}{path}"
+        token = await self._fresh_token()
+        for attempt in (1, 2):
+            resp = await _send(
+                self._http,
+                method,
+                url,
+                headers={**(headers or {}), "Authorization": f"Bearer {token}"},
+                params=params,
+            )
+            if resp.status_code == 401 and attempt == 1:
+                token = await self._fresh_token(stale=token)
+                continue
+            break
+        if resp.status_code >= 300:
+            raise _problem(resp, url)
+        return resp
+
+    # --- the records ---------------------------------------------------------------------
+
+    async def visit(self, visit_id: str) -> Any:
+        """``GET /visits/{id}``: the visit, its streams, measurements and previous visit."""
+        return (await self.request("GET", f"/visits/{visit_id}")).json()
+
+    async def manifest(self, visit_id: str) -> Any:
+        """``GET /visits/{id}/manifest``."""
+        return (await self.request("GET", f"/visits/{visit_id}/manifest")).json()
+
+    async def frame(self, visit_id: str, stream: str, index: int, fmt: str = "png") -> FrameData:
+        """One decoded frame: ``fmt`` ``"png"`` (RGB) or ``"y4m"`` (the planes exactly)."""
+        accept = Y4M_MEDIA_TYPE if fmt == "y4m" else "image/png"
+        resp = await self.request(
+            "GET",
+            f"/visits/{visit_id}/streams/{stream}/frames/{index}",
+            headers={"Accept": accept},
+        )
+        return FrameData(
+            resp.content,
+            resp.headers.get("content-type", accept),
+            resp.headers.get("x-roi-exact", "false").lower() == "true",
+            resp.headers.get("x-captured-at"),
+        )
+
+    async def roi_mask(self, visit_id: str, stream: str, index: int) -> bytes:
+        """The frame's exact-ROI mask PNG (255 exact, 0 elsewhere)."""
+        path = f"/visits/{visit_id}/streams/{stream}/frames/{index}/roi.png"
+        return (await self.request("GET", path, headers={"Accept": "image/png"})).content
+
+    async def unit(self, visit_id: str, stream: str, index: int) -> bytes:
+        """The raw access unit, as the robot's encoder produced it."""
+        path = f"/visits/{visit_id}/streams/{stream}/units/{index}"
+        return (await self.request("GET", path)).content
+
+    async def logout(self) -> bool:
+        """End the sign-in at the admin service; whether the service confirmed it."""
+        s = self.session
+        url = f"{s.admin_url}/auth/logout"
+        try:
+            token = await self._fresh_token()
+        except NotSignedIn:
+            return False  # it has ended already
+        resp = await _send(
+            self._http,
+            "POST",
+            url,
+            headers={"Authorization": f"Bearer {token}"},
+            json={"refresh_token": s.refresh_token},
+        )
+        return resp.status_code == 204

@@ -1,0 +1,139 @@
+"""``telemed robot``: run the daemon, print what it captured of a visit."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from robot_client.config import RobotSettings
+from shared.errors import ConfigurationError, InputError, NotFoundError, TelemedError
+
+app = typer.Typer(help="The robot daemon.", no_args_is_help=True)
+Workdir = Annotated[Path, typer.Option(help="the robot's data: spool, logs")]
+DEFAULT_WORKDIR = Path("telemed-robot")
+SPOOL_DIR = "spool"
+
+
+class VisitIncomplete(TelemedError):
+    exit_code = 4
+    title = "Visit not fully acknowledged"
+    slug = "incomplete"
+
+
+def _print(obj: Any) -> None:
+    json.dump(obj, sys.stdout)
+    sys.stdout.write("\n")
+    sys.stdout.flush()
+
+
+@app.command()
+def run(
+    credentials: Annotated[Path, typer.Option(help="the robot's credentials file (0600)")],
+    workdir: Workdir = DEFAULT_WORKDIR,
+    cameras: Annotated[str, typer.Option(help="sim, a FOLDER of camera files, v4l2:DEV,...")] = (
+        "sim"
+    ),
+    once: Annotated[bool, typer.Option("--once", help="run the next booked visit, then exit")] = (
+        False
+    ),
+    visit_seconds: Annotated[float | None, typer.Option(help="simulated capture length")] = None,
+    admin_url: Annotated[str | None, typer.Option(help="override the admin service URL")] = None,
+    server_url: Annotated[str | None, typer.Option(help="override the file server URL")] = None,
+) -> None:
+    """Follow the robot's agenda: capture, measure, stream and upload each booked visit."""
+    from robot_client.credentials import load_credentials
+
+    logging.basicConfig(
+        level=logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s %(message)s",
+        stream=sys.stderr,
+    )
+    values: dict[str, Any] = {
+        "admin_url": admin_url,
+        "server_url": server_url,
+        "visit_seconds": visit_seconds,
+    }
+    settings = RobotSettings(workdir=workdir, **{k: v for k, v in values.items() if v is not None})
+    creds = load_credentials(credentials)
+    workdir.mkdir(parents=True, exist_ok=True, mode=0o700)
+    result = asyncio.run(_serve(settings, creds, cameras, once))
+    if once:
+        _print(result)
+        if not result.get("complete"):
+            raise VisitIncomplete("the server has not acknowledged everything of the visit")
+
+
+async def _serve(settings: RobotSettings, creds: Any, cameras: str, once: bool) -> dict[str, Any]:
+    from robot_client.agenda import AdminLink, parse_time
+    from robot_client.daemon import VisitRun, next_booking
+    from robot_client.sources import open_source
+    from robot_client.spool import Spool
+
+    main = asyncio.current_task()
+    loop = asyncio.get_running_loop()
+    stopping: list[bool] = []
+
+    def on_sigterm() -> None:
+        stopping.append(True)
+        if main is not None:
+            main.cancel()
+
+    loop.add_signal_handler(signal.SIGTERM, on_sigterm)
+    admin = AdminLink(creds, settings.admin_url or creds.admin_url)
+    spool = Spool(settings.workdir / SPOOL_DIR, creds.device_key, settings.spool_max_bytes)
+    result: dict[str, Any] = {}
+    try:
+        while True:
+            booking = await next_booking(admin, settings.agenda_wait_s if once else 3600.0)
+            if booking is None:
+                if once:
+                    raise NotFoundError("no booked visit for this robot is due")
+                continue
+            wait = parse_time(booking["starts_at"]) - time.time()
+            if wait > 0:
+                logging.getLogger(__name__).info("next visit starts in %.0f s", wait)
+                await asyncio.sleep(wait)
+            source = open_source(cameras, visit_seconds=settings.visit_seconds)
+            try:
+                run = VisitRun(settings, creds, admin, spool, source, booking,
+                               settings.server_url or creds.server_url)  # fmt: skip
+                result = await run.run()
+            finally:
+                await source.aclose()
+            if once:
+                if run.failure:
+                    raise ConfigurationError(f"the server refused the visit: {run.failure}")
+                return result
+    except asyncio.CancelledError:
+        if not stopping:
+            raise
+        return result
+    finally:
+        await admin.aclose()
+        spool.close()
+
+
+@app.command()
+def manifest(visit_id: str, workdir: Workdir = DEFAULT_WORKDIR) -> None:
+    """What the robot captured and encoded of a visit (the server manifest's format)."""
+    from robot_client.spool import Spool
+
+    path = workdir / SPOOL_DIR
+    if not path.exists():
+        raise InputError(f"{workdir} holds no spool (has `telemed robot run` used it?)")
+    spool = Spool.open_metadata(path)
+    try:
+        result = spool.manifest(visit_id)
+    finally:
+        spool.close()
+    if not result["streams"]:
+        raise NotFoundError(f"the robot captured nothing of visit {visit_id}")
+    _print(result)

@@ -1,0 +1,457 @@
+"""The robot daemon: a booked visit from capture to the server's acknowledgement.
+
+One :class:`VisitRun` per visit, three tasks on one event loop:
+
+- *capture*: source -> (ROI, distance) -> per-camera encoding in threads -> spool -> live
+  sessions (:class:`shared.net.media.MediaSender`, one per camera);
+- *link*: the control channel (:class:`shared.net.control.ControlClient`): opens or resumes
+  the visit, opens the streams, takes acknowledgements and the server's requests; when the
+  channel drops it reconnects with back-off and resumes the same visit;
+- *uploader*: units the server did not acknowledge live (captured while the link was down,
+  lost on the way) go up from the spool over HTTPS, idempotently.
+
+The spool deletes a unit only when the server acknowledged it, so a frame is lost only if
+the robot's disk is.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import httpx
+import numpy as np
+from numpy.typing import NDArray
+
+from robot_client.agenda import AdminLink, parse_time
+from robot_client.config import RobotSettings
+from robot_client.credentials import Credentials
+from robot_client.pipeline import (
+    CameraEncoder,
+    EncodedUnit,
+    centred_ellipse,
+    default_roi,
+    measure_distance,
+    roi_from_polygon,
+)
+from robot_client.sources import FrameSource, Picture
+from robot_client.spool import Spool
+from shared.net.control import ControlClient, ControlRefused
+from shared.net.media import MediaSender
+from shared.protocol import control as msg
+from shared.protocol.upload import frame_units
+
+log = logging.getLogger(__name__)
+CAMERAS = ("camera-1", "camera-2", "camera-3", "camera-4")
+#: A unit not acknowledged this long after capture is uploaded from the spool (seconds).
+LIVE_GRACE_S = 3.0
+UPLOAD_PATH = "/ingest/visits/{visit}/streams/{stream}/units"
+
+
+class VisitFailed(Exception):
+    """The visit could not be opened (the server refused it for good)."""
+
+
+class VisitRun:
+    """One booked visit.
+
+    Parameters
+    ----------
+    settings : RobotSettings
+    creds : Credentials
+    admin : AdminLink
+    spool : Spool
+    source : FrameSource
+    appointment : dict
+        The booking (admin's AppointmentPublic JSON).
+    server_url : str
+    """
+
+    def __init__(
+        self,
+        settings: RobotSettings,
+        creds: Credentials,
+        admin: AdminLink,
+        spool: Spool,
+        source: FrameSource,
+        appointment: dict[str, Any],
+        server_url: str,
+    ) -> None:
+        self.settings = settings
+        self.creds = creds
+        self.admin = admin
+        self.spool = spool
+        self.source = source
+        self.appointment = appointment
+        self.capture_id = str(appointment["id"])
+        self.server_url = server_url.rstrip("/")
+        self.visit_id: str | None = spool.visit_of(self.capture_id)
+        self.link: ControlClient | None = None
+        self.senders: dict[str, MediaSender] = {}
+        self.live_from: dict[str, int] = {}
+        self.next_index: dict[str, int] = dict.fromkeys(CAMERAS, 0)
+        self.put_at: dict[tuple[str, int], float] = {}
+        self.encoders: dict[str, CameraEncoder] = {}
+        self.rois: dict[str, NDArray[np.bool_] | None] = dict.fromkeys(CAMERAS)
+        self.connected = asyncio.Event()
+        self.capture_done = False
+        self.ended = False
+        self.finished = False
+        self.failure: str | None = None
+        self.frames_captured = 0
+        self.roi_method: str | None = None
+        self.pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="encode")
+        self.http = httpx.AsyncClient(
+            base_url=self.server_url, verify=creds.ssl_context(), timeout=httpx.Timeout(60.0)
+        )
+        self._records_in_flight: set[int] = set()
+
+    # --- the whole visit -----------------------------------------------------------------
+
+    async def run(self) -> dict[str, Any]:
+        """Capture, stream, upload; returns ``{"visit", "frames_captured",
+        "frames_acknowledged"}`` once the server holds everything (or the retry time ran
+        out: then ``complete`` is false)."""
+        link = asyncio.create_task(self._maintain_link(), name="link")
+        uploader = asyncio.create_task(self._upload_loop(), name="uploader")
+        try:
+            await self._capture()
+            self.capture_done = True
+            await self._end_streams()
+            deadline = time.monotonic() + self.settings.retry_s
+            while time.monotonic() < deadline and self.failure is None:
+                units, records = self._pending()
+                if self.visit_id and self.ended and not units and not records:
+                    break
+                await asyncio.sleep(0.2)
+        finally:
+            self.finished = True
+            for task in (link, uploader):
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await task
+            await self._close_senders(drain=0.0)
+            if self.link is not None:
+                await self.link.aclose()
+            await self.http.aclose()
+            self.pool.shutdown(wait=False, cancel_futures=True)
+        pending = self._pending()
+        return {
+            "visit": self.visit_id,
+            "frames_captured": self.frames_captured,
+            "frames_acknowledged": self.frames_captured - len(pending[0]),
+            "records_pending": pending[1],
+            "complete": not any(pending),
+            "roi": self.roi_method,
+        }
+
+    def _pending(self) -> tuple[list[tuple[str, int]], int]:
+        units = list(self.spool.pending(self.capture_id))
+        records = len(list(self.spool.pending_records(self.capture_id)))
+        return units, records
+
+    # --- capture -------------------------------------------------------------------------
+
+    async def _capture(self) -> None:
+        loop = asyncio.get_running_loop()
+        src = self.source
+        for i, stream in enumerate(CAMERAS[: src.cameras]):
+            self.encoders[stream] = CameraEncoder(i + 1, src.width, src.height, src.fps)
+        while True:
+            pictures = await src.read()
+            if pictures is None:
+                break
+            if pictures[0].laser_on:
+                await self._measure(pictures)
+            if self.roi_method is None:  # the first set: frame 0 carries the exact ROI
+                await self._default_rois(pictures)
+            jobs = [loop.run_in_executor(self.pool, self._encode, p) for p in pictures]
+            for units in await asyncio.gather(*jobs):
+                self._emit(units)
+        for stream, enc in self.encoders.items():
+            self._emit(await loop.run_in_executor(self.pool, enc.flush))
+            log.info("%s: %d units", stream, self.next_index[stream])
+
+    def _encode(self, picture: Picture) -> list[EncodedUnit]:
+        stream = f"camera-{picture.camera}"
+        return self.encoders[stream].encode(picture, self.rois.get(stream))
+
+    def _emit(self, units: list[EncodedUnit]) -> None:
+        for unit in units:
+            self.spool.put_unit(self.capture_id, unit)
+            self.frames_captured += 1
+            self.put_at[(unit.stream, unit.index)] = time.time()
+            self.next_index[unit.stream] = max(self.next_index[unit.stream], unit.index + 1)
+            sender = self.senders.get(unit.stream)
+            if sender is not None:
+                sender.send(unit.data, unit.key, unit.captured_at, unit.index)
+
+    async def _default_rois(self, pictures: list[Picture]) -> None:
+        # one call at a time: OpenCV's DNN network is not safe to run from two threads
+        loop = asyncio.get_running_loop()
+        found = await loop.run_in_executor(self.pool, _rois, pictures)
+        for picture, (mask, _how) in zip(pictures, found, strict=True):
+            self.rois[f"camera-{picture.camera}"] = mask
+        self.roi_method = found[0][1]
+        log.info("default ROI: %s", self.roi_method)
+
+    async def _measure(self, pictures: list[Picture]) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            result = await loop.run_in_executor(
+                self.pool, measure_distance, pictures, self.source.rig
+            )
+        except Exception as exc:  # a measurement failing must not stop the visit
+            log.warning("distance measurement failed: %s", type(exc).__name__)
+            return
+        if result is None:
+            return
+        body = {k: result.get(k) for k in ("distance_mm", "interval_mm", "confidence", "method")}
+        body["measured_at"] = _iso(float(result["measured_at"]))
+        per_camera = result.get("per_camera_mm")
+        if per_camera and all(v is not None for v in per_camera):
+            body["per_camera_mm"] = per_camera
+        record = self.spool.put_record(self.capture_id, "distance", body)
+        await self._send_record(record, "distance", body)
+
+    async def _send_record(self, record: int, kind: str, body: dict[str, Any]) -> None:
+        link = self.link
+        if link is None or not self.connected.is_set() or self.visit_id is None:
+            return
+        if record in self._records_in_flight:
+            return
+        self._records_in_flight.add(record)
+        try:
+            await link.request(
+                msg.Measurement, visit_id=self.visit_id, kind=kind,
+                record_id=f"{self.capture_id}-{record}", body=body,
+            )  # fmt: skip
+            self.spool.acknowledge_record(record)
+        except ControlRefused as exc:
+            log.error("the server refused a %s measurement: %s", kind, exc.code)
+            if exc.code == "invalid":
+                self.spool.acknowledge_record(record)  # it will never be accepted: drop
+        except ConnectionError:
+            pass
+        finally:
+            self._records_in_flight.discard(record)
+
+    # --- the control channel -------------------------------------------------------------
+
+    async def _maintain_link(self) -> None:
+        backoff = 0.5
+        while not self.finished:
+            try:
+                await self._connect()
+                backoff = 0.5
+                assert self.link is not None
+                await self.link.closed.wait()
+                log.warning("control channel closed; reconnecting")
+            except VisitFailed as exc:
+                self.failure = str(exc)
+                log.error("visit refused: %s", exc)
+                return
+            except (OSError, ConnectionError, TimeoutError, httpx.HTTPError) as exc:
+                log.info("server not reachable (%s); retrying in %.1f s", type(exc).__name__,
+                         backoff)  # fmt: skip
+            except Exception as exc:
+                log.exception("control channel failed: %s", type(exc).__name__)
+            self.connected.clear()
+            await self._close_senders(drain=0.0)
+            if self.link is not None:
+                await self.link.aclose()
+                self.link = None
+            await asyncio.sleep(backoff)
+            backoff = min(backoff * 2, 5.0)
+
+    async def _connect(self) -> None:
+        token = await self.admin.token()
+        url = self.server_url.replace("https://", "wss://").replace("http://", "ws://")
+        ssl_context = self.creds.ssl_context() if url.startswith("wss://") else None
+        link = ControlClient(url + "/control", token, ssl_context, self._on_message)
+        await link.connect()
+        self.link = link
+        try:
+            opened = await link.request(
+                msg.OpenVisit, appointment_id=self.capture_id,
+                started_at=parse_time(self.appointment["starts_at"])
+                if self.frames_captured == 0 else time.time(),
+            )  # fmt: skip
+        except ControlRefused as exc:
+            if exc.code in ("not-booked", "outside-booking", "forbidden"):
+                raise VisitFailed(f"{exc.code}: {exc.detail}") from None
+            raise ConnectionError(exc.code) from None
+        if self.visit_id is not None and self.visit_id != opened.visit_id:
+            raise VisitFailed("the server opened another visit than the one captured")
+        self.visit_id = opened.visit_id
+        self.spool.bind(self.capture_id, opened.visit_id)
+        if not self.capture_done:
+            for stream, enc in self.encoders.items():
+                await self._open_stream(link, stream, enc)
+        self.connected.set()
+        log.info("visit %s %s", "resumed" if opened.resumed else "opened", self.visit_id)
+        for record, kind, body in list(self.spool.pending_records(self.capture_id)):
+            await self._send_record(record, kind, body)
+        if self.capture_done:
+            await self._end_streams()
+
+    async def _open_stream(self, link: ControlClient, stream: str, enc: CameraEncoder) -> None:
+        first = self.next_index[stream]
+        ready = await link.request(
+            msg.OpenStream, visit_id=self.visit_id, stream=stream, first_index=first,
+            codec=enc.codec, width=self.source.width, height=self.source.height,
+            fps=self.source.fps,
+        )  # fmt: skip
+        sender = MediaSender(
+            (ready.host, ready.port), self.creds.device_key, salt=bytes.fromhex(ready.salt),
+            on_key_request=enc.request_key,
+        )  # fmt: skip
+        await sender.start()
+        enc.request_key()  # a fresh session starts with a key unit
+        old = self.senders.pop(stream, None)
+        if old is not None:
+            await old.aclose(drain=0.0)
+        self.senders[stream] = sender
+        self.live_from[stream] = first
+
+    async def _on_message(self, m: Any) -> None:
+        if isinstance(m, msg.Stored):
+            self.spool.acknowledge(self.capture_id, m.stream, msg.expand(m.ranges))
+        elif isinstance(m, msg.Request):
+            if m.what == "key_frame":
+                for stream, enc in self.encoders.items():
+                    if m.stream in (None, stream):
+                        enc.request_key()
+            elif m.what == "roi" and m.polygon:
+                src = self.source
+                mask = roi_from_polygon(m.polygon, src.width, src.height)
+                for stream in self.encoders:
+                    if m.stream in (None, stream):
+                        self.rois[stream] = mask
+                        self.encoders[stream].request_key()
+            elif m.what == "end_visit":
+                self.source_stop()
+        elif isinstance(m, msg.Error):
+            log.warning("server: %s", m.code)
+
+    def source_stop(self) -> None:
+        stop = getattr(self.source, "stop", None)
+        if callable(stop):
+            stop()
+
+    async def _end_streams(self) -> None:
+        link = self.link
+        if link is None or not self.connected.is_set() or self.visit_id is None or self.ended:
+            return
+        try:
+            for stream in list(self.senders):
+                await link.request(msg.StreamEnd, visit_id=self.visit_id, stream=stream,
+                                   last_index=self.next_index[stream] - 1)  # fmt: skip
+            await self._close_senders(drain=1.0)
+            await link.request(msg.EndVisit, visit_id=self.visit_id,
+                               frames={s: self.next_index[s] for s in self.encoders})  # fmt: skip
+            self.ended = True
+        except (ConnectionError, ControlRefused) as exc:
+            log.info("ending the visit's streams failed (%s); will retry", exc)
+
+    async def _close_senders(self, drain: float) -> None:
+        senders, self.senders = self.senders, {}
+        await asyncio.gather(*(s.aclose(drain=drain) for s in senders.values()),
+                             return_exceptions=True)  # fmt: skip
+
+    # --- uploads from the spool ----------------------------------------------------------
+
+    async def _upload_loop(self) -> None:
+        while not self.finished:
+            await self.connected.wait()
+            try:
+                sent = await self._upload_due()
+            except (httpx.HTTPError, OSError) as exc:
+                log.info("upload failed (%s); retrying", type(exc).__name__)
+                sent = 0
+            await asyncio.sleep(0.05 if sent else 0.5)
+
+    def _due(self, stream: str, index: int, now: float) -> bool:
+        if self.capture_done and self.ended:
+            return True
+        if index < self.live_from.get(stream, 0):
+            return True
+        put = self.put_at.get((stream, index))
+        return put is None or now - put > LIVE_GRACE_S
+
+    async def _upload_due(self) -> int:
+        if self.visit_id is None:
+            return 0
+        now = time.time()
+        batch: dict[str, list[EncodedUnit]] = {}
+        size = 0
+        for stream, index in self.spool.pending(self.capture_id):
+            if not self._due(stream, index, now):
+                continue
+            unit = self.spool.load(self.capture_id, stream, index)
+            batch.setdefault(stream, []).append(unit)
+            size += len(unit.data)
+            if size >= self.settings.upload_batch_bytes:
+                break
+        sent = 0
+        for stream, units in batch.items():
+            sent += await self._upload(stream, units)
+        return sent
+
+    async def _upload(self, stream: str, units: list[EncodedUnit]) -> int:
+        body = frame_units([(u.index, u.data, u.key, u.captured_at) for u in units])
+        headers = {"Authorization": f"Bearer {await self.admin.token()}",
+                   "Content-Type": "application/octet-stream"}  # fmt: skip
+        resp = await self.http.post(
+            UPLOAD_PATH.format(visit=self.visit_id, stream=stream), content=body, headers=headers
+        )
+        if resp.status_code == 404:  # the server restarted and forgot the visit: reopen
+            if self.link is not None:
+                await self.link.aclose()
+            return 0
+        resp.raise_for_status()
+        stored = msg.expand([tuple(r) for r in resp.json()["stored"]])
+        return self.spool.acknowledge(self.capture_id, stream, stored)
+
+
+def _rois(pictures: list[Picture]) -> list[tuple[NDArray[np.bool_], str]]:
+    out = []
+    for p in pictures:
+        try:
+            out.append(default_roi(p))
+        except Exception as exc:  # the analysis failing must not stop the visit
+            log.warning("wound segmentation failed (%s): centred ellipse", type(exc).__name__)
+            out.append((centred_ellipse(p.width, p.height), "centred-ellipse"))
+    return out
+
+
+def _iso(ts: float) -> str:
+    from datetime import UTC, datetime
+
+    return datetime.fromtimestamp(ts, UTC).isoformat().replace("+00:00", "Z")
+
+
+async def next_booking(admin: AdminLink, wait_s: float) -> dict[str, Any] | None:
+    """The current or next booking (one whose start has passed but whose end has not comes
+    first), polling with back-off for up to ``wait_s`` seconds."""
+    deadline = time.monotonic() + wait_s
+    backoff = 1.0
+    while True:
+        items = await admin.agenda()
+        now = time.time()
+        items = [a for a in items if parse_time(a["ends_at"]) > now]
+        if items:
+            return min(items, key=lambda a: parse_time(a["starts_at"]))
+        if time.monotonic() >= deadline:
+            return None
+        await asyncio.sleep(backoff)
+        backoff = min(backoff * 2, 15.0)
+
+
+def new_id() -> str:
+    return uuid.uuid4().hex
