@@ -336,7 +336,12 @@ def robot_add(
     """
     body = {"serial_number": serial_number, "display_name": name, "location": location}
     if credentials_out is None:
-        _run(workdir, url, user, lambda c: c.call("POST", "/robots", json=body))
+
+        async def enrol(c: AdminClient) -> Any:
+            shown = await c.call("POST", "/robots", json=body)
+            return {"id": shown["robot"]["id"], **shown}
+
+        _run(workdir, url, user, enrol)
         return
     urls = {
         "admin_url": _service_url("--admin-url", admin_url),
@@ -358,7 +363,9 @@ def robot_add(
         os.close(fd)
         credentials_out.unlink(missing_ok=True)
         raise
-    _print(enrolled)
+    # the secrets go to the file only; the terminal shows which robot it was
+    _print({"id": enrolled["robot"]["id"], "robot": enrolled["robot"],
+            "credentials_file": str(credentials_out)})  # fmt: skip
     _write_credentials(
         fd,
         credentials_out,

@@ -69,6 +69,7 @@ def serve(
 
     from file_server.app import create_app
     from file_server.ingest import parse_announce
+    from shared.security.atrest import prepare_workdir
     from shared.security.tls import ensure_local_tls
 
     if media_announce is not None:
@@ -83,6 +84,7 @@ def serve(
     if host is not None:
         settings.media_host = host
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    prepare_workdir(settings.workdir, settings.resolved_database_url)  # umask 077, warns if wider
     certfile = keyfile = None
     if settings.tls:
         if settings.tls_cert_file and settings.tls_key_file:

@@ -50,6 +50,7 @@ def run(
 ) -> None:
     """Follow the robot's agenda: capture, measure, stream and upload each booked visit."""
     from robot_client.credentials import load_credentials
+    from shared.security.atrest import prepare_workdir
 
     logging.basicConfig(
         level=logging.INFO,
@@ -63,7 +64,7 @@ def run(
     }
     settings = RobotSettings(workdir=workdir, **{k: v for k, v in values.items() if v is not None})
     creds = load_credentials(credentials)
-    workdir.mkdir(parents=True, exist_ok=True, mode=0o700)
+    prepare_workdir(workdir, "")  # umask 077: the spool and logs are the robot's alone
     result = asyncio.run(_serve(settings, creds, cameras, once))
     if once:
         _print(result)

@@ -55,19 +55,19 @@ def test_credentials_file_is_private_complete_and_never_overwritten(
         workdir=workdir,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    printed = json.loads(proc.stdout)  # what robot add printed before the option existed
-    assert set(printed) == {"robot", "client_id", "client_secret", "device_key_hex"}
+    printed = json.loads(proc.stdout)  # which robot: the secrets go to the file only
+    assert set(printed) == {"id", "robot", "credentials_file"}
+    assert printed["id"] == printed["robot"]["id"] and "client_secret" not in proc.stdout
 
     assert stat.S_IMODE(out.stat().st_mode) == 0o600
     creds = json.loads(out.read_text())
     assert set(creds) == KEYS
     assert all(isinstance(v, str) for v in creds.values())
     assert creds["robot_id"] == printed["robot"]["id"]
-    assert creds["serial_number"] == "RB-1" == printed["client_id"]
-    assert creds["client_secret"] == printed["client_secret"]
+    assert creds["serial_number"] == "RB-1" == printed["robot"]["serial_number"]
+    assert len(creds["client_secret"]) >= 20
     assert len(creds["device_key_hex"]) == 64
     assert len(bytes.fromhex(creds["device_key_hex"])) == 32
-    assert creds["device_key_hex"] == printed["device_key_hex"]
     assert creds["admin_url"] == "https://127.0.0.1:8443"
     assert creds["server_url"] == "https://127.0.0.1:8444"
     # The CA that signed the services' certificate, as the workdir holds it.

@@ -106,8 +106,7 @@ class Hospital:
             cred = self.root / f"robot-{i}.json"
             robot = self.js("admin", "robot", "add", f"E2E-ROBOT-{i}", "--name", f"Robot {i}",
                             "--credentials-out", str(cred), *w)  # fmt: skip
-            self.ids["robots"].append({"id": robot["robot"]["id"] if "robot" in robot
-                                       else robot["id"], "credentials": cred})  # fmt: skip
+            self.ids["robots"].append({"id": robot["id"], "credentials": cred})
 
     # --- services ------------------------------------------------------------------------
 
