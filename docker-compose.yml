@@ -37,13 +37,42 @@ services:
       <<: *db-env
       TELEMED_ADMIN_PASSWORD: ${TELEMED_ADMIN_PASSWORD:?set TELEMED_ADMIN_PASSWORD}
     volumes:
-      - admin-data:/var/lib/telemed
+      - hospital-data:/var/lib/telemed
     ports:
       - "8443:8443"
     depends_on:
       migrate:
         condition: service_completed_successfully
 
+  # The file server shares the hospital workdir (keys, TLS) with the admin service; its media
+  # objects go to the RAID volume mounted at /srv/telemed/storage, or to an S3 bucket with
+  # TELEMED_SERVER_STORAGE_URL=s3://bucket/prefix?endpoint=https://... (+ AWS_* credentials).
+  # Robots reach UDP 50000-50199 at TELEMED_MEDIA_HOST (the host's address on their network).
+  file-server:
+    build: .
+    command:
+      - sh
+      - -c
+      - exec telemed server serve --workdir /var/lib/telemed --host 0.0.0.0 --port 8444 --admin-url https://admin:8443 --media-announce ${TELEMED_MEDIA_HOST:-127.0.0.1}:50000-50199
+    environment:
+      <<: *db-env
+      TELEMED_SERVER_STORAGE_URL: ${TELEMED_SERVER_STORAGE_URL:-/srv/telemed/storage}
+    volumes:
+      - hospital-data:/var/lib/telemed
+      - media-store:/srv/telemed/storage
+    ports:
+      - "8444:8444"
+      - "50000-50199:50000-50199/udp"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import ssl,urllib.request as u; u.urlopen('https://127.0.0.1:8444/health', context=ssl._create_unverified_context(), timeout=2)"]
+      interval: 10s
+      timeout: 3s
+      retries: 6
+    depends_on:
+      admin:
+        condition: service_healthy
+
 volumes:
   db-data:
-  admin-data:
+  hospital-data:
+  media-store:

@@ -134,3 +134,58 @@ def transport(
     if bad:
         raise typer.BadParameter(f"unknown mode or point: {', '.join(bad)}")
     run(seconds, modes, names, out)
+
+
+def _pairs(values: list[str], what: str) -> list[tuple[int, int]]:
+    out = []
+    for v in values:
+        a, sep, b = v.partition("x")
+        if not sep or not a.isdigit() or not b.isdigit():
+            raise typer.BadParameter(f"{what} must be AxB (two integers), got {v!r}")
+        out.append((int(a), int(b)))
+    return out
+
+
+@app.command("server")
+def server(
+    robots: Annotated[
+        list[int] | None, typer.Option(help="robots per ingest run (repeatable; in order)")
+    ] = None,
+    seconds: Annotated[float, typer.Option(help="seconds of capture per ingest run")] = 20.0,
+    ingest_database: Annotated[
+        str, typer.Option(help="the hospital's database: sqlite (embedded) or postgresql")
+    ] = "sqlite",
+    postgres_url: Annotated[str, typer.Option(envvar="TELEMED_TEST_POSTGRES_URL")] = (
+        "postgresql+asyncpg://postgres@127.0.0.1:5432/postgres"
+    ),
+    storage: Annotated[
+        list[str] | None, typer.Option(help="BYTESxOBJECTS of the storage runs (repeatable)")
+    ] = None,
+    records: Annotated[
+        list[str] | None, typer.Option(help="SEGMENTSxFRAMES per records batch (repeatable)")
+    ] = None,
+    record_seconds: Annotated[float, typer.Option(help="seconds per records batch shape")] = 3.0,
+    profile_robots: Annotated[
+        int, typer.Option(help="robots of an extra run profiled with py-spy (0: none)")
+    ] = 4,
+    profile_seconds: Annotated[float, typer.Option(help="seconds of the profiled run")] = 12.0,
+    out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "server.json",
+) -> None:
+    """Ingest of N synthetic robots (4 x 4 Mbit/s cameras) by a real file server until the
+    must fails, CPU per stream, storage MB/s (local, S3) beside dd, index rows/s."""
+    from benchmarks.server import run
+
+    if ingest_database not in ("sqlite", "postgresql"):
+        raise typer.BadParameter("--ingest-database is sqlite or postgresql")
+    run(
+        robots=robots or [1, 2, 4, 6, 8, 10],
+        seconds=seconds,
+        postgres_url=postgres_url,
+        ingest_database=ingest_database,
+        storage_plan=_pairs(storage or ["262144x32", "4194304x16", "16777216x4"], "--storage"),
+        record_shapes=_pairs(records or ["1x16", "4x16", "16x16"], "--records"),
+        record_seconds=record_seconds,
+        profile_robots=profile_robots,
+        profile_seconds=profile_seconds,
+        out=out,
+    )

@@ -42,7 +42,7 @@ def create_app(settings: FileServerSettings | None = None, keys: Keyring | None 
         engine = make_engine(settings.resolved_database_url)
         sessions = make_sessionmaker(engine)
         writer = AuditWriter(sessions, keys.audit_key)
-        store = open_store(settings.resolved_storage)
+        store = open_store(settings.resolved_storage, reserve_bytes=settings.storage_reserve_bytes)
         recorder = Recorder(
             sessions, store, keys.kek, _noop, _noop,
             segment_frames=settings.segment_frames, segment_seconds=settings.segment_seconds,

@@ -35,6 +35,9 @@ class FileServerSettings(ServiceSettings):
         ``s3://bucket/prefix?endpoint=URL&region=R``.
     storage_floor_bytes : int
         Free space below which new visits are refused (bytes); what is stored is kept.
+    storage_reserve_bytes : int
+        Free space a write may never eat into (bytes, local volume): a write that would is
+        refused (the robot keeps the units in its spool), so the volume never fills up.
     segment_frames, segment_seconds : int, float
         A stream's units are sealed into an object after this many units or seconds.
     deadline_ms : float
@@ -58,6 +61,7 @@ class FileServerSettings(ServiceSettings):
     media_announce: str | None = None
     storage_url: str | None = None
     storage_floor_bytes: int = Field(default=256 << 20, ge=0)
+    storage_reserve_bytes: int = Field(default=64 << 20, ge=0)
     segment_frames: int = Field(default=32, ge=1, le=4096)
     segment_seconds: float = Field(default=0.5, gt=0, le=60)
     deadline_ms: float = Field(default=200.0, gt=0, le=10_000)

@@ -114,6 +114,9 @@ class Connection:
             reply = await self._dispatch(message)
         except IngestRefused as exc:
             reply = msg.Error(re=message.id, code=exc.code, detail=exc.detail)
+        except Exception as exc:  # a bug or a failing dependency: answer, keep the channel
+            log.exception("handling a %s failed", message.type)
+            reply = msg.Error(re=message.id, code="internal", detail=type(exc).__name__)
         await self.send(reply)
 
     async def _dispatch(self, m: Any) -> msg._Message:

@@ -17,11 +17,10 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from shared.net.media import MediaReceiver, ReceivedFrame
-
 from file_server.config import FileServerSettings
 from file_server.recorder import Recorder, StreamBuffer, Unit, utc
 from shared.db import MediaKind
+from shared.net.media import MediaReceiver, ReceivedFrame
 from shared.protocol import control as msg
 from shared.protocol.session import ReceiverConfig
 
@@ -145,7 +144,11 @@ class Ingest:
             salt=salt,
             first_index=request.first_index,
         )
-        await receiver.start()
+        try:
+            await receiver.start()
+        except OSError as exc:
+            log.error("media port %d unavailable: %s", port, exc.strerror)
+            raise IngestRefused("busy", "the server's media port for this stream is taken") from exc
         state.receivers[request.stream] = receiver
         return self._announce[0], self._announce[1] + (port - self._first), salt
 

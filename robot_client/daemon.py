@@ -160,8 +160,13 @@ class VisitRun:
     async def _capture(self) -> None:
         loop = asyncio.get_running_loop()
         src = self.source
+        # a source may bring its own encoders (the synthetic load source does)
+        make_encoder = getattr(src, "make_encoder", None)
         for i, stream in enumerate(CAMERAS[: src.cameras]):
-            self.encoders[stream] = CameraEncoder(i + 1, src.width, src.height, src.fps)
+            if callable(make_encoder):
+                self.encoders[stream] = make_encoder(i + 1)
+            else:
+                self.encoders[stream] = CameraEncoder(i + 1, src.width, src.height, src.fps)
         while True:
             pictures = await src.read()
             if pictures is None:
@@ -283,6 +288,7 @@ class VisitRun:
                 if self.frames_captured == 0 else time.time(),
             )  # fmt: skip
         except ControlRefused as exc:
+            log.warning("the server refused to open the visit: %s (%s)", exc.code, exc.detail)
             if exc.code in ("not-booked", "outside-booking", "forbidden"):
                 raise VisitFailed(f"{exc.code}: {exc.detail}") from None
             raise ConnectionError(exc.code) from None
@@ -312,6 +318,7 @@ class VisitRun:
             on_key_request=enc.request_key,
         )  # fmt: skip
         await sender.start()
+        log.info("%s -> %s:%d (from index %d)", stream, ready.host, ready.port, first)
         enc.request_key()  # a fresh session starts with a key unit
         old = self.senders.pop(stream, None)
         if old is not None:

@@ -823,7 +823,8 @@ def open_source(
     Parameters
     ----------
     spec : str
-        ``"sim"``, a folder (RIG.json + camera-N.*), or ``"v4l2:DEV,DEV,..."``.
+        ``"sim"``, a folder (RIG.json + camera-N.*), ``"v4l2:DEV,DEV,..."``, or
+        ``"synthetic:BITRATE[:FPS]"`` (load generation: :mod:`robot_client.synthetic`).
     visit_seconds : float
         Length of a simulated or live visit (files play to their end).
     fps : float, optional
@@ -840,6 +841,10 @@ def open_source(
     """
     if spec == "sim":
         return SimSource(visit_seconds=visit_seconds, fps=fps or 15.0, realtime=realtime)
+    if spec.startswith("synthetic:"):
+        from robot_client.synthetic import open_synthetic
+
+        return open_synthetic(spec, visit_seconds=visit_seconds, fps=fps, realtime=realtime)
     if spec.startswith("v4l2:"):
         devices = [d for d in spec[len("v4l2:") :].split(",") if d]
         if not devices:

@@ -12,6 +12,7 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
+import pytest
 import yaml
 
 from admin.config import AdminSettings
@@ -33,7 +34,7 @@ def _telemed(*args: str) -> subprocess.CompletedProcess[str]:
 
 def test_services_and_dependencies_exist() -> None:
     services = compose()["services"]
-    assert set(services) == {"db", "migrate", "admin"}
+    assert set(services) == {"db", "migrate", "admin", "file-server"}
     assert services["db"]["image"].startswith("postgres:")
     assert "pg_isready" in " ".join(services["db"]["healthcheck"]["test"])
     for name, svc in services.items():
@@ -53,12 +54,13 @@ def test_migrate_runs_alembic_on_the_shipped_config() -> None:
     assert (ROOT / "alembic.ini").is_file() and (ROOT / "migrations" / "env.py").is_file()
 
 
-def test_admin_commands_exist_and_port_matches() -> None:
-    admin = compose()["services"]["admin"]
-    script = admin["command"][-1]
-    published = {p.split(":")[1] for p in admin["ports"]}
+@pytest.mark.parametrize("service", ["admin", "file-server"])
+def test_service_commands_exist_and_port_matches(service: str) -> None:
+    svc = compose()["services"][service]
+    script = svc["command"][-1]
+    published = {p.split(":")[1] for p in svc["ports"]}
     for part in script.split("&&"):
-        argv = shlex.split(part.replace("exec ", ""))
+        argv = shlex.split(part.replace("exec ", "").replace("${TELEMED_MEDIA_HOST:-", "{"))
         assert argv[0] == "telemed"
         help_run = _telemed(*argv[1:3], "--help")
         assert help_run.returncode == 0, help_run.stderr

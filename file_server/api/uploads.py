@@ -15,11 +15,11 @@ from fastapi import APIRouter, Path, Request
 
 from file_server.context import ServerContext
 from file_server.ingest import IngestRefused
-from shared.api.deps import PrincipalDep
 from shared.api.problems import problem_responses
 from shared.errors import AccessDenied, ConflictError, NotFoundError, RecordError
 from shared.protocol.errors import MalformedPacket
 from shared.protocol.upload import parse_units
+from shared.security.tokens import Claims
 
 router = APIRouter(prefix="/ingest", tags=["ingest"])
 
@@ -51,17 +51,19 @@ async def _body(request: Request) -> bytes:
     "/visits/{visit_id}/streams/{stream}/units",
     responses=problem_responses(403, 404, 409, 413, 507),
 )
-async def upload_units(
-    visit_id: uuid.UUID, stream: Stream, request: Request, principal: PrincipalDep
-) -> dict[str, Any]:
-    """Store units from the robot's spool (idempotent: a unit held already is not doubled)."""
-    if principal.kind != "robot":
+async def upload_units(visit_id: uuid.UUID, stream: Stream, request: Request) -> dict[str, Any]:
+    """Store units from the robot's spool (idempotent: a unit held already is not doubled).
+
+    The robot was found enrolled and active when it opened the visit on its control
+    channel; the token's subject must be that robot. No database session is held while the
+    units are made durable (the recorder needs one of its own).
+    """
+    claims: Claims | None = getattr(request.state, "claims", None)
+    if claims is None or claims.subject_kind != "robot":
         raise AccessDenied("only the visit's robot uploads its units")
     ctx: ServerContext = request.app.state.ctx
     state = ctx.ingest.visits.get(visit_id)
-    if state is None:
-        raise NotFoundError("no visit open on the control channel with this id")
-    if state.robot_id != principal.id:
+    if state is None or state.robot_id != claims.subject_id:
         raise NotFoundError("no visit open on the control channel with this id")
     try:
         units = parse_units(await _body(request))

@@ -40,7 +40,7 @@ def free_port() -> int:
 
 def free_udp_range(count: int) -> int:
     """An even port P with P .. P+count-1 free for UDP."""
-    from shared.net.endpoints import free_udp_ports
+    from shared.net.udp import free_udp_ports
 
     return free_udp_ports(count)
 
@@ -66,6 +66,8 @@ class Hospital:
         self.admin_port = free_port()
         self.server_port = free_port()
         self.media_first = free_udp_range(40)
+        self.env["TELEMED_SERVER_MEDIA_FIRST_PORT"] = str(self.media_first)
+        self.env["TELEMED_SERVER_MEDIA_LAST_PORT"] = str(self.media_first + 39)
         self.ids: dict[str, Any] = {}
 
     # --- the CLI -------------------------------------------------------------------------
@@ -154,10 +156,8 @@ class Hospital:
         self.wait_healthy(self.admin_url, "admin")
 
     def start_server(self, *extra: str) -> None:
-        last = self.media_first + 39
         args = ["server", "serve", "--workdir", str(self.workdir), "--port", str(self.server_port)]
         self._spawn("server", [*args, "--admin-url", self.admin_url, *extra])
-        self.env_media = f"{self.media_first}-{last}"
         self.wait_healthy(self.server_url, "server")
 
     def kill(self, name: str) -> None:
