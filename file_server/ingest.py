@@ -28,6 +28,7 @@ log = logging.getLogger(__name__)
 
 #: Port pairs per visit: four cameras and the audio.
 PAIRS_PER_VISIT = 5
+CAMERA_STREAMS = ("camera-1", "camera-2", "camera-3", "camera-4")
 Notify = Callable[[msg._Message], Awaitable[None]]
 
 
@@ -177,6 +178,22 @@ class Ingest:
     async def aclose(self) -> None:
         for visit_id in list(self.visits):
             await self.detach(visit_id)
+
+    async def push(self, visit_id: uuid.UUID, request: msg.Request) -> bool:
+        """Send a request to the visit's robot over its control channel; False when the
+        robot is not connected for this visit. A key-frame request also goes out as an RTCP
+        PLI on the stream's session (it is there at once, even when the channel is slow)."""
+        if request.what == "key_frame":
+            for stream in [request.stream] if request.stream else list(CAMERA_STREAMS):
+                self.request_key_frame(visit_id, stream)
+        state = self.visits.get(visit_id)
+        if state is None or state.notify is None:
+            return False
+        try:
+            await state.notify(request)
+        except Exception:
+            return False
+        return True
 
     def request_key_frame(self, visit_id: uuid.UUID, stream: str) -> bool:
         state = self.visits.get(visit_id)

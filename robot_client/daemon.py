@@ -330,6 +330,7 @@ class VisitRun:
         if isinstance(m, msg.Stored):
             self.spool.acknowledge(self.capture_id, m.stream, msg.expand(m.ranges))
         elif isinstance(m, msg.Request):
+            log.info("server request: %s (stream %s)", m.what, m.stream or "all")
             if m.what == "key_frame":
                 for stream, enc in self.encoders.items():
                     if m.stream in (None, stream):

@@ -31,7 +31,7 @@ from datetime import datetime
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Header, Path, Query, Request, Response
-from pydantic import BaseModel
+from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import case, exists, func, select
 
 from file_server import frames
@@ -51,7 +51,14 @@ from shared.db import (
     WoundMeasurement,
 )
 from shared.db.audit import AuditAction, AuditOutcome
-from shared.errors import NotFoundError, TelemedError
+from shared.errors import (
+    AccessDenied,
+    ConflictError,
+    NotFoundError,
+    RuleViolation,
+    TelemedError,
+)
+from shared.protocol import control as msg
 
 log = logging.getLogger(__name__)
 
@@ -547,3 +554,56 @@ async def read_unit(
             "Cache-Control": "no-store",
         },
     )
+
+
+# --- requests to the robot -----------------------------------------------------------------
+
+
+class RobotRequest(BaseModel):
+    """What a physician asks of the robot during a live visit."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    what: Literal["key_frame", "roi", "sensors"]
+    stream: Literal["camera-1", "camera-2", "camera-3", "camera-4"] | None = None
+    polygon: (
+        Annotated[
+            list[
+                tuple[
+                    Annotated[float, Field(ge=0, le=8192)], Annotated[float, Field(ge=0, le=8192)]
+                ]
+            ],
+            Field(min_length=3, max_length=256),
+        ]
+        | None
+    ) = None
+
+
+@router.post("/visits/{visit_id}/requests", status_code=202)
+async def request_robot(
+    visit_id: VisitId,
+    body: RobotRequest,
+    request: Request,
+    db: DbDep,
+    principal: ClinicianDep,
+    audit: AuditDep,
+) -> dict[str, Any]:
+    """Ask the visit's robot for a key frame, an ROI redraw (``polygon`` in pixels of the
+    stream's camera) or a sensor upload; 409 when the robot is not connected for the visit."""
+    if principal.role != Role.physician:
+        raise AccessDenied("requests to the robot are the physician's")
+    visit, flagged, reason = await _visible(db, principal, audit, visit_id)
+    if body.what == "roi" and body.polygon is None:
+        raise RuleViolation("an ROI redraw needs a polygon", field="polygon")
+    push = msg.Request(visit_id=str(visit.id), what=body.what, stream=body.stream,
+                       polygon=body.polygon, by=str(principal.id))  # fmt: skip
+    delivered = await _ctx(request).ingest.push(visit.id, push)
+    await audit.record(
+        AuditAction.execute, ENTITY, visit.id, patient_id=visit.patient_id, break_glass=flagged,
+        reason=reason, detail={"request": body.what, "stream": body.stream,
+                               "delivered": delivered},
+    )  # fmt: skip
+    await audit.commit()
+    if not delivered:
+        raise ConflictError("the visit's robot is not connected now")
+    return {"delivered": True}

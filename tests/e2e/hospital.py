@@ -13,6 +13,7 @@ import json
 import os
 import signal
 import socket
+import ssl
 import subprocess
 import sys
 import time
@@ -124,6 +125,10 @@ class Hospital:
     def ca(self) -> Path:
         return self.workdir / "tls" / "ca.pem"
 
+    def tls(self) -> ssl.SSLContext:
+        """A client context trusting the hospital's CA."""
+        return ssl.create_default_context(cafile=str(self.ca))
+
     def _spawn(self, name: str, args: list[str]) -> subprocess.Popen[bytes]:
         log = open(self.root / f"{name}.log", "ab")  # noqa: SIM115 (kept open for the child)
         proc = subprocess.Popen(  # noqa: S603
@@ -143,7 +148,7 @@ class Hospital:
             if proc.poll() is not None:
                 raise AssertionError(f"{name} exited {proc.returncode}: {self.log(name)[-1500:]}")
             try:
-                if httpx.get(url + "/health", verify=str(self.ca), timeout=2).status_code == 200:
+                if httpx.get(url + "/health", verify=self.tls(), timeout=2).status_code == 200:
                     return
             except httpx.HTTPError:
                 pass

@@ -59,7 +59,7 @@ def test_refusals(tmp_path: Path, db_url: str) -> None:
         appointment = h.book(0)
         asyncio.run(_scenario(h, appointment))
         assert h.procs["server"].poll() is None  # none of it stopped the server
-        assert httpx.get(h.server_url + "/health", verify=str(h.ca)).status_code == 200
+        assert httpx.get(h.server_url + "/health", verify=h.tls()).status_code == 200
         audit = _audit(h)
         denied = [(e, d) for e, o, d in audit if o == "denied"]
         assert any(e == "Encounter" and "not-booked" in d for e, d in denied)
@@ -121,7 +121,7 @@ async def _scenario(h: Hospital, appointment: str) -> None:
 
     # a revoked robot: its token from before the revocation no longer opens the channel
     token1 = await other_admin.token()
-    async with httpx.AsyncClient(base_url=h.admin_url, verify=str(h.ca)) as c:
+    async with httpx.AsyncClient(base_url=h.admin_url, verify=h.tls()) as c:
         r = await c.post("/auth/token", data={"grant_type": "password", "username": "admin",
                                                "password": ADMIN_PW})  # fmt: skip
         headers = {"Authorization": f"Bearer {r.json()['access_token']}"}

@@ -72,7 +72,7 @@ def test_booked_visit_end_to_end(tmp_path: Path, db_url: str) -> None:
         assert _y4m_planes(out)[0].shape == roi.shape
         import httpx
 
-        metrics = httpx.get(h.server_url + "/metrics", verify=str(h.ca)).text
+        metrics = httpx.get(h.server_url + "/metrics", verify=h.tls()).text
         stored = sum(len(v) for v in fs.values())
         assert f"telemed_frames_stored_total {float(stored)}" in metrics
         assert "MRN" not in metrics and "Doe" not in metrics
