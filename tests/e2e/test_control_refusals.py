@@ -21,7 +21,7 @@ from robot_client.credentials import load_credentials
 from shared.net.control import ControlClient, ControlRefused
 from shared.net.media import MediaSender
 from shared.protocol import control as msg
-from tests.e2e.hospital import ADMIN_PW, Hospital
+from tests.e2e.hospital import ADMIN_PW, DOCTOR_PW, Hospital
 
 pytestmark = pytest.mark.slow
 
@@ -30,18 +30,24 @@ async def _pushed(_: Any) -> None:
     return None
 
 
-async def _client(h: Hospital, robot: int) -> tuple[ControlClient, AdminLink]:
+async def _client(
+    h: Hospital, robot: int, handler: Any = _pushed
+) -> tuple[ControlClient, AdminLink]:
     creds = load_credentials(h.ids["robots"][robot]["credentials"])
     admin = AdminLink(creds, h.admin_url)
     token = await admin.token()
     url = h.server_url.replace("https://", "wss://") + "/control"
-    client = ControlClient(url, token, creds.ssl_context(), _pushed)
+    client = ControlClient(url, token, creds.ssl_context(), handler)
     await client.connect()
     return client, admin
 
 
+def _db(h: Hospital) -> sqlite3.Connection:
+    return sqlite3.connect(h.env["TELEMED_DATABASE_URL"].removeprefix("sqlite+aiosqlite:///"))
+
+
 def _audit(h: Hospital) -> list[tuple[str, str, str]]:
-    db = sqlite3.connect(h.workdir / "telemed.db")
+    db = _db(h)
     try:
         rows = db.execute("SELECT entity_type, outcome, detail FROM audit_event").fetchall()
     finally:
@@ -66,7 +72,7 @@ def test_refusals(tmp_path: Path, db_url: str) -> None:
         assert any(e == "Session" and "replay" in d for e, d in denied)
         assert any(e == "Session" and "malformed" in d for e, d in denied)
         assert any(e == "Session" and "not an enrolled" in d for e, d in denied)
-        db = sqlite3.connect(h.workdir / "telemed.db")
+        db = _db(h)
         try:
             assert db.execute("SELECT count(*) FROM media_frame").fetchone() == (0,)
         finally:
@@ -84,8 +90,28 @@ async def _scenario(h: Hospital, appointment: str) -> None:
     await other.aclose()
 
     # robot 0 opens its visit and a stream, then sends media under a wrong device key
-    mine, admin = await _client(h, 0)
+    pushed: asyncio.Queue[Any] = asyncio.Queue()
+    mine, admin = await _client(h, 0, pushed.put)
     opened = await mine.request(msg.OpenVisit, appointment_id=appointment, started_at=time.time())
+
+    # the physician redraws the ROI: the request reaches the robot over its channel
+    async with httpx.AsyncClient(base_url=h.admin_url, verify=h.tls()) as c:
+        r = await c.post("/auth/token", data={"grant_type": "password", "username": "dr.e2e",
+                                               "password": DOCTOR_PW})  # fmt: skip
+        doctor = {"Authorization": f"Bearer {r.json()['access_token']}"}
+    async with httpx.AsyncClient(base_url=h.server_url, verify=h.tls()) as c:
+        polygon = [[10, 10], [60, 10], [60, 40]]
+        body = {"what": "roi", "stream": "camera-2", "polygon": polygon}
+        r = await c.post(f"/visits/{opened.visit_id}/requests", headers=doctor, json=body)
+        assert r.status_code == 202, r.text
+        request = await asyncio.wait_for(pushed.get(), 10)
+        assert isinstance(request, msg.Request) and request.what == "roi"
+        assert request.stream == "camera-2" and [list(p) for p in request.polygon] == polygon
+        bad = await c.post(f"/visits/{opened.visit_id}/requests", headers=doctor,
+                           json={"what": "roi"})  # fmt: skip
+        assert bad.status_code == 422 and bad.headers["content-type"].startswith(
+            "application/problem+json"
+        )
     ready = await mine.request(
         msg.OpenStream, visit_id=opened.visit_id, stream="camera-1", first_index=0,
         codec="x264", width=64, height=48, fps=30.0,
