@@ -12,6 +12,7 @@ from datetime import datetime, timedelta
 
 from sqlalchemy import select, update
 from sqlalchemy.ext.asyncio import AsyncSession
+from sqlalchemy.orm.attributes import set_committed_value
 
 from admin.config import AdminSettings
 from admin.schemas import TokenPair
@@ -76,20 +77,34 @@ async def issue(
 
 
 async def redeem(db: AsyncSession, token: str) -> RefreshToken:
-    """Revoke a live refresh token and return it, or raise ``invalid_grant``."""
+    """Revoke a live refresh token and return it, or raise ``invalid_grant``.
+
+    The revocation is one conditional ``UPDATE ... WHERE revoked_at IS NULL``: of parallel
+    redemptions of one token exactly one changes the row (on PostgreSQL the others wait for
+    its row lock, then find it revoked), and the others are treated as reuse.
+    """
     row = await db.scalar(
         select(RefreshToken).where(RefreshToken.token_hash == hash_refresh_token(token))
     )
     now = utcnow()
     if row is None:
         raise InvalidGrant("refresh token is not valid")
-    if row.revoked_at is not None:
+    if row.revoked_at is None and (row.idle_expires_at <= now or row.absolute_expires_at <= now):
+        raise InvalidGrant("the sign-in expired (automatic logoff)")
+    won = False
+    if row.revoked_at is None:
+        result = await db.execute(
+            update(RefreshToken)
+            .where(RefreshToken.id == row.id, RefreshToken.revoked_at.is_(None))
+            .values(revoked_at=now)
+            .execution_options(synchronize_session=False)
+        )
+        won = getattr(result, "rowcount", 0) == 1
+    if not won:
         await revoke_family(db, row.family_id)
         await db.commit()
         raise InvalidGrant("refresh token was already used; the sign-in is ended")
-    if row.idle_expires_at <= now or row.absolute_expires_at <= now:
-        raise InvalidGrant("the sign-in expired (automatic logoff)")
-    row.revoked_at = now
+    set_committed_value(row, "revoked_at", now)  # as stored; no second UPDATE
     return row
 
 
