@@ -153,6 +153,11 @@ class SrtpEndpoint:
         self.salt: bytes | None = None
         self.epoch = 0
         self._out: pylibsrtp.Session | None = None
+        #: Outbound contexts by key id, each created once and kept while it may be used:
+        #: a fresh context restarts the SRTP/SRTCP index, so a key id is never keyed twice.
+        self._outbound: dict[tuple[bytes, int], pylibsrtp.Session] = {}
+        #: The newest epoch sent under, per salt: sending never goes back to an older one.
+        self._sent_epoch: dict[bytes, int] = {}
         self._in: OrderedDict[tuple[bytes, int], pylibsrtp.Session] = OrderedDict()
         if direction == SENDER:
             self.rekey(salt or os.urandom(8), 0)
@@ -169,12 +174,32 @@ class SrtpEndpoint:
         return key_id(self.salt, self.epoch)
 
     def rekey(self, salt: bytes, epoch: int) -> None:
-        """Switch the outbound keys to ``(salt, epoch)``."""
-        self.salt, self.epoch = salt, epoch & 0xFFFF
-        material = master_key(self.device_key, salt, self.epoch, self.direction, self.profile)
-        self._out = _session(material, self.profile, inbound=False)
+        """Switch the outbound keys to ``(salt, epoch)``.
+
+        Raises
+        ------
+        ValueError
+            For an epoch older than one already sent under with this salt: its context is
+            gone, and a new one would start the SRTP/SRTCP index again under a used key.
+        """
+        if not self._may_send_under(salt, epoch):
+            raise ValueError(f"epoch {epoch} of this salt is spent: sending never goes back")
+        ident = (salt, epoch)
+        session = self._outbound.get(ident)
+        if session is None:
+            material = master_key(self.device_key, salt, epoch, self.direction, self.profile)
+            session = self._outbound[ident] = _session(material, self.profile, inbound=False)
+            for old in [k for k in self._outbound if k[0] == salt and k[1] < epoch]:
+                del self._outbound[old]  # never used again (the epoch only moves forward)
+            self._sent_epoch[salt] = epoch
+        self.salt, self.epoch, self._out = salt, epoch, session
         if self.direction == SENDER:
             self._inbound(salt, self.epoch)  # the feedback of this key id
+
+    def _may_send_under(self, salt: bytes, epoch: int) -> bool:
+        if not 0 <= epoch <= 0xFFFF:
+            raise ValueError(f"an epoch is 16 bits, not {epoch}")
+        return epoch >= self._sent_epoch.get(salt, -1)
 
     def next_epoch(self) -> None:
         """Scheduled rekey (sender): the next epoch of the same salt."""
@@ -229,7 +254,11 @@ class SrtpEndpoint:
                 del self._in[(salt, epoch)]  # a forged key id must not evict real ones
             self.dropped[_reason(exc)] += 1
             return None
-        if self.direction == RECEIVER and (self.salt, self.epoch) != (salt, epoch):
+        if (
+            self.direction == RECEIVER
+            and (self.salt, self.epoch) != (salt, epoch)
+            and self._may_send_under(salt, epoch)
+        ):
             self.rekey(salt, epoch)  # answer with the keys of the newest key id seen
         return plain, salt, epoch
 
