@@ -15,6 +15,7 @@ from .harness import KEY
 T0 = 1.8e9
 FPS = 30
 ROBOT_RTP, ROBOT_RTCP = ("10.0.0.5", 5000), ("10.0.0.5", 5001)
+ATTACKER = ("203.0.113.9", 4444)
 
 
 def _feedback_key(data: bytes, salt: bytes, epochs: range) -> tuple[int, int]:
@@ -68,3 +69,111 @@ def test_a_delayed_packet_of_the_previous_epoch_never_reuses_a_feedback_key() ->
     assert all(epoch == 1 for epoch, _ in keys[first_epoch_1:]), keys  # never back to epoch 0
     stats = rx.finish(now + 1)
     assert stats["frames_complete"] == 60 and stats["frames_lost"] == 0
+
+
+def _stream(
+    tx: SenderSession,
+    rx: ReceiverSession,
+    now: float,
+    frames: int,
+    addr: tuple[str, int],
+    capture: list[tuple[bool, bytes]] | None = None,
+) -> float:
+    """``frames`` frames from ``tx`` at ``addr``, an SR (RTCP at the next port) before and
+    after them; the receiver polls after each frame. Returns the time after them. With
+    ``capture``, the attacker on the path records every datagram too, as (RTCP?, data)."""
+    rtcp_addr = (addr[0], addr[1] + 1)
+
+    def report() -> None:
+        sr = tx.report(now)
+        rx.on_rtcp(sr, rtcp_addr, now)
+        if capture is not None:
+            capture.append((True, sr))
+
+    report()
+    for i in range(frames):
+        for d in tx.send_frame(b"%s %d " % (tx.salt.hex().encode(), i) * 40, i == 0, now):
+            rx.on_rtp(d, addr, now)
+            if capture is not None:
+                capture.append((False, d))
+        rx.poll(now)
+        now += 1 / FPS
+    report()
+    return now
+
+
+def _replay(rx: ReceiverSession, recording: list[tuple[bool, bytes]], now: float) -> None:
+    for is_rtcp, d in recording:
+        if is_rtcp:
+            rx.on_rtcp(d, (ATTACKER[0], ATTACKER[1] + 1), now)
+        else:
+            rx.on_rtp(d, ATTACKER, now)
+
+
+def test_a_retired_salt_never_comes_back() -> None:
+    """Finding 3: after a reconnect (a new salt), packets of the earlier session that the
+    receiver never saw (the attacker held them back) replaced the live stream, and the
+    earlier session's SR moved the feedback to the attacker."""
+    now = T0
+    rx = ReceiverSession(KEY, ReceiverConfig(), now)
+    old = SenderSession(KEY, SenderConfig(), now)
+    now = _stream(old, rx, now, 10, ROBOT_RTP)
+    withheld = [(True, old.report(now))]
+    withheld += [(False, d) for d in old.send_frame(b"never delivered " * 40, True, now)]
+    new = SenderSession(KEY, SenderConfig(), now)  # the robot reconnects from a new address
+    moved = ("10.0.0.6", 6000)
+    now = _stream(new, rx, now, 10, moved)
+    assert rx.stream is not None and rx.stream.salt == new.salt
+    assert rx.counts["sessions"] == 1 and rx.peer_rtcp == ("10.0.0.6", 6001)
+    _replay(rx, withheld + withheld[:1], now)  # the SR again once the old keys are back
+    assert rx.stream.salt == new.salt, "the earlier session took the stream back"
+    assert rx.counts["sessions"] == 1
+    assert rx.peer_rtp == moved and rx.peer_rtcp == ("10.0.0.6", 6001)
+    now = _stream(new, rx, now, 5, moved)  # and the live session carries on
+    stats = rx.finish(now + 1)
+    assert stats["frames_complete"] == 25 and stats["frames_lost"] == 0
+    assert stats["dropped"].get("srtp-retired-salt", 0) == len(withheld) - 1
+
+
+def test_a_replayed_earlier_session_is_refused_after_its_keys_aged_out() -> None:
+    """Finding 3: a recording of an earlier session, replayed once the receiver had cached
+    a few newer key ids (the rekeys of the live session), was accepted as new: the stream
+    went back to the earlier salt and the replayed SR moved the feedback destination."""
+    now = T0
+    rx = ReceiverSession(KEY, ReceiverConfig(), now)
+    old = SenderSession(KEY, SenderConfig(), now)
+    recording: list[tuple[bool, bytes]] = []
+    now = _stream(old, rx, now, 10, ROBOT_RTP, capture=recording)
+    new = SenderSession(KEY, SenderConfig(rekey_interval=600.0), now)
+    for _ in range(5):  # 40 minutes of the live session: epochs 0 to 4
+        now = _stream(new, rx, now, 3, ROBOT_RTP)
+        now += 600.0
+    assert new.epoch == 4 and rx.stream is not None and rx.stream.salt == new.salt
+    sessions = rx.counts["sessions"]
+    _replay(rx, recording + recording[:1], now)
+    assert rx.stream.salt == new.salt, "the replayed session took the stream"
+    assert rx.counts["sessions"] == sessions
+    assert rx.peer_rtp == ROBOT_RTP and rx.peer_rtcp == ROBOT_RTCP
+    now = _stream(new, rx, now, 3, ROBOT_RTP)
+    stats = rx.finish(now + 1)
+    assert stats["frames_complete"] == 28 and stats["frames_lost"] == 0
+
+
+def test_an_announced_salt_holds_for_rtcp_too() -> None:
+    """Finding 3, with the control channel: the receiver of an announced salt takes no SR of
+    another session of the same robot (not before its RTP, not after), so feedback stays."""
+    now = T0
+    live = SenderSession(KEY, SenderConfig(), now)
+    stale = SenderSession(KEY, SenderConfig(), now)
+    rx = ReceiverSession(KEY, ReceiverConfig(), now, salt=live.salt)
+    rx.on_rtcp(stale.report(now), ATTACKER, now)
+    assert rx.peer_rtcp is None
+    now = _stream(live, rx, now, 5, ROBOT_RTP)
+    stray: list[tuple[bool, bytes]] = []
+    _stream(stale, ReceiverSession(KEY, ReceiverConfig(), now), now, 3, ATTACKER, stray)
+    _replay(rx, stray, now)
+    assert rx.peer_rtp == ROBOT_RTP and rx.peer_rtcp == ROBOT_RTCP
+    assert rx.stream is not None and rx.stream.salt == live.salt
+    stats = rx.finish(now + 1)
+    assert stats["frames_complete"] == 5
+    assert stats["dropped"]["unexpected-salt"] == sum(1 for r, _ in stray if not r)
