@@ -3,23 +3,36 @@
 A sign-in is a *family* of refresh tokens. Each refresh rotates the token (the old one is
 revoked, a new one issued in the same family) and slides the idle deadline; presenting a
 revoked token again means it was copied, so the whole family is revoked (RFC 6819 5.2.2.3).
+
+Every access token names its sign-in (claim :data:`~shared.api.authn.SESSION_CLAIM`, the
+family id); the door refuses it as soon as the sign-in ends (logout, reuse detection,
+deactivation, automatic logoff), in every service that shares the records database.
 """
 
 from __future__ import annotations
 
+import secrets
 import uuid
 from datetime import datetime, timedelta
 
+import jwt
 from sqlalchemy import select, update
 from sqlalchemy.ext.asyncio import AsyncSession
 from sqlalchemy.orm.attributes import set_committed_value
 
 from admin.config import AdminSettings
 from admin.schemas import TokenPair
+from shared.api.authn import SESSION_CLAIM
 from shared.db import RefreshToken, SubjectKind, User, utcnow
 from shared.errors import AuthenticationError
 from shared.security.keys import Keyring
-from shared.security.tokens import hash_refresh_token, issue_access_token, new_refresh_token
+from shared.security.tokens import (
+    ALGORITHM,
+    AUDIENCE,
+    ISSUER,
+    hash_refresh_token,
+    new_refresh_token,
+)
 
 
 class InvalidGrant(AuthenticationError):
@@ -49,23 +62,25 @@ async def issue(
     token, digest = new_refresh_token()
     absolute = absolute_expires_at or now + timedelta(seconds=settings.refresh_absolute_s)
     idle = min(now + timedelta(seconds=settings.refresh_idle_s), absolute)
+    family = family_id or uuid.uuid4()
     db.add(
         RefreshToken(
             token_hash=digest,
             subject_kind=kind,
             subject_id=subject_id,
-            family_id=family_id or uuid.uuid4(),
+            family_id=family,
             issued_at=now,
             idle_expires_at=idle,
             absolute_expires_at=absolute,
         )
     )
-    access = issue_access_token(
-        keys.signing_key,
-        subject_kind=kind.value,
+    access = _access_token(
+        keys,
+        kind=kind,
         subject_id=subject_id,
         role=role,
-        ttl=settings.access_token_ttl,
+        session_id=family,
+        settings=settings,
         now=now,
     )
     return TokenPair(
@@ -74,6 +89,30 @@ async def issue(
         refresh_token=token,
         refresh_expires_in=int((idle - now).total_seconds()),
     )
+
+
+def _access_token(
+    keys: Keyring,
+    *,
+    kind: SubjectKind,
+    subject_id: uuid.UUID,
+    role: str,
+    session_id: uuid.UUID,
+    settings: AdminSettings,
+    now: datetime,
+) -> str:
+    """The claims of :func:`shared.security.tokens.issue_access_token`, plus the sign-in."""
+    payload = {
+        "iss": ISSUER,
+        "aud": AUDIENCE,
+        "sub": f"{kind.value}:{subject_id}",
+        "role": role,
+        "iat": int(now.timestamp()),
+        "exp": int((now + settings.access_token_ttl).timestamp()),
+        "jti": secrets.token_hex(8),
+        SESSION_CLAIM: str(session_id),
+    }
+    return jwt.encode(payload, keys.signing_key, algorithm=ALGORITHM)
 
 
 async def redeem(db: AsyncSession, token: str) -> RefreshToken:

@@ -7,23 +7,35 @@ is answered 401 with problem JSON, and a WebSocket is closed with code
 :data:`WS_CLOSE_UNAUTHORIZED` before it is accepted (the application never sees it). The
 verified :class:`~shared.security.tokens.Claims` are left in ``scope["state"]["claims"]``;
 the route dependencies then load the account and check that it is still active.
+
+A token that names its sign-in (claim :data:`SESSION_CLAIM`: the refresh token family, set
+by the admin service) is refused as soon as that sign-in has ended (logout, reuse
+detection, deactivation, automatic logoff), checked against the records database that the
+services share (:func:`shared.db.access.sign_in_is_live`), so an ended sign-in's access
+tokens do not live on for their remaining lifetime in any service.
 """
 
 from __future__ import annotations
 
+import base64
+import binascii
 import json
 import uuid
 from typing import Any
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+from sqlalchemy.ext.asyncio import AsyncSession, async_sessionmaker
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from shared.api.problems import PROBLEM_MEDIA_TYPE, TYPE_PREFIX
+from shared.db.access import sign_in_is_live
 from shared.errors import AuthenticationError
-from shared.security.tokens import verify_access_token
+from shared.security.tokens import Claims, verify_access_token
 
 #: WebSocket close code for a missing or bad token (the private 4000 range, 4000 + HTTP 401).
 WS_CLOSE_UNAUTHORIZED = 4401
+#: The access token claim naming its sign-in (the refresh token family id).
+SESSION_CLAIM = "sid"
 
 
 class BearerAuthMiddleware:
@@ -37,19 +49,28 @@ class BearerAuthMiddleware:
         Public half of the token signing key.
     public_paths : frozenset of str
         Exact paths reachable without a token (health, the sign-in endpoints, the docs).
+    sessions : async_sessionmaker of AsyncSession, optional
+        Sessions on the records database, to check that a token's sign-in goes on; by
+        default the running service's (``app.state.ctx.sessions``, set in its lifespan).
 
     Notes
     -----
     Every HTTP and WebSocket scope gets a fresh ``scope["state"]["request_id"]``; other
-    scopes (``lifespan``) pass through untouched.
+    scopes (``lifespan``) pass through untouched. A verified token's sign-in id, if it
+    names one, is left in ``scope["state"]["session_id"]``.
     """
 
     def __init__(
-        self, app: ASGIApp, verify_key: Ed25519PublicKey, public_paths: frozenset[str]
+        self,
+        app: ASGIApp,
+        verify_key: Ed25519PublicKey,
+        public_paths: frozenset[str],
+        sessions: async_sessionmaker[AsyncSession] | None = None,
     ) -> None:
         self.app = app
         self.verify_key = verify_key
         self.public_paths = public_paths
+        self.sessions = sessions
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         """Check the bearer token of ``scope``, then call the application or refuse."""
@@ -63,7 +84,12 @@ class BearerAuthMiddleware:
             await self.app(scope, receive, send)
             return
         try:
-            state["claims"] = verify_access_token(self.verify_key, _bearer(scope))
+            token = _bearer(scope)
+            claims = verify_access_token(self.verify_key, token)
+            session_id = session_of(token)
+            if session_id is not None:
+                await self._check_sign_in(scope, claims, session_id)
+            state["claims"], state["session_id"] = claims, session_id
         except AuthenticationError as exc:
             if kind == "websocket":
                 await _close_websocket(receive, send)
@@ -71,6 +97,50 @@ class BearerAuthMiddleware:
                 await _deny(send, scope["path"], exc)
             return
         await self.app(scope, receive, send)
+
+    async def _check_sign_in(self, scope: Scope, claims: Claims, session_id: uuid.UUID) -> None:
+        """Refuse a token whose sign-in has ended (revoked or expired).
+
+        Raises
+        ------
+        AuthenticationError
+            The sign-in has ended (code ``session_ended``), or no database is at hand to
+            tell (fail closed).
+        """
+        sessions = self.sessions
+        if sessions is None:
+            ctx = getattr(getattr(scope.get("app"), "state", None), "ctx", None)
+            sessions = getattr(ctx, "sessions", None)
+        if sessions is None:
+            raise AuthenticationError("the sign-in cannot be checked", code="session_ended")
+        async with sessions() as db:
+            live = await sign_in_is_live(db, session_id, claims.subject_id)
+        if not live:
+            raise AuthenticationError("the sign-in has ended", code="session_ended")
+
+
+def session_of(token: str) -> uuid.UUID | None:
+    """The sign-in id (:data:`SESSION_CLAIM`) of an access token already verified.
+
+    The signature covers these payload bytes, so reading them again is safe.
+
+    Raises
+    ------
+    AuthenticationError
+        The claim is there but is not a UUID (code ``token_invalid``).
+    """
+    try:
+        segment = token.split(".")[1]
+        payload = json.loads(base64.urlsafe_b64decode(segment + "=" * (-len(segment) % 4)))
+    except (IndexError, ValueError, binascii.Error) as exc:
+        raise AuthenticationError("access token is not valid", code="token_invalid") from exc
+    raw = payload.get(SESSION_CLAIM) if isinstance(payload, dict) else None
+    if raw is None:
+        return None
+    try:
+        return uuid.UUID(str(raw))
+    except ValueError as exc:
+        raise AuthenticationError("access token is not valid", code="token_invalid") from exc
 
 
 def _bearer(scope: Scope) -> str:

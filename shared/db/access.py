@@ -6,7 +6,8 @@ import enum
 import uuid
 from datetime import datetime
 
-from sqlalchemy import ForeignKey, String, Text
+from sqlalchemy import ForeignKey, String, Text, exists, select
+from sqlalchemy.ext.asyncio import AsyncSession
 from sqlalchemy.orm import Mapped, mapped_column
 
 from shared.db.base import Base, IdMixin, enum_type, utcnow
@@ -36,6 +37,35 @@ class RefreshToken(IdMixin, Base):
     idle_expires_at: Mapped[datetime]
     absolute_expires_at: Mapped[datetime]
     revoked_at: Mapped[datetime | None]
+
+
+async def sign_in_is_live(
+    db: AsyncSession, family_id: uuid.UUID, subject_id: uuid.UUID, now: datetime | None = None
+) -> bool:
+    """Whether the sign-in ``family_id`` of ``subject_id`` goes on: one of its refresh tokens
+    is neither revoked (logout, reuse detection, deactivation) nor expired (automatic
+    logoff). An access token naming an ended sign-in is refused at once.
+
+    Parameters
+    ----------
+    db : AsyncSession
+        A session on the records database.
+    family_id : uuid.UUID
+        The sign-in (the ``sid`` claim of an access token).
+    subject_id : uuid.UUID
+        Whose it must be (the token's subject).
+    now : datetime, optional
+        The time to judge expiry at (default: now).
+    """
+    now = now or utcnow()
+    live = exists().where(
+        RefreshToken.family_id == family_id,
+        RefreshToken.subject_id == subject_id,
+        RefreshToken.revoked_at.is_(None),
+        RefreshToken.idle_expires_at > now,
+        RefreshToken.absolute_expires_at > now,
+    )
+    return bool(await db.scalar(select(live)))
 
 
 class BreakGlassGrant(IdMixin, Base):
