@@ -9,7 +9,7 @@ both staged; anything raised before that rolls the whole request back.
 from __future__ import annotations
 
 import uuid
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Iterable
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Protocol
 
@@ -236,6 +236,58 @@ class AuditRecorder:
             self.deferred.append(entry)
         else:
             await append_audit(self.db, self.ctx.keys.audit_key, **entry)
+
+    async def record_listing(
+        self,
+        entity_type: str,
+        records: Iterable[tuple[uuid.UUID, Any]],
+        *,
+        patient_id: uuid.UUID | None = None,
+        break_glass: bool = False,
+        reason: str | None = None,
+        detail: dict[str, Any] | None = None,
+    ) -> None:
+        """Stage the read of a listing: one entry per patient whose records it returned.
+
+        "Who saw this patient's visits" is then a query on ``patient_id``, listings included.
+        Each entry's ``detail`` holds ``count`` and ``ids``, the patient's records shown; an
+        empty page gives one entry (the listing's patient filter, ``count`` 0).
+
+        Parameters
+        ----------
+        entity_type : str
+            The kind of records listed.
+        records : iterable of (uuid.UUID, Any)
+            ``(patient id, record id)`` of each record returned, in the response's order.
+        patient_id : uuid.UUID, optional
+            The listing's patient filter (recorded for an empty page).
+        break_glass, reason : optional
+            As for :meth:`record`.
+        detail : dict, optional
+            Further facts common to the listing (never patient data).
+        """
+        shown: dict[uuid.UUID, list[str]] = {}
+        for patient, record_id in records:
+            shown.setdefault(patient, []).append(str(record_id))
+        if not shown:
+            await self.record(
+                AuditAction.read,
+                entity_type,
+                patient_id=patient_id,
+                break_glass=break_glass,
+                reason=reason,
+                detail={**(detail or {}), "count": 0, "ids": []},
+            )
+            return
+        for patient, ids in shown.items():
+            await self.record(
+                AuditAction.read,
+                entity_type,
+                patient_id=patient,
+                break_glass=break_glass,
+                reason=reason,
+                detail={**(detail or {}), "count": len(ids), "ids": ids},
+            )
 
     async def commit(self) -> None:
         """Commit the request's transaction, then make its read entries durable."""

@@ -88,8 +88,8 @@ async def list_appointments(
         query = query.where(Appointment.starts_at < ends_before)
     query = query.order_by(Appointment.starts_at, Appointment.id)
     rows, total = await fetch_page(db, query, page)
-    await audit.record(
-        AuditAction.read, "Appointment", None, patient_id=patient_id, detail={"count": len(rows)}
+    await audit.record_listing(
+        "Appointment", [(r.patient_id, r.id) for r in rows], patient_id=patient_id
     )
     await audit.commit()
     return page.wrap([AppointmentPublic.model_validate(r) for r in rows], total)

@@ -180,11 +180,8 @@ async def robot_agenda(
     rows, total = await fetch_page(db, query, page)
     if not rows and principal.kind != "robot":  # an empty agenda, or no such robot?
         await _get(db, robot_id)
-    await audit.record(
-        AuditAction.read,
-        "Appointment",
-        None,
-        detail={"robot_id": str(robot_id), "count": len(rows)},
+    await audit.record_listing(
+        "Appointment", [(r.patient_id, r.id) for r in rows], detail={"robot_id": str(robot_id)}
     )
     await audit.commit()
     return page.wrap([AppointmentPublic.model_validate(r) for r in rows], total)

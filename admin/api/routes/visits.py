@@ -98,8 +98,8 @@ async def list_visits(
         query = query.where(Encounter.period_start < ends_before)
     query = query.order_by(Encounter.period_start.desc(), Encounter.id)
     rows, total = await fetch_page(db, query, page)
-    await audit.record(
-        AuditAction.read, "Encounter", None, patient_id=patient_id, detail={"count": len(rows)}
+    await audit.record_listing(
+        "Encounter", [(r.patient_id, r.id) for r in rows], patient_id=patient_id
     )
     await audit.commit()
     show = sees_comments(principal)
