@@ -546,7 +546,9 @@ class ReceiverSession:
             raise ValueError(f"first_index must be >= 0, got {first_index}")
         self.device_key = device_key
         self.config = config
-        self.srtp = SrtpEndpoint(device_key, RECEIVER, config.profile) if config.srtp else None
+        self.srtp = (
+            SrtpEndpoint(device_key, RECEIVER, config.profile, salt=salt) if config.srtp else None
+        )
         self.expected_salt = salt
         self.on_frame = on_frame
         self.stream: _Stream | None = None
@@ -568,8 +570,6 @@ class ReceiverSession:
         self._rtt: float | None = None
         self._origin = first_index
         if salt is not None:
-            if self.srtp is not None:
-                self.srtp.rekey(salt, 0)  # SRs may come first; feedback needs no RTP first
             self.stream = self._new_stream(salt)
 
     # --- input -------------------------------------------------------------------------
@@ -598,6 +598,8 @@ class ReceiverSession:
             self.dropped["unknown-ssrc"] += 1
             return
         stream.last_arrival = now
+        # Authenticated, new (SRTP's replay window) and of the live salt (the SRTP endpoint
+        # refuses retired and unannounced salts): only such a packet moves the peer.
         if addr != self.peer_rtp:
             if self.peer_rtp is not None:
                 self.counts["address_changes"] += 1
@@ -807,6 +809,7 @@ class ReceiverSession:
         if st is None:
             return
         for p in packets:
+            # authenticated under the live salt's keys and new (SRTCP's replay window)
             if isinstance(p, rtcp.SenderReport) and p.ssrc == st.ssrcs.media:
                 st.reception.last_sr_ntp = p.ntp
                 st.reception.last_sr_arrival = now

@@ -128,12 +128,16 @@ class SrtpEndpoint:
     profile : str
         A key of :data:`PROFILES`.
     salt : bytes, optional
-        The sender's session salt (random when omitted).
+        The sender's session salt (random when omitted). For a receiver, the one salt it
+        accepts (announced on the control channel); without it the first authenticated
+        salt is the live one, and an authenticated salt never seen before replaces it (a
+        reconnect): the replaced salt is retired and never accepted again.
 
     Attributes
     ----------
     dropped : collections.Counter
-        Refused packets by reason (``srtp-auth``, ``srtp-replay``, ``srtp-key-id`` ...).
+        Refused packets by reason (``srtp-auth``, ``srtp-replay``, ``srtp-key-id``,
+        ``srtp-retired-salt``, ``unexpected-salt`` ...).
     """
 
     def __init__(
@@ -159,8 +163,14 @@ class SrtpEndpoint:
         #: The newest epoch sent under, per salt: sending never goes back to an older one.
         self._sent_epoch: dict[bytes, int] = {}
         self._in: OrderedDict[tuple[bytes, int], pylibsrtp.Session] = OrderedDict()
+        #: Receiver: the one salt accepted (announced), or None (a new salt may replace).
+        self.fixed_salt = salt if direction == RECEIVER else None
+        #: Receiver: salts replaced by a newer session; never accepted again.
+        self.retired: set[bytes] = set()
         if direction == SENDER:
             self.rekey(salt or os.urandom(8), 0)
+        elif salt is not None:
+            self.rekey(salt, 0)  # SRs may come first; feedback needs no RTP first
 
     @property
     def ready(self) -> bool:
@@ -245,6 +255,12 @@ class SrtpEndpoint:
         except MalformedPacket as exc:
             self.dropped[exc.reason] += 1
             return None
+        if salt in self.retired:  # an earlier session: never again, whatever it carries
+            self.dropped["srtp-retired-salt"] += 1
+            return None
+        if self.fixed_salt is not None and salt != self.fixed_salt:
+            self.dropped["unexpected-salt"] += 1
+            return None
         fresh = (salt, epoch) not in self._in
         session = self._inbound(salt, epoch)
         try:
@@ -254,20 +270,31 @@ class SrtpEndpoint:
                 del self._in[(salt, epoch)]  # a forged key id must not evict real ones
             self.dropped[_reason(exc)] += 1
             return None
-        if (
-            self.direction == RECEIVER
-            and (self.salt, self.epoch) != (salt, epoch)
-            and self._may_send_under(salt, epoch)
-        ):
-            self.rekey(salt, epoch)  # answer with the keys of the newest key id seen
+        if self.direction == RECEIVER:
+            if self.salt is not None and salt != self.salt:
+                self._retire(self.salt)  # authenticated and new: a reconnect
+            if (self.salt, self.epoch) != (salt, epoch) and self._may_send_under(salt, epoch):
+                self.rekey(salt, epoch)  # answer with the keys of the newest key id seen
         return plain, salt, epoch
 
+    def _retire(self, salt: bytes) -> None:
+        """A newer session replaced ``salt``: its keys go, and it is refused from now on."""
+        self.retired.add(salt)
+        for ident in [k for k in self._in if k[0] == salt]:
+            del self._in[ident]
+        for ident in [k for k in self._outbound if k[0] == salt]:
+            del self._outbound[ident]
+
     def unprotect_rtcp(self, data: bytes) -> bytes | None:
-        """Check and decrypt an SRTCP packet against the known key ids, newest first."""
-        if not self._in and self.salt is not None:
+        """Check and decrypt an SRTCP packet against the known key ids of the live salt,
+        newest first (SRTCP carries no key id)."""
+        if self.salt is None:
+            self.dropped["srtp-no-key"] += 1
+            return None
+        if not any(k[0] == self.salt for k in self._in):
             self._inbound(self.salt, self.epoch)
         reasons = []
-        for ident in reversed(list(self._in)):
+        for ident in [k for k in reversed(self._in) if k[0] == self.salt]:
             try:
                 plain = self._in[ident].unprotect_rtcp(data)
             except pylibsrtp.Error as exc:
