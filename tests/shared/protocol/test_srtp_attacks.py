@@ -5,10 +5,14 @@ are refused, epochs never wrap, forged key ids cannot buy key derivations in bul
 
 from __future__ import annotations
 
+import os
+from collections import Counter
+
 import pylibsrtp
 
+from shared.protocol.rtp import RtpPacket
 from shared.protocol.session import ReceiverConfig, ReceiverSession, SenderConfig, SenderSession
-from shared.protocol.srtp import PROFILES, RECEIVER, master_key
+from shared.protocol.srtp import KEY_ID_EXTENSION, PROFILES, RECEIVER, key_id, master_key
 
 from .harness import KEY
 
@@ -177,3 +181,37 @@ def test_an_announced_salt_holds_for_rtcp_too() -> None:
     stats = rx.finish(now + 1)
     assert stats["frames_complete"] == 5
     assert stats["dropped"]["unexpected-salt"] == sum(1 for r, _ in stray if not r)
+
+
+def _forged(salt: bytes, epoch: int, seq: int) -> bytes:
+    """An SRTP-looking packet with the key id ``(salt, epoch)`` and a random tag."""
+    kid = {KEY_ID_EXTENSION: key_id(salt, epoch)}
+    p = RtpPacket(96, seq, 0, 0x1234, os.urandom(40), extensions=kid)
+    return p.serialize() + os.urandom(16)
+
+
+def test_a_forged_key_id_never_evicts_a_real_one() -> None:
+    """Finding 2: with four real key ids cached (epochs 0 to 3), one packet of a random key
+    id evicted epoch 0 before its tag was checked; a replay of an epoch-0 packet then met a
+    fresh replay window and was accepted (and moved the peer address)."""
+    now = T0
+    tx = SenderSession(KEY, SenderConfig(rekey_interval=600.0), now)
+    rx = ReceiverSession(KEY, ReceiverConfig(), now)
+    recording: list[tuple[bool, bytes]] = []
+    for epoch in range(4):
+        now = _stream(tx, rx, now, 3, ROBOT_RTP, recording if epoch == 0 else None)
+        now += 600.0
+    assert tx.epoch == 3
+    before = rx.stats()["dropped"]
+    rx.on_rtp(_forged(os.urandom(8), 7, 1), ATTACKER, now)  # a random salt
+    rx.on_rtp(_forged(tx.salt, 0x4242, 2), ATTACKER, now)  # the live salt, a random epoch
+    assert rx.peer_rtp == ROBOT_RTP
+    media = [d for is_rtcp, d in recording if not is_rtcp]
+    _replay(rx, [(False, media[0]), (True, recording[0][1])], now)
+    dropped = Counter(rx.stats()["dropped"]) - Counter(before)
+    assert rx.counts["duplicates"] == 0, "a replayed packet got past SRTP"
+    assert dropped["srtp-replay"] == 2 and dropped["srtp-auth"] == 2, dropped
+    assert rx.peer_rtp == ROBOT_RTP and rx.peer_rtcp == ROBOT_RTCP
+    now = _stream(tx, rx, now, 3, ROBOT_RTP)
+    stats = rx.finish(now + 1)
+    assert stats["frames_complete"] == 15 and stats["frames_lost"] == 0
