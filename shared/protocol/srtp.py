@@ -15,7 +15,8 @@ The seed's "pre-authentication with authorization-key pre-distribution", made co
   salt. Nothing needs a handshake, so a robot that changes access point (a new address)
   carries on: its packets still authenticate, and the receiver answers the new address.
 
-SRTCP packets carry no header extension; they are tried against the newest key ids known.
+SRTCP packets carry no header extension; they are tried against the live salt's key ids,
+newest first.
 The default profile is AES-128-GCM (RFC 7714); AES_CM_128_HMAC_SHA1_80 is offered for
 receivers that know only that (FFmpeg).
 """
@@ -24,7 +25,7 @@ from __future__ import annotations
 
 import os
 import struct
-from collections import Counter, OrderedDict
+from collections import Counter
 from dataclasses import dataclass
 
 import pylibsrtp
@@ -43,6 +44,9 @@ PROFILES = {
     "aes-128-gcm": (pylibsrtp.Policy.SRTP_PROFILE_AEAD_AES_128_GCM, 16, 12),
     "aes-cm-128-hmac-sha1-80": (pylibsrtp.Policy.SRTP_PROFILE_AES128_CM_SHA1_80, 16, 14),
 }
+#: Epochs older than the newest one of a salt that are still accepted (packets in flight
+#: across a rekey); their contexts are kept, older ones refused without a key derivation.
+KEEP_EPOCHS = 3
 #: Directions: media from the robot ("sender") and feedback from the server ("receiver").
 SENDER, RECEIVER = "sender", "receiver"
 
@@ -162,7 +166,10 @@ class SrtpEndpoint:
         self._outbound: dict[tuple[bytes, int], pylibsrtp.Session] = {}
         #: The newest epoch sent under, per salt: sending never goes back to an older one.
         self._sent_epoch: dict[bytes, int] = {}
-        self._in: OrderedDict[tuple[bytes, int], pylibsrtp.Session] = OrderedDict()
+        #: Inbound contexts by key id, cached only once a packet authenticated under them
+        #: (a forged key id cannot evict a real one) and kept, with their replay windows,
+        #: while their key id may be accepted: the live salt's newest epochs.
+        self._in: dict[tuple[bytes, int], pylibsrtp.Session] = {}
         #: Receiver: the one salt accepted (announced), or None (a new salt may replace).
         self.fixed_salt = salt if direction == RECEIVER else None
         #: Receiver: salts replaced by a newer session; never accepted again.
@@ -217,16 +224,28 @@ class SrtpEndpoint:
             raise RuntimeError("no session salt")
         self.rekey(self.salt, self.epoch + 1)
 
+    def _derive_inbound(self, salt: bytes, epoch: int) -> pylibsrtp.Session:
+        material = master_key(self.device_key, salt, epoch, self.peer, self.profile)
+        return _session(material, self.profile, inbound=True)
+
     def _inbound(self, salt: bytes, epoch: int) -> pylibsrtp.Session:
-        ident = (salt, epoch)
-        session = self._in.get(ident)
+        """The inbound context of one of our own key ids (the feedback of what we send)."""
+        session = self._in.get((salt, epoch))
         if session is None:
-            material = master_key(self.device_key, salt, epoch, self.peer, self.profile)
-            session = self._in[ident] = _session(material, self.profile, inbound=True)
-            while len(self._in) > 4:
-                self._in.popitem(last=False)
-        self._in.move_to_end(ident)
+            session = self._in[(salt, epoch)] = self._derive_inbound(salt, epoch)
+            self._prune_inbound(salt)
         return session
+
+    def _prune_inbound(self, salt: bytes) -> None:
+        """Drop the contexts of epochs too old to be accepted any more (their packets are
+        refused from then on, so no replay window is lost while its key id may pass)."""
+        floor = max(e for s, e in self._in if s == salt) - KEEP_EPOCHS
+        for ident in [k for k in self._in if k[0] == salt and k[1] < floor]:
+            del self._in[ident]
+
+    def _too_old(self, salt: bytes, epoch: int) -> bool:
+        epochs = [e for s, e in self._in if s == salt]
+        return bool(epochs) and epoch < max(epochs) - KEEP_EPOCHS
 
     def protect(self, packet: bytes) -> bytes:
         """SRTP-protect a serialized RTP packet (it must carry the current key id)."""
@@ -261,18 +280,25 @@ class SrtpEndpoint:
         if self.fixed_salt is not None and salt != self.fixed_salt:
             self.dropped["unexpected-salt"] += 1
             return None
-        fresh = (salt, epoch) not in self._in
-        session = self._inbound(salt, epoch)
+        ident = (salt, epoch)
+        session = self._in.get(ident)
+        known = session is not None
+        if session is None:
+            if self._too_old(salt, epoch):  # its keys (and replay window) are gone
+                self.dropped["srtp-old-key"] += 1
+                return None
+            session = self._derive_inbound(salt, epoch)  # kept only once authenticated
         try:
             plain = session.unprotect(data)
         except pylibsrtp.Error as exc:
-            if fresh:
-                del self._in[(salt, epoch)]  # a forged key id must not evict real ones
             self.dropped[_reason(exc)] += 1
             return None
-        if self.direction == RECEIVER:
-            if self.salt is not None and salt != self.salt:
+        if not known:  # authenticated: now it may be cached
+            if self.direction == RECEIVER and self.salt is not None and salt != self.salt:
                 self._retire(self.salt)  # authenticated and new: a reconnect
+            self._in[ident] = session
+            self._prune_inbound(salt)
+        if self.direction == RECEIVER:
             if (self.salt, self.epoch) != (salt, epoch) and self._may_send_under(salt, epoch):
                 self.rekey(salt, epoch)  # answer with the keys of the newest key id seen
         return plain, salt, epoch
@@ -294,13 +320,12 @@ class SrtpEndpoint:
         if not any(k[0] == self.salt for k in self._in):
             self._inbound(self.salt, self.epoch)
         reasons = []
-        for ident in [k for k in reversed(self._in) if k[0] == self.salt]:
+        for ident in sorted((k for k in self._in if k[0] == self.salt), key=lambda k: -k[1]):
             try:
                 plain = self._in[ident].unprotect_rtcp(data)
             except pylibsrtp.Error as exc:
                 reasons.append(_reason(exc))
                 continue
-            self._in.move_to_end(ident)
             return plain
         # a replay under one key id is the news; the other key ids' failures are expected
         reason = "srtp-replay" if "srtp-replay" in reasons else (reasons or ["srtp-no-key"])[0]

@@ -115,6 +115,7 @@ def test_roaming_rekey_reconnect_and_strangers() -> None:
     assert rx.srtp is not None and rx.srtp.epoch >= 1 and rx.counts["address_changes"] == 1
     # A packet authenticated with the device key but from an SSRC not of this session.
     stranger = SrtpEndpoint(KEY, SENDER, salt=tx.salt)
+    stranger.rekey(tx.salt, tx.epoch)  # the live key id (older epochs are refused earlier)
     p = RtpPacket(96, 1, 1, 0x1234, b"x", extensions={KEY_ID_EXTENSION: stranger.current_key_id})
     rx.on_rtp(stranger.protect(p.serialize()), ("10.0.9.7", 6000), now)
     # An outsider without the key, and garbage.
