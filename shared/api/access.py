@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import uuid
 from dataclasses import dataclass
+from typing import Any
 
 from sqlalchemy import ColumnElement, exists, or_, select, true
 from sqlalchemy.ext.asyncio import AsyncSession
@@ -25,7 +26,7 @@ from sqlalchemy.orm import InstrumentedAttribute
 
 from shared.api.deps import ROBOT_ROLE, AuditRecorder, Principal
 from shared.db import Appointment, BreakGlassGrant, CareTeamMember, Encounter, Patient, Role, utcnow
-from shared.db.audit import AuditAction, AuditOutcome
+from shared.db.audit import AuditAction
 from shared.errors import AccessDenied
 
 #: A patient id column (in a correlated query) or one patient's id.
@@ -136,10 +137,14 @@ async def audit_denial(
     entity_type: str,
     entity_id: object,
     patient_id: uuid.UUID | None,
+    *,
+    detail: dict[str, Any] | None = None,
 ) -> None:
     """Record a refused access: the request's staged work is dropped, the denial committed.
 
     (One transaction, not a side one: on SQLite a second writer would wait for this one.)
+    The request's refusal is then recorded: a router's :func:`~shared.api.deps.audit_refusals`
+    does not record it again.
 
     Parameters
     ----------
@@ -155,12 +160,12 @@ async def audit_denial(
         The record's id.
     patient_id : uuid.UUID or None
         The patient whose data it is.
+    detail : dict, optional
+        Further facts (never patient data).
     """
-    await db.rollback()
-    await audit.record(
-        action, entity_type, entity_id, patient_id=patient_id, outcome=AuditOutcome.denied
-    )
-    await audit.commit()
+    if db is not audit.db:
+        await db.rollback()
+    await audit.deny(action, entity_type, entity_id, patient_id=patient_id, detail=detail)
 
 
 async def check_patient(

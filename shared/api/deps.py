@@ -4,26 +4,82 @@ They read the running service from ``request.app.state.ctx``: any object with th
 attributes of :class:`ServiceContext` (each service has its own, richer context).
 Routes commit explicitly (``await audit.commit()``) once their work and its audit entry are
 both staged; anything raised before that rolls the whole request back.
+
+A router of patient data declares ``dependencies=[audit_refusals(...)]``: then every refusal
+of its requests (:class:`~shared.errors.AccessDenied`, :class:`~shared.errors.NotFoundError`,
+including the role checks of :func:`require`) is recorded as ``denied``, with the patient
+of the record asked for, unless the route recorded it already (:func:`audit_denial`).
 """
 
 from __future__ import annotations
 
+import logging
 import uuid
-from collections.abc import AsyncIterator, Iterable
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Protocol
 
 from fastapi import Depends, Request
 from sqlalchemy.ext.asyncio import AsyncSession, async_sessionmaker
 
-from shared.db import Robot, Role, User
+from shared.db import RefreshToken, Robot, Role, User
 from shared.db.audit import AuditAction, AuditOutcome, AuditWriter, append_audit
-from shared.errors import AccessDenied, AuthenticationError
+from shared.errors import AccessDenied, AuthenticationError, NotFoundError
 from shared.security.keys import Keyring
 from shared.security.tokens import Claims
 
+logger = logging.getLogger(__name__)
+
 #: The role of every robot principal.
 ROBOT_ROLE = "robot"
+
+#: What :meth:`AuditRecorder.session_event` records (``detail.event`` of a ``Session`` entry).
+SESSION_EVENTS = frozenset(
+    {
+        "sign_in",  # a password or client-credentials grant succeeded
+        "refresh",  # a refresh token was rotated
+        "expired",  # a refresh of a sign-in past its idle or absolute deadline (logoff)
+        "reuse_detected",  # a used refresh token again: the sign-in is ended
+        "logout",  # the holder ended the sign-in
+        "revoked",  # an admin ended it (deactivation, new credentials)
+    }
+)
+
+#: The audited action of a refused request, by HTTP method.
+_METHOD_ACTIONS = {
+    "GET": AuditAction.read,
+    "HEAD": AuditAction.read,
+    "POST": AuditAction.create,
+    "PUT": AuditAction.update,
+    "PATCH": AuditAction.update,
+    "DELETE": AuditAction.delete,
+}
+
+#: Finds the patient of a record from its id (``None``: no such record).
+PatientOf = Callable[[AsyncSession, uuid.UUID], Awaitable[uuid.UUID | None]]
+
+
+@dataclass(frozen=True)
+class RefusalAudit:
+    """How the refusals of a router's requests are recorded (:func:`audit_refusals`).
+
+    Attributes
+    ----------
+    entity_type : str
+        The kind of record the router serves (``Encounter`` ...).
+    patient_of : PatientOf or None
+        Finds the patient of the record named by the request's first path parameter.
+    """
+
+    entity_type: str
+    patient_of: PatientOf | None = None
+
+
+def _as_uuid(value: object) -> uuid.UUID | None:
+    try:
+        return uuid.UUID(str(value))
+    except ValueError:
+        return None
 
 
 class ServiceContext(Protocol):
@@ -174,6 +230,10 @@ class AuditRecorder:
         The client's address.
     deferred : list of dict
         Entries of successful reads not yet written.
+    refusals : RefusalAudit or None
+        Set by :func:`audit_refusals`: refusals of this request are recorded.
+    denial_recorded : bool
+        The request's refusal is recorded already (:meth:`deny`).
     """
 
     db: AsyncSession
@@ -182,6 +242,8 @@ class AuditRecorder:
     request_id: str | None
     source_ip: str | None
     deferred: list[dict[str, Any]] = field(default_factory=list)
+    refusals: RefusalAudit | None = None
+    denial_recorded: bool = False
 
     async def record(
         self,
@@ -289,6 +351,125 @@ class AuditRecorder:
                 detail={**(detail or {}), "count": len(ids), "ids": ids},
             )
 
+    async def deny(
+        self,
+        action: AuditAction,
+        entity_type: str,
+        entity_id: Any = None,
+        *,
+        patient_id: uuid.UUID | None = None,
+        detail: dict[str, Any] | None = None,
+    ) -> None:
+        """Record a refused access: the request's staged work (and reads) is dropped, the
+        denial committed on the request's own session (on SQLite a second writer would wait
+        for this one). Raise the refusal afterwards."""
+        await self.db.rollback()
+        self.deferred.clear()
+        await self.record(
+            action,
+            entity_type,
+            entity_id,
+            patient_id=patient_id,
+            outcome=AuditOutcome.denied,
+            detail=detail,
+        )
+        await self.commit()
+        self.denial_recorded = True
+
+    async def record_refusal(self, request: Request, exc: Exception) -> None:
+        """Record ``exc`` (a 403 or 404 of this request) as denied, where the router asks for
+        it (:attr:`refusals`) and the route has not recorded it already.
+
+        The record is the one named by the first path parameter, its patient found by
+        :attr:`RefusalAudit.patient_of` (a listing: the ``patient_id`` query parameter).
+        """
+        if self.refusals is None or self.denial_recorded:
+            return
+        await self.db.rollback()
+        params = list(request.path_params.values())
+        entity_id = str(params[0])[:64] if params else None
+        patient_id = None
+        if entity_id is not None:
+            record_id = _as_uuid(entity_id)
+            if record_id is not None and self.refusals.patient_of is not None:
+                patient_id = await self.refusals.patient_of(self.db, record_id)
+        else:
+            patient_id = _as_uuid(request.query_params.get("patient_id"))
+        route = request.scope.get("route")
+        detail: dict[str, Any] = {"status": getattr(exc, "status", None)}
+        if route is not None and getattr(route, "path", None):
+            detail["route"] = route.path
+        await self.deny(
+            _METHOD_ACTIONS.get(request.method, AuditAction.read),
+            self.refusals.entity_type,
+            entity_id,
+            patient_id=patient_id,
+            detail=detail,
+        )
+
+    async def session_event(
+        self,
+        event: str,
+        sign_in: RefreshToken | None = None,
+        *,
+        role: str | None = None,
+        outcome: AuditOutcome = AuditOutcome.success,
+        detail: dict[str, Any] | None = None,
+    ) -> None:
+        """Stage the entry of a sign-in event in the request's transaction.
+
+        The entry is a ``Session`` execute: its actor is the sign-in's subject, its
+        ``entity_id`` the sign-in (the refresh token family), ``detail.event`` the event.
+        Commit with the sign-in's own change (``await audit.commit()`` or the session's).
+
+        Parameters
+        ----------
+        event : str
+            One of :data:`SESSION_EVENTS`.
+        sign_in : RefreshToken, optional
+            A refresh token of the sign-in (any of its family); ``None``: the principal's.
+        role : str, optional
+            The subject's role, where known (default: the principal's, if the same).
+        outcome : AuditOutcome, optional
+            ``success``; ``denied`` for reuse detection, ``failure`` for an expired one.
+        detail : dict, optional
+            Further facts (never a token, password or typed name).
+
+        Raises
+        ------
+        ValueError
+            ``event`` is not one of :data:`SESSION_EVENTS`.
+        """
+        if event not in SESSION_EVENTS:
+            raise ValueError(f"unknown sign-in event {event!r}")
+        p = self.principal
+        if sign_in is None:
+            kind, subject, family = (p.kind if p else "anonymous"), (p.id if p else None), None
+        else:
+            kind, subject, family = (
+                sign_in.subject_kind.value,
+                sign_in.subject_id,
+                sign_in.family_id,
+            )
+        if role is None and p is not None and p.id == subject:
+            role = p.role
+        if role is None and kind == ROBOT_ROLE:
+            role = ROBOT_ROLE
+        await append_audit(
+            self.db,
+            self.ctx.keys.audit_key,
+            actor_kind=kind,
+            actor_id=subject,
+            actor_role=role,
+            action=AuditAction.execute,
+            entity_type="Session",
+            entity_id=None if family is None else str(family),
+            outcome=outcome,
+            request_id=self.request_id,
+            source_ip=self.source_ip,
+            detail={"event": event, **(detail or {})},
+        )
+
     async def commit(self) -> None:
         """Commit the request's transaction, then make its read entries durable."""
         await self.db.commit()
@@ -310,9 +491,18 @@ def _recorder(
 
 async def get_audit(
     request: Request, db: DbDep, ctx: ContextDep, principal: PrincipalDep
-) -> AuditRecorder:
-    """The audit recorder of a signed-in request."""
-    return _recorder(request, db, ctx, principal)
+) -> AsyncIterator[AuditRecorder]:
+    """The audit recorder of a signed-in request; records its refusal where the router asks
+    (:func:`audit_refusals`)."""
+    recorder = _recorder(request, db, ctx, principal)
+    try:
+        yield recorder
+    except (AccessDenied, NotFoundError) as exc:
+        try:
+            await recorder.record_refusal(request, exc)
+        except Exception:  # the refusal stands; the missing entry is loud
+            logger.exception("could not audit a refused request (%s)", request.url.path)
+        raise
 
 
 async def get_anonymous_audit(request: Request, db: DbDep, ctx: ContextDep) -> AuditRecorder:
@@ -322,3 +512,26 @@ async def get_anonymous_audit(request: Request, db: DbDep, ctx: ContextDep) -> A
 
 AuditDep = Annotated[AuditRecorder, Depends(get_audit)]
 AnonymousAuditDep = Annotated[AuditRecorder, Depends(get_anonymous_audit)]
+
+
+def audit_refusals(entity_type: str, *, patient_of: PatientOf | None = None) -> Any:
+    """A router dependency: the router's refused requests are audited as ``denied``.
+
+    Declared on the router (``APIRouter(dependencies=[audit_refusals("Encounter", ...)])``)
+    it is solved before each route's own dependencies, so the role checks' refusals are
+    recorded too.
+
+    Parameters
+    ----------
+    entity_type : str
+        The kind of record the router serves.
+    patient_of : PatientOf, optional
+        Finds the patient of the record a path names, so a 404 of a record that exists
+        (but is hidden from the caller) is found under its patient.
+    """
+    refusals = RefusalAudit(entity_type, patient_of)
+
+    async def _audited(audit: AuditDep) -> None:
+        audit.refusals = refusals
+
+    return Depends(_audited)

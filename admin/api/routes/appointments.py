@@ -7,6 +7,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query
 from sqlalchemy import select
+from sqlalchemy.ext.asyncio import AsyncSession
 
 from admin import bookings
 from admin.api.paging import PageDep, fetch_page
@@ -20,14 +21,24 @@ from admin.schemas import (
     Page,
 )
 from shared.api.access import appointment_filter
-from shared.api.deps import AdminDep, AuditDep, DbDep, PrincipalDep
+from shared.api.deps import AdminDep, AuditDep, DbDep, PrincipalDep, audit_refusals
 from shared.api.problems import problem_responses
 from shared.db import Appointment, AppointmentStatus
 from shared.db.audit import AuditAction
 from shared.errors import NotFoundError
 
+
+async def _appointment_patient(db: AsyncSession, appointment_id: uuid.UUID) -> uuid.UUID | None:
+    """The patient of a booking (that a refusal is recorded under), if it exists."""
+    return await db.scalar(select(Appointment.patient_id).where(Appointment.id == appointment_id))
+
+
 router = APIRouter(
-    prefix="/appointments", tags=["appointments"], responses=problem_responses(400, 401, 403, 422)
+    prefix="/appointments",
+    tags=["appointments"],
+    responses=problem_responses(400, 401, 403, 422),
+    # every 403 and 404 is audited as denied, under the booking's patient
+    dependencies=[audit_refusals("Appointment", patient_of=_appointment_patient)],
 )
 
 

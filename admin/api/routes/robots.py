@@ -22,7 +22,7 @@ from admin.schemas import (
     RobotPublic,
     RobotUpdate,
 )
-from shared.api.access import appointment_filter
+from shared.api.access import appointment_filter, audit_denial
 from shared.api.deps import AdminDep, AuditDep, DbDep, PrincipalDep
 from shared.api.problems import problem_responses
 from shared.db import Appointment, AppointmentStatus, Robot, RobotStatus, utcnow
@@ -165,6 +165,15 @@ async def robot_agenda(
 ) -> Page[AppointmentPublic]:
     """A robot's bookings in time order. Admins read any agenda; a robot only its own."""
     if not (principal.is_admin or (principal.kind == "robot" and principal.id == robot_id)):
+        await audit_denial(
+            db,
+            audit,
+            AuditAction.read,
+            "Appointment",
+            None,
+            None,
+            detail={"robot_id": str(robot_id)},
+        )
         raise AccessDenied("a robot's agenda is for admins and the robot itself")
     query = (
         select(Appointment)

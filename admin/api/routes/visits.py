@@ -7,6 +7,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query
 from sqlalchemy import select
+from sqlalchemy.ext.asyncio import AsyncSession
 
 from admin.api.paging import PageDep, fetch_page
 from admin.schemas import (
@@ -19,7 +20,15 @@ from admin.schemas import (
 )
 from admin.visits import visit_public
 from shared.api.access import check_patient, sees_comments, visit_filter
-from shared.api.deps import AdminDep, AuditDep, ClinicianDep, DbDep, PrincipalDep, StaffDep
+from shared.api.deps import (
+    AdminDep,
+    AuditDep,
+    ClinicianDep,
+    DbDep,
+    PrincipalDep,
+    StaffDep,
+    audit_refusals,
+)
 from shared.api.problems import problem_responses
 from shared.db import (
     Appointment,
@@ -35,8 +44,18 @@ from shared.db.audit import AuditAction
 from shared.errors import AccessDenied, NotFoundError, RuleViolation
 from shared.records.bodies import WoundMeasurementCreate
 
+
+async def _visit_patient(db: AsyncSession, visit_id: uuid.UUID) -> uuid.UUID | None:
+    """The patient of a visit (that a refusal is recorded under), if the visit exists."""
+    return await db.scalar(select(Encounter.patient_id).where(Encounter.id == visit_id))
+
+
 router = APIRouter(
-    prefix="/visits", tags=["visits"], responses=problem_responses(400, 401, 403, 422)
+    prefix="/visits",
+    tags=["visits"],
+    responses=problem_responses(400, 401, 403, 422),
+    # every 403 and 404 is audited as denied, under the visit's patient
+    dependencies=[audit_refusals("Encounter", patient_of=_visit_patient)],
 )
 
 
@@ -107,8 +126,17 @@ async def list_visits(
 
 
 async def _visible(
-    db: DbDep, principal: PrincipalDep, audit: AuditDep, visit_id: uuid.UUID
+    db: DbDep,
+    principal: PrincipalDep,
+    audit: AuditDep,
+    visit_id: uuid.UUID,
+    action: AuditAction = AuditAction.read,
 ) -> tuple[Encounter, bool]:
+    """The visit if the caller may see it, and whether only under break-glass.
+
+    A refusal is audited as ``denied`` (``action``), under the visit's patient: here for a
+    physician outside the care team (403), by the router for the 404s.
+    """
     visit = await db.scalar(
         select(Encounter).where(Encounter.id == visit_id, visit_filter(principal))
     )
@@ -118,7 +146,7 @@ async def _visible(
         visit = await db.get(Encounter, visit_id)
         if visit is not None:
             grant = await check_patient(
-                db, audit, principal, visit.patient_id, entity_type="Encounter"
+                db, audit, principal, visit.patient_id, action=action, entity_type="Encounter"
             )
             return visit, grant.break_glass
     raise NotFoundError("no such visit among those you may see")
@@ -154,7 +182,7 @@ async def update_visit(
             raise AccessDenied("only physicians write visit comments")
     else:
         raise AccessDenied("this operation needs the role admin or physician")
-    visit, flagged = await _visible(db, principal, audit, visit_id)
+    visit, flagged = await _visible(db, principal, audit, visit_id, AuditAction.update)
     for key, value in changes.items():
         if value is not None or key in ("duration_s", "comments"):  # null: no change
             setattr(visit, key, value)
@@ -191,7 +219,7 @@ async def add_wound_measurement(
             raise NotFoundError("no such visit among this robot's")
         flagged = False
     elif principal.role in (Role.physician, Role.nurse):
-        visit, flagged = await _visible(db, principal, audit, visit_id)
+        visit, flagged = await _visible(db, principal, audit, visit_id, AuditAction.create)
     else:
         raise AccessDenied("wound measurements come from the visit's robot, physician or nurse")
     data = body.model_dump()
