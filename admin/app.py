@@ -13,6 +13,7 @@ from fastapi.openapi.utils import get_openapi
 from admin.api.deps import AppContext
 from admin.api.routes import appointments, audit, auth, health, patients, robots, users, visits
 from admin.config import AdminSettings
+from admin.signin import AddressThrottle
 from shared.api.authn import BearerAuthMiddleware
 from shared.api.problems import Problem, install_problem_handlers
 from shared.db.audit import AuditWriter
@@ -55,6 +56,9 @@ def create_app(settings: AdminSettings | None = None, keys: Keyring | None = Non
         summary="Users, robots, patients, care teams, robot schedules and visits.",
         lifespan=lifespan,
         redoc_url=None,
+    )
+    app.state.sign_in_throttle = AddressThrottle(
+        settings.sign_in_max_failures, settings.sign_in_backoff_s, settings.sign_in_backoff_max_s
     )
     install_problem_handlers(app)
     for module in (health, auth, users, robots, patients, appointments, visits, audit):

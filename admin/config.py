@@ -28,9 +28,19 @@ class AdminSettings(ServiceSettings):
         A sign-in ends this long (seconds) after the password was given, used or not.
     break_glass_ttl_s : int
         Lifetime of an emergency access grant, seconds.
-    sign_in_max_failures, sign_in_lockout_s : int
-        After this many consecutive wrong passwords an account is locked for this long
-        (seconds); an admin setting a new password unlocks it.
+    sign_in_max_failures : int
+        Failed sign-ins in a row from one client address (an IPv6 /64) answered as usual;
+        from this one on the address is held for ``sign_in_backoff_s``, doubling with each
+        further failure up to ``sign_in_backoff_max_s``; a held address's sign-ins are
+        refused (429, ``Retry-After``) without looking at the credentials. A success from
+        the address clears its count. Counted in memory, per worker process.
+    sign_in_backoff_s, sign_in_backoff_max_s : float
+        First and longest hold of an address, seconds.
+    sign_in_lock_failures, sign_in_lockout_s : int
+        A sustained attack (from many addresses): after this many consecutive wrong
+        passwords an account is locked for this long (seconds), with a WARNING in the log;
+        an admin setting a new password unlocks it. A locked account's sign-ins fail like
+        any other (same answer, same work), the right password included.
     argon2_time_cost, argon2_memory_kib, argon2_parallelism : int
         Password hashing cost.
     """
@@ -48,6 +58,9 @@ class AdminSettings(ServiceSettings):
     refresh_absolute_s: int = Field(default=12 * 3600, ge=60)
     break_glass_ttl_s: int = Field(default=3600, ge=60, le=24 * 3600)
     sign_in_max_failures: int = Field(default=5, ge=1, le=100)
+    sign_in_backoff_s: float = Field(default=1.0, gt=0, le=3600)
+    sign_in_backoff_max_s: float = Field(default=900, gt=0, le=24 * 3600)
+    sign_in_lock_failures: int = Field(default=50, ge=1, le=100_000)
     sign_in_lockout_s: int = Field(default=900, ge=1, le=24 * 3600)
     argon2_time_cost: int = Field(default=3, ge=1)
     argon2_memory_kib: int = Field(default=64 * 1024, ge=8)

@@ -11,8 +11,15 @@ deactivation, automatic logoff), in every service that shares the records databa
 
 from __future__ import annotations
 
+import ipaddress
+import logging
+import math
 import secrets
+import time
 import uuid
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass
 from datetime import datetime, timedelta
 
 import jwt
@@ -33,6 +40,12 @@ from shared.security.tokens import (
     hash_refresh_token,
     new_refresh_token,
 )
+
+logger = logging.getLogger(__name__)
+
+#: The one answer of every failed password sign-in (unknown user, wrong password,
+#: deactivated or locked account): nothing tells them apart.
+SIGN_IN_FAILED = "wrong username or password, or the account is deactivated or locked"
 
 
 class InvalidGrant(AuthenticationError):
@@ -148,11 +161,117 @@ async def redeem(db: AsyncSession, token: str) -> RefreshToken:
 
 
 def count_failure(user: User, settings: AdminSettings) -> None:
-    """One more wrong password: past the limit, lock the account for a while."""
+    """One more wrong password: past ``sign_in_lock_failures`` in a row (a sustained attack,
+    since one address is held back long before), lock the account for a while and alert."""
     user.failed_sign_ins += 1
-    if user.failed_sign_ins >= settings.sign_in_max_failures:
+    if user.failed_sign_ins >= settings.sign_in_lock_failures:
+        logger.warning(
+            "sign-in: account %s locked for %d s after %d wrong passwords in a row "
+            "(a sustained attack?)",
+            user.id,
+            settings.sign_in_lockout_s,
+            user.failed_sign_ins,
+        )
         user.failed_sign_ins = 0
         user.locked_until = utcnow() + timedelta(seconds=settings.sign_in_lockout_s)
+
+
+def address_key(host: str | None) -> str:
+    """Whom the throttle counts: the client's IPv4 address, or its IPv6 /64 (one host
+    commonly holds a whole /64)."""
+    try:
+        ip = ipaddress.ip_address(host or "")
+    except ValueError:
+        return host or "unknown"
+    if isinstance(ip, ipaddress.IPv6Address):
+        if ip.ipv4_mapped is not None:
+            return str(ip.ipv4_mapped)
+        return str(ipaddress.IPv6Network((ip, 64), strict=False))
+    return str(ip)
+
+
+@dataclass
+class _Address:
+    failures: int = 0
+    held_until: float = 0.0
+    last_failure: float = 0.0
+
+
+class AddressThrottle:
+    """Failed sign-ins in a row per client address, with an exponential back-off.
+
+    An attempt counts as a failure from its start (:meth:`attempt`) until it succeeds
+    (:meth:`success`), so parallel attempts cannot slip through before the first is judged.
+    The ``free``-th failure in a row and each later one hold the address for
+    ``base_s * 2 ** (n - free)`` seconds, at most ``max_s``; :meth:`retry_after` tells how
+    long a hold has left. An address without a failure for ``forget_s`` starts afresh.
+
+    Parameters
+    ----------
+    free : int
+        Failures in a row before the first hold.
+    base_s, max_s : float
+        First and longest hold, seconds.
+    forget_s : float, optional
+        Quiet time after which an address's count is dropped (default: ``max(3600, 2 *
+        max_s)``).
+    max_addresses : int, optional
+        Addresses remembered at most (the least recently failed are forgotten first).
+    clock : callable, optional
+        Monotonic seconds (tests use a virtual clock).
+
+    Notes
+    -----
+    The counts live in the process: each worker of ``admin serve --workers N`` counts its
+    own. The account lock (in the database) covers what slips through.
+    """
+
+    def __init__(
+        self,
+        free: int,
+        base_s: float,
+        max_s: float,
+        *,
+        forget_s: float | None = None,
+        max_addresses: int = 100_000,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.free, self.base_s, self.max_s = free, base_s, max_s
+        self.forget_s = forget_s if forget_s is not None else max(3600.0, 2 * max_s)
+        self.max_addresses = max_addresses
+        self.clock = clock
+        self._addresses: OrderedDict[str, _Address] = OrderedDict()
+
+    def retry_after(self, host: str | None) -> float:
+        """Seconds the address is still held (0: it may try)."""
+        entry = self._addresses.get(address_key(host))
+        return 0.0 if entry is None else max(0.0, entry.held_until - self.clock())
+
+    def attempt(self, host: str | None) -> float:
+        """Count a new attempt as a failure until it succeeds; the hold it starts (s)."""
+        key, now = address_key(host), self.clock()
+        entry = self._addresses.pop(key, None) or _Address()
+        if now - entry.last_failure > self.forget_s:
+            entry = _Address()
+        entry.failures += 1
+        entry.last_failure = now
+        hold = 0.0
+        if entry.failures >= self.free:
+            hold = min(self.max_s, self.base_s * 2.0 ** (entry.failures - self.free))
+            entry.held_until = now + hold
+        self._addresses[key] = entry
+        while len(self._addresses) > self.max_addresses:
+            self._addresses.popitem(last=False)
+        return hold
+
+    def success(self, host: str | None) -> None:
+        """The attempt succeeded: the address starts afresh."""
+        self._addresses.pop(address_key(host), None)
+
+    @staticmethod
+    def whole_seconds(wait: float) -> int:
+        """A hold as a ``Retry-After`` value."""
+        return max(1, math.ceil(wait))
 
 
 async def revoke_family(db: AsyncSession, family_id: uuid.UUID) -> None:

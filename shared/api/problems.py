@@ -5,6 +5,8 @@ where useful, extra members: ``errors`` (validation: one entry per field, naming
 ``conflicting_appointment_id`` (booking conflicts), ``error`` (OAuth2 error code). The
 ``type`` is ``urn:telemed:problem:<slug>``, the slug of the :class:`~shared.errors.TelemedError`
 or of the HTTP status; a service installs the handlers with :func:`install_problem_handlers`.
+An error's ``extra["_headers"]`` become response headers (``Retry-After`` of
+:class:`TooManyRequests`); members starting with ``_`` never reach the body.
 """
 
 from __future__ import annotations
@@ -121,12 +123,35 @@ def problem_response(
     return JSONResponse(body, status_code=status, media_type=PROBLEM_MEDIA_TYPE, headers=headers)
 
 
+class TooManyRequests(TelemedError):
+    """Too many attempts from this caller: answered 429 with ``Retry-After`` (seconds).
+
+    Parameters
+    ----------
+    detail : str
+        What is refused, and why.
+    retry_after_s : int
+        When to try again, whole seconds (at least 1).
+    **extra : Any
+        Extension members of the problem.
+    """
+
+    status = 429
+    title = "Too many requests"
+    slug = "too-many-requests"
+
+    def __init__(self, detail: str, retry_after_s: int, **extra: Any) -> None:
+        super().__init__(detail, _headers={"Retry-After": str(max(1, retry_after_s))}, **extra)
+
+
 def _telemed_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, TelemedError)
-    headers = {"WWW-Authenticate": "Bearer"} if isinstance(exc, AuthenticationError) else None
+    headers: dict[str, str] = dict(exc.extra.get("_headers") or {})
+    if isinstance(exc, AuthenticationError):
+        headers["WWW-Authenticate"] = "Bearer"
     extra = jsonable_encoder({k: v for k, v in exc.extra.items() if not k.startswith("_")})
     return problem_response(
-        exc.status, exc.title, exc.detail, exc.slug, request, headers=headers, **extra
+        exc.status, exc.title, exc.detail, exc.slug, request, headers=headers or None, **extra
     )
 
 

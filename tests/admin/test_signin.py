@@ -6,6 +6,7 @@ from datetime import timedelta
 from typing import Any
 
 import httpx
+from fastapi import FastAPI
 from sqlalchemy import update
 
 from admin.config import AdminSettings
@@ -151,9 +152,13 @@ async def test_admin_cannot_lock_themselves_out(client: httpx.AsyncClient, world
     assert r.status_code == 422
 
 
-async def test_repeated_wrong_passwords_lock_the_account(
-    client: httpx.AsyncClient, world: World, settings: AdminSettings
+async def test_repeated_wrong_passwords_hold_the_address_not_the_account(
+    app: FastAPI, client: httpx.AsyncClient, world: World, settings: AdminSettings
 ) -> None:
+    """(Issue 13: a hard lock after five failures let anyone lock any account; the address
+    is held back instead, and the account lock is for sustained attacks, see
+    test_sign_in_throttle.py.)"""
+
     def attempt(password: str) -> Any:
         return client.post(
             "/auth/token",
@@ -163,16 +168,11 @@ async def test_repeated_wrong_passwords_lock_the_account(
     for _ in range(settings.sign_in_max_failures):
         r = await attempt("wrong-password-here")
         assert r.status_code == 400 and "wrong username" in r.json()["detail"]
-    locked = await attempt(TEST_PASSWORD)  # even the right password, for now
-    assert locked.status_code == 400 and "locked" in locked.json()["detail"]
-    await ok(
-        await client.patch(
-            f"/users/{world['nurse2']}",
-            headers=world.headers["admin"],
-            json={"password": "a-brand-new-password"},
-        )
-    )
-    assert (await attempt("a-brand-new-password")).status_code == 200
+    held = await attempt(TEST_PASSWORD)  # even the right password, for now, from here
+    assert held.status_code == 429 and int(held.headers["retry-after"]) >= 1
+    transport = httpx.ASGITransport(app=app, client=("10.9.9.9", 50000))
+    async with httpx.AsyncClient(transport=transport, base_url="http://admin.test") as other:
+        await login(other, "nurse2")
 
 
 async def test_a_success_resets_the_failure_count(

@@ -2,19 +2,22 @@
 
 from __future__ import annotations
 
+import logging
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Form
+from fastapi import APIRouter, Form, Request
 from sqlalchemy import select
 
 from admin import signin
 from admin.api.deps import CtxDep
 from admin.schemas import Me, RefreshRequest, TokenPair
 from shared.api.deps import ROBOT_ROLE, AnonymousAuditDep, AuditDep, DbDep, Principal, PrincipalDep
-from shared.api.problems import problem_responses
+from shared.api.problems import TooManyRequests, problem_responses
 from shared.db import Robot, SubjectKind, User, utcnow
 from shared.db.audit import AuditAction, AuditOutcome
 from shared.errors import AuthenticationError
+
+logger = logging.getLogger(__name__)
 
 router = APIRouter(prefix="/auth", tags=["auth"])
 
@@ -26,8 +29,9 @@ class InvalidClient(AuthenticationError):
         super().__init__("client authentication failed", error="invalid_client")
 
 
-@router.post("/token", response_model=TokenPair, responses=problem_responses(400, 401, 422))
+@router.post("/token", response_model=TokenPair, responses=problem_responses(400, 401, 422, 429))
 async def token(
+    request: Request,
     db: DbDep,
     ctx: CtxDep,
     audit: AnonymousAuditDep,
@@ -38,37 +42,49 @@ async def token(
     client_secret: FormStr = None,
     refresh_token: FormStr = None,
 ) -> TokenPair:
-    """Obtain tokens (RFC 6749): staff by password, robots by client credentials."""
+    """Obtain tokens (RFC 6749): staff by password, robots by client credentials.
+
+    Every failed password sign-in gets the same answer after the same work; an address
+    with too many failures in a row is held back (429 with ``Retry-After``).
+    """
     if grant_type == "refresh_token":
         return await _refresh(db, ctx, refresh_token or "")
     if grant_type == "password":
+        throttle: signin.AddressThrottle = request.app.state.sign_in_throttle
+        host = request.client.host if request.client else None
+        wait = throttle.retry_after(host)
+        if wait > 0:
+            raise TooManyRequests(
+                "too many failed sign-ins from this address; try again later",
+                retry_after_s=throttle.whole_seconds(wait),
+            )
+        hold = throttle.attempt(host)  # a failure until it succeeds (parallel attempts)
         user = await db.scalar(select(User).where(User.username == (username or "")))
-        if user is not None and user.locked_until is not None and user.locked_until > utcnow():
-            await audit.record(
-                AuditAction.execute,
-                "Session",
-                user.id,
-                outcome=AuditOutcome.failure,
-                detail={"grant": "password", "locked": True},
-            )
-            await audit.commit()
-            raise signin.InvalidGrant(
-                "too many failed sign-ins: the account is locked for "
-                f"up to {ctx.settings.sign_in_lockout_s} s"
-            )
+        # Always verify (a missing account against a dummy hash), locked or not: equal work.
         ok = await ctx.passwords.verify_async(user.password_hash if user else None, password or "")
-        if user is None or not ok or not user.active:
-            if user is not None and not ok:
+        locked = user is not None and user.locked_until is not None and user.locked_until > utcnow()
+        if user is None or not ok or not user.active or locked:
+            if user is not None and not ok and not locked:
                 signin.count_failure(user, ctx.settings)
+            if hold:
+                logger.warning(
+                    "sign-in: address %s held for %.0f s after failed sign-ins in a row",
+                    signin.address_key(host),
+                    hold,
+                )
+            detail: dict[str, object] = {"grant": "password", "username": username}
+            if locked:
+                detail["locked"] = True
             await audit.record(
                 AuditAction.execute,
                 "Session",
                 user.id if user else None,
                 outcome=AuditOutcome.failure,
-                detail={"grant": "password", "username": username},
+                detail=detail,
             )
             await audit.commit()
-            raise signin.InvalidGrant("wrong username or password, or account deactivated")
+            raise signin.InvalidGrant(signin.SIGN_IN_FAILED)
+        throttle.success(host)
         user.failed_sign_ins, user.locked_until = 0, None
         pair = await signin.issue(
             db,
