@@ -20,10 +20,18 @@ from dataclasses import dataclass, field
 from typing import Annotated, Any, Protocol
 
 from fastapi import Depends, Request
+from sqlalchemy import select
 from sqlalchemy.ext.asyncio import AsyncSession, async_sessionmaker
 
 from shared.db import RefreshToken, Robot, Role, User
-from shared.db.audit import AuditAction, AuditOutcome, AuditWriter, append_audit
+from shared.db.audit import (
+    TYPED_IDENTIFIERS,
+    AuditAction,
+    AuditOutcome,
+    AuditWriter,
+    append_audit,
+    typed_identifier_digest,
+)
 from shared.errors import AccessDenied, AuthenticationError, NotFoundError
 from shared.security.keys import Keyring
 from shared.security.tokens import Claims
@@ -276,8 +284,11 @@ class AuditRecorder:
         reason : str, optional
             The grant's stated reason.
         detail : dict, optional
-            Further facts (never patient data).
+            Further facts (never patient data). A typed ``username`` or ``client_id`` that
+            names no account is replaced by its keyed digest.
         """
+        if detail and any(isinstance(detail.get(n), str) for n in TYPED_IDENTIFIERS):
+            detail = await self._without_typed_text(detail)
         p = self.principal
         entry: dict[str, Any] = {
             "actor_kind": p.kind if p else "anonymous",
@@ -298,6 +309,23 @@ class AuditRecorder:
             self.deferred.append(entry)
         else:
             await append_audit(self.db, self.ctx.keys.audit_key, **entry)
+
+    async def _without_typed_text(self, detail: dict[str, Any]) -> dict[str, Any]:
+        """``detail`` with each typed name (:data:`~shared.db.audit.TYPED_IDENTIFIERS`) kept
+        only if it names an account (``username``) or a robot (``client_id``); otherwise a
+        keyed digest (``username_hmac`` ...) stands in for it, so a password typed into the
+        name field never reaches the trail."""
+        out = dict(detail)
+        columns = {"username": User.username, "client_id": Robot.serial_number}
+        for name in TYPED_IDENTIFIERS:
+            value = out.get(name)
+            if not isinstance(value, str):
+                continue
+            column = columns[name]
+            if await self.db.scalar(select(column).where(column == value).limit(1)) is None:
+                del out[name]
+                out[f"{name}_hmac"] = typed_identifier_digest(self.ctx.keys.audit_key, name, value)
+        return out
 
     async def record_listing(
         self,

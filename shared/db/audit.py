@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import asyncio
 import enum
+import hashlib
+import hmac
 import logging
 import uuid
 from collections.abc import AsyncIterator, Sequence
@@ -75,6 +77,36 @@ class AuditEvent(Base):
     detail: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     prev_mac: Mapped[str] = mapped_column(String(64))
     mac: Mapped[str] = mapped_column(String(64))
+
+
+#: Names typed at sign-in that an entry's ``detail`` may carry: kept only when they name an
+#: account or robot (:func:`typed_identifier_digest` otherwise).
+TYPED_IDENTIFIERS = ("username", "client_id")
+
+
+def typed_identifier_digest(key: bytes, name: str, value: str) -> str:
+    """A keyed digest of typed text that names no account, stored instead of the text.
+
+    A password typed into the username field must not land in the trail, yet repeated tries
+    of one typed name stay recognisable. The HMAC key is the audit key (domain-separated),
+    so the digest cannot be tested against guesses without it.
+
+    Parameters
+    ----------
+    key : bytes
+        The audit MAC key.
+    name : str
+        The field (``username``, ``client_id``).
+    value : str
+        The text as typed.
+
+    Returns
+    -------
+    str
+        32 hex digits.
+    """
+    message = b"telemed-audit-typed-identifier\x00" + name.encode() + b"\x00" + value.encode()
+    return hmac.new(key, message, hashlib.sha256).hexdigest()[:32]
 
 
 def _entry_values(fields: dict[str, Any]) -> dict[str, Any]:
