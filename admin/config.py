@@ -28,6 +28,9 @@ class AdminSettings(ServiceSettings):
         A sign-in ends this long (seconds) after the password was given, used or not.
     break_glass_ttl_s : int
         Lifetime of an emergency access grant, seconds.
+    break_glass_max_grants, break_glass_window_s : int
+        A physician gets at most this many emergency grants in this many seconds (then
+        429, audited as denied); each grant's audit entry counts those of the window.
     sign_in_max_failures : int
         Failed sign-ins in a row from one client address (an IPv6 /64) answered as usual;
         from this one on the address is held for ``sign_in_backoff_s``, doubling with each
@@ -57,6 +60,8 @@ class AdminSettings(ServiceSettings):
     refresh_idle_s: int = Field(default=900, ge=60)
     refresh_absolute_s: int = Field(default=12 * 3600, ge=60)
     break_glass_ttl_s: int = Field(default=3600, ge=60, le=24 * 3600)
+    break_glass_max_grants: int = Field(default=3, ge=1, le=100)
+    break_glass_window_s: int = Field(default=3600, ge=60, le=7 * 24 * 3600)
     sign_in_max_failures: int = Field(default=5, ge=1, le=100)
     sign_in_backoff_s: float = Field(default=1.0, gt=0, le=3600)
     sign_in_backoff_max_s: float = Field(default=900, gt=0, le=24 * 3600)

@@ -40,10 +40,11 @@ async def _db(settings: AdminSettings, statement: Any) -> list[Any]:
     engine = make_engine(settings.resolved_database_url)
     try:
         async with make_sessionmaker(engine)() as db:
-            result = await db.execute(statement)
-            rows = list(result.scalars().all()) if result.returns_rows else []
+            if statement.is_select:
+                return list((await db.scalars(statement)).all())
+            await db.execute(statement)
             await db.commit()
-            return rows
+            return []
     finally:
         await engine.dispose()
 

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import math
+import re
 import uuid
 from datetime import timedelta
 from typing import Annotated
 
 from fastapi import APIRouter, Query
-from sqlalchemy import delete, or_, select
+from sqlalchemy import delete, func, or_, select
 from sqlalchemy.exc import IntegrityError
 
 from admin.api.deps import CtxDep
@@ -26,13 +28,37 @@ from admin.schemas import (
 from admin.visits import visit_public
 from shared.api.access import check_patient, patient_filter, sees_comments, visit_filter
 from shared.api.deps import AdminDep, AuditDep, DbDep, PrincipalDep, StaffDep, require
-from shared.api.problems import problem_responses
+from shared.api.problems import TooManyRequests, problem_responses
 from shared.db import BreakGlassGrant, CareTeamMember, Encounter, Patient, Role, User, utcnow
-from shared.db.audit import AuditAction
+from shared.db.audit import AuditAction, AuditOutcome
 from shared.errors import ConflictError, NotFoundError, RuleViolation
 
 #: Fields a PATCH may clear with null; null elsewhere means "no change".
 NULLABLE = frozenset({"birth_date", "ward"})
+#: A break-glass reason needs this many distinct words (of two letters or more) ...
+REASON_MIN_WORDS = 3
+#: ... and this many distinct letters: "aaaaaaaaaa" or "help help help" say nothing.
+REASON_MIN_LETTERS = 5
+_WORD = re.compile(r"[^\W\d_]{2,}")
+
+
+def check_reason(reason: str) -> None:
+    """Refuse a degenerate break-glass reason (one repeated letter or word, digits, dots).
+
+    Raises
+    ------
+    RuleViolation
+        Fewer than :data:`REASON_MIN_WORDS` distinct words or :data:`REASON_MIN_LETTERS`
+        distinct letters.
+    """
+    words = {w.casefold() for w in _WORD.findall(reason)}
+    letters = {c for w in words for c in w}
+    if len(words) < REASON_MIN_WORDS or len(letters) < REASON_MIN_LETTERS:
+        raise RuleViolation(
+            f"the reason must say what happened, in at least {REASON_MIN_WORDS} different words",
+            field="reason",
+        )
+
 
 router = APIRouter(
     prefix="/patients", tags=["patients"], responses=problem_responses(400, 401, 403, 422)
@@ -240,7 +266,7 @@ async def unassign_physician(
     "/{patient_id}/break-glass",
     status_code=201,
     response_model=BreakGlassPublic,
-    responses=problem_responses(404),
+    responses=problem_responses(404, 429),
 )
 async def break_glass(
     patient_id: uuid.UUID,
@@ -252,19 +278,56 @@ async def break_glass(
 ) -> BreakGlassGrant:
     """Emergency access to a patient outside the caller's care team.
 
-    Needs a reason (10+ characters); lasts ``break_glass_ttl_s``; the grant and every access
-    under it are flagged ``break_glass`` in the audit trail for review.
+    Needs a reason (10+ characters, a few distinct words); lasts ``break_glass_ttl_s``; at
+    most ``break_glass_max_grants`` per physician in ``break_glass_window_s`` (then 429,
+    audited as denied). The grant and every access under it are flagged ``break_glass`` in
+    the audit trail for review; the grant's entry counts the physician's grants in the
+    window (``grants_in_window``, ``repeated``).
     """
+    check_reason(body.reason)
     await _get(db, patient_id)
     assert audit.principal is not None
+    user_id = audit.principal.id
+    settings = ctx.settings
     now = utcnow()
+    # One physician's grants are counted one at a time (PostgreSQL: a row lock on the
+    # account; SQLite serialises writers anyway).
+    await db.execute(select(User.id).where(User.id == user_id).with_for_update())
+    window_start = now - timedelta(seconds=settings.break_glass_window_s)
+    recent = (
+        await db.execute(
+            select(func.count(), func.min(BreakGlassGrant.granted_at)).where(
+                BreakGlassGrant.user_id == user_id, BreakGlassGrant.granted_at > window_start
+            )
+        )
+    ).one()
+    count, oldest = int(recent[0]), recent[1]
+    if count >= settings.break_glass_max_grants:
+        await db.rollback()
+        await audit.record(
+            AuditAction.execute,
+            "BreakGlass",
+            None,
+            patient_id=patient_id,
+            outcome=AuditOutcome.denied,
+            break_glass=True,
+            reason=body.reason,
+            detail={"rate_limited": True, "grants_in_window": count},
+        )
+        await audit.commit()
+        free_at = (oldest or now) + timedelta(seconds=settings.break_glass_window_s)
+        raise TooManyRequests(
+            f"at most {settings.break_glass_max_grants} emergency grants in "
+            f"{settings.break_glass_window_s} s; ask the patient's care team",
+            retry_after_s=math.ceil((free_at - now).total_seconds()),
+        )
     grant = BreakGlassGrant(
         id=uuid.uuid4(),
-        user_id=audit.principal.id,
+        user_id=user_id,
         patient_id=patient_id,
         reason=body.reason,
         granted_at=now,
-        expires_at=now + timedelta(seconds=ctx.settings.break_glass_ttl_s),
+        expires_at=now + timedelta(seconds=settings.break_glass_ttl_s),
     )
     db.add(grant)
     await audit.record(
@@ -274,6 +337,7 @@ async def break_glass(
         patient_id=patient_id,
         break_glass=True,
         reason=body.reason,
+        detail={"grants_in_window": count + 1, "repeated": count > 0},
     )
     await audit.commit()
     return grant
