@@ -10,9 +10,16 @@ from collections import Counter
 
 import pylibsrtp
 
-from shared.protocol.rtp import RtpPacket
+from shared.protocol.rtp import RtpPacket, peek_header
 from shared.protocol.session import ReceiverConfig, ReceiverSession, SenderConfig, SenderSession
-from shared.protocol.srtp import KEY_ID_EXTENSION, PROFILES, RECEIVER, key_id, master_key
+from shared.protocol.srtp import (
+    KEY_ID_EXTENSION,
+    PROFILES,
+    RECEIVER,
+    key_id,
+    master_key,
+    split_key_id,
+)
 
 from .harness import KEY
 
@@ -215,3 +222,35 @@ def test_a_forged_key_id_never_evicts_a_real_one() -> None:
     now = _stream(tx, rx, now, 3, ROBOT_RTP)
     stats = rx.finish(now + 1)
     assert stats["frames_complete"] == 15 and stats["frames_lost"] == 0
+
+
+def _epoch(datagram: bytes) -> int:
+    return split_key_id(peek_header(datagram)[1][KEY_ID_EXTENSION])[1]
+
+
+def test_the_epoch_never_wraps() -> None:
+    """Finding 4: the 16-bit epoch went from 0xFFFF back to 0 (about 455 days of 10-minute
+    rekeys), the keys of epoch 0 again under a fresh SRTP index. The sender stops rekeying
+    at the last epoch (carrying on under it: no key id is ever used twice) and asks for a
+    new session (a new salt), well before."""
+    now = T0
+    tx = SenderSession(KEY, SenderConfig(rekey_interval=600.0), now)
+    rx = ReceiverSession(KEY, ReceiverConfig(), now)
+    now = _stream(tx, rx, now, 3, ROBOT_RTP)
+    early = tx.stats()
+    assert tx.srtp is not None  # 455 days later (65 533 rekeys, fast-forwarded):
+    tx.srtp.rekey(tx.salt, 0xFFFD)
+    tx.epoch = 0xFFFD
+    epochs = []
+    for i in range(4):
+        now += 600.0
+        datagrams = tx.send_frame(b"late %d " % i * 40, i == 0, now)
+        epochs.append(_epoch(datagrams[0]))
+        for d in datagrams:
+            rx.on_rtp(d, ROBOT_RTP, now)
+        rx.poll(now)
+    assert epochs == [0xFFFE, 0xFFFF, 0xFFFF, 0xFFFF], [hex(e) for e in epochs]
+    stats = tx.stats()
+    assert not early["new_session_needed"] and stats["new_session_needed"]
+    assert stats["rekeys_refused"] == 2
+    assert rx.finish(now + 1)["frames_complete"] == 7
