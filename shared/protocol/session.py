@@ -33,8 +33,10 @@ from shared.protocol.rtp import VIDEO_CLOCK_HZ, RtpPacket, parse_rtp, peek_heade
 from shared.protocol.rtx import SendHistory, unwrap_rtx, wrap_rtx
 from shared.protocol.srtp import (
     KEY_ID_EXTENSION,
+    LAST_EPOCH,
     RECEIVER,
     SENDER,
+    EpochsExhausted,
     SessionSsrcs,
     SrtpEndpoint,
     key_id,
@@ -194,6 +196,15 @@ class SenderSession:
         self.key_frame_requested = False
         self.counts: Counter[str] = Counter()
         self.dropped: Counter[str] = Counter()
+        self._warned = False
+
+    @property
+    def new_session_needed(self) -> bool:
+        """Whether the salt nears its last epoch (about 453 days of 10-minute rekeys): the
+        caller should end this session and start a new one (a new salt, announced on the
+        control channel) at a convenient point. At the last epoch rekeying stops (the
+        epoch never wraps) and the session carries on under the last key id."""
+        return self.srtp is not None and self.srtp.exhausted
 
     # --- media -------------------------------------------------------------------------
 
@@ -247,10 +258,21 @@ class SenderSession:
             The datagrams for the RTP socket.
         """
         if self.srtp is not None and now - self._rekeyed >= self.config.rekey_interval:
-            self.srtp.next_epoch()
-            self.epoch = self.srtp.epoch
             self._rekeyed = now
-            self.counts["rekeys"] += 1
+            try:
+                self.srtp.next_epoch()
+            except EpochsExhausted:
+                self.counts["rekeys_refused"] += 1  # the keys stay: no key id is reused
+            else:
+                self.epoch = self.srtp.epoch
+                self.counts["rekeys"] += 1
+            if self.new_session_needed and not self._warned:
+                self._warned = True
+                log.warning(
+                    "SRTP epoch %#x of %#x: this session needs replacing (a new salt)",
+                    self.epoch,
+                    LAST_EPOCH,
+                )
         if key:
             self.key_frame_requested = False
         ts = self.timestamp(now if capture_time is None else capture_time)
@@ -392,6 +414,8 @@ class SenderSession:
             "nacks_received": c["nacks_received"],
             "key_frame_requests": c["key_frame_requests"],
             "rekeys": c["rekeys"],
+            "rekeys_refused": c["rekeys_refused"],
+            "new_session_needed": self.new_session_needed,
             "loss_estimate": round(self.loss_estimate, 4),
             "rtt_ms": None if self.rtt is None else round(self.rtt * 1000, 2),
             "dropped": dict(self.dropped + (self.srtp.dropped if self.srtp else Counter())),

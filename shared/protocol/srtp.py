@@ -47,6 +47,11 @@ PROFILES = {
 #: Epochs older than the newest one of a salt that are still accepted (packets in flight
 #: across a rekey); their contexts are kept, older ones refused without a key derivation.
 KEEP_EPOCHS = 3
+#: The last epoch of a salt: the sender never rekeys past it (the epoch never wraps: a
+#: wrapped epoch would bring back the keys of epoch 0); a new salt (a new session) follows.
+LAST_EPOCH = 0xFFFF
+#: From this epoch on the sender asks for a new session (:attr:`SrtpEndpoint.exhausted`).
+EPOCH_MARGIN = 256
 #: Directions: media from the robot ("sender") and feedback from the server ("receiver").
 SENDER, RECEIVER = "sender", "receiver"
 
@@ -94,7 +99,9 @@ def master_key(device_key: bytes, salt: bytes, epoch: int, direction: str, profi
 
 def key_id(salt: bytes, epoch: int) -> bytes:
     """The 10-byte key id carried in :data:`KEY_ID_EXTENSION`."""
-    return salt + struct.pack("!H", epoch & 0xFFFF)
+    if not 0 <= epoch <= LAST_EPOCH:
+        raise ValueError(f"an epoch is 16 bits, not {epoch}")
+    return salt + struct.pack("!H", epoch)
 
 
 def split_key_id(value: bytes) -> tuple[bytes, int]:
@@ -118,6 +125,10 @@ def _session(material: bytes, profile: str, inbound: bool) -> pylibsrtp.Session:
 
 def _reason(exc: pylibsrtp.Error) -> str:
     return _ERRORS.get(str(exc), "srtp-error")
+
+
+class EpochsExhausted(RuntimeError):
+    """The salt's last epoch is in use: no further rekey, a new session (salt) is needed."""
 
 
 class SrtpEndpoint:
@@ -214,14 +225,29 @@ class SrtpEndpoint:
             self._inbound(salt, self.epoch)  # the feedback of this key id
 
     def _may_send_under(self, salt: bytes, epoch: int) -> bool:
-        if not 0 <= epoch <= 0xFFFF:
+        if not 0 <= epoch <= LAST_EPOCH:
             raise ValueError(f"an epoch is 16 bits, not {epoch}")
         return epoch >= self._sent_epoch.get(salt, -1)
 
+    @property
+    def exhausted(self) -> bool:
+        """Whether the salt nears its last epoch: the caller should start a new session
+        (a new salt); past :data:`LAST_EPOCH` :meth:`next_epoch` refuses."""
+        return self.epoch >= LAST_EPOCH - EPOCH_MARGIN
+
     def next_epoch(self) -> None:
-        """Scheduled rekey (sender): the next epoch of the same salt."""
+        """Scheduled rekey (sender): the next epoch of the same salt.
+
+        Raises
+        ------
+        EpochsExhausted
+            At :data:`LAST_EPOCH`: the epoch never wraps; the keys stay as they are (still
+            safe to send under: SRTP's index has 48 bits) until a new session replaces them.
+        """
         if self.salt is None:
             raise RuntimeError("no session salt")
+        if self.epoch >= LAST_EPOCH:
+            raise EpochsExhausted(f"epoch {self.epoch:#x} is the last of this salt")
         self.rekey(self.salt, self.epoch + 1)
 
     def _derive_inbound(self, salt: bytes, epoch: int) -> pylibsrtp.Session:
