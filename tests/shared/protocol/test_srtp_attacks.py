@@ -9,13 +9,16 @@ import os
 from collections import Counter
 
 import pylibsrtp
+from pytest import MonkeyPatch
 
+from shared.protocol import srtp
 from shared.protocol.rtp import RtpPacket, peek_header
 from shared.protocol.session import ReceiverConfig, ReceiverSession, SenderConfig, SenderSession
 from shared.protocol.srtp import (
     KEY_ID_EXTENSION,
     PROFILES,
     RECEIVER,
+    SENDER,
     key_id,
     master_key,
     split_key_id,
@@ -254,3 +257,42 @@ def test_the_epoch_never_wraps() -> None:
     assert not early["new_session_needed"] and stats["new_session_needed"]
     assert stats["rekeys_refused"] == 2
     assert rx.finish(now + 1)["frames_complete"] == 7
+
+
+def test_forged_key_ids_cannot_buy_key_derivations_in_bulk(monkeypatch: MonkeyPatch) -> None:
+    """Finding 5: every packet of an unknown key id cost a key derivation (about 7 bad tags'
+    worth of CPU). 2 000 forged key ids in 2 s of virtual time, from one host (any port),
+    buy only a few; the real robot's new session and its two rekeys are derived at once."""
+    now = T0
+    tx = SenderSession(KEY, SenderConfig(rekey_interval=0.9), now)
+    real = []
+    for i in range(60):
+        real.append((now, tx.send_frame(b"real %d " % i * 40, i == 0, now)))
+        now += 1 / FPS
+    assert tx.epoch == 2
+    mine = {(tx.salt, epoch) for epoch in range(3)}
+    derived = Counter[str]()
+    derive = srtp.master_key
+
+    def counting(device_key: bytes, salt: bytes, epoch: int, direction: str, profile: str) -> bytes:
+        if direction == SENDER:  # the receiver's inbound keys (its own are "receiver")
+            derived["real" if (salt, epoch) in mine else "forged"] += 1
+        return derive(device_key, salt, epoch, direction, profile)
+
+    monkeypatch.setattr(srtp, "master_key", counting)
+    rx = ReceiverSession(KEY, ReceiverConfig(), T0)
+    forged = 0
+    for i, (now, datagrams) in enumerate(real):
+        for d in datagrams:
+            rx.on_rtp(d, ROBOT_RTP, now)
+        for j in range(33):
+            salt = os.urandom(8) if j % 2 else tx.salt  # new salts and new epochs alike
+            port = 1024 + (i * 33 + j) % 60_000
+            rx.on_rtp(_forged(salt, 3 + forged, j), (ATTACKER[0], port), now)
+            forged += 1
+        rx.poll(now)
+    stats = rx.finish(now + 1)
+    assert stats["frames_complete"] == 60 and stats["frames_lost"] == 0
+    assert derived["real"] == 3, derived  # epochs 0, 1 and 2 of the real session
+    assert derived["forged"] <= 12, derived
+    assert stats["dropped"].get("srtp-key-limit", 0) >= forged - 12, stats["dropped"]
