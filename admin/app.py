@@ -15,6 +15,7 @@ from admin.api.routes import appointments, audit, auth, health, patients, robots
 from admin.config import AdminSettings
 from admin.signin import AddressThrottle
 from shared.api.authn import BearerAuthMiddleware
+from shared.api.limits import BodyLimitMiddleware
 from shared.api.problems import Problem, install_problem_handlers
 from shared.db.audit import AuditWriter
 from shared.db.engine import make_engine, make_sessionmaker
@@ -64,6 +65,12 @@ def create_app(settings: AdminSettings | None = None, keys: Keyring | None = Non
     for module in (health, auth, users, robots, patients, appointments, visits, audit):
         app.include_router(module.router)
     app.add_middleware(BearerAuthMiddleware, verify_key=keys.verify_key, public_paths=PUBLIC_PATHS)
+    # Outermost: a body over the cap is refused before anything else, the door included.
+    app.add_middleware(
+        BodyLimitMiddleware,
+        max_body_bytes=settings.max_body_bytes,
+        body_timeout_s=settings.body_timeout_s,
+    )
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema:

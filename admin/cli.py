@@ -132,7 +132,7 @@ def serve(
     # Workers are separate processes: they rebuild the settings from the environment.
     os.environ["TELEMED_WORKDIR"] = str(settings.workdir)
     os.environ["TELEMED_ADMIN_TLS"] = str(settings.tls).lower()
-    uvicorn.run(
+    config = uvicorn.Config(
         "admin.app:create_app" if workers > 1 else create_app(settings),
         factory=workers > 1,
         workers=workers,
@@ -142,7 +142,36 @@ def serve(
         access_log=False,
         ssl_certfile=certfile,
         ssl_keyfile=keyfile,
+        # Slow connections: deadlines for request heads and bodies (uvicorn has none), an
+        # idle timeout, a cap on the request head, and at most so many connections.
+        http="shared.api.limits:GuardedH11Protocol",
+        timeout_keep_alive=settings.keep_alive_s,
+        h11_max_incomplete_event_size=settings.max_header_bytes,
+        limit_concurrency=settings.limit_concurrency,
     )
+    # Read by GuardedH11Protocol in each worker (the config travels to them whole).
+    vars(config).update(
+        header_timeout_s=settings.header_timeout_s, body_timeout_s=settings.body_timeout_s
+    )
+    _run_uvicorn(config)
+
+
+def _run_uvicorn(config: Any) -> None:
+    """What ``uvicorn.run`` does with its arguments, for a ``Config`` built here."""
+    import uvicorn
+    from uvicorn.supervisors import Multiprocess
+
+    server = uvicorn.Server(config=config)
+    try:
+        if config.workers > 1:
+            Multiprocess(config, sockets=[config.bind_socket()]).run()
+        else:
+            config.load_app()
+            server.run()
+    except KeyboardInterrupt:
+        pass
+    if not server.started and config.workers == 1:
+        sys.exit(3)  # uvicorn's STARTUP_FAILURE
 
 
 def _record_url(workdir: Path, url: str) -> None:

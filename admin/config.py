@@ -46,6 +46,20 @@ class AdminSettings(ServiceSettings):
         any other (same answer, same work), the right password included.
     argon2_time_cost, argon2_memory_kib, argon2_parallelism : int
         Password hashing cost.
+    max_body_bytes : int
+        The largest request body accepted; a larger one is answered 413 before it is read.
+    body_timeout_s : float
+        A request body must arrive within this many seconds (else 408, and ``admin serve``
+        closes the connection).
+    header_timeout_s : float
+        ``admin serve``: a connection's request head must be complete within this many
+        seconds of its opening (or of the previous response, plus ``keep_alive_s``).
+    keep_alive_s : int
+        ``admin serve``: an idle kept-alive connection is closed after this many seconds.
+    max_header_bytes : int
+        ``admin serve``: the largest request head (request line and headers).
+    limit_concurrency : int
+        ``admin serve``: connections (and tasks) one worker takes at once; beyond, 503.
     """
 
     model_config = SettingsConfigDict(
@@ -70,6 +84,12 @@ class AdminSettings(ServiceSettings):
     argon2_time_cost: int = Field(default=3, ge=1)
     argon2_memory_kib: int = Field(default=64 * 1024, ge=8)
     argon2_parallelism: int = Field(default=4, ge=1)
+    max_body_bytes: int = Field(default=1024 * 1024, ge=1024)
+    body_timeout_s: float = Field(default=30.0, gt=0, le=3600)
+    header_timeout_s: float = Field(default=10.0, gt=0, le=600)
+    keep_alive_s: int = Field(default=5, ge=1, le=600)
+    max_header_bytes: int = Field(default=16 * 1024, ge=1024, le=1024 * 1024)
+    limit_concurrency: int = Field(default=512, ge=2)
 
     @property
     def access_token_ttl(self) -> timedelta:
