@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI
+from fastapi.openapi.docs import get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
 from fastapi.openapi.utils import get_openapi
+from fastapi.responses import FileResponse, HTMLResponse
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from admin.api.deps import AppContext
 from admin.api.routes import appointments, audit, auth, health, patients, robots, users, visits
@@ -26,10 +30,82 @@ logger = logging.getLogger(__name__)
 
 API_VERSION = "1.0.0"
 
+#: Swagger UI's files, vendored from the npm package swagger-ui-dist (see its README.md).
+DOCS_ASSETS_DIR = Path(__file__).parent / "static" / "swagger-ui"
+DOCS_ASSETS_PATH = "/docs/assets/"
+_DOCS_ASSETS = {
+    "swagger-ui-bundle.js": "text/javascript",
+    "swagger-ui.css": "text/css",
+    "favicon-32x32.png": "image/png",
+}
+
 #: Paths reachable without an access token: health, the token endpoints, the API docs.
 PUBLIC_PATHS = frozenset(
     {"/health", "/openapi.json", "/docs", "/docs/oauth2-redirect", "/auth/token", "/auth/refresh"}
+    | {DOCS_ASSETS_PATH + name for name in _DOCS_ASSETS}
 )
+
+
+class HSTSMiddleware:
+    """Add ``Strict-Transport-Security`` to every answer given over HTTPS.
+
+    Parameters
+    ----------
+    app : ASGIApp
+        The application.
+    max_age_s : int
+        The header's ``max-age``; 0 adds nothing.
+    """
+
+    def __init__(self, app: ASGIApp, max_age_s: int) -> None:
+        self.app = app
+        self.header = (b"strict-transport-security", f"max-age={max_age_s}".encode())
+        self.enabled = max_age_s > 0
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if not self.enabled or scope["type"] != "http" or scope.get("scheme") != "https":
+            await self.app(scope, receive, send)
+            return
+
+        async def send_with_hsts(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                message = {**message, "headers": [*message.get("headers", []), self.header]}
+            await send(message)
+
+        await self.app(scope, receive, send_with_hsts)
+
+
+def _add_docs(app: FastAPI) -> None:
+    """``/docs``: Swagger UI with its scripts, style and icon from this service."""
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs() -> HTMLResponse:
+        return get_swagger_ui_html(
+            openapi_url=app.openapi_url or "/openapi.json",
+            title=f"{app.title} - API docs",
+            swagger_js_url=DOCS_ASSETS_PATH + "swagger-ui-bundle.js",
+            swagger_css_url=DOCS_ASSETS_PATH + "swagger-ui.css",
+            swagger_favicon_url=DOCS_ASSETS_PATH + "favicon-32x32.png",
+            oauth2_redirect_url="/docs/oauth2-redirect",
+            swagger_ui_parameters={"validatorUrl": None},  # no badge from validator.swagger.io
+        )
+
+    @app.get("/docs/oauth2-redirect", include_in_schema=False)
+    async def oauth2_redirect() -> HTMLResponse:
+        return get_swagger_ui_oauth2_redirect_html()
+
+    def asset(name: str, media_type: str) -> Callable[[], Awaitable[FileResponse]]:
+        async def serve() -> FileResponse:
+            return FileResponse(
+                DOCS_ASSETS_DIR / name,
+                media_type=media_type,
+                headers={"Cache-Control": "public, max-age=86400"},
+            )
+
+        return serve
+
+    for name, media_type in _DOCS_ASSETS.items():
+        app.add_api_route(DOCS_ASSETS_PATH + name, asset(name, media_type), include_in_schema=False)
 
 
 def create_app(settings: AdminSettings | None = None, keys: Keyring | None = None) -> FastAPI:
@@ -56,8 +132,14 @@ def create_app(settings: AdminSettings | None = None, keys: Keyring | None = Non
         version=API_VERSION,
         summary="Users, robots, patients, care teams, robot schedules and visits.",
         lifespan=lifespan,
+        docs_url=None,  # added below, with local assets, unless turned off
         redoc_url=None,
     )
+    if settings.api_docs:
+        if all((DOCS_ASSETS_DIR / name).is_file() for name in _DOCS_ASSETS):
+            _add_docs(app)
+        else:  # an install without the package data: no docs rather than broken ones
+            logger.warning("API docs off: Swagger UI's files are missing from %s", DOCS_ASSETS_DIR)
     app.state.sign_in_throttle = AddressThrottle(
         settings.sign_in_max_failures, settings.sign_in_backoff_s, settings.sign_in_backoff_max_s
     )
@@ -71,6 +153,7 @@ def create_app(settings: AdminSettings | None = None, keys: Keyring | None = Non
         max_body_bytes=settings.max_body_bytes,
         body_timeout_s=settings.body_timeout_s,
     )
+    app.add_middleware(HSTSMiddleware, max_age_s=settings.hsts_max_age_s)
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema:

@@ -10,6 +10,7 @@ import asyncio
 import json
 import os
 import secrets
+import ssl
 import sys
 from collections.abc import Awaitable, Callable
 from datetime import datetime
@@ -142,6 +143,10 @@ def serve(
         access_log=False,
         ssl_certfile=certfile,
         ssl_keyfile=keyfile,
+        # TLS 1.2 or later (the factory), AEAD suites only: TLS 1.3's are all AEAD, and of
+        # TLS 1.2's only ECDHE with AES-GCM or ChaCha20-Poly1305 are offered (no CBC).
+        ssl_ciphers=TLS12_CIPHERS if settings.tls else None,
+        ssl_context_factory=_tls_context if settings.tls else None,
         # Slow connections: deadlines for request heads and bodies (uvicorn has none), an
         # idle timeout, a cap on the request head, and at most so many connections.
         http="shared.api.limits:GuardedH11Protocol",
@@ -154,6 +159,17 @@ def serve(
         header_timeout_s=settings.header_timeout_s, body_timeout_s=settings.body_timeout_s
     )
     _run_uvicorn(config)
+
+
+#: The TLS 1.2 cipher suites ``admin serve`` offers (OpenSSL names): AEAD, forward secret.
+TLS12_CIPHERS = "ECDHE+AESGCM:ECDHE+CHACHA20"
+
+
+def _tls_context(config: Any, default: Callable[[], ssl.SSLContext]) -> ssl.SSLContext:
+    """uvicorn's server context (certificate, ``TLS12_CIPHERS``), at least TLS 1.2."""
+    context = default()
+    context.minimum_version = ssl.TLSVersion.TLSv1_2
+    return context
 
 
 def _run_uvicorn(config: Any) -> None:

@@ -60,6 +60,11 @@ class AdminSettings(ServiceSettings):
         ``admin serve``: the largest request head (request line and headers).
     limit_concurrency : int
         ``admin serve``: connections (and tasks) one worker takes at once; beyond, 503.
+    api_docs : bool
+        Serve the interactive API docs at ``/docs`` (Swagger UI, its assets from this
+        service, never a CDN); production may turn them off.
+    hsts_max_age_s : int
+        ``Strict-Transport-Security: max-age`` of HTTPS answers (0: no header).
     """
 
     model_config = SettingsConfigDict(
@@ -90,6 +95,8 @@ class AdminSettings(ServiceSettings):
     keep_alive_s: int = Field(default=5, ge=1, le=600)
     max_header_bytes: int = Field(default=16 * 1024, ge=1024, le=1024 * 1024)
     limit_concurrency: int = Field(default=512, ge=2)
+    api_docs: bool = True
+    hsts_max_age_s: int = Field(default=365 * 24 * 3600, ge=0)
 
     @property
     def access_token_ttl(self) -> timedelta:
