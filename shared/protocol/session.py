@@ -603,7 +603,7 @@ class ReceiverSession:
         if self.expected_salt is not None and not self._expected(data):
             return
         if self.srtp is not None:
-            checked = self.srtp.unprotect(data)
+            checked = self.srtp.unprotect(data, now, addr)
             if checked is None:
                 return
             plain, salt, _ = checked

@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import os
 import struct
+import time
 from collections import Counter
+from collections.abc import Hashable
 from dataclasses import dataclass
 
 import pylibsrtp
@@ -52,6 +54,15 @@ KEEP_EPOCHS = 3
 LAST_EPOCH = 0xFFFF
 #: From this epoch on the sender asks for a new session (:attr:`SrtpEndpoint.exhausted`).
 EPOCH_MARGIN = 256
+#: New key ids a source host may have derived: a token bucket per host (any port) of this
+#: many a second, up to a burst (a real sender needs one per rekey and one per session).
+#: A derivation costs about seven failed tags; forged key ids past it are dropped unchecked.
+DERIVE_RATE = 2.0
+DERIVE_BURST = 4.0
+#: Hosts with a bucket (the least recently seen are forgotten first).
+DERIVE_SOURCES = 4096
+#: Contexts kept for key ids that no packet authenticated under yet.
+UNVERIFIED_KEYS = 8
 #: Directions: media from the robot ("sender") and feedback from the server ("receiver").
 SENDER, RECEIVER = "sender", "receiver"
 
@@ -123,6 +134,30 @@ def _session(material: bytes, profile: str, inbound: bool) -> pylibsrtp.Session:
     return pylibsrtp.Session(policy)
 
 
+class _TokenBuckets:
+    """One token bucket per source host, the most recently used kept."""
+
+    def __init__(self, rate: float, burst: float, size: int) -> None:
+        self.rate, self.burst, self.size = rate, burst, size
+        self._state: dict[Hashable, tuple[float, float]] = {}
+
+    def take(self, source: Hashable, now: float) -> bool:
+        tokens, last = self._state.pop(source, (self.burst, now))
+        tokens = min(self.burst, tokens + max(0.0, now - last) * self.rate)
+        taken = tokens >= 1.0
+        self._state[source] = (tokens - 1.0 if taken else tokens, now)
+        if len(self._state) > self.size:
+            del self._state[next(iter(self._state))]
+        return taken
+
+
+def _host(source: object) -> Hashable:
+    """A datagram's source host: ``(host, port, ...)`` -> ``host`` (a bucket per host)."""
+    if isinstance(source, tuple) and source:
+        return source[0]  # type: ignore[no-any-return]
+    return source if isinstance(source, Hashable) else repr(source)
+
+
 def _reason(exc: pylibsrtp.Error) -> str:
     return _ERRORS.get(str(exc), "srtp-error")
 
@@ -181,6 +216,10 @@ class SrtpEndpoint:
         #: (a forged key id cannot evict a real one) and kept, with their replay windows,
         #: while their key id may be accepted: the live salt's newest epochs.
         self._in: dict[tuple[bytes, int], pylibsrtp.Session] = {}
+        self._derivations = _TokenBuckets(DERIVE_RATE, DERIVE_BURST, DERIVE_SOURCES)
+        #: Contexts derived for key ids no packet authenticated under yet, the most
+        #: recently claimed last: never the cache, so they can evict only each other.
+        self._unverified: dict[tuple[bytes, int], pylibsrtp.Session] = {}
         #: Receiver: the one salt accepted (announced), or None (a new salt may replace).
         self.fixed_salt = salt if direction == RECEIVER else None
         #: Receiver: salts replaced by a newer session; never accepted again.
@@ -269,6 +308,13 @@ class SrtpEndpoint:
         for ident in [k for k in self._in if k[0] == salt and k[1] < floor]:
             del self._in[ident]
 
+    def _next_key_id(self) -> tuple[bytes, int] | None:
+        """The key id of the live salt's next epoch (none before one is accepted)."""
+        epochs = [e for s, e in self._in if s == self.salt]
+        if self.salt is None or not epochs or max(epochs) >= LAST_EPOCH:
+            return None
+        return self.salt, max(epochs) + 1
+
     def _too_old(self, salt: bytes, epoch: int) -> bool:
         epochs = [e for s, e in self._in if s == salt]
         return bool(epochs) and epoch < max(epochs) - KEEP_EPOCHS
@@ -282,8 +328,22 @@ class SrtpEndpoint:
         assert self._out is not None
         return self._out.protect_rtcp(packet)
 
-    def unprotect(self, data: bytes) -> tuple[bytes, bytes, int] | None:
+    def unprotect(
+        self, data: bytes, now: float | None = None, source: object = None
+    ) -> tuple[bytes, bytes, int] | None:
         """Check and decrypt an SRTP packet.
+
+        Parameters
+        ----------
+        data : bytes
+            The datagram.
+        now : float, optional
+            The time, seconds (the monotonic clock when omitted): paces the key
+            derivations a source may cause.
+        source : optional
+            Its source address (``(host, port)``): new key ids are derived for a host at
+            most :data:`DERIVE_RATE` a second (burst :data:`DERIVE_BURST`), the others
+            dropped as ``srtp-key-limit`` before any cryptography.
 
         Returns
         -------
@@ -313,7 +373,22 @@ class SrtpEndpoint:
             if self._too_old(salt, epoch):  # its keys (and replay window) are gone
                 self.dropped["srtp-old-key"] += 1
                 return None
-            session = self._derive_inbound(salt, epoch)  # kept only once authenticated
+            session = self._unverified.pop(ident, None)
+            if session is None:
+                # The live salt's next epoch (the sender's next rekey) is never paced: a
+                # flood from the robot's own address must not hold its rekey back.
+                if ident != self._next_key_id():
+                    when = time.monotonic() if now is None else now
+                    if not self._derivations.take(_host(source), when):
+                        self.dropped["srtp-key-limit"] += 1
+                        return None
+                session = self._derive_inbound(salt, epoch)
+            # Kept aside (not in the cache) until a packet authenticates under it: copies of
+            # a key id cost a tag check, not a derivation, and evict only each other. A
+            # failed tag leaves a libsrtp context as it was (fresh until a packet passes).
+            self._unverified[ident] = session
+            while len(self._unverified) > UNVERIFIED_KEYS:
+                del self._unverified[next(iter(self._unverified))]
         try:
             plain = session.unprotect(data)
         except pylibsrtp.Error as exc:
@@ -323,6 +398,7 @@ class SrtpEndpoint:
             if self.direction == RECEIVER and self.salt is not None and salt != self.salt:
                 self._retire(self.salt)  # authenticated and new: a reconnect
             self._in[ident] = session
+            self._unverified.pop(ident, None)
             self._prune_inbound(salt)
         if self.direction == RECEIVER:
             if (self.salt, self.epoch) != (salt, epoch) and self._may_send_under(salt, epoch):
@@ -332,6 +408,8 @@ class SrtpEndpoint:
     def _retire(self, salt: bytes) -> None:
         """A newer session replaced ``salt``: its keys go, and it is refused from now on."""
         self.retired.add(salt)
+        for ident in [k for k in self._unverified if k[0] == salt]:
+            del self._unverified[ident]
         for ident in [k for k in self._in if k[0] == salt]:
             del self._in[ident]
         for ident in [k for k in self._outbound if k[0] == salt]:

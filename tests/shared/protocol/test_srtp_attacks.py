@@ -296,3 +296,26 @@ def test_forged_key_ids_cannot_buy_key_derivations_in_bulk(monkeypatch: MonkeyPa
     assert derived["real"] == 3, derived  # epochs 0, 1 and 2 of the real session
     assert derived["forged"] <= 12, derived
     assert stats["dropped"].get("srtp-key-limit", 0) >= forged - 12, stats["dropped"]
+
+
+def test_a_flood_from_the_robots_own_address_does_not_stall_its_rekeys() -> None:
+    """The derivation limit is per host, so a spoofer of the robot's address empties the
+    robot's bucket; its rekeys still pass: the live salt's next epoch is derived once, kept
+    aside, and paced by nothing (forged copies of it cost only a tag check)."""
+    now = T0
+    tx = SenderSession(KEY, SenderConfig(rekey_interval=0.3), now)
+    rx = ReceiverSession(KEY, ReceiverConfig(), now)
+    for i in range(60):
+        for d in tx.send_frame(b"real %d " % i * 40, i == 0, now):
+            rx.on_rtp(d, ROBOT_RTP, now)
+        for j in range(20):
+            salt = os.urandom(8) if j % 2 else tx.salt
+            epoch = tx.epoch + 1 if j % 4 == 0 else 100 + 20 * i + j
+            rx.on_rtp(_forged(salt, epoch, j), ROBOT_RTP, now)
+        rx.poll(now)
+        now += 1 / FPS
+    assert tx.epoch >= 4 and rx.srtp is not None and rx.srtp.epoch == tx.epoch
+    stats = rx.finish(now + 1)
+    assert stats["frames_complete"] == 60 and stats["frames_lost"] == 0
+    assert stats["dropped"]["srtp-key-limit"] > 850 and stats["dropped"]["srtp-auth"] >= 300
+    assert rx.peer_rtp == ROBOT_RTP
