@@ -15,6 +15,21 @@ The seed's "pre-authentication with authorization-key pre-distribution", made co
   salt. Nothing needs a handshake, so a robot that changes access point (a new address)
   carries on: its packets still authenticate, and the receiver answers the new address.
 
+What a receiver accepts (issue 13):
+
+- keys are cached only once a packet authenticated under them, so a forged key id evicts
+  nothing; the contexts (and replay windows) of the live salt's newest epoch and the
+  :data:`KEEP_EPOCHS` before it are kept, older epochs refused without a derivation;
+- the **live salt** is the announced one (``salt=``), or else the newest authenticated one:
+  a salt never seen before that authenticates replaces it (a reconnect), and the replaced
+  salt is retired, never accepted again;
+- new key ids are derived at most :data:`DERIVE_RATE` a second per source host (the live
+  salt's next epoch excepted), the rest dropped as ``srtp-key-limit``.
+
+Sending: one outbound context per key id for its lifetime (a fresh one would restart the
+SRTP/SRTCP index under a used key), never back to an older epoch, and the epoch never wraps:
+at :data:`LAST_EPOCH` the sender stops rekeying and needs a new session (a new salt).
+
 SRTCP packets carry no header extension; they are tried against the live salt's key ids,
 newest first.
 The default profile is AES-128-GCM (RFC 7714); AES_CM_128_HMAC_SHA1_80 is offered for
@@ -186,8 +201,12 @@ class SrtpEndpoint:
     Attributes
     ----------
     dropped : collections.Counter
-        Refused packets by reason (``srtp-auth``, ``srtp-replay``, ``srtp-key-id``,
-        ``srtp-retired-salt``, ``unexpected-salt`` ...).
+        Refused packets by reason: ``srtp-auth``, ``srtp-replay``, ``srtp-key-id``
+        (malformed or missing), ``srtp-old-key`` (an epoch no longer accepted),
+        ``srtp-retired-salt`` (a session a reconnect replaced), ``unexpected-salt`` (not
+        the announced one), ``srtp-key-limit`` (derivations paced) ...
+    retired : set of bytes
+        Receiver: the salts replaced by a reconnect (only authenticated salts enter it).
     """
 
     def __init__(
@@ -246,10 +265,11 @@ class SrtpEndpoint:
         Raises
         ------
         ValueError
-            For an epoch older than one already sent under with this salt: its context is
-            gone, and a new one would start the SRTP/SRTCP index again under a used key.
+            For an epoch older than one already sent under with this salt (its context is
+            gone, and a new one would start the SRTP/SRTCP index again under a used key),
+            or a retired salt.
         """
-        if not self._may_send_under(salt, epoch):
+        if salt in self.retired or not self._may_send_under(salt, epoch):
             raise ValueError(f"epoch {epoch} of this salt is spent: sending never goes back")
         ident = (salt, epoch)
         session = self._outbound.get(ident)
