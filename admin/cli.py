@@ -199,12 +199,61 @@ def _record_url(workdir: Path, url: str) -> None:
         raise ConfigurationError(f"cannot write {workdir / 'admin-url'}: {exc.strerror}") from None
 
 
+def _expected_head(value: str | None) -> Any:
+    if value is None:
+        return None
+    from shared.security.checkpoint import parse_expected_head
+
+    try:
+        return parse_expected_head(value)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--expect-head") from None
+
+
+HeadLog = Annotated[
+    Path | None,
+    typer.Option(help="the head log (default: TELEMED_AUDIT_HEAD_LOG, or beside the database)"),
+]
+
+
 @audit_app.command("verify")
-def audit_verify(workdir: Workdir = DEFAULT_WORKDIR) -> None:
-    """Check the whole audit chain; exit status 3 when it was tampered with."""
+def audit_verify(
+    workdir: Workdir = DEFAULT_WORKDIR,
+    expect_head: Annotated[
+        str | None,
+        typer.Option(
+            metavar="SEQ:MAC",
+            help="a head kept from an earlier verify (head_seq:head_mac): it must still be "
+            "in the chain, with that MAC",
+        ),
+    ] = None,
+    head_log: HeadLog = None,
+    checkpoint_public_key: Annotated[
+        Path | None,
+        typer.Option(
+            help="verify checkpoints with this Ed25519 public key "
+            "(default: TELEMED_AUDIT_CHECKPOINT_PUBLIC_KEY, or beside the checkpoint key)"
+        ),
+    ] = None,
+    max_checkpoint_age: Annotated[
+        float | None,
+        typer.Option(min=0, metavar="SECONDS", help="require a verified checkpoint this recent"),
+    ] = None,
+) -> None:
+    """Check the whole audit chain, and against the heads kept outside the database (head
+    log, signed checkpoints, --expect-head); exit status 3 when it was tampered with."""
     from admin.setup import verify_audit_trail
 
-    report = asyncio.run(verify_audit_trail(_settings(workdir)))
+    checked = asyncio.run(
+        verify_audit_trail(
+            _settings(workdir),
+            expect_head=_expected_head(expect_head),
+            head_log=head_log,
+            public_key=checkpoint_public_key,
+            max_checkpoint_age_s=max_checkpoint_age,
+        )
+    )
+    report = checked.report
     _print(
         {
             "ok": report.ok,
@@ -212,10 +261,59 @@ def audit_verify(workdir: Workdir = DEFAULT_WORKDIR) -> None:
             "head_seq": report.head_seq,
             "head_mac": report.head_mac,
             "problems": report.problems,
+            "anchors": checked.anchors,
         }
     )
     if not report.ok:
         raise AuditChainError(f"audit trail broken: {len(report.problems)} problem(s)")
+
+
+@audit_app.command("checkpoint")
+def audit_checkpoint(
+    workdir: Workdir = DEFAULT_WORKDIR,
+    checkpoint_key: Annotated[
+        Path | None,
+        typer.Option(
+            help="the Ed25519 signing key (default: TELEMED_AUDIT_CHECKPOINT_KEY, or "
+            "keys/audit-checkpoint.pem)"
+        ),
+    ] = None,
+    head_log: HeadLog = None,
+) -> None:
+    """Verify the chain, then append a signed checkpoint of its head to the head log (run
+    from cron by the account that alone holds the checkpoint key); exit 3, signing
+    nothing, when the chain is broken."""
+    from admin.setup import make_checkpoint
+
+    checked, record = asyncio.run(
+        make_checkpoint(_settings(workdir), checkpoint_key=checkpoint_key, head_log=head_log)
+    )
+    if record is None:
+        report = checked.report
+        _print({"ok": report.ok, "entries": report.entries, "problems": report.problems})
+        raise AuditChainError(
+            f"audit trail broken: {len(report.problems)} problem(s); no checkpoint signed"
+            if report.problems
+            else "the audit trail is empty; no checkpoint signed"
+        )
+    _print(record)
+
+
+@audit_app.command("service-role")
+def audit_service_role(
+    role: Annotated[str, typer.Argument(help="the services' login role (exists already)")],
+    schema: Annotated[str, typer.Option(help="the tables' schema")] = "public",
+) -> None:
+    """Print the SQL that gives the services' PostgreSQL role what they need and no more
+    (no DDL, append-only tables read and appended only); run it as the tables' owner after
+    every migration."""
+    from shared.db.audit import service_role_grants
+
+    try:
+        statements = service_role_grants(role, schema)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    print("\n".join(f"{s};" for s in statements))
 
 
 def _call(

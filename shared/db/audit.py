@@ -5,7 +5,13 @@ change, so a change is never recorded without happening or the reverse; every re
 its entry through :class:`AuditWriter` before the data is returned.
 Appends are serialised (PostgreSQL: a transaction-scoped advisory lock; SQLite: every
 transaction is ``BEGIN IMMEDIATE``) so the chain of MACs (:mod:`shared.security.auditchain`)
-never forks. Database triggers refuse UPDATE and DELETE on the table.
+never forks. Database triggers refuse UPDATE and DELETE on the table; in production the
+services connect as a role that may not touch the triggers either
+(:func:`service_role_grants`).
+
+After every commit that appended entries the new head goes to the head log outside the
+database, with a signed checkpoint now and then (:mod:`shared.security.checkpoint`), so a
+truncated or rewritten chain is found by ``telemed admin audit verify``.
 """
 
 from __future__ import annotations
@@ -15,22 +21,32 @@ import enum
 import hashlib
 import hmac
 import logging
+import os
+import re
 import uuid
 from collections.abc import AsyncIterator, Sequence
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import JSON, String, Text, insert, select, text
+from sqlalchemy import JSON, String, Text, event, insert, select, text
 from sqlalchemy.ext.asyncio import AsyncSession, async_sessionmaker
-from sqlalchemy.orm import Mapped, mapped_column
+from sqlalchemy.orm import Mapped, Session, SessionTransaction, mapped_column
 
 from shared.db.base import Base, enum_type, utcnow
 from shared.security.auditchain import (
     CHAINED_FIELDS,
     GENESIS_MAC,
+    Anchor,
     ChainReport,
     chain_mac,
     verify_chain,
+)
+from shared.security.checkpoint import (
+    ENV_CHECKPOINT_KEY,
+    ENV_HEAD_LOG,
+    ENV_INTERVAL,
+    HeadAnchor,
+    anchor_config,
 )
 
 logger = logging.getLogger(__name__)
@@ -59,6 +75,7 @@ class AuditEvent(Base):
     """One audited access. Never updated, never deleted."""
 
     __tablename__ = "audit_event"
+    __table_args__ = {"info": {"append_only": True}}
 
     seq: Mapped[int] = mapped_column(primary_key=True, autoincrement=False)
     recorded_at: Mapped[datetime]
@@ -156,12 +173,49 @@ async def append_audit_batch(
         rows.append({**values, "prev_mac": prev, "mac": mac})
         prev = mac
     await session.execute(insert(AuditEvent), rows)
+    session.sync_session.info[_STAGED_HEAD] = (seq, prev)  # anchored once committed
     return [r["seq"] for r in rows]
 
 
 async def append_audit(session: AsyncSession, key: bytes, **fields: Any) -> int:
     """Append one entry inside the caller's transaction; return its ``seq``."""
     return (await append_audit_batch(session, key, [fields]))[0]
+
+
+# --- the head, anchored after each commit ---------------------------------------------------
+
+#: ``Session.info`` key of the head a transaction appended (written out once it commits).
+_STAGED_HEAD = "telemed_audit_head"
+_anchors: dict[tuple[str, ...], HeadAnchor] = {}
+
+
+def head_anchor(database_url: str) -> HeadAnchor:
+    """The head log writer of this process for ``database_url`` (settings from the
+    environment: :func:`shared.security.checkpoint.anchor_config`)."""
+    env_key = tuple(
+        os.environ.get(name, "\0")
+        for name in (ENV_HEAD_LOG, ENV_CHECKPOINT_KEY, ENV_INTERVAL, "TELEMED_WORKDIR")
+    )
+    cache_key = (database_url, *env_key)
+    anchor = _anchors.get(cache_key)
+    if anchor is None:
+        anchor = _anchors[cache_key] = HeadAnchor(anchor_config(database_url))
+    return anchor
+
+
+@event.listens_for(Session, "after_commit")
+def _anchor_committed_head(session: Session) -> None:
+    staged = session.info.pop(_STAGED_HEAD, None)
+    if staged is None:
+        return
+    url = session.get_bind().engine.url
+    head_anchor(url.render_as_string(hide_password=True)).record(*staged)
+
+
+@event.listens_for(Session, "after_transaction_end")
+def _forget_uncommitted_head(session: Session, transaction: SessionTransaction) -> None:
+    if transaction.parent is None:  # the outermost transaction: committed heads are gone
+        session.info.pop(_STAGED_HEAD, None)
 
 
 class AuditWriter:
@@ -242,7 +296,57 @@ async def _rows(session: AsyncSession, batch: int = 5000) -> AsyncIterator[dict[
         session.expunge_all()
 
 
-async def verify_audit(session: AsyncSession, key: bytes) -> ChainReport:
-    """Verify the whole stored chain (streamed in batches)."""
+async def verify_audit(
+    session: AsyncSession, key: bytes, anchors: Sequence[Anchor] = ()
+) -> ChainReport:
+    """Verify the whole stored chain (streamed in batches), and against ``anchors`` (heads
+    kept outside the database: read them *before* calling, so none is newer than the
+    chain read here)."""
     rows = [row async for row in _rows(session)]
-    return verify_chain(key, rows)
+    return verify_chain(key, rows, anchors)
+
+
+_ROLE_NAME = re.compile(r"^[a-z_][a-z0-9_]{0,62}$")
+
+
+def service_role_grants(role: str, schema: str = "public") -> list[str]:
+    """The SQL giving the services' PostgreSQL role what they need, and nothing more.
+
+    Migrations run as the tables' owner; the services connect as ``role``, which may read
+    and write the records but not the schema (no DDL: it owns nothing, so it can neither
+    disable, drop nor replace a trigger, and ``session_replication_role`` is a superuser's),
+    and only read and append the append-only tables (``info["append_only"]``:
+    ``audit_event``, the visit comment history). Run it as the owner after every
+    ``alembic upgrade`` (new tables need their grants).
+
+    Parameters
+    ----------
+    role : str
+        An existing login role, neither superuser nor owner (lower case, ``[a-z0-9_]``).
+    schema : str, optional
+        The schema holding the tables.
+
+    Returns
+    -------
+    list of str
+        Statements to run in order.
+    """
+    for name in (role, schema):
+        if not _ROLE_NAME.match(name):
+            raise ValueError(f"not a plain lower-case SQL name: {name!r}")
+    r, sc = f'"{role}"', f'"{schema}"'
+    statements = [
+        f"REVOKE CREATE ON SCHEMA {sc} FROM PUBLIC",
+        f"REVOKE ALL ON ALL TABLES IN SCHEMA {sc} FROM {r}",
+        f"GRANT USAGE ON SCHEMA {sc} TO {r}",
+    ]
+    for table in sorted(Base.metadata.tables.values(), key=lambda t: t.name):
+        rights = (
+            "SELECT, INSERT" if table.info.get("append_only") else "SELECT, INSERT, UPDATE, DELETE"
+        )
+        statements.append(f'GRANT {rights} ON TABLE {sc}."{table.name}" TO {r}')
+    statements += [
+        f'GRANT SELECT ON TABLE {sc}."alembic_version" TO {r}',
+        f"GRANT USAGE, SELECT ON ALL SEQUENCES IN SCHEMA {sc} TO {r}",
+    ]
+    return statements

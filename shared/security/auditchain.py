@@ -8,9 +8,12 @@ followed by the entry::
 
 Entries carry a gap-free sequence number. Changing an entry breaks its MAC; deleting or
 inserting one breaks the sequence or the link to the next. Without the key an attacker with
-database access cannot forge a consistent chain. Truncating the newest entries is detectable
-only against an exported head (``seq`` and ``mac`` of the last entry), which ``verify``
-reports so operators can anchor it elsewhere.
+database access cannot forge a consistent chain. Truncating the newest entries, or
+rewriting the chain with the key, is found only against heads kept outside the database:
+:class:`Anchor` (``seq`` and ``mac`` of an entry: the head log and signed checkpoints of
+:mod:`shared.security.checkpoint`, or a head the operator kept), which :func:`verify_chain`
+checks: an anchor past the chain's end means entries were cut off, one whose MAC differs
+means the chain was rewritten.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import json
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
@@ -71,6 +74,25 @@ def chain_mac(key: bytes, prev_mac: str, entry: Mapping[str, Any]) -> str:
 
 
 @dataclass(frozen=True)
+class Anchor:
+    """A head kept outside the database: entry ``seq`` had MAC ``mac``.
+
+    Attributes
+    ----------
+    seq : int
+        The entry's sequence number (>= 1).
+    mac : str
+        Its MAC (64 hex digits).
+    source : str
+        Where it comes from, for the report (``head log line 12``, ``--expect-head`` ...).
+    """
+
+    seq: int
+    mac: str
+    source: str
+
+
+@dataclass(frozen=True)
 class ChainReport:
     """Outcome of :func:`verify_chain`.
 
@@ -82,29 +104,41 @@ class ChainReport:
         The newest entry's sequence number and MAC (anchor these outside the database).
     problems : list of str
         One line per defect, empty when the chain is intact.
+    anchors_checked : int
+        Anchors the chain was checked against.
+    anchors_failed : tuple of Anchor
+        Those the chain contradicts (each also in ``problems``).
     """
 
     entries: int
     head_seq: int
     head_mac: str
     problems: list[str]
+    anchors_checked: int = 0
+    anchors_failed: tuple[Anchor, ...] = ()
 
     @property
     def ok(self) -> bool:
         return not self.problems
 
 
-def verify_chain(key: bytes, entries: Iterable[Mapping[str, Any]]) -> ChainReport:
-    """Check a chain given in ascending ``seq`` order.
+def verify_chain(
+    key: bytes, entries: Iterable[Mapping[str, Any]], anchors: Sequence[Anchor] = ()
+) -> ChainReport:
+    """Check a chain given in ascending ``seq`` order, and against ``anchors``.
 
     Each mapping holds the :data:`CHAINED_FIELDS` plus ``prev_mac`` and ``mac`` as stored.
-    Every defect is reported, not only the first.
+    Every defect is reported, not only the first: an anchor past the chain's head means its
+    newest entries were cut off (``tail truncated``), an anchor whose entry has another MAC
+    that the chain was rewritten (with the key) or the anchor forged.
     """
     problems: list[str] = []
     expected_prev = GENESIS_MAC
     expected_seq = 1
     count = 0
     last_seq, last_mac = 0, GENESIS_MAC
+    wanted = {a.seq for a in anchors}
+    stored: dict[int, str] = {}
     for entry in entries:
         count += 1
         seq = int(entry["seq"])
@@ -115,7 +149,33 @@ def verify_chain(key: bytes, entries: Iterable[Mapping[str, Any]]) -> ChainRepor
         recomputed = chain_mac(key, entry["prev_mac"], entry)
         if not hmac.compare_digest(recomputed, entry["mac"]):
             problems.append(f"seq {seq}: MAC mismatch (entry modified or forged)")
+        if seq in wanted:
+            stored[seq] = entry["mac"]
         expected_prev = entry["mac"]
         expected_seq = seq + 1
         last_seq, last_mac = seq, entry["mac"]
-    return ChainReport(entries=count, head_seq=last_seq, head_mac=last_mac, problems=problems)
+    failed: list[Anchor] = []
+    for anchor in anchors:
+        before = len(problems)
+        if anchor.seq > last_seq:
+            problems.append(
+                f"{anchor.source}: seq {anchor.seq} is past the chain's head {last_seq} "
+                "(tail truncated)"
+            )
+        elif anchor.seq not in stored:
+            problems.append(f"{anchor.source}: seq {anchor.seq} is missing from the chain")
+        elif not hmac.compare_digest(stored[anchor.seq], anchor.mac):
+            problems.append(
+                f"{anchor.source}: seq {anchor.seq} has another MAC in the database "
+                "(chain rewritten)"
+            )
+        if len(problems) > before:
+            failed.append(anchor)
+    return ChainReport(
+        entries=count,
+        head_seq=last_seq,
+        head_mac=last_mac,
+        problems=problems,
+        anchors_checked=len(anchors),
+        anchors_failed=tuple(failed),
+    )

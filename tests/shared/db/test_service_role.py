@@ -73,7 +73,7 @@ REFUSED = [
     (
         "CREATE OR REPLACE FUNCTION audit_event_append_only() RETURNS trigger "
         "LANGUAGE plpgsql AS $$ BEGIN RETURN NULL; END $$",
-        "must be owner",
+        "permission denied for schema public|must be owner",
     ),
     ("UPDATE alembic_version SET version_num = '0001'", "permission denied"),
 ]
