@@ -68,6 +68,8 @@ REFUSED = [
     ("UPDATE audit_event SET reason = 'x'", "permission denied for table audit_event"),
     ("TRUNCATE audit_event", "permission denied for table audit_event"),
     ("DROP TABLE audit_event", "must be owner"),
+    ("UPDATE encounter_comment SET body = 'x'", "permission denied for table encounter_comment"),
+    ("DELETE FROM encounter_comment", "permission denied for table encounter_comment"),
     ("ALTER TABLE patient ADD COLUMN x int", "must be owner"),
     ("CREATE TABLE scratch (x int)", "permission denied for schema public"),
     (
