@@ -301,7 +301,25 @@ class VisitUpdate(Strict):
     status: EncounterStatus | None = None
     period_start: Instant | None = None
     duration_s: Annotated[float, Field(ge=0, le=7 * 24 * 3600)] | None = None
-    comments: Text | None = Field(default=None, description="physicians only")
+    comments: Text | None = Field(
+        default=None,
+        description="physicians only: a new version of the comments (the history keeps "
+        "every version; null is refused)",
+    )
+
+
+class VisitCommentCreate(Strict):
+    body: Text = Field(description="the new version of the visit's comments")
+
+
+class VisitCommentPublic(Public):
+    id: uuid.UUID
+    encounter_id: uuid.UUID
+    version: int = Field(description="1, 2, ... per visit; the highest is the visit's comments")
+    author_id: uuid.UUID
+    written_at: datetime
+    body: str
+    break_glass: bool = Field(description="written under an emergency grant")
 
 
 class VisitPublic(Public):

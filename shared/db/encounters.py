@@ -1,15 +1,17 @@
-"""Visits (FHIR Encounter, class VR: virtual): a robot visit escorted by a nurse."""
+"""Visits (FHIR Encounter, class VR: virtual): a robot visit escorted by a nurse, and the
+physicians' comments on it, kept as an append-only history of versions."""
 
 from __future__ import annotations
 
 import enum
 import uuid
 from datetime import datetime
+from typing import TYPE_CHECKING
 
-from sqlalchemy import CheckConstraint, ForeignKey, Text
-from sqlalchemy.orm import Mapped, mapped_column
+from sqlalchemy import CheckConstraint, ForeignKey, Text, UniqueConstraint, select
+from sqlalchemy.orm import Mapped, column_property, mapped_column
 
-from shared.db.base import Base, IdMixin, TimestampMixin, enum_type
+from shared.db.base import Base, IdMixin, TimestampMixin, enum_type, utcnow
 
 
 class EncounterStatus(enum.StrEnum):
@@ -21,8 +23,32 @@ class EncounterStatus(enum.StrEnum):
     cancelled = "cancelled"
 
 
+class EncounterComment(IdMixin, Base):
+    """One version of a visit's comments: who wrote it, when, under break-glass or not.
+
+    Never updated, never deleted (database triggers refuse it): an edit is a new version,
+    and the newest version is the visit's :attr:`Encounter.comments`.
+    """
+
+    __tablename__ = "encounter_comment"
+    __table_args__ = (
+        UniqueConstraint("encounter_id", "version"),
+        {"info": {"append_only": True}},
+    )
+
+    encounter_id: Mapped[uuid.UUID] = mapped_column(ForeignKey("encounter.id"))
+    version: Mapped[int] = mapped_column(comment="1, 2, ... per visit")
+    author_id: Mapped[uuid.UUID] = mapped_column(ForeignKey("user_account.id"))
+    written_at: Mapped[datetime] = mapped_column(default=utcnow, comment="UTC")
+    body: Mapped[str] = mapped_column(Text, comment="the physician's notes (PHI)")
+    break_glass: Mapped[bool] = mapped_column(
+        default=False, comment="written under an emergency grant"
+    )
+
+
 class Encounter(IdMixin, TimestampMixin, Base):
-    """One visit: robot, nurse, physician, patient, start, duration, physician's comments."""
+    """One visit: robot, nurse, physician, patient, start, duration, physician's comments
+    (the newest version of its :class:`EncounterComment` history, read-only here)."""
 
     __tablename__ = "encounter"
     __table_args__ = (
@@ -42,4 +68,16 @@ class Encounter(IdMixin, TimestampMixin, Base):
     )
     period_start: Mapped[datetime] = mapped_column(comment="actualPeriod.start, UTC")
     duration_s: Mapped[float | None] = mapped_column(comment="seconds")
-    comments: Mapped[str | None] = mapped_column(Text, comment="the physician's notes (PHI)")
+    if TYPE_CHECKING:
+        #: The newest version of the comments (``None``: none yet); loaded with the visit.
+        comments: str | None
+
+
+Encounter.comments = column_property(  # type: ignore[assignment]
+    select(EncounterComment.body)
+    .where(EncounterComment.encounter_id == Encounter.id)
+    .order_by(EncounterComment.version.desc())
+    .limit(1)
+    .correlate_except(EncounterComment)
+    .scalar_subquery()
+)

@@ -1,4 +1,8 @@
-"""Visits (FHIR Encounter): record, list, read, and the physician's comments."""
+"""Visits (FHIR Encounter): record, list, read, and the physicians' comments.
+
+Comments are append-only: each write is a new version (author, time, break-glass flag),
+``comments`` shows the newest, ``GET /visits/{id}/comments`` the whole history.
+"""
 
 from __future__ import annotations
 
@@ -6,13 +10,17 @@ import uuid
 from typing import Annotated
 
 from fastapi import APIRouter, Query
-from sqlalchemy import select
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.ext.asyncio import AsyncSession
+from sqlalchemy.orm.attributes import set_committed_value
 
 from admin.api.paging import PageDep, fetch_page
 from admin.schemas import (
     Instant,
     Page,
+    VisitCommentCreate,
+    VisitCommentPublic,
     VisitCreate,
     VisitPublic,
     VisitUpdate,
@@ -41,7 +49,8 @@ from shared.db import (
     WoundMeasurement,
 )
 from shared.db.audit import AuditAction
-from shared.errors import AccessDenied, NotFoundError, RuleViolation
+from shared.db.encounters import EncounterComment
+from shared.errors import AccessDenied, ConflictError, NotFoundError, RuleViolation
 from shared.records.bodies import WoundMeasurementCreate
 
 
@@ -81,6 +90,7 @@ async def create_visit(
     visit = Encounter(id=uuid.uuid4(), **body.model_dump())
     db.add(visit)
     await db.flush()
+    set_committed_value(visit, "comments", None)  # a new visit has none (no query)
     await audit.record(AuditAction.create, "Encounter", visit.id, patient_id=visit.patient_id)
     await audit.commit()
     return visit_public(visit, sees_comments(principal))
@@ -164,6 +174,29 @@ async def read_visit(
     return visit_public(visit, sees_comments(principal))
 
 
+async def _add_comment(
+    db: AsyncSession, visit: Encounter, author_id: uuid.UUID, body: str, flagged: bool
+) -> EncounterComment:
+    """Append the next version of ``visit``'s comments (the visit shows it from now on)."""
+    latest = await db.scalar(
+        select(func.max(EncounterComment.version)).where(EncounterComment.encounter_id == visit.id)
+    )
+    comment = EncounterComment(
+        id=uuid.uuid4(),
+        encounter_id=visit.id,
+        version=(latest or 0) + 1,
+        author_id=author_id,
+        body=body,
+        break_glass=flagged,
+    )
+    db.add(comment)
+    try:
+        await db.flush()
+    except IntegrityError as exc:  # PostgreSQL: another version got this number first
+        raise ConflictError("the comments changed meanwhile; read them and write again") from exc
+    return comment
+
+
 @router.patch("/{visit_id}", response_model=VisitPublic, responses=problem_responses(404))
 async def update_visit(
     visit_id: uuid.UUID,
@@ -172,7 +205,8 @@ async def update_visit(
     principal: PrincipalDep,
     audit: AuditDep,
 ) -> VisitPublic:
-    """Physicians write ``comments``; admins change status, start and duration."""
+    """Physicians write ``comments`` (a new version: the history keeps the earlier ones;
+    null is refused); admins change status, start and duration."""
     changes = body.model_dump(exclude_unset=True)
     if principal.role == Role.physician:
         if set(changes) - {"comments"}:
@@ -182,20 +216,94 @@ async def update_visit(
             raise AccessDenied("only physicians write visit comments")
     else:
         raise AccessDenied("this operation needs the role admin or physician")
+    if "comments" in changes and changes["comments"] is None:
+        raise RuleViolation(
+            "comments are append-only: send the new text (earlier versions stay in the history)",
+            field="comments",
+        )
     visit, flagged = await _visible(db, principal, audit, visit_id, AuditAction.update)
+    detail: dict[str, object] = {"fields": sorted(changes)}
     for key, value in changes.items():
-        if value is not None or key in ("duration_s", "comments"):  # null: no change
+        if key == "comments":
+            comment = await _add_comment(db, visit, principal.id, value, flagged)
+            detail["comment_version"] = comment.version
+        elif value is not None or key == "duration_s":  # null: no change
             setattr(visit, key, value)
+    await db.flush()
+    await db.refresh(visit, attribute_names=["comments"])  # the newest version, as stored
     await audit.record(
         AuditAction.update,
         "Encounter",
         visit.id,
         patient_id=visit.patient_id,
         break_glass=flagged,
-        detail={"fields": sorted(changes)},
+        detail=detail,
     )
     await audit.commit()
     return visit_public(visit, sees_comments(principal))
+
+
+@router.get(
+    "/{visit_id}/comments",
+    response_model=list[VisitCommentPublic],
+    responses=problem_responses(404),
+)
+async def list_comments(
+    visit_id: uuid.UUID, db: DbDep, principal: PrincipalDep, audit: AuditDep
+) -> list[EncounterComment]:
+    """Every version of the visit's comments, oldest first (physicians who may see it)."""
+    if not sees_comments(principal):
+        raise AccessDenied("visit comments are for physicians")
+    visit, flagged = await _visible(db, principal, audit, visit_id)
+    rows = list(
+        (
+            await db.scalars(
+                select(EncounterComment)
+                .where(EncounterComment.encounter_id == visit.id)
+                .order_by(EncounterComment.version)
+            )
+        ).all()
+    )
+    await audit.record(
+        AuditAction.read,
+        "EncounterComment",
+        None,
+        patient_id=visit.patient_id,
+        break_glass=flagged,
+        detail={"visit": str(visit.id), "count": len(rows)},
+    )
+    await audit.commit()
+    return rows
+
+
+@router.post(
+    "/{visit_id}/comments",
+    status_code=201,
+    response_model=VisitCommentPublic,
+    responses=problem_responses(404, 409),
+)
+async def add_comment(
+    visit_id: uuid.UUID,
+    body: VisitCommentCreate,
+    db: DbDep,
+    principal: PrincipalDep,
+    audit: AuditDep,
+) -> EncounterComment:
+    """Write a new version of the visit's comments (physicians who may see it)."""
+    if not sees_comments(principal):
+        raise AccessDenied("only physicians write visit comments")
+    visit, flagged = await _visible(db, principal, audit, visit_id, AuditAction.create)
+    comment = await _add_comment(db, visit, principal.id, body.body, flagged)
+    await audit.record(
+        AuditAction.create,
+        "EncounterComment",
+        comment.id,
+        patient_id=visit.patient_id,
+        break_glass=flagged,
+        detail={"visit": str(visit.id), "version": comment.version},
+    )
+    await audit.commit()
+    return comment
 
 
 @router.post(
