@@ -440,6 +440,7 @@ class AuditRecorder:
         event: str,
         sign_in: RefreshToken | None = None,
         *,
+        sign_in_id: uuid.UUID | None = None,
         role: str | None = None,
         outcome: AuditOutcome = AuditOutcome.success,
         detail: dict[str, Any] | None = None,
@@ -456,6 +457,9 @@ class AuditRecorder:
             One of :data:`SESSION_EVENTS`.
         sign_in : RefreshToken, optional
             A refresh token of the sign-in (any of its family); ``None``: the principal's.
+        sign_in_id : uuid.UUID, optional
+            The sign-in (refresh family) id, where no token row is at hand (a new sign-in:
+            pass the ``family_id`` given to ``signin.issue``).
         role : str, optional
             The subject's role, where known (default: the principal's, if the same).
         outcome : AuditOutcome, optional
@@ -472,7 +476,11 @@ class AuditRecorder:
             raise ValueError(f"unknown sign-in event {event!r}")
         p = self.principal
         if sign_in is None:
-            kind, subject, family = (p.kind if p else "anonymous"), (p.id if p else None), None
+            kind, subject, family = (
+                (p.kind if p else "anonymous"),
+                (p.id if p else None),
+                sign_in_id,
+            )
         else:
             kind, subject, family = (
                 sign_in.subject_kind.value,

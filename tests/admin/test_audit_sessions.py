@@ -25,7 +25,7 @@ from tests.conftest import bearer, login
 async def test_session_event_records_the_subject_and_the_sign_in(
     app: FastAPI, client: httpx.AsyncClient, world: World, settings: AdminSettings
 ) -> None:
-    from shared.api.deps import AuditRecorder
+    from shared.api.deps import AuditRecorder, Principal
 
     ctx = app.state.ctx
     mark = await head_seq(settings)
@@ -37,18 +37,22 @@ async def test_session_event_records_the_subject_and_the_sign_in(
         audit = AuditRecorder(db=db, ctx=ctx, principal=None, request_id="r1", source_ip=None)
         await audit.session_event("refresh", row, role="physician")
         await audit.session_event("reuse_detected", row, outcome=AuditOutcome.denied)
+        audit.principal = Principal("user", row.subject_id, "physician")
+        await audit.session_event("sign_in", sign_in_id=row.family_id, detail={"grant": "x"})
         with pytest.raises(ValueError, match="unknown sign-in event"):
             await audit.session_event("rebooted", row)
         await audit.commit()
         family = str(row.family_id)
-    refresh, reuse = await entries_since(settings, mark)
-    for entry in (refresh, reuse):
+    refresh, reuse, sign_in = await entries_since(settings, mark)
+    for entry in (refresh, reuse, sign_in):
         assert entry["actor_kind"] == "user" and entry["actor_id"] == world["doc1"]
         assert entry["action"] == "E" and entry["entity_type"] == "Session"
         assert entry["entity_id"] == family and entry["request_id"] == "r1"
     assert refresh["actor_role"] == "physician" and refresh["outcome"] == "success"
     assert refresh["detail"] == {"event": "refresh"}
     assert reuse["outcome"] == "denied" and reuse["detail"] == {"event": "reuse_detected"}
+    assert sign_in["actor_role"] == "physician"
+    assert sign_in["detail"] == {"event": "sign_in", "grant": "x"}
 
 
 @pytest.mark.xfail(
