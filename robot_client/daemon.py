@@ -106,6 +106,7 @@ class VisitRun:
         self.frames_captured = 0
         self.roi_method: str | None = None
         self.pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="encode")
+        self.spool_writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="spool")
         self.http = httpx.AsyncClient(
             base_url=self.server_url, verify=creds.ssl_context(), timeout=httpx.Timeout(60.0)
         )
@@ -140,6 +141,7 @@ class VisitRun:
                 await self.link.aclose()
             await self.http.aclose()
             self.pool.shutdown(wait=False, cancel_futures=True)
+            self.spool_writer.shutdown(wait=True)
         pending = self._pending()
         return {
             "visit": self.visit_id,
@@ -176,19 +178,24 @@ class VisitRun:
             if self.roi_method is None:  # the first set: frame 0 carries the exact ROI
                 await self._default_rois(pictures)
             jobs = [loop.run_in_executor(self.pool, self._encode, p) for p in pictures]
-            for units in await asyncio.gather(*jobs):
-                self._emit(units)
+            await self._emit([u for units in await asyncio.gather(*jobs) for u in units])
         for stream, enc in self.encoders.items():
-            self._emit(await loop.run_in_executor(self.pool, enc.flush))
+            await self._emit(await loop.run_in_executor(self.pool, enc.flush))
             log.info("%s: %d units", stream, self.next_index[stream])
 
     def _encode(self, picture: Picture) -> list[EncodedUnit]:
         stream = f"camera-{picture.camera}"
         return self.encoders[stream].encode(picture, self.rois.get(stream))
 
-    def _emit(self, units: list[EncodedUnit]) -> None:
+    async def _emit(self, units: list[EncodedUnit]) -> None:
+        """Spool the units (one transaction, off the event loop: the sync to disk must not
+        hold back the sessions' feedback), then send them live."""
+        if not units:
+            return
+        await asyncio.get_running_loop().run_in_executor(
+            self.spool_writer, self.spool.put_units, self.capture_id, units
+        )
         for unit in units:
-            self.spool.put_unit(self.capture_id, unit)
             self.frames_captured += 1
             self.put_at[(unit.stream, unit.index)] = time.time()
             self.next_index[unit.stream] = max(self.next_index[unit.stream], unit.index + 1)

@@ -31,7 +31,7 @@ import sqlite3
 import struct
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -295,7 +295,12 @@ class Spool:
     # -- units
 
     def put_unit(self, capture_id: str, unit: EncodedUnit) -> None:
-        """Keep ``unit`` until acknowledged; durable when this returns.
+        """Keep ``unit`` until acknowledged; durable when this returns (see :meth:`put_units`)."""
+        self.put_units(capture_id, [unit])
+
+    def put_units(self, capture_id: str, units: Sequence[EncodedUnit]) -> None:
+        """Keep ``units`` until acknowledged, in one transaction (one sync to disk); durable
+        when this returns. Thread-safe: the daemon calls it from a worker thread.
 
         Idempotent on (capture, stream, index): the same unit again is a no-op (also after
         it was acknowledged).
@@ -308,41 +313,39 @@ class Spool:
             A *different* unit is already filed under that (capture, stream, index).
         """
         self._need_key()
-        digest = hashlib.sha256(unit.data).digest()
         with self._lock:
-            row = self._db.execute(
-                "SELECT sha256 FROM units WHERE capture_id = ? AND stream = ? AND idx = ?",
-                (capture_id, unit.stream, unit.index),
-            ).fetchone()
-            if row is not None:
-                if bytes(row[0]) != digest:
-                    raise SpoolError(
-                        f"{capture_id}/{unit.stream}/{unit.index} already holds another unit"
-                    )
+            rows = []
+            for unit in units:
+                digest = hashlib.sha256(unit.data).digest()
+                row = self._db.execute(
+                    "SELECT sha256 FROM units WHERE capture_id = ? AND stream = ? AND idx = ?",
+                    (capture_id, unit.stream, unit.index),
+                ).fetchone()
+                if row is not None:
+                    if bytes(row[0]) != digest:
+                        raise SpoolError(
+                            f"{capture_id}/{unit.stream}/{unit.index} already holds another unit"
+                        )
+                    continue
+                aad = _unit_aad(capture_id, unit.stream, unit.index, unit.key, unit.captured_at)
+                sealed = self._seal(unit.data, aad)
+                rows.append((capture_id, unit.stream, unit.index, unit.captured_at,
+                             int(unit.key), digest, len(unit.data), sealed))  # fmt: skip
+            if not rows:
                 return
-            aad = _unit_aad(capture_id, unit.stream, unit.index, unit.key, unit.captured_at)
-            sealed = self._seal(unit.data, aad)
-            self._grow(len(sealed))
+            size = sum(len(r[-1]) for r in rows)
+            self._grow(size)
             try:
                 self._db.execute("BEGIN IMMEDIATE")
                 self._capture(capture_id)
-                self._db.execute(
+                self._db.executemany(
                     "INSERT INTO units (capture_id, stream, idx, captured_at, key, sha256, size,"
                     " payload) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                    (
-                        capture_id,
-                        unit.stream,
-                        unit.index,
-                        unit.captured_at,
-                        int(unit.key),
-                        digest,
-                        len(unit.data),
-                        sealed,
-                    ),
+                    rows,
                 )
                 self._db.execute("COMMIT")
             except BaseException:
-                self._used -= len(sealed)
+                self._used -= size
                 if self._db.in_transaction:
                     self._db.execute("ROLLBACK")
                 raise
