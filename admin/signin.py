@@ -30,7 +30,9 @@ from sqlalchemy.orm.attributes import set_committed_value
 from admin.config import AdminSettings
 from admin.schemas import TokenPair
 from shared.api.authn import SESSION_CLAIM
+from shared.api.deps import AuditRecorder
 from shared.db import RefreshToken, SubjectKind, User, utcnow
+from shared.db.audit import AuditOutcome
 from shared.errors import AuthenticationError
 from shared.security.keys import Keyring
 from shared.security.tokens import (
@@ -128,12 +130,16 @@ def _access_token(
     return jwt.encode(payload, keys.signing_key, algorithm=ALGORITHM)
 
 
-async def redeem(db: AsyncSession, token: str) -> RefreshToken:
+async def redeem(db: AsyncSession, token: str, audit: AuditRecorder | None = None) -> RefreshToken:
     """Revoke a live refresh token and return it, or raise ``invalid_grant``.
 
     The revocation is one conditional ``UPDATE ... WHERE revoked_at IS NULL``: of parallel
     redemptions of one token exactly one changes the row (on PostgreSQL the others wait for
     its row lock, then find it revoked), and the others are treated as reuse.
+
+    With ``audit``, the end of a sign-in found here is recorded and committed before the
+    refusal: ``expired`` (automatic logoff, ``failure``) and ``reuse_detected`` (the
+    family revoked, ``denied``).
     """
     row = await db.scalar(
         select(RefreshToken).where(RefreshToken.token_hash == hash_refresh_token(token))
@@ -142,6 +148,9 @@ async def redeem(db: AsyncSession, token: str) -> RefreshToken:
     if row is None:
         raise InvalidGrant("refresh token is not valid")
     if row.revoked_at is None and (row.idle_expires_at <= now or row.absolute_expires_at <= now):
+        if audit is not None:
+            await audit.session_event("expired", row, outcome=AuditOutcome.failure)
+            await audit.commit()
         raise InvalidGrant("the sign-in expired (automatic logoff)")
     won = False
     if row.revoked_at is None:
@@ -154,6 +163,8 @@ async def redeem(db: AsyncSession, token: str) -> RefreshToken:
         won = getattr(result, "rowcount", 0) == 1
     if not won:
         await revoke_family(db, row.family_id)
+        if audit is not None:
+            await audit.session_event("reuse_detected", row, outcome=AuditOutcome.denied)
         await db.commit()
         raise InvalidGrant("refresh token was already used; the sign-in is ended")
     set_committed_value(row, "revoked_at", now)  # as stored; no second UPDATE

@@ -55,11 +55,6 @@ async def test_session_event_records_the_subject_and_the_sign_in(
     assert sign_in["detail"] == {"event": "sign_in", "grant": "x"}
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="needs the session_event calls in admin/api/routes/auth.py and admin/signin.py "
-    "(the sign-in owner's files; issue 13): remove this mark when they are in",
-)
 async def test_refresh_reuse_and_logout_are_audited(
     client: httpx.AsyncClient, world: World, settings: AdminSettings
 ) -> None:

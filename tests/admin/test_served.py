@@ -3,6 +3,9 @@
 The fuzzer is schemathesis (``st run``) against the served OpenAPI schema, signed in as an
 admin, with every check except ``positive_data_acceptance`` (which expects any schema-valid
 body to succeed, but a booking naming a robot that does not exist is rightly refused).
+An access token lives only as long as its sign-in, so the sign-in outlasts the run (idle
+deadline) and the fuzzer never gives its own account a new password, which would end it
+(:mod:`tests.admin.fuzz_hooks`).
 """
 
 from __future__ import annotations
@@ -21,9 +24,11 @@ import pytest
 from admin.config import AdminSettings
 from admin.launcher import admin_server
 from admin.setup import initialise
+from tests.admin.fuzz_hooks import SIGNED_IN_USER_ENV
 from tests.conftest import TEST_PASSWORD
 
 FUZZ_EXAMPLES = int(os.environ.get("TELEMED_FUZZ_EXAMPLES", "12"))
+FUZZ_HOOKS = Path(__file__).with_name("fuzz_hooks.py")
 
 
 def _prepare(tmp_path: Path, db_url: str) -> tuple[Path, dict[str, str]]:
@@ -31,6 +36,7 @@ def _prepare(tmp_path: Path, db_url: str) -> tuple[Path, dict[str, str]]:
     env = {
         "TELEMED_DATABASE_URL": db_url,
         "TELEMED_ADMIN_ACCESS_TOKEN_TTL_S": "3600",
+        "TELEMED_ADMIN_REFRESH_IDLE_S": "3600",  # the fuzzer's sign-in outlasts the run
         "TELEMED_ADMIN_ARGON2_TIME_COST": "1",
         "TELEMED_ADMIN_ARGON2_MEMORY_KIB": "64",
         "TELEMED_ADMIN_ARGON2_PARALLELISM": "1",
@@ -78,6 +84,13 @@ def test_schema_fuzzing_finds_nothing(tmp_path: Path, db_url: str) -> None:
     workdir, env = _prepare(tmp_path, db_url)
     with admin_server(workdir, env=env) as server:
         token = _token(server.base_url)
+        me = httpx.get(server.base_url + "/auth/me", headers={"Authorization": f"Bearer {token}"})
+        assert me.status_code == 200, me.text
+        hooks_env = {
+            **os.environ,
+            "SCHEMATHESIS_HOOKS": str(FUZZ_HOOKS),
+            SIGNED_IN_USER_ENV: str(me.json()["id"]),
+        }
         proc = subprocess.run(  # noqa: S603
             [
                 st,
@@ -104,13 +117,15 @@ def test_schema_fuzzing_finds_nothing(tmp_path: Path, db_url: str) -> None:
             timeout=900,
             check=False,
             cwd=tmp_path,
+            env=hooks_env,
         )
         summary = proc.stdout[-3000:]
         counts = [ln.strip() for ln in summary.splitlines() if " generated, " in ln]
         print(f"schemathesis ({db_url.split(':')[0]}): {counts}")  # shown with pytest -s
         assert proc.returncode == 0, summary
         assert " passed" in summary and "failures" not in summary.split("Test cases:")[-1]
-        # The run was authenticated: its requests reached the handlers and were audited.
+        # The run was authenticated throughout (its sign-in still live): its requests reached
+        # the handlers and were audited.
         audit = httpx.get(
             server.base_url + "/audit",
             params={"limit": 1},

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import uuid
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Form, Request
@@ -11,7 +12,15 @@ from sqlalchemy import select
 from admin import signin
 from admin.api.deps import CtxDep
 from admin.schemas import Me, RefreshRequest, TokenPair
-from shared.api.deps import ROBOT_ROLE, AnonymousAuditDep, AuditDep, DbDep, Principal, PrincipalDep
+from shared.api.deps import (
+    ROBOT_ROLE,
+    AnonymousAuditDep,
+    AuditDep,
+    AuditRecorder,
+    DbDep,
+    Principal,
+    PrincipalDep,
+)
 from shared.api.problems import TooManyRequests, problem_responses
 from shared.db import Robot, SubjectKind, User, utcnow
 from shared.db.audit import AuditAction, AuditOutcome
@@ -48,7 +57,8 @@ async def token(
     with too many failures in a row is held back (429 with ``Retry-After``).
     """
     if grant_type == "refresh_token":
-        return await _refresh(db, ctx, refresh_token or "")
+        return await _refresh(db, ctx, audit, refresh_token or "")
+    family = uuid.uuid4()  # the new sign-in (refresh token family), named in its audit entry
     if grant_type == "password":
         throttle: signin.AddressThrottle = request.app.state.sign_in_throttle
         host = request.client.host if request.client else None
@@ -93,6 +103,7 @@ async def token(
             kind=SubjectKind.user,
             subject_id=user.id,
             role=user.role.value,
+            family_id=family,
         )
         audit.principal = Principal(SubjectKind.user.value, user.id, user.role.value)
     else:
@@ -110,16 +121,22 @@ async def token(
             await audit.commit()
             raise InvalidClient()
         pair = await signin.issue(
-            db, ctx.settings, ctx.keys, kind=SubjectKind.robot, subject_id=robot.id, role=ROBOT_ROLE
+            db,
+            ctx.settings,
+            ctx.keys,
+            kind=SubjectKind.robot,
+            subject_id=robot.id,
+            role=ROBOT_ROLE,
+            family_id=family,
         )
         audit.principal = Principal(SubjectKind.robot.value, robot.id, ROBOT_ROLE)
-    await audit.record(AuditAction.execute, "Session", detail={"grant": grant_type})
+    await audit.session_event("sign_in", sign_in_id=family, detail={"grant": grant_type})
     await audit.commit()
     return pair
 
 
-async def _refresh(db: DbDep, ctx: CtxDep, token_value: str) -> TokenPair:
-    row = await signin.redeem(db, token_value)
+async def _refresh(db: DbDep, ctx: CtxDep, audit: AuditRecorder, token_value: str) -> TokenPair:
+    row = await signin.redeem(db, token_value, audit)
     if row.subject_kind == SubjectKind.robot:
         robot = await db.get(Robot, row.subject_id)
         active, role = (robot is not None and robot.active), ROBOT_ROLE
@@ -138,24 +155,27 @@ async def _refresh(db: DbDep, ctx: CtxDep, token_value: str) -> TokenPair:
         family_id=row.family_id,
         absolute_expires_at=row.absolute_expires_at,
     )
-    await db.commit()
+    await audit.session_event("refresh", row, role=role)
+    await audit.commit()
     return pair
 
 
 @router.post("/refresh", response_model=TokenPair, responses=problem_responses(400, 422))
-async def refresh(body: RefreshRequest, db: DbDep, ctx: CtxDep) -> TokenPair:
+async def refresh(
+    body: RefreshRequest, db: DbDep, ctx: CtxDep, audit: AnonymousAuditDep
+) -> TokenPair:
     """Rotate a refresh token (JSON body) and get a new access token."""
-    return await _refresh(db, ctx, body.refresh_token)
+    return await _refresh(db, ctx, audit, body.refresh_token)
 
 
 @router.post("/logout", status_code=204, responses=problem_responses(400, 401, 422))
 async def logout(body: RefreshRequest, db: DbDep, audit: AuditDep) -> None:
     """End the sign-in that ``refresh_token`` belongs to."""
-    row = await signin.redeem(db, body.refresh_token)
+    row = await signin.redeem(db, body.refresh_token, audit)
     if row.subject_id != (audit.principal.id if audit.principal else None):
         raise signin.InvalidGrant("refresh token belongs to another sign-in")
     await signin.revoke_family(db, row.family_id)
-    await audit.record(AuditAction.execute, "Session", detail={"logout": True})
+    await audit.session_event("logout", row)
     await audit.commit()
 
 
