@@ -169,6 +169,16 @@ def server(
         int, typer.Option(help="robots of an extra run profiled with py-spy (0: none)")
     ] = 4,
     profile_seconds: Annotated[float, typer.Option(help="seconds of the profiled run")] = 12.0,
+    disk_spool_robots: Annotated[
+        int, typer.Option(help="robots of an extra run with the spools on disk (0: none)")
+    ] = 4,
+    quiet_wait: Annotated[
+        float,
+        typer.Option(
+            help="seconds to wait, before each ingest run, for other processes to "
+            "leave this machine's cores (0: do not wait)"
+        ),
+    ] = 0.0,
     out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "server.json",
 ) -> None:
     """Ingest of N synthetic robots (4 x 4 Mbit/s cameras) by a real file server until the
@@ -187,5 +197,7 @@ def server(
         record_seconds=record_seconds,
         profile_robots=profile_robots,
         profile_seconds=profile_seconds,
+        disk_spool_robots=disk_spool_robots,
+        quiet_wait_s=quiet_wait,
         out=out,
     )

@@ -6,29 +6,33 @@ Ingest
     through the CLI (``--credentials-out``), ``telemed admin serve`` and ``telemed server
     serve`` as child processes (TLS with the workdir's CA, the embedded SQLite database by
     default), bookings through the admin API. The robots are *N* :class:`VisitRun` objects
-    (the daemon's real visit logic: spool with its fsync per unit, four live SRTP sessions,
-    acknowledgements, spool uploads) on one event loop in ONE load-generator process
+    (the daemon's real visit logic: spool, four live SRTP sessions, acknowledgements, spool
+    uploads) on one event loop in ONE load-generator process
     (``python -m benchmarks.server loadgen``), each reading a ``synthetic:4e6:30`` source
     (:mod:`robot_client.synthetic`: 4 cameras of 4 Mbit/s at 30 fps, no vision or codec work
     beyond the daemon's default ROI on the first set). The daemon sends no audio yet, so
     there is none. Each source starts its frame clock when its visit's streams are open, so
     every unit can go out live; what the daemon captures before that is uploaded by design
-    and would say nothing about the server.
+    and would say nothing about the server. The spools live on tmpfs: N robots' spool
+    syncs on this machine's one disk, beside the server's, would measure the load
+    generator (one run with ``disk_spool_robots`` robots puts them on disk).
 
     Per N: frames captured (the robots' spools) and sent live (the senders' counts); live =
     units the server stored from a live session within its deadline (``media_frame.live``,
     the receiver's *on time*: complete within 200 ms of the frame's first packet), and
     /metrics' ``frames_received_live``/``late``/``uploaded`` deltas; stored = the server's
     manifest (``file_server.manifest.visit_manifest``, what ``telemed server manifest``
-    prints) equal, index and SHA-256, to the robot's spool manifest; uploaded = units the
-    robots sent again from their spools (never counted live). Because *on time* starts at a
-    frame's first packet as the server reads it, a server that falls behind would still
-    call its frames on time: the kernel's receive queues of the server's RTP sockets
+    prints) equal, index and SHA-256, to the robot's spool manifest; uploaded = new units the
+    server took from the spools (never counted live). Because *on time* starts at a frame's
+    first packet as the server reads it, a server that falls behind would still call its
+    frames on time: the kernel's receive queues of the server's RTP sockets
     (``/proc/net/udp``, sampled every 100 ms, converted to the equivalent time of one 4 Mbit/s
-    stream) and the robots' capture-to-acknowledgement times show whether it does. CPU:
-    user + system seconds per second of wall time (``/proc/PID/stat`` of the server, getrusage
-    of the load generator) over the same window, from the first set to the last
-    acknowledgement.
+    stream), the robots' lateness in handing sets out and their capture-to-acknowledgement
+    times show whether it does. CPU: user + system seconds per second of wall time
+    (``/proc/PID/stat`` of the server, getrusage of the load generator) over the same window,
+    from the first set to the last acknowledgement, beside the whole machine's (``/proc/stat``,
+    PSI): the cores are shared with other work, so ``quiet_wait_s`` may hold each run until
+    they are free.
 
 Storage
     Sealed objects (:func:`file_server.storage.throughput.measure_write_read`: seal +
@@ -51,6 +55,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
 import os
 import platform
 import re
@@ -176,6 +181,18 @@ def _self_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
+def _machine_busy() -> tuple[float, float]:
+    """(CPU seconds all cores spent busy, seconds some task waited for a CPU: PSI) so far."""
+    busy = stall = 0.0
+    with contextlib.suppress(OSError, ValueError):
+        f = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+        busy = (sum(f[:8]) - f[3] - f[4]) / os.sysconf("SC_CLK_TCK")  # less idle and iowait
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        some = Path("/proc/pressure/cpu").read_text().split("\n", 1)[0]
+        stall = int(some.rpartition("total=")[2]) / 1e6
+    return busy, stall
+
+
 def _udp_rcvbuf_errors() -> int:
     """The kernel's count of UDP datagrams dropped for full receive buffers (whole machine)."""
     with contextlib.suppress(OSError, ValueError):
@@ -227,6 +244,11 @@ class _Backlog(threading.Thread):
         self.max_total = 0  # bytes, all of them at one moment
         self.samples = 0
         self.busy_samples = 0  # samples where some RTP socket held more than 64 KiB
+        # (RTP socket, sample) pairs, and those whose queue held more than 100 / 200 ms of
+        # one 4 Mbit/s stream: the share of stream time a packet arriving then waited so long
+        self.socket_samples = 0
+        self.over_100ms = 0
+        self.over_200ms = 0
         self.drops: dict[str, int] = {}
         self._start_drops: dict[str, int] = {}
         self._halt = threading.Event()
@@ -241,6 +263,10 @@ class _Backlog(threading.Thread):
                 self.max_socket = max(self.max_socket, max(rtp))
                 self.max_total = max(self.max_total, sum(rtp))
                 self.busy_samples += any(q > 65536 for q in rtp)
+                ms = [1000 * q * _PAYLOAD_SHARE / (BITRATE / 8) for q in rtp]
+                self.socket_samples += len(ms)
+                self.over_100ms += sum(x > 100 for x in ms)
+                self.over_200ms += sum(x > 200 for x in ms)
             for inode, (_, _, drops) in socks.items():
                 self.drops[inode] = drops - self._start_drops.get(inode, 0)
 
@@ -430,6 +456,10 @@ class Hospital:
                 proc.wait()
         self.procs.clear()
 
+    def sign_out(self) -> None:
+        """Forget the admin's token: the next booking signs in again."""
+        self._token = None
+
     def book(self, robot: int, slot: int) -> dict[str, Any]:
         """A booking of ``robot`` in slot ``slot`` (3 min apart, 2 min long, starting now:
         a visit may open 30 min before its booking starts)."""
@@ -488,10 +518,10 @@ class _Probe:
         emit, on_message = run._emit, run._on_message
         upload, close, open_stream = run._upload, run._close_senders, run._open_stream
 
-        def _emit(units: list[Any]) -> None:
+        def _emit(units: list[Any]) -> Any:  # sync or async, as the daemon's is
             for u in units:
                 self.captured[(u.stream, u.index)] = u.captured_at
-            emit(units)
+            return emit(units)
 
         async def _on_message(m: Any) -> None:
             if isinstance(m, msg.Stored):
@@ -546,6 +576,7 @@ class _Probe:
             "sets": len(late),
             "sets_late_over_50ms": sum(x > 0.05 for x in late),
             "set_lateness_ms": _quantiles(late),
+            "late_sets_ms": [round(1000 * x) for x in source.late if x > 0.02],
         }
 
 
@@ -610,8 +641,6 @@ async def _loadgen(cfg: dict[str, Any]) -> dict[str, Any]:
 def loadgen_main() -> None:
     """``python -m benchmarks.server loadgen`` (configuration in the environment: the
     credentials files' paths are no secret, but ``ps`` shows argv to every user)."""
-    import logging
-
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s %(message)s")
     cfg = json.loads(os.environ["TELEMED_BENCH_CONFIG"])
     print(json.dumps(asyncio.run(_loadgen(cfg))), flush=True)
@@ -635,6 +664,8 @@ async def _stored(db_url: str, visits: list[tuple[str, Path]]) -> dict[str, int]
         "stored_other": 0,
         "server_extra": 0,
         "stored_live": 0,
+        "not_live_in_last_second": 0,  # of their stream: lost at the stream's end
+        "not_live_elsewhere": 0,
     }
     engine = make_engine(db_url)
     try:
@@ -647,6 +678,14 @@ async def _stored(db_url: str, visits: list[tuple[str, Path]]) -> dict[str, int]
                         MediaFrame.encounter_id == uuid.UUID(visit), MediaFrame.live.is_(True)
                     )
                 )
+                not_live = (
+                    await db.execute(
+                        select(MediaFrame.stream, MediaFrame.frame_index).where(
+                            MediaFrame.encounter_id == uuid.UUID(visit),
+                            MediaFrame.live.is_(False),
+                        )
+                    )
+                ).all()
             spool = Spool.open_metadata(spool_dir)
             try:
                 robot = spool.manifest(visit)
@@ -667,15 +706,32 @@ async def _stored(db_url: str, visits: list[tuple[str, Path]]) -> dict[str, int]
             out["stored_other"] += sum(k in held and held[k] != v for k, v in sent.items())
             out["server_extra"] += len(held.keys() - sent.keys())
             out["stored_live"] += int(live or 0)
+            last = {s["stream"]: max(f["index"] for f in s["frames"]) for s in robot["streams"]}
+            tail = sum(i > last.get(st, 0) - FPS for st, i in not_live)
+            out["not_live_in_last_second"] += tail
+            out["not_live_elsewhere"] += len(not_live) - tail
     finally:
         await engine.dispose()
     return out
+
+
+def wait_quiet(limit_s: float, cores: float = 0.3, window_s: float = 2.0) -> dict[str, float]:
+    """Wait (at most ``limit_s``) until this machine's other processes use under ``cores``
+    over ``window_s`` (the benchmark's own are idle between runs); what it waited and saw."""
+    t0 = time.monotonic()
+    while True:
+        b0 = _machine_busy()[0]
+        time.sleep(window_s)
+        load = (_machine_busy()[0] - b0) / window_s
+        if load < cores or time.monotonic() - t0 >= limit_s:
+            return {"waited_s": round(time.monotonic() - t0, 1), "machine_cores": round(load, 2)}
 
 
 def ingest_point(
     h: Hospital, n: int, seconds: float, slot: int, spool_root: Path, profile: Path | None = None
 ) -> dict[str, Any]:
     """N robots' visits at once: the load generator's figures, the server's, the checks."""
+    h.sign_out()  # a fresh admin token for the bookings (tokens live 5 minutes)
     robots: list[dict[str, Any]] = []
     for i in range(n):
         workdir = spool_root / f"robot-{i}"
@@ -703,6 +759,7 @@ def ingest_point(
         stderr=subprocess.PIPE,
         text=True,
         env=env,
+        start_new_session=True,  # a scheduling group of its own, as the server has
     )
     assert gen.stdout is not None
     line = gen.stdout.readline().strip()
@@ -710,6 +767,7 @@ def ingest_point(
         _, err = gen.communicate(timeout=30)
         raise RuntimeError(f"load generator failed: {line} {err.strip()[-1500:]}")
     t0, s0, drops0 = time.monotonic(), _proc_cpu(h.server_pid), _udp_rcvbuf_errors()
+    (busy0, stall0), me0, admin0 = _machine_busy(), _self_cpu(), _proc_cpu(h.procs["admin"].pid)
     backlog = _Backlog(h.media_first, h.media_last)
     backlog.start()
     spy = None
@@ -721,11 +779,12 @@ def ingest_point(
                 "--pid",
                 str(h.server_pid),
                 "--rate",
-                "100",
+                str(PROFILE_RATE),
                 "--duration",
                 str(int(seconds)),
                 "--format",
                 "raw",
+                "--threads",
                 "--nonblocking",
                 "--output",
                 str(profile),
@@ -735,6 +794,9 @@ def ingest_point(
         )
     out, err = gen.communicate(timeout=seconds + 180)
     wall, server_cpu = time.monotonic() - t0, _proc_cpu(h.server_pid) - s0
+    busy, stall = (a - b for a, b in zip(_machine_busy(), (busy0, stall0), strict=True))
+    load = {"busy": busy, "stall": stall, "orchestrator": _self_cpu() - me0,
+            "admin": _proc_cpu(h.procs["admin"].pid) - admin0}  # fmt: skip
     backlog.stop()
     if spy is not None:
         spy.wait(60)
@@ -759,6 +821,7 @@ def ingest_point(
         check,
         backlog,
         _udp_rcvbuf_errors() - drops0,
+        load,
     )
 
 
@@ -773,6 +836,7 @@ def _summarise(
     check: dict[str, int],
     backlog: _Backlog,
     rcvbuf_errors: int,
+    load: dict[str, float],
 ) -> dict[str, Any]:
     robots = gen["robots"]
 
@@ -786,6 +850,10 @@ def _summarise(
     streams = n * CAMERAS
     stream_bytes_s = BITRATE / 8
     acks = sorted(x for r in robots for x in [r["ack_ms"]["p99"]] if x is not None)
+    queue_ms = 1000 * backlog.max_socket * _PAYLOAD_SHARE / stream_bytes_s
+    # sets the robots (the load generator's loop) handed out more than 200 ms after capture
+    slow_sets = sum(x > 200 for r in robots for x in r["late_sets_ms"])
+    sockets = max(1, backlog.socket_samples)
     fig = {
         "robots": n,
         "streams": streams,
@@ -797,8 +865,14 @@ def _summarise(
         "stored": round(check["stored_equal"] / check["robot_units"], 6)
         if check["robot_units"]
         else 0.0,
+        "sent_over_200ms_after_capture": round(CAMERAS * slow_sets / captured, 6)
+        if captured
+        else 0.0,
+        "server_queue_over_100ms": round(backlog.over_100ms / sockets, 6),
+        "server_queue_over_200ms": round(backlog.over_200ms / sockets, 6),
         "check": check,
-        "frames_uploaded": total("units_uploaded"),
+        "frames_uploaded": metric("telemed_frames_uploaded_total"),  # new units, from spools
+        "units_resent_by_robots": total("units_uploaded"),  # duplicates included
         "metrics": {
             "frames_received_live": metric("telemed_frames_received_live_total"),
             "frames_received_late": metric("telemed_frames_received_late_total"),
@@ -829,11 +903,16 @@ def _summarise(
         "server_cpu_ms_per_s_per_stream": round(1000 * server_cpu / wall / streams, 1),
         "loadgen_cpu_cores": round(gen["cpu_s"] / gen["wall_s"], 3),
         "loadgen_cpu_ms_per_s_per_stream": round(1000 * gen["cpu_s"] / gen["wall_s"] / streams, 1),
+        "machine_busy_cores": round(load["busy"] / wall, 3),
+        "other_processes_cores": round(
+            (load["busy"] - server_cpu - gen["cpu_s"] - load["orchestrator"] - load["admin"])
+            / wall,
+            3,
+        ),  # fmt: skip
+        "cpu_pressure": round(load["stall"] / wall, 3),
         "kernel": {
             "rtp_queue_max_bytes": backlog.max_socket,
-            "rtp_queue_max_ms": round(
-                1000 * backlog.max_socket * _PAYLOAD_SHARE / stream_bytes_s, 1
-            ),
+            "rtp_queue_max_ms": round(queue_ms, 1),
             "rtp_queues_max_total_bytes": backlog.max_total,
             "samples": backlog.samples,
             "samples_any_queue_over_64KiB": backlog.busy_samples,
@@ -862,7 +941,7 @@ def _pyspy() -> str | None:
 
 #: Profile buckets: the first whose pattern matches a frame, looking from the leaf up.
 BUCKETS = (
-    ("SRTP (AES-GCM, key derivation)", r"shared/protocol/srtp\.py|cryptography/"),
+    ("SRTP (AES-GCM, key derivation)", r"shared/protocol/srtp\.py|pylibsrtp/|cryptography/"),
     ("FEC", r"shared/protocol/fec\.py"),
     ("jitter buffer", r"shared/protocol/jitter\.py"),
     ("NACK / RTCP / RTP parsing", r"shared/protocol/(nack|rtcp|rtp|rtx|payload|stats|sync)\.py"),
@@ -878,39 +957,108 @@ BUCKETS = (
         r"file_server/(control|app|api/|metrics)|shared/api/|websockets/|uvicorn/|starlette/|"
         r"fastapi/|h11/|httptools|prometheus_client/|shared/protocol/control\.py|pydantic",
     ),
-    ("asyncio event loop", r"asyncio/|uvloop"),
-    ("threads (to_thread workers, idle)", r"concurrent/futures|threading\.py"),
+    ("asyncio event loop (callbacks, transports)", r"asyncio/|uvloop"),
+    ("thread pool plumbing", r"concurrent/futures|threading\.py"),
 )
 
 
-def profile_summary(raw: str) -> dict[str, Any]:
-    """py-spy ``--format raw`` (collapsed stacks) -> share of samples per bucket."""
+IDLE = "waiting for work or the GIL (worker queue get)"
+EPOLL = "epoll_wait and re-taking the GIL after it"
+#: py-spy's sampling rate (Hz) of the profiled run.
+PROFILE_RATE = 100
+
+
+def _idle_leaves() -> re.Pattern[str]:
+    """Leaf frames of threads blocked on their work queues (a C call with no Python frame
+    below): ``ThreadPoolExecutor``'s ``work_queue.get`` and aiosqlite's ``tx.get()``. py-spy
+    counts a thread there as active while it waits to take the GIL back."""
+    import concurrent.futures.thread as pool
+
+    lines = {"concurrent/futures/thread.py": _lines_with(pool.__file__, "work_queue.get")}
+    with contextlib.suppress(ImportError):
+        import aiosqlite.core
+
+        lines["aiosqlite/core.py"] = _lines_with(aiosqlite.core.__file__, "tx.get()")
+    alts = [
+        f"{re.escape(path)}:({'|'.join(map(str, nums))})\\)$"
+        for path, nums in lines.items()
+        if nums
+    ]
+    return re.compile("|".join(alts) or "$^")
+
+
+def _lines_with(path: str, text: str) -> list[int]:
+    with contextlib.suppress(OSError):
+        return [i for i, ln in enumerate(Path(path).read_text().splitlines(), 1) if text in ln]
+    return []
+
+
+def _thread_group(frame: str) -> str:
+    """py-spy's ``thread (TID): NAME`` frame -> which of the server's threads it is."""
+    name = frame.partition("): ")[2]
+    if name == "MainThread":
+        return "event loop (main thread)"
+    if name.startswith("asyncio_"):
+        return "to_thread workers (sealing, object puts)"
+    if "_connection_worker_thread" in name:
+        return "aiosqlite connection thread"
+    return "other threads"
+
+
+def profile_summary(raw: str, seconds: float) -> dict[str, Any]:
+    """py-spy ``--format raw --threads`` (collapsed stacks) -> per thread group, the share of
+    wall time it was sampled active and where (buckets, leaf functions)."""
     patterns = [(name, re.compile(p)) for name, p in BUCKETS]
-    counts: dict[str, int] = {}
-    top: dict[str, int] = {}
+    idle, epoll = _idle_leaves(), re.compile(r"(^|\.)select \(.*selectors\.py:\d+\)$")
+    groups: dict[str, dict[str, int]] = {}
+    leaves: dict[str, dict[str, int]] = {}
+    tids: dict[str, set[str]] = {}
     total = 0
     for line in raw.splitlines():
         stack, _, n = line.rpartition(" ")
         if not stack or not n.isdigit():
             continue
         frames = stack.split(";")
+        group = "other threads"
+        if frames[0].startswith("thread ("):
+            group = _thread_group(frames[0])
+            tids.setdefault(group, set()).add(frames[0].partition(")")[0])
+            frames = frames[1:] or frames
         total += int(n)
         bucket = "other"
-        for frame in reversed(frames):
-            hit = next((name for name, rx in patterns if rx.search(frame)), None)
-            if hit is not None:
-                bucket = hit
-                break
+        if idle.search(frames[-1]):
+            bucket = IDLE
+        elif epoll.search(frames[-1]):
+            bucket = EPOLL
+        else:
+            for frame in reversed(frames):
+                hit = next((name for name, rx in patterns if rx.search(frame)), None)
+                if hit is not None:
+                    bucket = hit
+                    break
+            leaf = re.sub(r" \(.*?:\d+\)$", "", frames[-1]) + " " + _where(frames[-1])
+            into = leaves.setdefault(group, {})
+            into[leaf] = into.get(leaf, 0) + int(n)
+        counts = groups.setdefault(group, {})
         counts[bucket] = counts.get(bucket, 0) + int(n)
-        leaf = re.sub(r" \(.*?:\d+\)$", "", frames[-1]) + " " + _where(frames[-1])
-        top[leaf] = top.get(leaf, 0) + int(n)
-    share = {k: round(v / total, 4) for k, v in sorted(counts.items(), key=lambda kv: -kv[1])}
-    leaves = sorted(top.items(), key=lambda kv: -kv[1])[:15]
-    return {
-        "samples": total,
-        "share": share,
-        "top_leaf_functions": [[k, round(v / total, 4)] for k, v in leaves],
-    }
+    out: dict[str, Any] = {"samples": total, "rate_hz": PROFILE_RATE, "threads": {}}
+    possible = PROFILE_RATE * seconds
+    for group, counts in sorted(groups.items(), key=lambda kv: -sum(kv[1].values())):
+        active = sum(counts.values())
+        busy = active - counts.get(IDLE, 0) - counts.get(EPOLL, 0)
+        out["threads"][group] = {
+            "threads": len(tids.get(group, ())) or None,
+            "active_of_wall": round(active / possible / max(1, len(tids.get(group, ()))), 3),
+            "busy_of_wall": round(busy / possible / max(1, len(tids.get(group, ()))), 3),
+            "share": {
+                k: round(v / active, 4) for k, v in sorted(counts.items(), key=lambda kv: -kv[1])
+            },  # fmt: skip
+            "top_leaf_functions": [
+                [k, round(v / active, 4)]
+                for k, v in sorted(leaves.get(group, {}).items(), key=lambda kv: -kv[1])[:12]
+            ],
+        }
+    return out
 
 
 def _where(frame: str) -> str:
@@ -984,6 +1132,7 @@ async def _stores(root: Path, plan: list[tuple[int, int]]) -> dict[str, dict[int
             )
     finally:
         await local.aclose()
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)  # moto's request log
     server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
     server.start()
     try:
@@ -994,6 +1143,9 @@ async def _stores(root: Path, plan: list[tuple[int, int]]) -> dict[str, dict[int
             "s3", endpoint_url=url, region_name="us-east-1", **creds
         ) as s3:
             await s3.create_bucket(Bucket="telemed-bench")
+            out["S3 on moto (raw aiobotocore)"] = {
+                size: await _raw_s3(s3, size, count) for size, count in plan
+            }
         store = S3Store("telemed-bench", url, "us-east-1", "bench", "bench", prefix="bench")
         try:
             for size, count in plan:
@@ -1005,6 +1157,28 @@ async def _stores(root: Path, plan: list[tuple[int, int]]) -> dict[str, dict[int
     finally:
         server.stop()
     return out
+
+
+async def _raw_s3(s3: Any, size: int, count: int) -> dict[str, float]:
+    """The anchor of the S3 store: the same client's plain PutObject / GetObject of
+    ``count`` unsealed objects of ``size`` bytes on the same server."""
+    payload = os.urandom(size)
+    keys = [f"raw/{size}-{i}" for i in range(count)]
+    await s3.put_object(Bucket="telemed-bench", Key="raw/warm-up", Body=b"x")
+    t0 = time.perf_counter()
+    for key in keys:
+        await s3.put_object(Bucket="telemed-bench", Key=key, Body=payload)
+    t1 = time.perf_counter()
+    for key in keys:
+        resp = await s3.get_object(Bucket="telemed-bench", Key=key)
+        async with resp["Body"] as body:
+            if await body.read() != payload:
+                raise RuntimeError("an S3 object read back differs")
+    t2 = time.perf_counter()
+    for key in keys:
+        await s3.delete_object(Bucket="telemed-bench", Key=key)
+    total = size * count / MB
+    return {"write_MBps": total / (t1 - t0), "read_MBps": total / (t2 - t1)}
 
 
 def storage(root: Path, plan: list[tuple[int, int]]) -> dict[str, Any]:
@@ -1207,6 +1381,8 @@ def run(
     record_seconds: float,
     profile_robots: int,
     profile_seconds: float,
+    disk_spool_robots: int,
+    quiet_wait_s: float,
     out: Path,
 ) -> dict[str, Any]:
     """Ingest (N robots in turn, while the must holds past ``MUST_ROBOTS``), storage, records;
@@ -1223,7 +1399,15 @@ def run(
     with tempfile.TemporaryDirectory(prefix="telemed-bench-server-") as tmp:
         root = Path(tmp)
         report["ingest"] = _ingest(
-            root, robots, seconds, postgres_url, ingest_database, profile_robots, profile_seconds
+            root,
+            robots,
+            seconds,
+            postgres_url,
+            ingest_database,
+            profile_robots,
+            profile_seconds,
+            disk_spool_robots,
+            quiet_wait_s,
         )
         _print_ingest(report["ingest"])
         report["storage"] = storage(root / "storage", storage_plan)
@@ -1245,14 +1429,20 @@ def _ingest(
     database: str,
     profile_robots: int,
     profile_seconds: float,
+    disk_spool_robots: int,
+    quiet_wait_s: float,
 ) -> dict[str, Any]:
-    slots = len(robots) + (1 if profile_robots else 0)
     stack = contextlib.ExitStack()
     with stack:
         url = stack.enter_context(pg_database(postgres_url)) if database == "postgresql" else None
-        h = Hospital(root, url, max_visits=sum(robots) + profile_robots)
+        h = Hospital(root, url, max_visits=sum(robots) + profile_robots + disk_spool_robots)
+        # the robots' spools on tmpfs: see the module docstring (disk: one extra run)
+        shm = Path("/dev/shm")  # noqa: S108 (a private mkdtemp under it)
+        tmpfs = Path(stack.enter_context(tempfile.TemporaryDirectory(
+            prefix="telemed-bench-spools-", dir=shm if shm.is_dir() else None)))  # fmt: skip
+        slot = iter(range(len(robots) + 2))
         t = time.monotonic()
-        h.setup(max(robots + [profile_robots]))
+        h.setup(max([*robots, profile_robots, disk_spool_robots]))
         h.start()
         setup_s = time.monotonic() - t
         points: list[dict[str, Any]] = []
@@ -1260,37 +1450,46 @@ def _ingest(
             "database": database,
             "setup_s": round(setup_s, 1),
             "load_generator": "N VisitRun objects on one asyncio event loop in one process "
-            "(python -m benchmarks.server loadgen), spools on the same disk as the server",
+            "(python -m benchmarks.server loadgen)",
+            "spools": f"{_filesystem(tmpfs)['type']} ({tmpfs.parent})",
             "source": SPEC,
             "deadline_ms": 200.0,
             "rtp_queue_payload_share": round(_PAYLOAD_SHARE, 3),
             "points": points,
         }
+
+        def point(n: int, secs: float, spools: Path, profile: Path | None = None) -> Any:
+            quiet = wait_quiet(quiet_wait_s) if quiet_wait_s > 0 else None
+            fig = ingest_point(h, n, secs, next(slot), spools, profile=profile)
+            fig["quiet_wait"] = quiet
+            return fig
+
         try:
-            for slot, n in enumerate(robots):
+            for n in robots:
                 if n > MUST_ROBOTS and points and not points[-1]["holds"]:
                     break
-                fig = ingest_point(h, n, seconds, slot, root / f"spools-{n}")
-                shutil.rmtree(root / f"spools-{n}", ignore_errors=True)
+                fig = point(n, seconds, tmpfs / f"spools-{n}")
+                shutil.rmtree(tmpfs / f"spools-{n}", ignore_errors=True)
                 points.append(fig)
+                _print_point(fig)
+            if disk_spool_robots:
+                disk = root / "spools-disk"
+                fig = point(disk_spool_robots, seconds, disk)
+                shutil.rmtree(disk, ignore_errors=True)
+                fig["spools"] = _filesystem(root)["type"]
+                result["disk_spools"] = fig
+                print("spools on disk:", end=" ")
                 _print_point(fig)
             spy = _pyspy()
             if profile_robots and spy:
                 raw = root / "profile.txt"
-                fig = ingest_point(
-                    h,
-                    profile_robots,
-                    profile_seconds,
-                    slots - 1,
-                    root / "spools-profile",
-                    profile=raw,
-                )
+                fig = point(profile_robots, profile_seconds, tmpfs / "spools-profile", raw)
                 fig.pop("per_robot")
-                prof = profile_summary(raw.read_text()) if raw.exists() else {}
+                prof = profile_summary(raw.read_text(), profile_seconds) if raw.exists() else {}
                 result["profile"] = {
                     "robots": profile_robots,
                     "seconds": profile_seconds,
-                    "tool": "py-spy record --rate 100 --nonblocking",
+                    "tool": "py-spy record --rate 100 --threads --nonblocking",
                     "point": fig,
                     **prof,
                 }
@@ -1313,11 +1512,14 @@ def _print_point(p: dict[str, Any]) -> None:
     print(
         f"{p['robots']:2d} robots {p['streams']:2d} streams: captured {p['frames_captured']:6d} "
         f"live {100 * p['live']:8.3f} % stored {100 * p['stored']:8.3f} % "
+        f"(sent >200 ms late {100 * p['sent_over_200ms_after_capture']:.2f} %, queued "
+        f">200 ms {100 * p['server_queue_over_200ms']:.2f} %) "
         f"uploaded {p['frames_uploaded']:5d}  ack p50/p99 {p['ack_ms_p50']}/"
         f"{p['ack_ms_p99_worst_robot']} ms  queue max {k['rtp_queue_max_ms']} ms  "
         f"drops {k['server_socket_drops']}  cpu server {p['server_cpu_cores']:.2f} "
         f"({p['server_cpu_ms_per_s_per_stream']} ms/s/stream) loadgen "
-        f"{p['loadgen_cpu_cores']:.2f}  {'holds' if p['holds'] else 'DOES NOT HOLD'}",
+        f"{p['loadgen_cpu_cores']:.2f} others {p['other_processes_cores']:.2f} "
+        f"(PSI {p['cpu_pressure']:.2f})  {'holds' if p['holds'] else 'DOES NOT HOLD'}",
         flush=True,
     )
 
@@ -1328,8 +1530,11 @@ def _print_ingest(ingest: dict[str, Any]) -> None:
 
 def _print_profile(prof: dict[str, Any]) -> None:
     print(f"profile of the server at {prof['robots']} robots ({prof.get('samples')} samples):")
-    for name, share in prof.get("share", {}).items():
-        print(f"  {100 * share:5.1f} %  {name}")
+    for group, fig in prof.get("threads", {}).items():
+        print(f"  {group}: active {100 * fig['active_of_wall']:.0f} % of wall time, "
+              f"busy {100 * fig['busy_of_wall']:.0f} %")  # fmt: skip
+        for name, share in list(fig["share"].items())[:8]:
+            print(f"    {100 * share:5.1f} %  {name}")
 
 
 def _print_storage(st: dict[str, Any]) -> None:

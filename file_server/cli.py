@@ -114,7 +114,12 @@ def serve(
             print(f"file server: {scheme}://{settings.host}:{settings.port}", flush=True)
         await task
 
-    asyncio.run(run())
+    try:
+        import uvloop  # the faster event loop where installed (uvicorn[standard] brings it)
+
+        uvloop.run(run())
+    except ImportError:
+        asyncio.run(run())
     if not server.started:
         raise ConfigurationError(f"the file server could not listen on port {settings.port}")
 

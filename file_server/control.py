@@ -204,8 +204,7 @@ class Connection:
                                resumed=resumed)  # fmt: skip
 
     async def end_visit(self, state: VisitState, m: msg.EndVisit) -> None:
-        for stream in list(state.receivers):
-            await self.ctx.ingest.end_stream(state, stream)
+        await self.ctx.ingest.release(state)
         async with self.ctx.sessions() as db:
             visit = await db.get(Encounter, state.visit_id)
             if visit is not None:
@@ -292,3 +291,5 @@ async def control(ws: WebSocket) -> None:
         for state in conn.visits.values():
             if state.notify == conn.send:
                 state.notify = None
+                if state.block is None:  # ended (or never streamed): nothing held for it
+                    await ctx.ingest.detach(state.visit_id)

@@ -58,7 +58,7 @@ class VisitState:
     robot_id: uuid.UUID
     patient_id: uuid.UUID
     device_key: bytes
-    block: int
+    block: int | None = None  # the port block, held while the visit streams
     notify: Notify | None = None
     clock_offset: float = 0.0  # robot clock minus server clock, seconds
     receivers: dict[str, MediaReceiver] = field(default_factory=dict)
@@ -115,11 +115,17 @@ class Ingest:
             state.notify = notify
             state.device_key = device_key
             return state
-        if not self._free:
-            raise IngestRefused("busy", "the server ingests as many visits as it may")
-        state = VisitState(visit_id, robot_id, patient_id, device_key, self._free.pop(0), notify)
+        state = VisitState(visit_id, robot_id, patient_id, device_key, None, notify)
         self.visits[visit_id] = state
         return state
+
+    def _block(self, state: VisitState) -> int:
+        """The visit's port block, taken when its first stream opens."""
+        if state.block is None:
+            if not self._free:
+                raise IngestRefused("busy", "the server ingests as many visits as it may")
+            state.block = self._free.pop(0)
+        return state.block
 
     async def open_stream(
         self, state: VisitState, request: msg.OpenStream
@@ -128,7 +134,7 @@ class Ingest:
         if state.refused:
             raise IngestRefused(state.refused, "the server cannot store more of this visit")
         slot = _slot(request.stream)
-        port = self._first + 2 * (state.block * PAIRS_PER_VISIT + slot)
+        port = self._first + 2 * (self._block(state) * PAIRS_PER_VISIT + slot)
         old = state.receivers.pop(request.stream, None)
         if old is not None:
             await old.aclose()
@@ -162,18 +168,24 @@ class Ingest:
         if buf is not None:
             await self.recorder.flush(buf)
 
-    async def detach(self, visit_id: uuid.UUID) -> None:
-        """Stop ingesting a visit (its end, or the server's): sessions closed, buffers sealed,
-        the port block freed."""
-        state = self.visits.pop(visit_id, None)
-        if state is None:
-            return
+    async def release(self, state: VisitState) -> None:
+        """The visit streams no more (its end): sessions closed, buffers sealed, the port
+        block freed; uploads from the robot's spool are still taken."""
         for stream in list(state.receivers):
             await self.end_stream(state, stream)
         for buf in state.buffers.values():
             await self.recorder.flush(buf)
-        self._free.append(state.block)
-        self._free.sort()
+        if state.block is not None:
+            self._free.append(state.block)
+            self._free.sort()
+            state.block = None
+
+    async def detach(self, visit_id: uuid.UUID) -> None:
+        """Stop ingesting a visit (its robot went away, or the server stops); a robot that
+        comes back resumes it with ``open_visit``."""
+        state = self.visits.pop(visit_id, None)
+        if state is not None:
+            await self.release(state)
 
     async def aclose(self) -> None:
         for visit_id in list(self.visits):

@@ -364,10 +364,11 @@ class VisitRun:
         if link is None or not self.connected.is_set() or self.visit_id is None or self.ended:
             return
         try:
-            for stream in list(self.senders):
+            streams = list(self.senders)
+            await self._close_senders(drain=1.0)  # repairs of the last frames first
+            for stream in streams:
                 await link.request(msg.StreamEnd, visit_id=self.visit_id, stream=stream,
                                    last_index=self.next_index[stream] - 1)  # fmt: skip
-            await self._close_senders(drain=1.0)
             await link.request(msg.EndVisit, visit_id=self.visit_id,
                                frames={s: self.next_index[s] for s in self.encoders})  # fmt: skip
             self.ended = True

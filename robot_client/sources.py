@@ -855,4 +855,6 @@ def open_source(
     path = Path(spec)
     if path.is_dir():
         return FolderSource(path, fps=fps, realtime=realtime)
-    raise InputError(f"unknown camera source {spec!r}: 'sim', a folder, or v4l2:DEV,...")
+    raise InputError(
+        f"unknown camera source {spec!r}: 'sim', a folder, v4l2:DEV,... or synthetic:BITRATE"
+    )
