@@ -71,7 +71,9 @@ def test_refusals(tmp_path: Path, db_url: str) -> None:
         assert any(e == "Encounter" and "not-booked" in d for e, d in denied)
         assert any(e == "Session" and "replay" in d for e, d in denied)
         assert any(e == "Session" and "malformed" in d for e, d in denied)
-        assert any(e == "Session" and "not an enrolled" in d for e, d in denied)
+        # the revoked robot: its sign-in ended at once (the door refuses its old token) and
+        # a new sign-in is refused and audited
+        assert any(e == "Session" and o == "failure" and "E2E-ROBOT-1" in d for e, o, d in audit)
         db = _db(h)
         try:
             assert db.execute("SELECT count(*) FROM media_frame").fetchone() == (0,)
@@ -159,6 +161,9 @@ async def _scenario(h: Hospital, appointment: str) -> None:
             url, additional_headers={"Authorization": f"Bearer {token1}"}, ssl=ssl_context
         ) as ws:
             await ws.recv()
+    other_admin._token = None  # sign in again: refused now
+    with pytest.raises(Exception, match="refused"):
+        await other_admin.token()
     await admin.aclose()
     await other_admin.aclose()
 
