@@ -30,12 +30,14 @@ def _as_role(url: str, role: str, password: str) -> str:
     return f"{scheme}://{role}:{password}@{host}"
 
 
+#: Database roles are PostgreSQL's (SQLite has one file and its triggers).
+pytestmark = pytest.mark.parametrize("backend", ["postgresql"])
+
+
 @pytest.fixture
 async def service_url(backend: str, db_url: str) -> AsyncIterator[str]:
     """A login role with the services' grants on the test database (tables owned by the
     migrating role); dropped afterwards."""
-    if backend != "postgresql":
-        pytest.skip("database roles are PostgreSQL's; SQLite has one file and its triggers")
     from shared.db.audit import service_role_grants
 
     role = f"telemed_svc_{uuid.uuid4().hex[:8]}"
