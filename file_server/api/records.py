@@ -27,8 +27,9 @@ from __future__ import annotations
 
 import logging
 import uuid
+from collections.abc import Sequence
 from datetime import datetime
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 from fastapi import APIRouter, Header, Path, Query, Request, Response
 from pydantic import BaseModel, ConfigDict, Field
@@ -287,6 +288,17 @@ async def _previous_visit(
     return found
 
 
+M = TypeVar("M", DistanceMeasurement, WoundMeasurement, SensorReading)
+
+
+async def _measurements(db: DbDep, model: type[M], visit_id: uuid.UUID) -> Sequence[M]:
+    """A visit's rows of one measurement table, in time order."""
+    query = (
+        select(model).where(model.encounter_id == visit_id).order_by(model.measured_at, model.id)
+    )
+    return (await db.scalars(query)).all()
+
+
 @router.get("/visits/{visit_id}", response_model=VisitView)
 async def read_visit(
     visit_id: VisitId, db: DbDep, principal: ClinicianDep, audit: AuditDep
@@ -294,27 +306,9 @@ async def read_visit(
     """The visit, what it holds per stream, its distance, wound and sensor measurements,
     and the same patient's previous visit with media (``null`` if none)."""
     visit, flagged, reason = await _visible(db, principal, audit, visit_id)
-    distances = (
-        await db.scalars(
-            select(DistanceMeasurement)
-            .where(DistanceMeasurement.encounter_id == visit.id)
-            .order_by(DistanceMeasurement.measured_at, DistanceMeasurement.id)
-        )
-    ).all()
-    wounds = (
-        await db.scalars(
-            select(WoundMeasurement)
-            .where(WoundMeasurement.encounter_id == visit.id)
-            .order_by(WoundMeasurement.measured_at, WoundMeasurement.id)
-        )
-    ).all()
-    sensors = (
-        await db.scalars(
-            select(SensorReading)
-            .where(SensorReading.encounter_id == visit.id)
-            .order_by(SensorReading.measured_at, SensorReading.id)
-        )
-    ).all()
+    distances = await _measurements(db, DistanceMeasurement, visit.id)
+    wounds = await _measurements(db, WoundMeasurement, visit.id)
+    sensors = await _measurements(db, SensorReading, visit.id)
     view = VisitView(
         visit=VisitSummary(
             id=visit.id,
