@@ -10,12 +10,13 @@ from typing import Any
 from fastapi import FastAPI, Request, Response
 
 from file_server import metrics
-from file_server.api import records, uploads
+from file_server.api import live, records, uploads
 from file_server.config import FileServerSettings
 from file_server.context import ServerContext
 from file_server.control import router as control_router
 from file_server.ingest import Ingest
 from file_server.recorder import Recorder
+from file_server.relay import Relay
 from file_server.storage import open_store
 from shared.api.authn import BearerAuthMiddleware
 from shared.api.problems import install_problem_handlers
@@ -48,6 +49,10 @@ def create_app(settings: FileServerSettings | None = None, keys: Keyring | None 
             segment_frames=settings.segment_frames, segment_seconds=settings.segment_seconds,
         )  # fmt: skip
         ingest = Ingest(settings, recorder)
+        ingest.relay = relay = Relay(
+            ingest.push, max_units=settings.live_queue_units, max_bytes=settings.live_queue_bytes,
+            key_interval_s=settings.live_key_interval_s,
+        )  # fmt: skip
         recorder.start()
         app.state.ctx = ServerContext(
             settings, keys, sessions, writer, store, ingest, settings.admin_url
@@ -56,6 +61,7 @@ def create_app(settings: FileServerSettings | None = None, keys: Keyring | None 
         try:
             yield
         finally:
+            await relay.aclose()
             await ingest.aclose()
             await recorder.aclose()
             await writer.close()
@@ -73,6 +79,7 @@ def create_app(settings: FileServerSettings | None = None, keys: Keyring | None 
     app.include_router(control_router)
     app.include_router(uploads.router)
     app.include_router(records.router)
+    app.include_router(live.router)
 
     @app.get("/health", tags=["health"])
     async def health(request: Request) -> dict[str, Any]:
@@ -91,7 +98,8 @@ def create_app(settings: FileServerSettings | None = None, keys: Keyring | None 
     async def prometheus(request: Request) -> Response:
         """Prometheus text: frames received, repaired, lost, stored; bytes; sessions; free."""
         ctx: ServerContext = request.app.state.ctx
-        body = metrics.render(ctx.ingest.stats(), await ctx.store.free_bytes())
+        relay = ctx.ingest.relay.stats() if ctx.ingest.relay is not None else {}
+        body = metrics.render({**ctx.ingest.stats(), **relay}, await ctx.store.free_bytes())
         return Response(body, media_type=metrics.CONTENT_TYPE)
 
     app.add_middleware(BearerAuthMiddleware, verify_key=keys.verify_key, public_paths=PUBLIC_PATHS)

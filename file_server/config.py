@@ -44,6 +44,13 @@ class FileServerSettings(ServiceSettings):
         A frame is live when complete within this many ms of its first packet.
     max_visits : int
         Visits ingested at once (each takes up to five port pairs).
+    live_queue_units, live_queue_bytes : int
+        A live viewer's queue at most (units, bytes); beyond it the viewer skips to the next
+        key unit (``file_server.relay``).
+    live_key_interval_s : float
+        Key-unit requests for live viewers at most one per stream this often.
+    live_recheck_s : float
+        A live viewer's access (account, sign-in, care team) is checked again this often.
     """
 
     model_config = SettingsConfigDict(
@@ -66,6 +73,10 @@ class FileServerSettings(ServiceSettings):
     segment_seconds: float = Field(default=0.5, gt=0, le=60)
     deadline_ms: float = Field(default=200.0, gt=0, le=10_000)
     max_visits: int = Field(default=16, ge=1, le=1000)
+    live_queue_units: int = Field(default=30, ge=1, le=10_000)
+    live_queue_bytes: int = Field(default=8 << 20, ge=1 << 16, le=1 << 30)
+    live_key_interval_s: float = Field(default=0.5, ge=0, le=60)
+    live_recheck_s: float = Field(default=5.0, gt=0, le=3600)
 
     @property
     def resolved_storage(self) -> str:

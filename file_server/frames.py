@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
-import struct
 import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -35,6 +34,7 @@ from file_server.storage.sealing import open_object
 from shared.codec.composite import CompositeDecoder, planes_image
 from shared.codec.lossless import CodecError
 from shared.codec.lossy import MissingReference, Planes
+from shared.codec.stream import composite_frame_number
 from shared.db import MediaFrame, MediaSegment
 from shared.errors import NotFoundError, TelemedError
 from shared.vision.y4m import Y4MHeader, write_frame, write_header
@@ -44,7 +44,6 @@ CAMERA_STREAMS = ("camera-1", "camera-2", "camera-3", "camera-4")
 #: Most units decoded for one frame (a key unit at least every GOP; a guard, not a limit
 #: any real stream reaches).
 MAX_DECODE_UNITS = 4096
-_FRAME_NUMBER = struct.Struct(">I")  # the composite header's frame number, at byte 4
 
 
 class FrameNotDecodable(TelemedError):
@@ -192,9 +191,10 @@ async def load_unit(
 
 
 def _frame_number(unit: bytes) -> int:
-    if len(unit) < 8:
-        raise FrameNotDecodable("a stored unit is too short to be a composite picture")
-    return int(_FRAME_NUMBER.unpack_from(unit, 4)[0])
+    try:
+        return composite_frame_number(unit)
+    except CodecError as exc:
+        raise FrameNotDecodable(f"a stored unit is not a composite picture: {exc}") from exc
 
 
 def _decode_run(units: list[bytes]) -> tuple[Planes, NDArray[np.bool_] | None]:

@@ -15,7 +15,7 @@ import time
 import uuid
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from file_server.config import FileServerSettings
 from file_server.recorder import Recorder, StreamBuffer, Unit, utc
@@ -23,6 +23,9 @@ from shared.db import MediaKind
 from shared.net.media import MediaReceiver, ReceivedFrame
 from shared.protocol import control as msg
 from shared.protocol.session import ReceiverConfig
+
+if TYPE_CHECKING:
+    from file_server.relay import Relay
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +99,8 @@ class Ingest:
         self.counts: dict[str, int] = {"frames_live": 0, "frames_late": 0, "frames_uploaded": 0}
         recorder.on_stored = self._stored
         recorder.on_refused = self._refused
+        #: The live relay (:mod:`file_server.relay`): sees each live unit after the recorder.
+        self.relay: Relay | None = None
 
     # --- visits ------------------------------------------------------------------------
 
@@ -164,6 +169,8 @@ class Ingest:
         receiver = state.receivers.pop(stream, None)
         if receiver is not None:
             await receiver.aclose()
+        if self.relay is not None:
+            self.relay.end(state.visit_id, stream)
         buf = state.buffers.get(stream)
         if buf is not None:
             await self.recorder.flush(buf)
@@ -225,6 +232,8 @@ class Ingest:
         )
         self.counts["frames_live" if frame.on_time else "frames_late"] += 1
         self.recorder.add(buf, unit)
+        if self.relay is not None:
+            self.relay.offer(state.visit_id, buf.stream, unit)
 
     async def upload(
         self, state: VisitState, stream: str, units: list[tuple[int, bytes, bool, float]]

@@ -21,6 +21,14 @@ _COUNTERS = {
     "telemed_frames_refused_total": ("units_refused", "units the server could not store"),
     "telemed_stored_bytes_total": ("bytes_stored", "plaintext bytes made durable"),
     "telemed_segments_total": ("segments", "segments sealed"),
+    "telemed_live_viewers": ("live_viewers", "live views open now (viewer x stream)"),
+    "telemed_live_subscriptions_total": ("live_subscriptions", "live views opened"),
+    "telemed_live_units_relayed_total": ("live_units_relayed", "units sent to live viewers"),
+    "telemed_live_units_dropped_total": ("live_units_dropped", "units slow viewers skipped"),
+    "telemed_live_skips_total": ("live_skips", "times a live viewer fell behind"),
+    "telemed_live_key_requests_total": ("live_key_requests", "key units asked for viewers"),
+    "telemed_live_refused_total": ("live_refused", "live views refused"),
+    "telemed_live_cut_off_total": ("live_cut_off", "live views ended by lost access"),
 }
 
 
