@@ -18,8 +18,11 @@ Sources
     (the laser spot, which stays on the beam, by another), followed by the exposure's
     gamma, fresh sensor noise and 4:2:0 conversion. Measured: ~1.6 ms per photograph view,
     ~12 ms per measurement view; the distance measured on these frames is within 0.3 mm of
-    the truth. Every ``laser_every``-th frame is a measurement frame (short exposure, the
-    spot visible).
+    the truth. Every ``laser_every``-th frame is a measurement slot (short exposure, the
+    spot visible), where the laser fires unless the interlock (``laser_gate``) says no. The
+    rig moves along its z axis (:meth:`SimSource.move_rig`, the positioning's base): the
+    same homographies map the base views to the moved rig's; after a move of more than
+    :data:`RERENDER_MM` the next visit frame renders the base views again (exact there).
 ``FOLDER`` (:class:`FolderSource`)
     ``RIG.json`` and ``camera-1.*`` .. ``camera-N.*`` (one per rig camera; y4m read natively,
     anything else through FFmpeg). Progressive 4:2:0 frames go out untouched; interlaced
@@ -33,10 +36,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import functools
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -249,6 +254,10 @@ class _SimView:
     noise: tuple[F32, F32, F32]  # noise banks, larger than the planes
 
 
+#: The simulator renders its base views again when the rig moved further than this (mm).
+RERENDER_MM = 25.0
+
+
 class SimSource:
     """The simulated rig filming the simulated patient (see the module docstring).
 
@@ -285,6 +294,12 @@ class SimSource:
         pixel).
     wound_masks : list of (h, w) bool arrays
         The wound at each camera's pixel centres in the base views (after the first read).
+    laser_gate : callable or None
+        Asked at each measurement slot whether the laser fires (the positioning's
+        interlock); None: always.
+    offset_mm : float
+        How far the rig moved back from where it stood at the start (positive: the skin is
+        further away), mm.
     """
 
     def __init__(
@@ -328,13 +343,28 @@ class SimSource:
         self._pacer = _Pacer(self.fps, realtime)
         self._next = 0
         self._closed = False
+        self.laser_gate: Callable[[], bool] | None = None
+        self.offset_mm = 0.0
+        self._rendered_mm = 0.0  # the offset the base views were rendered at
+        self._preview_count = 0
         self.truth: dict[str, Any] | None = self._truth(0, [])
 
     # -- scene geometry
 
-    def _spot(self, time_s: float) -> tuple[float, tuple[float, float]]:
-        """(distance along the beam, mm; the spot's surface (u, v), mm) at ``time_s``."""
-        s, u, v = self.patient.surface(time_s).intersect(np.zeros(3), self._beam[None])
+    def _surface(self, time_s: float, offset_mm: float) -> Any:
+        """The skin at ``time_s`` seen from the rig moved back by ``offset_mm``."""
+        if offset_mm == 0.0:
+            return self.patient.surface(time_s)
+        moved = dataclasses.replace(self.patient, distance_mm=self.patient.distance_mm + offset_mm)
+        return moved.surface(time_s)
+
+    def _spot(
+        self, time_s: float, offset_mm: float | None = None
+    ) -> tuple[float, tuple[float, float]]:
+        """(distance along the beam, mm; the spot's surface (u, v), mm) at ``time_s``, the
+        rig at ``offset_mm`` (default: where it is now)."""
+        offset = self.offset_mm if offset_mm is None else offset_mm
+        s, u, v = self._surface(time_s, offset).intersect(np.zeros(3), self._beam[None])
         if np.isnan(s[0]):
             raise InputError("the laser misses the simulated skin")
         return float(s[0]), (float(u[0]), float(v[0]))
@@ -358,11 +388,12 @@ class SimSource:
         )[0].reshape(2)
         return float(px[0]), float(px[1])
 
-    def _homography(self, view: _SimView, time_s: float) -> F64:
-        """Surface (u, v, 1) mm to pinhole pixels of ``view`` at ``time_s``, (3, 3)."""
+    def _homography(self, view: _SimView, time_s: float, offset_mm: float) -> F64:
+        """Surface (u, v, 1) mm to pinhole pixels of ``view`` at ``time_s``, the rig at
+        ``offset_mm``, (3, 3)."""
         from shared.sim.render import Plane
 
-        plane = self.patient.surface(time_s)
+        plane = self._surface(time_s, offset_mm)
         assert isinstance(plane, Plane)
         r, t = view.rotation, view.translation
         cols = np.stack([r @ plane.u_axis, r @ plane.v_axis, r @ plane.origin + t], axis=1)
@@ -375,6 +406,7 @@ class SimSource:
         the GIL in the large array operations)."""
         from concurrent.futures import ThreadPoolExecutor
 
+        self._rendered_mm = self.offset_mm
         with ThreadPoolExecutor(max_workers=2) as pool:
             views = list(pool.map(self._base_view, self.rig["cameras"]))
         for view in views:
@@ -386,8 +418,8 @@ class SimSource:
         from shared.sim.render import Camera, render
         from shared.sim.scene import PHOTO, SKIN
 
-        surface = self.patient.surface(0.0)
-        _, spot_uv = self._spot(0.0)
+        surface = self._surface(0.0, self._rendered_mm)
+        _, spot_uv = self._spot(0.0, self._rendered_mm)
         cam = Camera(
             np.asarray(c["camera_matrix"], np.float64),
             np.asarray(c["dist_coeffs"], np.float64),
@@ -438,21 +470,28 @@ class SimSource:
         ox = int(self._rng.integers(0, bank.shape[1] - shape[1] + 1))
         return bank[oy : oy + shape[0], ox : ox + shape[1]]
 
-    def _render(self, index: int, captured_at: float) -> tuple[list[Picture], list[Any]]:
+    def _render(
+        self, index: int, captured_at: float, *, time_s: float | None = None, slot: bool = False
+    ) -> tuple[list[Picture], list[Any]]:
+        """Set ``index`` at scene time ``time_s`` (default ``index / fps``); ``slot``: a
+        measurement slot whatever the index."""
         from shared.sim.scene import MEASUREMENT
 
-        t = index / self.fps
-        laser_on = index % self.laser_every == self.laser_every - 1
+        t = index / self.fps if time_s is None else time_s
+        slot = slot or index % self.laser_every == self.laser_every - 1
+        gate = self.laser_gate
+        laser_on = slot and (gate is None or gate())
         _, uv_t = self._spot(t)
-        _, uv_0 = self._spot(0.0)
+        _, uv_0 = self._spot(0.0, self._rendered_mm)
         shift = np.array([[1.0, 0, uv_0[0] - uv_t[0]], [0, 1.0, uv_0[1] - uv_t[1]], [0, 0, 1.0]])
         size = (self.width, self.height)
         chroma = np.array([[0.5, 0, -0.25], [0, 0.5, -0.25], [0, 0, 1.0]])
-        plane = self.patient.surface(t)
+        plane = self._surface(t, self.offset_mm)
         spot_t = plane.point(np.array([uv_t[0]]), np.array([uv_t[1]]))
         pictures, spots = [], []
         for cam, view in enumerate(self._views, start=1):
-            h0, ht = self._homography(view, 0.0), self._homography(view, t)
+            h0 = self._homography(view, 0.0, self._rendered_mm)
+            ht = self._homography(view, t, self.offset_mm)
             back = h0 @ np.linalg.inv(ht)  # moved picture's pixel -> base picture's pixel
             if laser_on:
                 skin = _warp(view.skin, back, size)
@@ -476,12 +515,45 @@ class SimSource:
         return pictures, spots
 
     def frame(self, index: int, captured_at: float | None = None) -> list[Picture]:
-        """Set ``index`` at once, unpaced (synchronous; renders the base views if needed)."""
-        if not self._views:
+        """Set ``index`` at once, unpaced (synchronous; renders the base views if needed,
+        or again when the rig moved further than :data:`RERENDER_MM` since)."""
+        if not self._views or abs(self.offset_mm - self._rendered_mm) > RERENDER_MM:
             self._prepare()
         pictures, spots = self._render(index, time.time() if captured_at is None else captured_at)
         self.truth = self._truth(index, spots)
         return pictures
+
+    def preview(self) -> list[Picture]:
+        """A measurement set outside the visit's frames (index -1, nothing counted): what
+        the positioning looks at before capture (synchronous). The laser fires as at any
+        measurement slot (``laser_gate`` permitting); the base views are warped to the
+        moved rig, not rendered again."""
+        if not self._views:
+            self._prepare()
+        t = self._preview_count / self.fps
+        self._preview_count += 1
+        pictures, spots = self._render(-1, time.time(), time_s=t, slot=True)
+        self.truth = {**self._truth(0, spots), "index": -1, "time_s": t,
+                      "distance_mm": self._spot(t)[0]}  # fmt: skip
+        return pictures
+
+    def truth_distance(self, time_s: float = 0.0) -> float:
+        """The true laser-to-skin distance along the beam at scene time ``time_s`` with the
+        rig where it is now, mm."""
+        return self._spot(time_s)[0]
+
+    def move_rig(self, delta_mm: float) -> None:
+        """Move the rig along its z axis by ``delta_mm`` (positive: away from the skin).
+
+        Raises
+        ------
+        InputError
+            The move would take the laser off the skin or the rig into it.
+        """
+        offset = self.offset_mm + float(delta_mm)
+        if not math.isfinite(offset) or self.patient.distance_mm + offset <= 50.0:
+            raise InputError(f"a rig move of {delta_mm:+.1f} mm runs into the patient")
+        self.offset_mm = offset
 
     async def read(self) -> list[Picture] | None:
         if self._closed or self._next >= self.frames:
