@@ -147,7 +147,12 @@ class Ingest:
         buf = await self.recorder.stream(state.visit_id, request.stream, kind, request.codec)
         state.buffers[request.stream] = buf
         salt = os.urandom(8)
-        config = ReceiverConfig(deadline=self.settings.deadline_ms / 1000)
+        deadline = self.settings.deadline_ms / 1000
+        config = (
+            ReceiverConfig.audio(deadline=deadline)  # Opus, RFC 7587
+            if kind is MediaKind.audio
+            else ReceiverConfig(deadline=deadline)
+        )
         receiver = MediaReceiver(
             (self.settings.media_host, port),
             state.device_key,
@@ -245,7 +250,8 @@ class Ingest:
         buf = state.buffers.get(stream)
         if buf is None:
             kind = MediaKind.audio if stream == "audio" else MediaKind.video
-            buf = await self.recorder.stream(state.visit_id, stream, kind, "composite")
+            codec = "opus" if kind is MediaKind.audio else "composite"
+            buf = await self.recorder.stream(state.visit_id, stream, kind, codec)
             state.buffers[stream] = buf
         verdicts: dict[str, list[int]] = {"new": [], "duplicate": [], "conflict": [], "refused": []}
         for index, data, key, robot_time in units:

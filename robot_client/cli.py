@@ -47,6 +47,13 @@ def run(
     visit_seconds: Annotated[float | None, typer.Option(help="simulated capture length")] = None,
     admin_url: Annotated[str | None, typer.Option(help="override the admin service URL")] = None,
     server_url: Annotated[str | None, typer.Option(help="override the file server URL")] = None,
+    audio: Annotated[
+        str | None,
+        typer.Option(
+            help="sim (synthetic voice), off, or a microphone FORMAT:DEVICE "
+            "(alsa:hw:1); default: sim with simulated cameras, else off"
+        ),
+    ] = None,
 ) -> None:
     """Follow the robot's agenda: capture, measure, stream and upload each booked visit."""
     from robot_client.credentials import load_credentials
@@ -61,6 +68,7 @@ def run(
         "admin_url": admin_url,
         "server_url": server_url,
         "visit_seconds": visit_seconds,
+        "audio": audio,
     }
     settings = RobotSettings(workdir=workdir, **{k: v for k, v in values.items() if v is not None})
     creds = load_credentials(credentials)
@@ -74,6 +82,7 @@ def run(
 
 async def _serve(settings: RobotSettings, creds: Any, cameras: str, once: bool) -> dict[str, Any]:
     from robot_client.agenda import AdminLink, parse_time
+    from robot_client.audio import open_audio
     from robot_client.daemon import VisitRun, next_booking
     from robot_client.sources import open_source
     from robot_client.spool import Spool
@@ -103,12 +112,16 @@ async def _serve(settings: RobotSettings, creds: Any, cameras: str, once: bool) 
                 logging.getLogger(__name__).info("next visit starts in %.0f s", wait)
                 await asyncio.sleep(wait)
             source = open_source(cameras, visit_seconds=settings.visit_seconds)
+            simulated = cameras == "sim" or cameras.startswith("synthetic:")
+            audio = open_audio(settings.audio or ("sim" if simulated else "off"))
             try:
                 run = VisitRun(settings, creds, admin, spool, source, booking,
-                               settings.server_url or creds.server_url)  # fmt: skip
+                               settings.server_url or creds.server_url, audio)  # fmt: skip
                 result = await run.run()
             finally:
                 await source.aclose()
+                if audio is not None:
+                    audio.stop()
             if once:
                 if run.failure:
                     raise ConfigurationError(f"the server refused the visit: {run.failure}")

@@ -24,6 +24,10 @@ class RobotSettings(ServiceSettings):
         How long the daemon keeps trying an unreachable server after a capture ends.
     upload_batch_bytes : int
         Bytes of units per spool upload request.
+    audio : str or None
+        ``sim`` (the synthetic voice), ``off`` (the seed's deselected audio) or a microphone
+        ``FORMAT:DEVICE`` (FFmpeg's ``alsa:hw:1``, ``pulse:default``); unset: ``sim`` with
+        simulated cameras, ``off`` with files and devices.
     """
 
     model_config = SettingsConfigDict(
@@ -36,4 +40,5 @@ class RobotSettings(ServiceSettings):
     spool_max_bytes: int = Field(default=8 << 30, ge=1 << 20)
     retry_s: float = Field(default=600.0, ge=1)
     upload_batch_bytes: int = Field(default=4 << 20, ge=1 << 16)
+    audio: str | None = Field(default=None, pattern=r"^(sim|off|[a-z0-9_]+:.+)$")
     agenda_wait_s: float = Field(default=60.0, ge=0, description="--once: wait for a booking")

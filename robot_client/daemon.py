@@ -3,7 +3,9 @@
 One :class:`VisitRun` per visit, three tasks on one event loop:
 
 - *capture*: source -> (ROI, distance) -> per-camera encoding in threads -> spool -> live
-  sessions (:class:`shared.net.media.MediaSender`, one per camera);
+  sessions (:class:`shared.net.media.MediaSender`, one per camera); beside it the audio
+  (:mod:`robot_client.audio`: microphone or synthetic voice -> Opus -> spool -> its own RTP
+  session, RFC 7587), unless deselected;
 - *link*: the control channel (:class:`shared.net.control.ControlClient`): opens or resumes
   the visit, opens the streams, takes acknowledgements and the server's requests; when the
   channel drops it reconnects with back-off and resumes the same visit;
@@ -29,6 +31,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robot_client.agenda import AdminLink, parse_time
+from robot_client.audio import STREAM as AUDIO
+from robot_client.audio import AudioSource, OpusEncoder
 from robot_client.config import RobotSettings
 from robot_client.credentials import Credentials
 from robot_client.pipeline import (
@@ -44,6 +48,7 @@ from robot_client.spool import Spool
 from shared.net.control import ControlClient, ControlRefused
 from shared.net.media import MediaSender
 from shared.protocol import control as msg
+from shared.protocol.session import SenderConfig
 from shared.protocol.upload import frame_units
 
 log = logging.getLogger(__name__)
@@ -51,6 +56,8 @@ CAMERAS = ("camera-1", "camera-2", "camera-3", "camera-4")
 #: A unit not acknowledged this long after capture is uploaded from the spool (seconds).
 LIVE_GRACE_S = 3.0
 UPLOAD_PATH = "/ingest/visits/{visit}/streams/{stream}/units"
+#: Audio chunks (20 ms each) spooled per transaction: one disk sync per 80 ms, not per 20.
+AUDIO_BATCH = 4
 
 
 class VisitFailed(Exception):
@@ -70,6 +77,8 @@ class VisitRun:
     appointment : dict
         The booking (admin's AppointmentPublic JSON).
     server_url : str
+    audio : AudioSource, optional
+        The visit's sound (none: the audio is deselected).
     """
 
     def __init__(
@@ -81,12 +90,16 @@ class VisitRun:
         source: FrameSource,
         appointment: dict[str, Any],
         server_url: str,
+        audio: AudioSource | None = None,
     ) -> None:
         self.settings = settings
         self.creds = creds
         self.admin = admin
         self.spool = spool
         self.source = source
+        self.audio = audio
+        self.audio_encoder: OpusEncoder | None = None
+        self.audio_units = 0
         self.appointment = appointment
         self.capture_id = str(appointment["id"])
         self.server_url = server_url.rstrip("/")
@@ -94,11 +107,12 @@ class VisitRun:
         self.link: ControlClient | None = None
         self.senders: dict[str, MediaSender] = {}
         self.live_from: dict[str, int] = {}
-        self.next_index: dict[str, int] = dict.fromkeys(CAMERAS, 0)
+        self.next_index: dict[str, int] = dict.fromkeys((*CAMERAS, AUDIO), 0)
         self.put_at: dict[tuple[str, int], float] = {}
         self.encoders: dict[str, CameraEncoder] = {}
         self.rois: dict[str, NDArray[np.bool_] | None] = dict.fromkeys(CAMERAS)
         self.connected = asyncio.Event()
+        self.video_started = asyncio.Event()
         self.capture_done = False
         self.ended = False
         self.finished = False
@@ -143,10 +157,12 @@ class VisitRun:
             self.pool.shutdown(wait=False, cancel_futures=True)
             self.spool_writer.shutdown(wait=True)
         pending = self._pending()
+        frames_pending = sum(1 for stream, _ in pending[0] if stream != AUDIO)
         return {
             "visit": self.visit_id,
             "frames_captured": self.frames_captured,
-            "frames_acknowledged": self.frames_captured - len(pending[0]),
+            "frames_acknowledged": self.frames_captured - frames_pending,
+            "audio_units": self.audio_units,
             "records_pending": pending[1],
             "complete": not any(pending),
             "roi": self.roi_method,
@@ -169,8 +185,25 @@ class VisitRun:
                 self.encoders[stream] = make_encoder(i + 1)
             else:
                 self.encoders[stream] = CameraEncoder(i + 1, src.width, src.height, src.fps)
+        audio: asyncio.Task[None] | None = None
+        if self.audio is not None:
+            first = self.spool.next_index(self.capture_id, AUDIO)
+            self.audio_encoder = OpusEncoder(first_index=first)
+            self.next_index[AUDIO] = first
+            audio = asyncio.create_task(self._capture_audio(self.audio, self.audio_encoder))
+        try:
+            await self._capture_video(loop)
+        finally:
+            self.video_started.set()
+            if audio is not None and self.audio is not None:
+                self.audio.stop()
+                await audio
+
+    async def _capture_video(self, loop: asyncio.AbstractEventLoop) -> None:
+        src = self.source
         while True:
             pictures = await src.read()
+            self.video_started.set()
             if pictures is None:
                 break
             if pictures[0].laser_on:
@@ -182,6 +215,23 @@ class VisitRun:
         for stream, enc in self.encoders.items():
             await self._emit(await loop.run_in_executor(self.pool, enc.flush))
             log.info("%s: %d units", stream, self.next_index[stream])
+
+    async def _capture_audio(self, source: AudioSource, encoder: OpusEncoder) -> None:
+        """Microphone -> Opus -> spool -> live, in batches of :data:`AUDIO_BATCH` chunks
+        (Opus costs ~1 % of a core: on the event loop). Until the source ends."""
+        batch: list[EncodedUnit] = []
+        await self.video_started.wait()  # a source may take seconds to warm up: sound with it
+        try:
+            while (chunk := await source.read()) is not None:
+                batch.extend(encoder.encode(chunk))
+                if len(batch) >= AUDIO_BATCH:
+                    await self._emit(batch)
+                    batch = []
+            batch.extend(encoder.flush())
+            await self._emit(batch)
+        except Exception as exc:  # a failing microphone must not stop the visit's video
+            log.error("audio capture stopped: %s", type(exc).__name__)
+            await self._emit(batch)
 
     def _encode(self, picture: Picture) -> list[EncodedUnit]:
         stream = f"camera-{picture.camera}"
@@ -196,7 +246,10 @@ class VisitRun:
             self.spool_writer, self.spool.put_units, self.capture_id, units
         )
         for unit in units:
-            self.frames_captured += 1
+            if unit.stream == AUDIO:
+                self.audio_units += 1
+            else:
+                self.frames_captured += 1
             self.put_at[(unit.stream, unit.index)] = time.time()
             self.next_index[unit.stream] = max(self.next_index[unit.stream], unit.index + 1)
             sender = self.senders.get(unit.stream)
@@ -306,6 +359,8 @@ class VisitRun:
         if not self.capture_done:
             for stream, enc in self.encoders.items():
                 await self._open_stream(link, stream, enc)
+            if self.audio_encoder is not None:
+                await self._open_stream(link, AUDIO, self.audio_encoder)
         self.connected.set()
         log.info("visit %s %s", "resumed" if opened.resumed else "opened", self.visit_id)
         for record, kind, body in list(self.spool.pending_records(self.capture_id)):
@@ -313,16 +368,22 @@ class VisitRun:
         if self.capture_done:
             await self._end_streams()
 
-    async def _open_stream(self, link: ControlClient, stream: str, enc: CameraEncoder) -> None:
+    async def _open_stream(
+        self, link: ControlClient, stream: str, enc: CameraEncoder | OpusEncoder
+    ) -> None:
         first = self.next_index[stream]
+        if stream == AUDIO:
+            width, height, fps, config = 0, 0, 50.0, SenderConfig.audio()
+        else:
+            src = self.source
+            width, height, fps, config = src.width, src.height, src.fps, SenderConfig()
         ready = await link.request(
             msg.OpenStream, visit_id=self.visit_id, stream=stream, first_index=first,
-            codec=enc.codec, width=self.source.width, height=self.source.height,
-            fps=self.source.fps,
+            codec=enc.codec, width=width, height=height, fps=fps,
         )  # fmt: skip
         sender = MediaSender(
-            (ready.host, ready.port), self.creds.device_key, salt=bytes.fromhex(ready.salt),
-            on_key_request=enc.request_key,
+            (ready.host, ready.port), self.creds.device_key, config,
+            salt=bytes.fromhex(ready.salt), on_key_request=enc.request_key,
         )  # fmt: skip
         await sender.start()
         log.info("%s -> %s:%d (from index %d)", stream, ready.host, ready.port, first)
@@ -370,10 +431,14 @@ class VisitRun:
                 await link.request(msg.StreamEnd, visit_id=self.visit_id, stream=stream,
                                    last_index=self.next_index[stream] - 1)  # fmt: skip
             await link.request(msg.EndVisit, visit_id=self.visit_id,
-                               frames={s: self.next_index[s] for s in self.encoders})  # fmt: skip
+                               frames={s: self.next_index[s] for s in self._streams()})  # fmt: skip
             self.ended = True
         except (ConnectionError, ControlRefused) as exc:
             log.info("ending the visit's streams failed (%s); will retry", exc)
+
+    def _streams(self) -> list[str]:
+        """The visit's streams: its cameras, and the audio unless deselected."""
+        return [*self.encoders, *([AUDIO] if self.audio_encoder is not None else [])]
 
     async def _close_senders(self, drain: float) -> None:
         senders, self.senders = self.senders, {}

@@ -400,6 +400,16 @@ class Spool:
         rows.sort(key=lambda r: (_stream_order(r[0]), r[1]))
         return iter([(str(s), int(i)) for s, i in rows])
 
+    def next_index(self, capture_id: str, stream: str) -> int:
+        """One more than the highest index the spool ever took of a capture's stream
+        (acknowledged units included; 0 for none): where a restarted daemon continues."""
+        with self._lock:
+            row = self._db.execute(
+                "SELECT MAX(idx) FROM units WHERE capture_id = ? AND stream = ?",
+                (capture_id, stream),
+            ).fetchone()
+        return 0 if row is None or row[0] is None else int(row[0]) + 1
+
     def load(self, capture_id: str, stream: str, index: int) -> EncodedUnit:
         """The unacknowledged unit, decrypted and checked.
 

@@ -207,6 +207,9 @@ class MediaSender:
             return
         if index < 0:
             raise ValueError(f"frame index must be >= 0, got {index}")
+        if not self.session.anchored:  # an Opus session's clock starts at its first frame:
+            self.session.anchor(index, capture_time)  # say so (an SR) before the frame
+            self._send_report()
         datagrams = self.session.send_frame(
             au, key, time.time(), frame=index, capture_time=capture_time
         )

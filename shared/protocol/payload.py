@@ -16,6 +16,13 @@ frame spans: ``sequence - index .. sequence - index + count - 1``.
 
 **H.264** (RFC 6184, packetization-mode 1): NAL units that fit travel as single NAL unit
 packets, larger ones as FU-A fragments; the depacketizer also accepts STAP-A.
+
+**Opus** (RFC 7587): one Opus packet (one 20 ms frame of the robot's microphone) is the whole
+RTP payload, nothing added, so any RFC 7587 receiver plays the session. The frame number the
+receiver needs (the manifest's index, surviving reconnects) comes from the RTP timestamp,
+which counts the 48 kHz samples: frame ``k`` has timestamp ``base + k * samples`` (mod
+2**32), ``base`` derived from the session's keys like its SSRCs (:func:`opus_timestamp_base`),
+so both ends know it and it still looks random on the wire (RFC 3550's advice).
 """
 
 from __future__ import annotations
@@ -76,6 +83,42 @@ def parse_fragment(payload: bytes) -> Fragment:
     if count == 0 or index >= count:
         raise MalformedPacket("au-fragment", f"fragment {index} of {count}")
     return Fragment(bool(first & 0x20), frame, index, count, payload[AU_HEADER.size :])
+
+
+# --- Opus, RFC 7587 -------------------------------------------------------------------------
+
+#: Largest Opus packet (RFC 6716, section 3.4: 1275 bytes per frame, one frame per packet).
+MAX_OPUS_PACKET = 1275
+
+
+def opus_timestamp_base(media_ssrc: int) -> int:
+    """The RTP timestamp of audio frame 0 of a session: its media SSRC (derived from the
+    device key and the session salt, so the receiver knows it, random-looking to others)."""
+    return media_ssrc & 0xFFFFFFFF
+
+
+def opus_timestamp(base: int, frame: int, samples: int) -> int:
+    """The RTP timestamp of audio frame ``frame`` (``samples`` per frame at the media clock)."""
+    return (base + frame * samples) & 0xFFFFFFFF
+
+
+def opus_fragment(payload: bytes, timestamp: int, base: int, samples: int) -> Fragment:
+    """The one-fragment frame an Opus packet is, its 16-bit frame number from the timestamp.
+
+    Raises
+    ------
+    MalformedPacket
+        ``opus-empty`` (no TOC byte), ``opus-size`` (over 1275 bytes), ``opus-timestamp``
+        (not on a frame boundary of this session).
+    """
+    if not payload:
+        raise MalformedPacket("opus-empty", "an Opus payload needs at least its TOC byte")
+    if len(payload) > MAX_OPUS_PACKET:
+        raise MalformedPacket("opus-size", f"Opus packet of {len(payload)} bytes (max 1275)")
+    offset = (timestamp - base) & 0xFFFFFFFF
+    if offset % samples:
+        raise MalformedPacket("opus-timestamp", f"timestamp {timestamp} is not a frame start")
+    return Fragment(True, (offset // samples) & 0xFFFF, 0, 1, payload)
 
 
 # --- H.264, RFC 6184 ---------------------------------------------------------------------

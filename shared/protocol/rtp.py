@@ -18,6 +18,8 @@ HEADER_SIZE = 12
 ONE_BYTE_PROFILE = 0xBEDE
 #: The 90 kHz media clock of video (RFC 3551).
 VIDEO_CLOCK_HZ = 90_000
+#: Opus (RFC 7587): the RTP clock is 48 kHz whatever the coded bandwidth.
+AUDIO_CLOCK_HZ = 48_000
 
 _HEADER = struct.Struct("!BBHII")
 

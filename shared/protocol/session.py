@@ -21,15 +21,31 @@ import random
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Self
 
 from shared.protocol import fec as fec_code
 from shared.protocol import rtcp
 from shared.protocol.errors import MalformedPacket
 from shared.protocol.jitter import Frame, JitterBuffer
 from shared.protocol.nack import NackScheduler
-from shared.protocol.payload import fragment_au, packetize_h264, parse_fragment, split_annexb
-from shared.protocol.rtp import VIDEO_CLOCK_HZ, RtpPacket, parse_rtp, peek_header, seq_delta
+from shared.protocol.payload import (
+    MAX_OPUS_PACKET,
+    fragment_au,
+    opus_fragment,
+    opus_timestamp,
+    opus_timestamp_base,
+    packetize_h264,
+    parse_fragment,
+    split_annexb,
+)
+from shared.protocol.rtp import (
+    AUDIO_CLOCK_HZ,
+    VIDEO_CLOCK_HZ,
+    RtpPacket,
+    parse_rtp,
+    peek_header,
+    seq_delta,
+)
 from shared.protocol.rtx import SendHistory, unwrap_rtx, wrap_rtx
 from shared.protocol.srtp import (
     KEY_ID_EXTENSION,
@@ -70,8 +86,12 @@ class SessionConfig:
     profile : str
         SRTP profile.
     payload_format : str
-        ``"au"`` (our access-unit format, :mod:`~shared.protocol.payload`) or ``"h264"``
-        (RFC 6184, for standard receivers; the sender side only: access units are Annex B).
+        ``"au"`` (our access-unit format, :mod:`~shared.protocol.payload`), ``"h264"``
+        (RFC 6184, for standard receivers; the sender side only: access units are Annex B)
+        or ``"opus"`` (RFC 7587: one Opus packet per RTP packet, the frame number from the
+        timestamp; both ends).
+    frame_samples : int
+        Opus only: media clock ticks per frame (960: 20 ms at 48 kHz).
     """
 
     payload_type: int = 96
@@ -82,6 +102,12 @@ class SessionConfig:
     srtp: bool = True
     profile: str = "aes-128-gcm"
     payload_format: str = "au"
+    frame_samples: int = 960
+
+    @classmethod
+    def audio(cls, **changes: Any) -> Self:
+        """The configuration of an audio session: Opus (RFC 7587), payload type 111, 48 kHz."""
+        return cls(payload_type=111, clock_hz=AUDIO_CLOCK_HZ, payload_format="opus", **changes)
 
     @property
     def max_payload(self) -> int:
@@ -188,6 +214,7 @@ class SenderSession:
         self._fec_seq = int.from_bytes(os.urandom(2), "big")
         self._ts0 = int.from_bytes(os.urandom(4), "big")
         self._t0 = now
+        self._anchored = False
         self._frame = 0
         self.history = SendHistory(config.history)
         self.loss_estimate = config.min_loss
@@ -278,6 +305,8 @@ class SenderSession:
         ts = self.timestamp(now if capture_time is None else capture_time)
         if frame is not None:
             self._frame = frame
+        if self.config.payload_format == "opus":
+            return self._send_opus(au, now, capture_time)
         if self.config.payload_format == "h264":
             payloads = packetize_h264(split_annexb(au), self.config.max_payload)
         else:
@@ -301,6 +330,41 @@ class SenderSession:
             self.history.add(packet, now)
         self.counts["octets_sent"] += len(au)
         out.extend(self._fec(packets))
+        self.counts["frames_sent"] += 1
+        return out
+
+    @property
+    def anchored(self) -> bool:
+        """Whether the media clock is set: always, but for an Opus session before its
+        first frame (:meth:`anchor`)."""
+        return self.config.payload_format != "opus" or self._anchored
+
+    def anchor(self, frame: int, capture_time: float) -> int:
+        """Opus: tie the media clock to frame ``frame`` captured at ``capture_time`` (Unix
+        seconds), so that sender reports map the sample-counting timestamps to capture
+        times; returns the frame's RTP timestamp. Done by every Opus frame; a shell calls
+        it before the first one to send a valid SR ahead of it."""
+        ts = opus_timestamp(opus_timestamp_base(self.ssrcs.media), frame,
+                            self.config.frame_samples)  # fmt: skip
+        self._ts0, self._t0, self._anchored = ts, capture_time, True
+        return ts
+
+    def _send_opus(self, packet_data: bytes, now: float, capture_time: float | None) -> list[bytes]:
+        """One Opus packet (RFC 7587): the payload as it is, the timestamp counting samples
+        from the session's base; the media clock re-anchors on it, so the sender reports
+        map these timestamps to the capture clock (lip sync through RTCP)."""
+        if not packet_data or len(packet_data) > min(MAX_OPUS_PACKET, self.config.max_payload):
+            raise ValueError(f"an Opus packet of {len(packet_data)} bytes does not fit")
+        ts = self.anchor(self._frame, now if capture_time is None else capture_time)
+        first = self.counts["frames_sent"] == 0
+        self._frame += 1
+        packet = RtpPacket(self.config.payload_type, self._seq, ts, self.ssrcs.media,
+                           packet_data, marker=first)  # fmt: skip
+        self._seq = (self._seq + 1) & 0xFFFF
+        out = [self._wire(packet)]
+        self.history.add(packet, now)
+        self.counts["octets_sent"] += len(packet_data)
+        out.extend(self._fec([packet]))
         self.counts["frames_sent"] += 1
         return out
 
@@ -382,7 +446,14 @@ class SenderSession:
         return out
 
     def report(self, now: float) -> bytes:
-        """SR + SDES CNAME compound (for the RTCP socket)."""
+        """SR + SDES CNAME compound (for the RTCP socket).
+
+        An Opus session that has sent no frame yet sends an empty RR instead (RFC 3550
+        6.4: SRs are for active senders): its timestamps count samples from its first
+        frame, so an SR before that would map them to a wrong capture time."""
+        sdes = rtcp.SourceDescription({self.ssrcs.media: self.config.cname})
+        if not self.anchored:
+            return self._rtcp([rtcp.ReceiverReport(self.ssrcs.media), sdes])
         sr = rtcp.SenderReport(
             self.ssrcs.media,
             ntp_from_unix(now),
@@ -390,7 +461,6 @@ class SenderSession:
             self.counts["packets_sent"],
             self.counts["octets_sent"],
         )
-        sdes = rtcp.SourceDescription({self.ssrcs.media: self.config.cname})
         return self._rtcp([sr, sdes])
 
     def bye(self) -> bytes:
@@ -560,9 +630,9 @@ class ReceiverSession:
         first_index: int = 0,
         on_frame: FrameCallback | None = None,
     ) -> None:
-        if config.payload_format != "au":
+        if config.payload_format not in ("au", "opus"):
             raise ValueError(
-                "the receiver reads the access-unit format only (H.264 is for players)"
+                "the receiver reads the access-unit and Opus formats (H.264 is for players)"
             )
         if salt is not None and len(salt) != 8:
             raise ValueError(f"a session salt is 8 bytes, this one {len(salt)}")
@@ -695,7 +765,12 @@ class ReceiverSession:
             else:
                 self.counts["duplicates"] += 1
             return
-        fragment = parse_fragment(packet.payload)
+        if self.config.payload_format == "opus":
+            fragment = opus_fragment(packet.payload, packet.timestamp,
+                                     opus_timestamp_base(st.ssrcs.media),
+                                     self.config.frame_samples)  # fmt: skip
+        else:
+            fragment = parse_fragment(packet.payload)
         st.seen.add(ext)
         st.unique += 1
         if how != "original":
@@ -839,6 +914,8 @@ class ReceiverSession:
                 st.reception.last_sr_arrival = now
                 st.clock.update(p.ntp, p.rtp_timestamp)
                 self.peer_rtcp = addr
+            elif isinstance(p, rtcp.ReceiverReport) and p.ssrc == st.ssrcs.media:
+                self.peer_rtcp = addr  # an Opus sender before its first frame
             elif isinstance(p, rtcp.Bye) and st.ssrcs.media in p.ssrcs:
                 self.bye = True
 

@@ -10,6 +10,7 @@ import json
 import os
 import statistics
 import time
+from datetime import datetime
 from pathlib import Path
 
 import numpy as np
@@ -53,9 +54,21 @@ def test_booked_visit_end_to_end(tmp_path: Path, db_url: str) -> None:
         visit = result["visit"]
         server, robot = h.manifests(visit)
         fs, fr = frames(server), frames(robot)
-        assert sorted(fr) == ["camera-1", "camera-2", "camera-3", "camera-4"]
+        assert sorted(fr) == ["audio", "camera-1", "camera-2", "camera-3", "camera-4"]
         assert fs == fr  # every unit once, byte for byte (SHA-256 over the encoder's unit)
-        assert all(len(v) >= 60 for v in fr.values())  # 5 s at 15 fps
+        assert all(len(fr[f"camera-{i}"]) >= 60 for i in range(1, 5))  # 5 s at 15 fps
+        # the synthetic voice: one Opus packet per 20 ms, numbered from 0 without a gap,
+        # its capture times on the cameras' clock (steps of 20 ms but where the refreshed
+        # clock-offset estimate moved, by a few ms on loopback)
+        audio = next(s for s in server["streams"] if s["stream"] == "audio")["frames"]
+        assert [f["index"] for f in audio] == list(range(len(audio))) and len(audio) >= 240
+        times = [datetime.fromisoformat(f["captured_at"]).timestamp() for f in audio]
+        steps = np.diff(times)
+        assert np.all(np.abs(steps - 0.02) < 0.01), (steps.min(), steps.max())
+        assert np.median(steps) == pytest.approx(0.02, abs=1e-4)
+        cam = next(s for s in server["streams"] if s["stream"] == "camera-1")["frames"]
+        first_video = datetime.fromisoformat(cam[0]["captured_at"]).timestamp()
+        assert abs(times[0] - first_video) < 0.3  # both start with the capture
         env = _physician(h, tmp_path)
         shown = json.loads(h.cli("physician", "show", visit, env=env).stdout)
         distances = [d["distance_mm"] for d in shown["distance"]]
