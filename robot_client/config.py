@@ -28,6 +28,21 @@ class RobotSettings(ServiceSettings):
         ``sim`` (the synthetic voice), ``off`` (the seed's deselected audio) or a microphone
         ``FORMAT:DEVICE`` (FFmpeg's ``alsa:hw:1``, ``pulse:default``); unset: ``sim`` with
         simulated cameras, ``off`` with files and devices.
+    sensors : str
+        The patient's network: ``sim`` (simulated sensors), ``off``, or ``bleak:ADDR,...``
+        (Bluetooth LE devices through the optional `bleak`).
+    target_distance_mm, distance_tolerance_mm : float
+        The prescribed laser-to-skin distance the robot positions itself at, and the band
+        around it its tolerance interval must lie in, mm.
+    max_interval_mm : float
+        A tolerance interval wider than this is not trusted: the base does not move on it.
+    working_range_mm : (float, float)
+        Distances the rig measures; no target inside: the laser interlock turns it off.
+    positioning_steps : int
+        Measurements the positioning before capture may take.
+    sim_arrival_mm : float or None
+        The simulator: where the robot stops at the bedside before positioning (laser to
+        skin, mm); unset: the simulated patient's own distance.
     """
 
     model_config = SettingsConfigDict(
@@ -42,3 +57,10 @@ class RobotSettings(ServiceSettings):
     upload_batch_bytes: int = Field(default=4 << 20, ge=1 << 16)
     audio: str | None = Field(default=None, pattern=r"^(sim|off|[a-z0-9_]+:.+)$")
     agenda_wait_s: float = Field(default=60.0, ge=0, description="--once: wait for a booking")
+    sensors: str = Field(default="sim", pattern=r"^(sim|off|bleak:.+)$")
+    target_distance_mm: float = Field(default=600.0, gt=0, le=5000)
+    distance_tolerance_mm: float = Field(default=10.0, gt=0, le=500)
+    max_interval_mm: float = Field(default=60.0, gt=0, le=5000)
+    working_range_mm: tuple[float, float] = (300.0, 1500.0)
+    positioning_steps: int = Field(default=40, ge=1, le=10_000)
+    sim_arrival_mm: float | None = Field(default=None, gt=50, le=5000)

@@ -43,6 +43,8 @@ from robot_client.pipeline import (
     measure_distance,
     roi_from_polygon,
 )
+from robot_client.positioning import PositioningReport, positioner_for, settings_config
+from robot_client.sensors import SensorSet, open_sensors, sensor_body
 from robot_client.sources import FrameSource, Picture
 from robot_client.spool import Spool
 from shared.net.control import ControlClient, ControlRefused
@@ -125,6 +127,11 @@ class VisitRun:
             base_url=self.server_url, verify=creds.ssl_context(), timeout=httpx.Timeout(60.0)
         )
         self._records_in_flight: set[int] = set()
+        self.sensors: SensorSet = open_sensors(settings.sensors)
+        self.positioner = positioner_for(source, settings_config(settings), self._distance)
+        self.positioning: PositioningReport | None = None
+        self.state = "idle"
+        self._background: set[asyncio.Task[None]] = set()
 
     # --- the whole visit -----------------------------------------------------------------
 
@@ -135,6 +142,7 @@ class VisitRun:
         link = asyncio.create_task(self._maintain_link(), name="link")
         uploader = asyncio.create_task(self._upload_loop(), name="uploader")
         try:
+            await self._position()
             await self._capture()
             self.capture_done = True
             await self._end_streams()
@@ -273,7 +281,8 @@ class VisitRun:
             )
         except Exception as exc:  # a measurement failing must not stop the visit
             log.warning("distance measurement failed: %s", type(exc).__name__)
-            return
+            result = None
+        await self.positioner.observe(result)  # hold the distance; the laser interlock
         if result is None:
             return
         body = {k: result.get(k) for k in ("distance_mm", "interval_mm", "confidence", "method")}
@@ -305,6 +314,42 @@ class VisitRun:
             pass
         finally:
             self._records_in_flight.discard(record)
+
+    def _distance(self, pictures: list[Picture]) -> dict[str, Any] | None:
+        return measure_distance(pictures, self.source.rig)
+
+    async def _position(self) -> None:
+        """The positioning phase before capture (state ``positioning``): the simulated rig
+        moves to the prescribed distance (:mod:`robot_client.positioning`); file and device
+        sources skip it and log the base's commands during the visit."""
+        src: Any = self.source
+        arrival = self.settings.sim_arrival_mm
+        if arrival is not None and callable(getattr(src, "move_rig", None)):
+            src.move_rig(arrival - src.truth_distance())  # where the simulated robot stopped
+        self.state = "positioning"
+        log.info("state: positioning")
+        try:
+            self.positioning = await self.positioner.run_phase(self.pool)
+        except Exception as exc:  # positioning failing must not stop the visit
+            log.error("positioning failed: %s", type(exc).__name__)
+        self.state = "in-visit"
+        log.info("state: in visit")
+
+    async def _upload_sensors(self) -> None:
+        """The physician asked for the patient's vitals: read the sensors, spool the readings
+        as one ``sensors`` record and send it (again on a reconnect if need be)."""
+        try:
+            readings = await self.sensors.read_all()
+        except Exception as exc:  # a sensor failing must not stop the visit
+            log.warning("sensors not read: %s", type(exc).__name__)
+            return
+        if not readings:
+            log.info("sensor request: no sensor answered")
+            return
+        body = sensor_body(readings)
+        record = self.spool.put_record(self.capture_id, "sensors", body)
+        log.info("sensor request: %d readings", len(readings))  # counts only: vitals are PHI
+        await self._send_record(record, "sensors", body)
 
     # --- the control channel -------------------------------------------------------------
 
@@ -410,6 +455,10 @@ class VisitRun:
                     if m.stream in (None, stream):
                         self.rois[stream] = mask
                         self.encoders[stream].request_key()
+            elif m.what == "sensors":  # off the reader: the reply must get through
+                task = asyncio.create_task(self._upload_sensors())
+                self._background.add(task)
+                task.add_done_callback(self._background.discard)
             elif m.what == "end_visit":
                 self.source_stop()
         elif isinstance(m, msg.Error):

@@ -44,7 +44,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from concurrent.futures import Executor
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Protocol
@@ -388,7 +388,8 @@ class PositioningReport:
         }  # fmt: skip
 
 
-Measure = Callable[[Sequence[Any]], dict[str, Any] | None]
+#: Pictures of one set -> :func:`robot_client.pipeline.measure_distance`'s dict or None.
+Measure = Callable[[Any], dict[str, Any] | None]
 
 
 class Positioner:
@@ -497,8 +498,23 @@ class Positioner:
         if d.status != "wait":
             self._note(d, "hold")
         if d.status == "move":
-            await self.motion.move(d.move_mm)
+            try:
+                await self.motion.move(d.move_mm)
+            except Exception as exc:  # a base that refuses must not stop the visit
+                log.error("positioning: the base refused a move: %s", type(exc).__name__)
         return d
+
+
+def settings_config(settings: Any) -> PositioningConfig:
+    """The :class:`PositioningConfig` of :class:`robot_client.config.RobotSettings`."""
+    lo, hi = settings.working_range_mm
+    return PositioningConfig(
+        target_mm=settings.target_distance_mm,
+        tolerance_mm=settings.distance_tolerance_mm,
+        max_interval_mm=settings.max_interval_mm,
+        working_range_mm=(float(lo), float(hi)),
+        max_steps=settings.positioning_steps,
+    )
 
 
 def positioner_for(source: Any, config: PositioningConfig, measure: Measure) -> Positioner:
