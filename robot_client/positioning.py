@@ -423,8 +423,9 @@ class Positioner:
         self._reported: Status | None = None
 
     def _note(self, d: Decision, phase: str) -> None:
-        """Log the first of each run of a status (distances are not PHI; no per-frame spam)."""
-        if d.status == self._reported and d.status != "move":
+        """Log the first of each run of a status (distances are not PHI; no per-frame spam:
+        a file source is measured on every frame); every move of the phase."""
+        if d.status == self._reported and (d.status != "move" or phase == "hold"):
             return
         self._reported = d.status
         width = f"{d.width_mm:.1f}" if d.width_mm is not None else "-"

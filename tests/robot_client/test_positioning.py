@@ -193,6 +193,19 @@ def test_logging_motion_logs_sparingly(caplog: pytest.LogCaptureFixture) -> None
     assert len(lines) == 2 and "+4 more" in lines[1]
 
 
+def test_a_file_source_measured_every_frame_logs_little(caplog: pytest.LogCaptureFixture) -> None:
+    class Files:  # a recording at 700 mm: no preview, no laser to switch, no base to move
+        rig: dict[str, Any] = {}
+
+    p = positioner_for(Files(), CFG, lambda pictures: None)
+    result = {"distance_mm": 700.0, "interval_mm": [696.0, 704.0]}
+    with caplog.at_level(logging.INFO, logger="robot_client.positioning"):
+        decisions = [asyncio.run(p.observe(result)).status for _ in range(90)]
+    assert decisions.count("move") == 30
+    assert isinstance(p.motion, LoggingMotion) and len(p.motion.commands) == 30
+    assert len(caplog.records) <= 4  # armed once, the hold's move once, the commands rarely
+
+
 def test_rig_refuses_to_run_into_the_patient(sim: SimSource) -> None:
     with pytest.raises(InputError):
         sim.move_rig(-700.0)
