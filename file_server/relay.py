@@ -6,7 +6,8 @@ which packs the relay header once (:mod:`shared.protocol.live`) and appends the 
 every :class:`Subscription` of that (visit, stream). Offering never blocks and never waits
 on a viewer: each subscription's queue is bounded (units and bytes); a viewer whose queue is
 full is *skipped*: what waits is dropped, it gets nothing more until the next key unit
-(told with a ``skipped`` message), and the robot is asked for one. A joining viewer also
+(told with a ``skipped`` message), and the robot is asked for one (not again for a viewer
+that keeps falling behind: it waits for the regular key units). A joining viewer also
 starts at a key unit, and the robot is asked for one then too. Key-unit requests go out
 through :meth:`Ingest.push <file_server.ingest.Ingest.push>` (an RTCP PLI on the stream's
 session and a ``request`` on the control channel), at most one per stream every
@@ -39,6 +40,10 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+#: A viewer that falls behind again within this many seconds waits for the robot's regular
+#: key units instead of asking for one (a viewer on a link too slow for the stream must not
+#: make the robot send key units all the time).
+SKIP_KEY_BACKOFF_S = 5.0
 #: Sends a request to a visit's robot (``Ingest.push``); whether it was delivered.
 Push = Callable[[uuid.UUID, msg.Request], Awaitable[bool]]
 StreamKey = tuple[uuid.UUID, str]
@@ -88,6 +93,7 @@ class Subscription:
         self._started = False
         self._waiting_key = True
         self._untold = 0  # units dropped since the viewer was last told
+        self._asked_at = -SKIP_KEY_BACKOFF_S  # when its last skip asked for a key unit
         self._wake = asyncio.Event()
 
     @property
@@ -108,7 +114,8 @@ class Subscription:
         -------
         bool
             Whether this viewer now waits for a key unit the robot should be asked for
-            (it just fell behind on a unit that is not one).
+            (it just fell behind on a unit that is not one, and it did not fall behind
+            within :data:`SKIP_KEY_BACKOFF_S` before).
         """
         if self.ended is not None:
             return False
@@ -132,6 +139,10 @@ class Subscription:
                 self._untold += 1
                 self._waiting_key = True
                 self._wake.set()
+                now = time.monotonic()
+                if now - self._asked_at < SKIP_KEY_BACKOFF_S:
+                    return False
+                self._asked_at = now
                 return True
         if self._untold:
             self.relay.counts["live_units_dropped"] += self._untold

@@ -139,6 +139,7 @@ class VisitRun:
         """Capture, stream, upload; returns ``{"visit", "frames_captured",
         "frames_acknowledged"}`` once the server holds everything (or the retry time ran
         out: then ``complete`` is false)."""
+        self._make_encoders()  # before the link: it opens the streams while the rig positions
         link = asyncio.create_task(self._maintain_link(), name="link")
         uploader = asyncio.create_task(self._upload_loop(), name="uploader")
         try:
@@ -183,8 +184,10 @@ class VisitRun:
 
     # --- capture -------------------------------------------------------------------------
 
-    async def _capture(self) -> None:
-        loop = asyncio.get_running_loop()
+    def _make_encoders(self) -> None:
+        """The cameras' and the audio's encoders. Made before the control link starts: it
+        may open the visit (and with it the live streams, one per encoder) while the rig is
+        still positioning, and a stream not opened then would never go out live."""
         src = self.source
         # a source may bring its own encoders (the synthetic load source does)
         make_encoder = getattr(src, "make_encoder", None)
@@ -193,11 +196,15 @@ class VisitRun:
                 self.encoders[stream] = make_encoder(i + 1)
             else:
                 self.encoders[stream] = CameraEncoder(i + 1, src.width, src.height, src.fps)
-        audio: asyncio.Task[None] | None = None
         if self.audio is not None:
             first = self.spool.next_index(self.capture_id, AUDIO)
             self.audio_encoder = OpusEncoder(first_index=first)
             self.next_index[AUDIO] = first
+
+    async def _capture(self) -> None:
+        loop = asyncio.get_running_loop()
+        audio: asyncio.Task[None] | None = None
+        if self.audio is not None and self.audio_encoder is not None:
             audio = asyncio.create_task(self._capture_audio(self.audio, self.audio_encoder))
         try:
             await self._capture_video(loop)

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import socket
 import time
 import uuid
 from datetime import UTC, datetime
 from typing import Any
 
+import numpy as np
 import pytest
 from sqlalchemy import select
 from websockets.asyncio.client import ClientConnection, connect
@@ -17,7 +19,8 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from file_server.recorder import Unit
 from file_server.relay import Relay
-from shared.db import AuditEvent
+from shared.db import AuditEvent, Encounter, MediaFrame, MediaKind
+from shared.net.media import ReceivedFrame
 from shared.protocol import control as msg
 from shared.protocol import live
 from tests.file_server.live_server import LiveServer, code_pictures, live_server
@@ -103,6 +106,11 @@ async def test_slow_viewer_skips_to_the_next_key_unit_alone() -> None:
     assert live.parse_unit(items[1]).index == 12  # type: ignore[arg-type]
     assert relay.stats()["live_units_dropped"] == slow.dropped
     assert relay.stats()["live_viewers"] == 2
+    for i in range(13, 20):  # behind again at once: it waits for a regular key unit
+        relay.offer(VISIT, "camera-1", _unit(i, key=False))
+        await _drain(fast)
+    await asyncio.sleep(0)
+    assert slow.skips == 2 and len(pushes.requests) == 3
 
 
 async def test_late_units_are_not_relayed_and_the_end_reaches_viewers() -> None:
@@ -269,3 +277,76 @@ async def test_a_viewer_that_lost_sync_gets_a_key_unit_asked_for(live_server: Li
         await asyncio.sleep(0.02)
     assert [(r.what, r.stream) for r in asked] == [("key_frame", "camera-3")] * 2
     await ws.close()
+
+
+async def _stalled(s: LiveServer, who: str, stream: str = "camera-1") -> ClientConnection:
+    """A viewer that reads its ``hello`` and then nothing: a tiny receive buffer, one
+    message queued at most (the client library stops reading the socket)."""
+    sock = socket.socket()
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    sock.connect(("127.0.0.1", s.port))
+    sock.setblocking(False)
+    ws = await connect(s.ws_url(stream), sock=sock, max_queue=1,
+                       additional_headers={"Authorization": f"Bearer {s.token(who)}"})  # fmt: skip
+    assert live.parse_text(str(await asyncio.wait_for(ws.recv(), 10)))["type"] == "hello"
+    return ws
+
+
+async def test_a_stalled_viewer_never_holds_back_the_recording(live_server: LiveServer) -> None:
+    """Units through the ingest's own path (recorder, then relay) at 60/s, 150 kB each,
+    with one viewer that stopped reading and one that reads: every unit is stored, the
+    reading viewer gets every unit, the stalled one is skipped (bounded, counted)."""
+    s = live_server
+    ingest = s.ctx.ingest
+    async with s.ctx.sessions() as db:
+        visit = await db.get(Encounter, s.visit_id)
+        assert visit is not None
+        robot_id, patient_id = visit.robot_id, visit.patient_id
+    state = ingest.attach(s.visit_id, robot_id, patient_id, bytes(32), None)
+    buf = await ingest.recorder.stream(s.visit_id, "camera-1", MediaKind.video, "composite")
+    stalled = await _stalled(s, "doc1")
+    reader = await _open(s, "doc1")
+    assert live.parse_text(str(await asyncio.wait_for(reader.recv(), 10)))["type"] == "hello"
+    rng = np.random.default_rng(5)
+    units = [rng.bytes(150_000) for _ in range(120)]
+    got: list[live.LiveUnit] = []
+    told: list[str] = []
+
+    async def read() -> None:
+        while len(got) < len(units):
+            message = await reader.recv()
+            if isinstance(message, bytes):
+                got.append(live.parse_unit(message))
+            else:
+                told.append(message)
+
+    reading = asyncio.create_task(read())
+    for i, data in enumerate(units):
+        now = time.time()
+        frame = ReceivedFrame(data, i, i % 10 == 0, i * 1500, now, now, True)
+        ingest._live(state, buf, frame)
+        await asyncio.sleep(1 / 60)
+    await asyncio.wait_for(reading, 30)
+    await ingest.recorder.flush(buf)
+    async with s.ctx.sessions() as db:
+        rows = (
+            await db.execute(
+                select(MediaFrame.frame_index, MediaFrame.sha256).where(
+                    MediaFrame.encounter_id == s.visit_id, MediaFrame.stream == "camera-1"
+                )
+            )
+        ).all()
+    want = {i: hashlib.sha256(u).hexdigest() for i, u in enumerate(units)}
+    assert {int(i): str(h) for i, h in rows} == want  # all stored, byte for byte
+    assert [u.index for u in got] == list(range(len(units))) and not told
+    assert all(hashlib.sha256(u.data).hexdigest() == want[u.index] for u in got)
+    stats = s.relay.stats()
+    assert stats["live_skips"] >= 1 and stats["live_units_dropped"] > 0
+    assert stats["live_viewers"] == 2
+    (slow,) = [
+        sub for sub in s.relay._subs[(s.visit_id, "camera-1")] if sub.dropped
+    ]  # the stalled one, holding at most its bounded queue
+    assert slow.queued <= s.ctx.settings.live_queue_units
+    stalled.transport.abort()
+    await asyncio.wait_for(stalled.wait_closed(), 10)
+    await reader.close()

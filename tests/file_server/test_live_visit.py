@@ -1,0 +1,208 @@
+"""The live relay during a real visit: admin service, file server and a simulated robot as
+processes (``tests/e2e/hospital.py``), TLS on loopback. A physician of the care team watches
+camera-1 as it is captured (the units byte for byte what the manifest lists afterwards) and
+through the physician client's WebRTC bridge (decoded pictures); a second viewer stops
+reading; a physician outside the care team is refused and audited; the recording is whole.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import re
+import socket
+import ssl
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from aiortc import RTCPeerConnection, RTCSessionDescription
+from aiortc.mediastreams import MediaStreamTrack
+from sqlalchemy import select
+from websockets.asyncio.client import ClientConnection, connect
+from websockets.exceptions import ConnectionClosed
+
+from physician_client.client import PhysicianClient, sign_in
+from physician_client.live import LiveBridge
+from shared.db import AuditEvent
+from shared.db.engine import make_engine, make_sessionmaker
+from shared.protocol import live
+from tests.e2e.hospital import DOCTOR_PW, Hospital, frames
+
+pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"])]
+
+OTHER_PW = "e2e-other-physician-passphrase-1"
+VISIT_RE = re.compile(r"visit opened ([0-9a-f-]{36})")
+
+
+async def _visit_id(h: Hospital, limit: float = 120) -> str:
+    end = time.monotonic() + limit
+    while time.monotonic() < end:
+        found = VISIT_RE.search(h.log("robot-0"))
+        if found:
+            return found.group(1)
+        if h.procs["robot-0"].poll() is not None:
+            raise AssertionError(f"robot exited: {h.log('robot-0')[-1500:]}")
+        await asyncio.sleep(0.1)
+    raise AssertionError("the robot never opened its visit")
+
+
+def _y4m_luma(data: bytes) -> np.ndarray:
+    head, _, rest = data.partition(b"\n")
+    fields = {t[:1]: t[1:] for t in head.split()[1:]}
+    w, h = int(fields[b"W"]), int(fields[b"H"])
+    body = rest.partition(b"\n")[2]
+    return np.frombuffer(body, np.uint8, w * h).reshape(h, w)
+
+
+def _url(h: Hospital, visit: str, stream: str = "camera-1") -> str:
+    return h.server_url.replace("https://", "wss://") + f"/visits/{visit}/live/{stream}"
+
+
+async def _subscribe(
+    h: Hospital, token: str, visit: str, tls: ssl.SSLContext, **kw: Any
+) -> ClientConnection:
+    ws = await connect(_url(h, visit), ssl=tls, additional_headers={
+        "Authorization": f"Bearer {token}"}, open_timeout=20, **kw)  # fmt: skip
+    hello = live.parse_text(str(await asyncio.wait_for(ws.recv(), 20)))
+    assert hello["type"] == "hello", hello
+    return ws
+
+
+async def _watch(ws: ClientConnection) -> tuple[list[live.LiveUnit], list[dict[str, Any]], int]:
+    """Every unit and text message until the server closes; the close code."""
+    units, texts = [], []
+    try:
+        async for message in ws:
+            if isinstance(message, bytes):
+                units.append(live.parse_unit(message))
+            else:
+                texts.append(live.parse_text(message))
+    except ConnectionClosed:
+        pass
+    assert ws.close_code is not None
+    return units, texts, ws.close_code
+
+
+async def _browser_frames(bridge: LiveBridge, visit: str, want: int) -> list[Any]:
+    browser = RTCPeerConnection()
+    tracks: asyncio.Queue[MediaStreamTrack] = asyncio.Queue()
+    browser.on("track", tracks.put_nowait)
+    try:
+        browser.addTransceiver("video", direction="recvonly")
+        await browser.setLocalDescription(await browser.createOffer())
+        sdp, kind = await bridge.answer(visit, 1, browser.localDescription.sdp, "offer")
+        await browser.setRemoteDescription(RTCSessionDescription(sdp, kind))
+        track = await asyncio.wait_for(tracks.get(), 20)
+        got = []
+        while len(got) < want:
+            got.append(await asyncio.wait_for(track.recv(), 20))
+        return got
+    finally:
+        await browser.close()
+
+
+async def _scenario(h: Hospital) -> dict[str, Any]:
+    ca = h.ca.read_text()
+    tls = ssl.create_default_context(cadata=ca)
+    doctor = await sign_in(h.server_url, "dr.e2e", DOCTOR_PW, ca_pem=ca)
+    other = await sign_in(h.server_url, "dr.other", OTHER_PW, ca_pem=ca)
+    visit = await _visit_id(h)
+    fast = await _subscribe(h, doctor.access_token, visit, tls)
+    watching = asyncio.create_task(_watch(fast))
+    sock = socket.socket()  # a viewer that stops reading: tiny receive buffer
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    sock.connect(("127.0.0.1", h.server_port))
+    sock.setblocking(False)
+    stalled = await _subscribe(h, doctor.access_token, visit, tls, sock=sock,
+                               server_hostname="127.0.0.1", max_queue=1)  # fmt: skip
+    refused = await connect(_url(h, visit), ssl=tls, additional_headers={
+        "Authorization": f"Bearer {other.access_token}"})  # fmt: skip
+    with pytest.raises(ConnectionClosed) as info:
+        await asyncio.wait_for(refused.recv(), 20)
+    assert info.value.rcvd is not None
+    refusal = (info.value.rcvd.code, info.value.rcvd.reason)
+    await refused.close()
+    client = PhysicianClient(doctor)
+    bridge = LiveBridge(client)
+    try:
+        try:
+            pictures = await _browser_frames(bridge, visit, want=10)
+            view = bridge.stats()[0]
+            shown = bridge.views[next(iter(bridge.views))][1].handed[-1][0]
+        finally:
+            await bridge.aclose()
+        result = await asyncio.to_thread(h.robot_result, 0)
+        units, texts, code = await asyncio.wait_for(watching, 60)
+        stalled.transport.abort()
+        await asyncio.wait_for(stalled.wait_closed(), 10)
+        stored = await client.frame(visit, "camera-1", shown, "y4m")  # the last one shown
+    finally:
+        await client.aclose()
+    return {"visit": visit, "result": result, "units": units, "texts": texts, "code": code,
+            "refusal": refusal, "pictures": pictures, "view": view,
+            "stored_y": _y4m_luma(stored.data)}  # fmt: skip
+
+
+def test_live_views_of_a_running_visit(tmp_path: Path, db_url: str) -> None:
+    h = Hospital(tmp_path, database_url=db_url)
+    try:
+        h.setup(robots=1)
+        other_id = h.js("admin", "user", "add", "dr.other", "--role", "physician", "--name",
+                        "Dr Other", "--workdir", str(h.workdir),
+                        env={"TELEMED_NEW_PASSWORD": OTHER_PW})["id"]  # fmt: skip
+        h.start_admin()
+        h.start_server()
+        h.book(0)
+        h.start_robot(0, seconds=10)
+        out = asyncio.run(_scenario(h))
+        result, visit = out["result"], out["visit"]
+        assert result["complete"] and result["visit"] == visit, result
+        server, robot = h.manifests(visit)
+        fs = frames(server)
+        assert fs == frames(robot)  # every unit stored once, whatever the viewers did
+        stored = dict(fs["camera-1"])
+        units = out["units"]
+        assert units, out["texts"]
+        for u in units:  # what the viewer got is what the manifest lists, byte for byte
+            assert stored[u.index] == hashlib.sha256(u.data).hexdigest(), u.index
+        assert units[0].key
+        indices = [u.index for u in units]
+        assert indices == sorted(set(indices))
+        after_join = [i for i, _ in fs["camera-1"] if i >= indices[0]]
+        assert len(indices) >= 0.9 * len(after_join), (len(indices), len(after_join))
+        assert out["code"] == live.CLOSE_NORMAL and out["texts"][-1]["type"] == "end"
+        assert out["refusal"] == (live.CLOSE_POLICY, "no such visit among those you may see")
+        last = out["pictures"][-1]
+        y = last.to_ndarray(format="yuv420p")[: last.height].astype(np.float64)
+        want = out["stored_y"].astype(np.float64)
+        assert y.shape == want.shape == (480, 640)
+        assert float(want.std()) > 3 and float(want.max() - want.min()) > 60  # skin, a wound
+        psnr = 10 * np.log10(255**2 / max(float(np.mean((y - want) ** 2)), 1e-9))
+        assert psnr > 30, psnr  # the browser shows what the server stored (VP8 on top)
+        assert out["view"]["decoded"] >= 10 and out["view"]["errors"] == 0
+        entries = asyncio.run(_audit(db_url, visit))
+        live_reads = [(str(e.actor_id), e.outcome) for e in entries
+                      if (e.detail or {}).get("view") == "live"]  # fmt: skip
+        assert live_reads.count((h.ids["doctor"], "success")) == 3  # fast, stalled, bridge
+        assert live_reads.count((other_id, "denied")) == 1
+        assert all(str(e.patient_id) == h.ids["patient"] for e in entries)
+        assert "MRN-E2E-1" not in h.log("server") and "Doe" not in h.log("server")
+    finally:
+        h.stop()
+
+
+async def _audit(db_url: str, visit: str) -> list[AuditEvent]:
+    engine = make_engine(db_url)
+    try:
+        async with make_sessionmaker(engine)() as db:
+            rows = await db.scalars(
+                select(AuditEvent).where(
+                    AuditEvent.entity_type == "Media", AuditEvent.entity_id == visit
+                )
+            )
+            return list(rows.all())
+    finally:
+        await engine.dispose()
