@@ -42,11 +42,13 @@ from robot_client.pipeline import (
     default_roi,
     measure_distance,
     roi_from_polygon,
+    wound_report,
 )
 from robot_client.positioning import PositioningReport, positioner_for, settings_config
 from robot_client.sensors import SensorSet, open_sensors, sensor_body
 from robot_client.sources import FrameSource, Picture
 from robot_client.spool import Spool
+from shared.errors import InputError
 from shared.net.control import ControlClient, ControlRefused
 from shared.net.media import MediaSender
 from shared.protocol import control as msg
@@ -132,6 +134,12 @@ class VisitRun:
         self.positioning: PositioningReport | None = None
         self.state = "idle"
         self._background: set[asyncio.Task[None]] = set()
+        #: The wound report (shared.wound): due on camera N-1 after the default ROI and
+        #: after each redraw, computed on the next laser-off set in its own thread.
+        self.last_distance_mm: float | None = None
+        self._wound_due: int | None = None
+        self._wound_task: asyncio.Task[None] | None = None
+        self.analysis = ThreadPoolExecutor(max_workers=1, thread_name_prefix="wound")
 
     # --- the whole visit -----------------------------------------------------------------
 
@@ -164,6 +172,7 @@ class VisitRun:
                 await self.link.aclose()
             await self.http.aclose()
             self.pool.shutdown(wait=False, cancel_futures=True)
+            self.analysis.shutdown(wait=False, cancel_futures=True)
             self.spool_writer.shutdown(wait=True)
         pending = self._pending()
         frames_pending = sum(1 for stream, _ in pending[0] if stream != AUDIO)
@@ -213,6 +222,8 @@ class VisitRun:
             if audio is not None and self.audio is not None:
                 self.audio.stop()
                 await audio
+            if self._wound_task is not None:  # its record spooled before the visit ends
+                await self._wound_task
 
     async def _capture_video(self, loop: asyncio.AbstractEventLoop) -> None:
         src = self.source
@@ -225,6 +236,7 @@ class VisitRun:
                 await self._measure(pictures)
             if self.roi_method is None:  # the first set: frame 0 carries the exact ROI
                 await self._default_rois(pictures)
+            self._maybe_report_wound(pictures)
             jobs = [loop.run_in_executor(self.pool, self._encode, p) for p in pictures]
             await self._emit([u for units in await asyncio.gather(*jobs) for u in units])
         for stream, enc in self.encoders.items():
@@ -278,6 +290,7 @@ class VisitRun:
         for picture, (mask, _how) in zip(pictures, found, strict=True):
             self.rois[f"camera-{picture.camera}"] = mask
         self.roi_method = found[0][1]
+        self._wound_due = 0
         log.info("default ROI: %s", self.roi_method)
 
     async def _measure(self, pictures: list[Picture]) -> None:
@@ -292,6 +305,7 @@ class VisitRun:
         await self.positioner.observe(result)  # hold the distance; the laser interlock
         if result is None:
             return
+        self.last_distance_mm = float(result["distance_mm"])
         body = {k: result.get(k) for k in ("distance_mm", "interval_mm", "confidence", "method")}
         body["measured_at"] = _iso(float(result["measured_at"]))
         per_camera = result.get("per_camera_mm")
@@ -299,6 +313,37 @@ class VisitRun:
             body["per_camera_mm"] = per_camera
         record = self.spool.put_record(self.capture_id, "distance", body)
         await self._send_record(record, "distance", body)
+
+    def _maybe_report_wound(self, pictures: list[Picture]) -> None:
+        """Start the due wound report on this set if it is laser-off, a distance is known
+        and no report is running (the analysis takes about a second: off the capture)."""
+        ref = self._wound_due
+        if ref is None or pictures[0].laser_on or self.last_distance_mm is None:
+            return
+        if self._wound_task is not None and not self._wound_task.done():
+            return
+        roi = self.rois.get(f"camera-{ref + 1}")
+        if roi is None or ref >= len(pictures):
+            return
+        self._wound_due = None
+        self._wound_task = asyncio.create_task(
+            self._report_wound(pictures, roi, ref, self.last_distance_mm)
+        )
+
+    async def _report_wound(
+        self, pictures: list[Picture], roi: NDArray[np.bool_], ref: int, distance_mm: float
+    ) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            body = await loop.run_in_executor(
+                self.analysis, wound_report, pictures, self.source.rig, roi, distance_mm, ref
+            )
+        except Exception as exc:  # the analysis failing must not stop the visit
+            log.warning("wound report failed: %s", type(exc).__name__)
+            return
+        record = self.spool.put_record(self.capture_id, "wound", body)
+        log.info("wound report on camera-%d", ref + 1)
+        await self._send_record(record, "wound", body)
 
     async def _send_record(self, record: int, kind: str, body: dict[str, Any]) -> None:
         link = self.link
@@ -457,11 +502,16 @@ class VisitRun:
                         enc.request_key()
             elif m.what == "roi" and m.polygon:
                 src = self.source
-                mask = roi_from_polygon(m.polygon, src.width, src.height)
+                try:
+                    mask = roi_from_polygon(m.polygon, src.width, src.height)
+                except InputError as exc:
+                    log.warning("ROI redraw refused: %s", exc)
+                    return
                 for stream in self.encoders:
                     if m.stream in (None, stream):
                         self.rois[stream] = mask
                         self.encoders[stream].request_key()
+                self._wound_due = int(m.stream.split("-")[1]) - 1 if m.stream else 0
             elif m.what == "sensors":  # off the reader: the reply must get through
                 task = asyncio.create_task(self._upload_sensors())
                 self._background.add(task)

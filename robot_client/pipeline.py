@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -46,6 +46,7 @@ from robot_client.sources import Picture, planes_to_bgr
 from shared.codec.composite import Codec, CompositeEncoder, CompositeUnit
 from shared.codec.masks import polygon_mask
 from shared.errors import InputError
+from shared.vision.rig import Rig
 
 Mask = NDArray[np.bool_]
 
@@ -113,8 +114,9 @@ class CameraEncoder:
     gop : int, optional
         Pictures from one key picture to the next (default: one second's worth).
     exact_every : int, optional
-        Carry the exact ROI on every ``exact_every``-th picture (counting from 0; default:
-        ``gop``, so on the regular key pictures) and on forced key pictures.
+        Carry the exact ROI on every ``exact_every``-th picture (counting from 0 and again
+        from each forced key picture, where the lossy GOP restarts; default: ``gop``, so on
+        the regular key pictures) and on forced key pictures.
     qp : int
         Lossy QP (constant QP when ``bitrate`` is None).
     bitrate : float, optional
@@ -157,6 +159,7 @@ class CameraEncoder:
         self._waiting: dict[int, tuple[int, float]] = {}  # encoder frame -> (index, time)
         self._key_pending = False
         self._last_index: int | None = None
+        self._phase = 0
         self.stats = EncoderStats()
 
     def request_key(self) -> None:
@@ -182,7 +185,11 @@ class CameraEncoder:
             )
         self._last_index = picture.index
         n = self.stats.pictures
-        exact = roi_mask is not None and (n % self.exact_every == 0 or self._key_pending)
+        if self._key_pending:  # the encoder's GOP restarts here: the exact pictures with it
+            self._phase = n
+        exact = roi_mask is not None and (
+            (n - self._phase) % self.exact_every == 0 or self._key_pending
+        )
         self._key_pending = False
         self._waiting[n] = (picture.index, picture.captured_at)
         self.stats.pictures += 1
@@ -391,3 +398,55 @@ def roi_from_polygon(points: Sequence[Sequence[float]], width: int, height: int)
     if not mask.any():
         raise InputError("the ROI polygon covers no pixel of the picture")
     return mask
+
+
+def wound_report(
+    pictures: Sequence[Picture],
+    rig: dict[str, Any],
+    roi: Mask,
+    distance_mm: float,
+    reference: int = 0,
+    min_pixels: int = 50,
+) -> dict[str, Any]:
+    """The visit's wound measurement record (``WoundMeasurementCreate``'s body) from one
+    laser-off set of the four cameras.
+
+    The wound is the segmentation inside the ROI (the default ROI is the dilated
+    segmentation; a physician's redraw narrows or moves it); where the segmentation finds
+    fewer than ``min_pixels`` inside, the ROI itself is taken as the wound's outline (the
+    physician drew it). Area in 3-D from the four views (:func:`shared.wound.area.measure_wound`),
+    tissue, redness and infected regions (:func:`shared.wound.report.analyse`).
+
+    Parameters
+    ----------
+    pictures : sequence of Picture
+        One set, camera 1 first (laser off).
+    rig : dict
+        The calibrated rig (RIG.json's content).
+    roi : (h, w) bool array
+        The ROI of camera ``reference + 1``.
+    distance_mm : float
+        The laser distance of the set (or the last measured).
+    reference : int
+        The camera the ROI was drawn on (0-based): the measurement's reference view.
+
+    Returns
+    -------
+    dict
+        The record body (JSON-ready), ``measured_at`` the set's capture time (UTC ISO).
+    """
+    from datetime import UTC, datetime
+
+    from shared.wound.records import measurement
+    from shared.wound.report import analyse
+    from shared.wound.segment import segment
+
+    photos = [planes_to_bgr(p.planes) for p in pictures]
+    order = [reference, *(i for i in range(len(photos)) if i != reference)]
+    wound = np.asarray(segment(photos[reference]), bool) & roi
+    mask = wound if int(wound.sum()) >= min_pixels else roi
+    loaded = Rig.from_json(rig)
+    ordered = replace(loaded, cameras=tuple(loaded.cameras[i] for i in order))
+    report = analyse(ordered, [photos[i] for i in order], mask, distance_mm)
+    when = datetime.fromtimestamp(pictures[reference].captured_at, UTC)
+    return measurement(report, when)

@@ -214,6 +214,8 @@ class CompositeEncoder:
         mask_bytes = b""
         if mask is None:
             mask_frame = NO_MASK
+            if key:  # a decoder may start here: no later unit may lean on an earlier mask
+                self._sent = None
         else:
             if key or self._sent is None or not np.array_equal(mask, self._sent):
                 flags |= FLAG_MASK

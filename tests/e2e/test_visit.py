@@ -75,6 +75,8 @@ def test_booked_visit_end_to_end(tmp_path: Path, db_url: str) -> None:
         assert distances and abs(statistics.median(distances) - 600.0) < 5.0
         assert all(d["interval_mm"][0] <= d["distance_mm"] <= d["interval_mm"][1]
                    for d in shown["distance"])  # fmt: skip
+        # the visit's wound report: the analysis of the default ROI on a laser-off set
+        assert len(shown["wound"]) == 1 and 100 < shown["wound"][0]["area_mm2"] < 5000
         out, mask = tmp_path / "f.y4m", tmp_path / "m.png"
         h.cli("physician", "frame", visit, "--camera", "2", "--index", "0", str(out),
               "--mask-out", str(mask), env=env)  # fmt: skip

@@ -130,3 +130,26 @@ def test_lossy_images_keep_their_roi_exact(codec: str, colour: bool) -> None:
     assert none is None and psnr(plain, image) > 28
     with pytest.raises(CodecError, match="bad magic"):
         decode_image(b"XX" + data[2:])
+
+
+@pytest.mark.parametrize("codec", ["seed", "x264"])
+def test_every_unit_decodes_from_its_last_key_unit(codec: str) -> None:
+    """A key unit without the ROI (a forced key between exact pictures) is a decoder's
+    starting point: the next exact picture sends its mask again instead of pointing at one
+    sent before that key (the server decodes a frame from its last key unit)."""
+    frames = clip(6)
+    mask = ellipse(38, 50, 20, 25)
+    enc = CompositeEncoder(W, H, codec=codec, qp=30, gop=60)  # type: ignore[arg-type]
+    units = list(enc.encode(frames[0], mask)) + list(enc.encode(frames[1], None))
+    enc.request_key()
+    units += enc.encode(frames[2], None)  # a key unit without the ROI
+    for f in frames[3:]:
+        units += enc.encode(f, mask)  # the same mask as picture 0
+    units += enc.flush()
+    keys = [u.frame for u in units if u.key]
+    assert 2 in keys
+    dec = CompositeDecoder()
+    start = units.index(next(u for u in units if u.frame == 2))
+    out = sorted((dec.decode(u.data) for u in units[start:]), key=lambda o: o.frame)
+    assert [o.frame for o in out] == [2, 3, 4, 5]
+    assert all(np.array_equal(o.planes[0][mask], frames[o.frame][0][mask]) for o in out[1:])
