@@ -129,13 +129,15 @@ class Hospital:
         """A client context trusting the hospital's CA."""
         return ssl.create_default_context(cafile=str(self.ca))
 
-    def _spawn(self, name: str, args: list[str]) -> subprocess.Popen[bytes]:
+    def _spawn(
+        self, name: str, args: list[str], env: dict[str, str] | None = None
+    ) -> subprocess.Popen[bytes]:
         log = open(self.root / f"{name}.log", "ab")  # noqa: SIM115 (kept open for the child)
         proc = subprocess.Popen(  # noqa: S603
             [sys.executable, "-m", "shared.cli_entry", *args],
             stdout=log,
             stderr=subprocess.STDOUT,
-            env=self.env,
+            env={**self.env, **(env or {})},
             start_new_session=True,
         )
         self.procs[name] = proc
@@ -160,10 +162,18 @@ class Hospital:
                               "--port", str(self.admin_port)])  # fmt: skip
         self.wait_healthy(self.admin_url, "admin")
 
-    def start_server(self, *extra: str) -> None:
-        args = ["server", "serve", "--workdir", str(self.workdir), "--port", str(self.server_port)]
-        self._spawn("server", [*args, "--admin-url", self.admin_url, *extra])
-        self.wait_healthy(self.server_url, "server")
+    def start_server(
+        self, *extra: str, name: str = "server", port: int | None = None,
+        env: dict[str, str] | None = None,
+    ) -> str:  # fmt: skip
+        """Start a file server process (another than the first: its own ``name``, ``port``
+        and ``env``, e.g. its media port range); returns its URL."""
+        port = port or self.server_port
+        args = ["server", "serve", "--workdir", str(self.workdir), "--port", str(port)]
+        self._spawn(name, [*args, "--admin-url", self.admin_url, *extra], env)
+        url = f"https://127.0.0.1:{port}"
+        self.wait_healthy(url, name)
+        return url
 
     def kill(self, name: str) -> None:
         proc = self.procs.pop(name)
@@ -198,11 +208,13 @@ class Hospital:
                        "--workdir", str(self.workdir))  # fmt: skip
         return str(appt["id"])
 
-    def robot_args(self, robot: int, cameras: str = "sim", seconds: float = 6) -> list[str]:
+    def robot_args(self, robot: int, cameras: str = "sim", seconds: float = 6,
+                   server_url: str | None = None) -> list[str]:  # fmt: skip
         return ["robot", "run", "--workdir", str(self.root / f"robot-{robot}"),
                 "--credentials", str(self.ids["robots"][robot]["credentials"]),
                 "--cameras", cameras, "--once", "--visit-seconds", str(seconds),
-                "--admin-url", self.admin_url, "--server-url", self.server_url]  # fmt: skip
+                "--admin-url", self.admin_url,
+                "--server-url", server_url or self.server_url]  # fmt: skip
 
     def start_robot(self, robot: int = 0, **kw: Any) -> subprocess.Popen[bytes]:
         return self._spawn(f"robot-{robot}", self.robot_args(robot, **kw))
