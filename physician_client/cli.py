@@ -1,11 +1,18 @@
-"""``telemed physician``: sign in to a hospital, read a visit, export a decoded frame.
+"""``telemed physician``: sign in to hospitals, list patients and visits, read and compare
+visits, export a decoded frame, write comments, open the viewer.
 
 ::
 
     telemed physician login --url URL --user NAME [--ca-file PEM] [--hospital NAME]
+    telemed physician patients [--hospital NAME | --all]
+    telemed physician visits [PATIENT_ID] [--hospital NAME]
     telemed physician show VISIT_ID [--hospital NAME]
+    telemed physician compare VISIT_ID [PREVIOUS_ID] [--hospital NAME]
     telemed physician frame VISIT_ID --camera N --index K OUT [--mask-out MASK.png]
                             [--hospital NAME]
+    telemed physician comments VISIT_ID [--hospital NAME]
+    telemed physician comment VISIT_ID TEXT [--hospital NAME]      (TEXT "-": standard input)
+    telemed physician view [--hospital NAME] [--port P] [--no-browser]
     telemed physician logout [--hospital NAME]
 
 The password comes from ``TELEMED_PASSWORD`` or a prompt, never the command line. Later
@@ -15,6 +22,9 @@ sign-in to the same server, else replaces the one named ``default`` (so signing 
 moved or restarted server never leaves a stale sign-in first in line). Results are JSON on
 standard output; errors are one line on standard error with a non-zero exit status. Exported
 frames are plaintext files the physician asked for (the file server audits each export).
+``patients --all`` asks every hospital signed in to and lists a hospital that fails under
+``errors`` (exit 0 while one answered). ``view`` serves the local viewer
+(:mod:`physician_client.viewer`) on 127.0.0.1, prints ``viewer: URL`` and opens the browser.
 """
 
 from __future__ import annotations
@@ -32,7 +42,9 @@ from typing import Annotated, Any, TypeVar
 import typer
 
 from physician_client.client import PhysicianClient, Unreachable, check_url, sign_in
+from physician_client.comparison import compare as compare_visits
 from physician_client.config import PhysicianSettings
+from physician_client.hospitals import Hospitals, with_hospital
 from physician_client.session import DEFAULT_HOSPITAL, NotSignedIn, SessionStore
 from shared.errors import ConfigurationError, InputError, TelemedError
 
@@ -80,12 +92,16 @@ def _required(value: T | None, what: str) -> T:
     return value
 
 
-def _visit_id(value: str | None) -> str:
-    text = _required(value, "VISIT_ID")
+def _uuid(value: str | None, what: str, kind: str) -> str:
+    text = _required(value, what)
     try:
         return str(uuid.UUID(text))
     except ValueError as exc:
-        raise InputError(f"VISIT_ID must be a visit id (a UUID), not {text!r}") from exc
+        raise InputError(f"{what} must be a {kind} id (a UUID), not {text!r}") from exc
+
+
+def _visit_id(value: str | None, what: str = "VISIT_ID") -> str:
+    return _uuid(value, what, "visit")
 
 
 def _camera(value: str | None) -> str:
@@ -149,6 +165,22 @@ def _signed_in(hospital: str | None, action: Callable[[PhysicianClient], Awaitab
             return await action(client)
 
     return asyncio.run(go())
+
+
+#: The longest comment accepted (the admin service's limit is the same order).
+MAX_COMMENT_CHARS = 20_000
+
+
+def _comment_text(text: str | None) -> str:
+    body = _required(text, "TEXT (the comment; - reads standard input)")
+    if body == "-":
+        body = sys.stdin.read()
+    body = body.strip()
+    if not body:
+        raise InputError("the comment is empty")
+    if len(body) > MAX_COMMENT_CHARS:
+        raise InputError(f"the comment is longer than {MAX_COMMENT_CHARS} characters")
+    return body
 
 
 @app.command()
@@ -262,6 +294,125 @@ def frame(
             "mask_out": None if mask_out is None else str(mask_out),
         }
     )
+
+
+@app.command()
+def patients(
+    hospital: Hospital = None,
+    every: Annotated[
+        bool, typer.Option("--all", help="every hospital signed in to, each marked")
+    ] = False,
+) -> None:
+    """The patients you may see (your care team's), marked by hospital."""
+    if every and hospital is not None:
+        raise InputError("give --hospital NAME or --all, not both")
+    if not every:
+        name = _store().pick(hospital)
+        found = _signed_in(name, lambda c: c.patients())
+        _print({"patients": with_hospital(found, name), "errors": []})
+        return
+    settings = _settings()
+
+    async def go() -> dict[str, Any]:
+        async with Hospitals(_store(settings), timeout_s=settings.http_timeout_s) as hs:
+            if not hs.names():
+                hs.default()  # raises: not signed in
+            got = await hs.gather(lambda c: c.patients())
+        if not got.answers and got.failures:
+            first = got.failures[0]
+            raise Unreachable(f"no hospital answered: {first.hospital}: {first.error}")
+        return {
+            "patients": [p for n, ps in got.answers.items() for p in with_hospital(ps, n)],
+            "errors": [f.to_json() for f in got.failures],
+        }
+
+    _print(asyncio.run(go()))
+
+
+@app.command()
+def visits(
+    patient_id: Annotated[
+        str | None, typer.Argument(metavar="[PATIENT_ID]", help="one patient's (default: all)")
+    ] = None,
+    hospital: Hospital = None,
+) -> None:
+    """Visits you may see, newest first: one patient's, or all."""
+    pid = None if patient_id is None else _uuid(patient_id, "PATIENT_ID", "patient")
+    name = _store().pick(hospital)
+    found = _signed_in(name, lambda c: c.visits() if pid is None else c.patient_visits(pid))
+    _print({"hospital": name, "patient": pid, "visits": with_hospital(found, name)})
+
+
+@app.command()
+def compare(
+    visit_id: Annotated[str | None, typer.Argument(metavar="VISIT_ID")] = None,
+    previous_id: Annotated[
+        str | None,
+        typer.Argument(metavar="[PREVIOUS_ID]", help="default: the visit's previous one"),
+    ] = None,
+    hospital: Hospital = None,
+) -> None:
+    """Both visits' measurements (distance with its interval, wound) and the change."""
+    vid = _visit_id(visit_id)
+    prev = None if previous_id is None else _visit_id(previous_id, "PREVIOUS_ID")
+    if prev == vid:
+        raise InputError("PREVIOUS_ID is VISIT_ID itself")
+
+    async def go(c: PhysicianClient) -> dict[str, Any]:
+        current = await c.visit(vid)
+        before_id = prev or current.get("previous_visit")
+        before = await c.visit(str(before_id)) if before_id else None
+        return compare_visits(current, before)
+
+    _print(_signed_in(hospital, go))
+
+
+@app.command()
+def comments(
+    visit_id: Annotated[str | None, typer.Argument(metavar="VISIT_ID")] = None,
+    hospital: Hospital = None,
+) -> None:
+    """Every version of the visit's comments, oldest first (the last is the current)."""
+    vid = _visit_id(visit_id)
+    _print({"visit": vid, "comments": _signed_in(hospital, lambda c: c.comments(vid))})
+
+
+@app.command()
+def comment(
+    visit_id: Annotated[str | None, typer.Argument(metavar="VISIT_ID")] = None,
+    text: Annotated[
+        str | None, typer.Argument(metavar="TEXT", help="the comment; - reads standard input")
+    ] = None,
+    hospital: Hospital = None,
+) -> None:
+    """Write the visit's comments (a new version; the earlier ones stay in the history)."""
+    vid = _visit_id(visit_id)
+    body = _comment_text(text)
+    _print(_signed_in(hospital, lambda c: c.add_comment(vid, body)))
+
+
+@app.command()
+def view(
+    hospital: Hospital = None,
+    port: Annotated[
+        int | None,
+        typer.Option("--port", metavar="P", help="port on 127.0.0.1 (default: a free one)"),
+    ] = None,
+    no_browser: Annotated[
+        bool, typer.Option("--no-browser", help="print the URL only, open no browser")
+    ] = False,
+) -> None:
+    """Serve the viewer on 127.0.0.1, print `viewer: URL` and open it in the browser."""
+    from physician_client.viewer.serve import serve
+
+    settings = _settings()
+    store = _store(settings)
+    first = store.pick(hospital)  # not signed in at all: say so now
+    chosen = settings.port if port is None else port
+    if not 0 <= chosen <= 65535:
+        raise InputError(f"--port must be 0..65535, not {chosen}")
+    serve(store, first_hospital=first, port=chosen, open_browser=not no_browser,
+          timeout_s=settings.http_timeout_s)  # fmt: skip
 
 
 @app.command()

@@ -8,6 +8,8 @@ it expires, or when a request comes back 401, it is renewed once through
 ``POST {admin}/auth/refresh`` (JSON ``{"refresh_token": ...}``; the refresh token rotates and
 the new pair is handed to ``on_refresh`` to be saved). ``POST {admin}/auth/logout`` ends the
 sign-in. Both services are trusted through the same CA (the hospital's, or the system's).
+The records of patients, visits and comments are the admin service's (``GET /patients``,
+``GET /patients/{id}/visits``, ``GET|POST /visits/{id}/comments``), with the same token.
 
 Every failure is a :class:`~shared.errors.TelemedError` with a one-line message: the
 service's problem ``detail`` (:class:`ApiError`), an unreachable service
@@ -23,7 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any
+from typing import Any, Literal
 from urllib.parse import urlsplit
 
 import httpx
@@ -35,6 +37,12 @@ from shared.errors import InputError, TelemedError
 REFRESH_MARGIN_S = 30.0
 #: The media type of a one-frame YUV4MPEG2 answer.
 Y4M_MEDIA_TYPE = "video/x-yuv4mpeg"
+#: Items asked for per page of an admin listing (the service's maximum).
+PAGE_SIZE = 200
+#: Most items read of one listing (a guard against a listing that never ends).
+MAX_ITEMS = 10_000
+
+Service = Literal["server", "admin"]
 
 
 class ApiError(TelemedError):
@@ -231,6 +239,10 @@ class PhysicianClient:
         The sign-in; its tokens are replaced when they are renewed.
     on_refresh : callable, optional
         Called with the session after each renewal (to save the rotated tokens).
+    reload : callable, optional
+        Returns the saved sign-in as it is now (or ``None``); asked before each renewal, so
+        a process that runs long (the viewer) takes tokens another process (the CLI) has
+        rotated meanwhile instead of presenting a spent refresh token.
     timeout_s : float, optional
         Per-request timeout.
     transport : httpx.AsyncBaseTransport, optional
@@ -242,11 +254,13 @@ class PhysicianClient:
         session: Session,
         *,
         on_refresh: Callable[[Session], object] | None = None,
+        reload: Callable[[], Session | None] | None = None,
         timeout_s: float = 60.0,
         transport: httpx.AsyncBaseTransport | None = None,
     ) -> None:
         self.session = session
         self.on_refresh = on_refresh
+        self.reload = reload
         self._http = httpx.AsyncClient(
             verify=tls_verify(session.ca_pem), timeout=timeout_s, transport=transport
         )
@@ -278,6 +292,8 @@ class PhysicianClient:
             The sign-in has ended (expired, idle too long, revoked, account deactivated).
         """
         s = self.session
+        if self._adopt_saved():
+            return
         if s.refresh_expires_at <= time.time():
             raise NotSignedIn(
                 f"the sign-in to {s.hospital!r} has expired: run `telemed physician login` again"
@@ -300,6 +316,27 @@ class PhysicianClient:
         if self.on_refresh is not None:
             self.on_refresh(s)
 
+    def _adopt_saved(self) -> bool:
+        """Take the saved sign-in's tokens if another process renewed them; whether the
+        access token taken is fresh (no renewal needed)."""
+        if self.reload is None:
+            return False
+        try:
+            saved = self.reload()
+        except TelemedError:
+            return False
+        s = self.session
+        if (
+            saved is None
+            or saved.server_url != s.server_url
+            or saved.refresh_token == s.refresh_token
+            or saved.refresh_expires_at < s.refresh_expires_at
+        ):
+            return False
+        s.access_token, s.access_expires_at = saved.access_token, saved.access_expires_at
+        s.refresh_token, s.refresh_expires_at = saved.refresh_token, saved.refresh_expires_at
+        return s.access_expires_at - time.time() >= REFRESH_MARGIN_S
+
     async def _fresh_token(self, stale: str | None = None) -> str:
         """A current access token; renewed if near expiry or equal to ``stale`` (a 401)."""
         async with self._lock:
@@ -313,19 +350,24 @@ class PhysicianClient:
         method: str,
         path: str,
         *,
+        service: Service = "server",
         headers: dict[str, str] | None = None,
         params: dict[str, str] | None = None,
+        json: Any = None,
     ) -> httpx.Response:
-        """A request to the file server (``path`` from its root) with a current token; a 401
-        is retried once after renewing the token.
+        """A request to the file server (``service="server"``) or the admin service
+        (``"admin"``), ``path`` from its root, with a current token; a 401 is retried once
+        after renewing the token.
 
         Raises
         ------
         ApiError
             Any answer other than 2xx.
         """
-        url = f"{self.session.server_url}{path}"
+        base = self.session.admin_url if service == "admin" else self.session.server_url
+        url = f"{base}{path}"
         token = await self._fresh_token()
+        extra: dict[str, Any] = {} if json is None else {"json": json}
         for attempt in (1, 2):
             resp = await _send(
                 self._http,
@@ -333,6 +375,7 @@ class PhysicianClient:
                 url,
                 headers={**(headers or {}), "Authorization": f"Bearer {token}"},
                 params=params,
+                **extra,
             )
             if resp.status_code == 401 and attempt == 1:
                 token = await self._fresh_token(stale=token)
@@ -341,6 +384,19 @@ class PhysicianClient:
         if resp.status_code >= 300:
             raise _problem(resp, url)
         return resp
+
+    async def _pages(self, path: str, params: dict[str, str] | None = None) -> list[Any]:
+        """Every item of an admin listing (``limit`` / ``offset`` pages)."""
+        items: list[Any] = []
+        while True:
+            query = {**(params or {}), "limit": str(PAGE_SIZE), "offset": str(len(items))}
+            page = (await self.request("GET", path, service="admin", params=query)).json()
+            if not isinstance(page, dict) or not isinstance(page.get("items"), list):
+                raise ApiError(f"{path}: the admin service answered no listing", 502)
+            got = page["items"]
+            items.extend(got)
+            if not got or len(items) >= int(page.get("total") or 0) or len(items) >= MAX_ITEMS:
+                return items
 
     # --- the records ---------------------------------------------------------------------
 
@@ -376,6 +432,55 @@ class PhysicianClient:
         """The raw access unit, as the robot's encoder produced it."""
         path = f"/visits/{visit_id}/streams/{stream}/units/{index}"
         return (await self.request("GET", path)).content
+
+    async def robot_request(
+        self,
+        visit_id: str,
+        what: str,
+        *,
+        stream: str | None = None,
+        polygon: list[list[float]] | None = None,
+    ) -> Any:
+        """``POST /visits/{id}/requests``: ask the visit's robot for a key frame, an ROI
+        redraw (``polygon``: (x, y) pixels of ``stream``'s camera) or its sensors.
+
+        Raises
+        ------
+        ApiError
+            409 when the robot is not connected for the visit now.
+        """
+        body: dict[str, Any] = {"what": what}
+        if stream is not None:
+            body["stream"] = stream
+        if polygon is not None:
+            body["polygon"] = polygon
+        return (await self.request("POST", f"/visits/{visit_id}/requests", json=body)).json()
+
+    # --- the admin service's records ---------------------------------------------------------
+
+    async def patients(self) -> list[Any]:
+        """``GET /patients``: the patients this physician may see (the care team's)."""
+        return await self._pages("/patients")
+
+    async def patient_visits(self, patient_id: str) -> list[Any]:
+        """``GET /patients/{id}/visits``: the patient's visits this physician may see, newest
+        first."""
+        return await self._pages(f"/patients/{patient_id}/visits")
+
+    async def visits(self) -> list[Any]:
+        """``GET /visits``: every visit this physician may see, newest first."""
+        return await self._pages("/visits")
+
+    async def comments(self, visit_id: str) -> list[Any]:
+        """``GET /visits/{id}/comments``: every version of the visit's comments, oldest
+        first."""
+        return list((await self.request("GET", f"/visits/{visit_id}/comments",
+                                        service="admin")).json())  # fmt: skip
+
+    async def add_comment(self, visit_id: str, body: str) -> Any:
+        """``POST /visits/{id}/comments``: the visit's comments' next version."""
+        path = f"/visits/{visit_id}/comments"
+        return (await self.request("POST", path, service="admin", json={"body": body})).json()
 
     async def logout(self) -> bool:
         """End the sign-in at the admin service; whether the service confirmed it."""

@@ -14,10 +14,13 @@ DEFAULT_HOME = Path("~/.config/telemed/physician")
 
 
 class PhysicianSettings(ServiceSettings):
-    """The physician's CLI and local viewer (``port``: the local viewer's loopback port).
+    """The physician's CLI and local viewer.
 
     Attributes
     ----------
+    port : int
+        The local viewer's port on 127.0.0.1 (``TELEMED_PHYSICIAN_PORT``; 0, the default: a
+        free port chosen at start).
     admin_url, server_url : str
         The admin API and the file server.
     ca_file : Path or None
@@ -38,7 +41,7 @@ class PhysicianSettings(ServiceSettings):
         env_prefix="TELEMED_PHYSICIAN_", env_file=".env", extra="ignore", populate_by_name=True
     )
 
-    port: int = 8480
+    port: int = Field(default=0, ge=0, le=65535)
     admin_url: str = "https://127.0.0.1:8443"
     server_url: str = "https://127.0.0.1:8444"
     ca_file: Path | None = None
