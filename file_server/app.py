@@ -47,6 +47,7 @@ def create_app(settings: FileServerSettings | None = None, keys: Keyring | None 
         recorder = Recorder(
             sessions, store, keys.kek, _noop, _noop,
             segment_frames=settings.segment_frames, segment_seconds=settings.segment_seconds,
+            visit_quota_bytes=settings.visit_quota_bytes,
         )  # fmt: skip
         ingest = Ingest(settings, recorder)
         ingest.relay = relay = Relay(

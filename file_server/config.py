@@ -38,6 +38,9 @@ class FileServerSettings(ServiceSettings):
     storage_reserve_bytes : int
         Free space a write may never eat into (bytes, local volume): a write that would is
         refused (the robot keeps the units in its spool), so the volume never fills up.
+    visit_quota_bytes : int
+        Media bytes one visit may store (plaintext); past it the visit's further units are
+        refused with ``quota`` (the robot is told and keeps them; what is stored stays).
     segment_frames, segment_seconds : int, float
         A stream's units are sealed into an object after this many units or seconds.
     deadline_ms : float
@@ -69,6 +72,7 @@ class FileServerSettings(ServiceSettings):
     storage_url: str | None = None
     storage_floor_bytes: int = Field(default=256 << 20, ge=0)
     storage_reserve_bytes: int = Field(default=64 << 20, ge=0)
+    visit_quota_bytes: int = Field(default=64 << 30, ge=1 << 16)
     segment_frames: int = Field(default=32, ge=1, le=4096)
     segment_seconds: float = Field(default=0.5, gt=0, le=60)
     deadline_ms: float = Field(default=200.0, gt=0, le=10_000)

@@ -19,7 +19,7 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 
-from sqlalchemy import insert, select
+from sqlalchemy import func, insert, select
 from sqlalchemy.exc import IntegrityError as DbIntegrityError
 from sqlalchemy.ext.asyncio import AsyncSession, async_sessionmaker
 
@@ -33,6 +33,10 @@ log = logging.getLogger(__name__)
 OnStored = Callable[[uuid.UUID, str, list[int]], Awaitable[None]]
 #: Called with (visit id, reason) when units could not be stored (e.g. the volume is full).
 OnRefused = Callable[[uuid.UUID, str], Awaitable[None]]
+
+
+class QuotaExceeded(Exception):
+    """A segment would take its visit past the configured quota; nothing was stored."""
 
 
 @dataclass(slots=True)
@@ -107,6 +111,9 @@ class Recorder:
     max_buffer_bytes : int
         Bytes buffered over all streams at most; beyond it units are refused (the robot keeps
         them in its spool and uploads them later).
+    visit_quota_bytes : int or None
+        Bytes one visit may store at most (its media, plaintext); a segment that would pass it
+        is refused (``"quota"``: the robot is told, keeps the units, what is stored stays).
     """
 
     def __init__(
@@ -120,6 +127,7 @@ class Recorder:
         segment_frames: int = 32,
         segment_seconds: float = 0.5,
         max_buffer_bytes: int = 256 << 20,
+        visit_quota_bytes: int | None = None,
     ) -> None:
         self.sessions = sessions
         self.store = store
@@ -129,6 +137,9 @@ class Recorder:
         self.segment_frames = segment_frames
         self.segment_seconds = segment_seconds
         self.max_buffer_bytes = max_buffer_bytes
+        self.visit_quota_bytes = visit_quota_bytes
+        #: Bytes each visit holds (stored segments, plaintext) and has in flight to the store.
+        self.visit_bytes: dict[uuid.UUID, int] = {}
         self.streams: dict[tuple[uuid.UUID, str], StreamBuffer] = {}
         self.counts = {
             "units_stored": 0,
@@ -164,6 +175,13 @@ class Recorder:
                 .limit(1)
             )
             last = seqs.first()
+            if visit_id not in self.visit_bytes:
+                held = await db.scalar(
+                    select(func.coalesce(func.sum(MediaSegment.size_bytes), 0)).where(
+                        MediaSegment.encounter_id == visit_id
+                    )
+                )
+                self.visit_bytes.setdefault(visit_id, int(held or 0))
         buf = self.streams.setdefault(
             (visit_id, stream),
             StreamBuffer(visit_id, stream, kind, codec, stored, next_sequence=(last or 0) + 1),
@@ -244,6 +262,9 @@ class Recorder:
         for (buf, units, _), result in zip(batches, results, strict=True):
             if isinstance(result, MediaSegment):
                 written.append((buf, units, result))
+            elif isinstance(result, QuotaExceeded):
+                refused.append((buf, "quota"))
+                self.counts["units_refused"] += len(units)
             elif isinstance(result, StorageFull):
                 refused.append((buf, "storage-full"))
                 self.counts["units_refused"] += len(units)
@@ -269,6 +290,19 @@ class Recorder:
     async def _put(self, buf: StreamBuffer, units: list[Unit]) -> MediaSegment:
         seg_id = uuid.uuid4()
         plaintext = b"".join(u.data for u in units)
+        held = self.visit_bytes.get(buf.visit_id, 0)
+        if self.visit_quota_bytes is not None and held + len(plaintext) > self.visit_quota_bytes:
+            raise QuotaExceeded(f"visit {buf.visit_id} would pass its quota")
+        self.visit_bytes[buf.visit_id] = held + len(plaintext)  # taken now: puts run at once
+        try:
+            return await self._put_sealed(buf, units, seg_id, plaintext)
+        except BaseException:
+            self.visit_bytes[buf.visit_id] -= len(plaintext)
+            raise
+
+    async def _put_sealed(
+        self, buf: StreamBuffer, units: list[Unit], seg_id: uuid.UUID, plaintext: bytes
+    ) -> MediaSegment:
         sealed = await asyncio.to_thread(
             seal_object, self.kek, str(seg_id), str(buf.visit_id), plaintext
         )

@@ -176,3 +176,38 @@ def test_storage_full_refuses_cleanly(tmp_path: Path, db_url: str) -> None:
         assert "storage-full" in h.log("robot-1")
     finally:
         h.stop()
+
+
+@pytest.mark.parametrize("backend", ["sqlite"])
+def test_a_visit_past_its_quota_is_refused_and_keeps_what_it_stored(
+    tmp_path: Path, db_url: str
+) -> None:
+    """The per-visit quota: past it the server refuses the visit's further units with
+    ``quota`` (the robot keeps them in its spool); what was stored stays intact, and the
+    next visit opens (the quota is the visit's, not the volume's)."""
+    h = Hospital(tmp_path, database_url=db_url)
+    h.env["TELEMED_SERVER_VISIT_QUOTA_BYTES"] = str(256 << 10)
+    h.env["TELEMED_ROBOT_RETRY_S"] = "3"
+    try:
+        h.setup(robots=2)
+        h.start_admin()
+        h.start_server()
+        h.book(0)
+        h.start_robot(0, seconds=5)
+        assert h.procs["robot-0"].wait(300) == 4  # not everything acknowledged
+        log = h.log("robot-0")
+        assert "quota" in log
+        visit = json.loads([ln for ln in log.splitlines() if ln.startswith("{")][-1])["visit"]
+        server, robot = h.manifests(visit)
+        fs, fr = frames(server), frames(robot)
+        assert 0 < sum(len(v) for v in fs.values()) < sum(len(v) for v in fr.values())
+        for stream, units in fs.items():
+            assert set(units) <= set(fr[stream])
+        report = json.loads(h.cli("server", "scrub", "--workdir", str(h.workdir)).stdout)
+        assert not report["corrupt"] and not report["missing"]
+        h.book(1)
+        h.start_robot(1, seconds=1)
+        h.procs["robot-1"].wait(120)
+        assert "visit opened" in h.log("robot-1")
+    finally:
+        h.stop()
