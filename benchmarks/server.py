@@ -10,12 +10,14 @@ Ingest
     uploads) on one event loop in ONE load-generator process
     (``python -m benchmarks.server loadgen``), each reading a ``synthetic:4e6:30`` source
     (:mod:`robot_client.synthetic`: 4 cameras of 4 Mbit/s at 30 fps, no vision or codec work
-    beyond the daemon's default ROI on the first set). The daemon sends no audio yet, so
-    there is none. Each source starts its frame clock when its visit's streams are open, so
-    every unit can go out live; what the daemon captures before that is uploaded by design
-    and would say nothing about the server. The spools live on tmpfs: N robots' spool
-    syncs on this machine's one disk, beside the server's, would measure the load
-    generator (one run with ``disk_spool_robots`` robots puts them on disk).
+    beyond the daemon's default ROI on the first set) and the simulator's voice
+    (:class:`robot_client.audio.SyntheticVoiceSource`: Opus at 32 kbit/s in 20 ms packets,
+    its own RTP session, RFC 7587), counted apart under ``audio``. Each source starts its
+    frame clock when its visit's streams are open, so every unit can go out live; what the
+    daemon captures before that is uploaded by design and would say nothing about the
+    server. The spools live on tmpfs: N robots' spool syncs on this machine's one disk,
+    beside the server's, would measure the load generator (one run with
+    ``disk_spool_robots`` robots puts them on disk).
 
     Per N: frames captured (the robots' spools) and sent live (the senders' counts); live =
     units the server stored from a live session within its deadline (``media_frame.live``,
@@ -595,6 +597,7 @@ async def _loadgen(cfg: dict[str, Any]) -> dict[str, Any]:
     import numpy as np
 
     from robot_client.agenda import AdminLink
+    from robot_client.audio import SyntheticVoiceSource
     from robot_client.config import RobotSettings
     from robot_client.credentials import load_credentials
     from robot_client.daemon import VisitRun
@@ -614,7 +617,8 @@ async def _loadgen(cfg: dict[str, Any]) -> dict[str, Any]:
         spool = Spool(Path(r["workdir"]) / "spool", creds.device_key, settings.spool_max_bytes)
         source = open_source(cfg["spec"], visit_seconds=cfg["seconds"])
         assert isinstance(source, SyntheticSource)
-        run = VisitRun(settings, creds, admin, spool, source, r["appointment"], cfg["server_url"])
+        run = VisitRun(settings, creds, admin, spool, source, r["appointment"], cfg["server_url"],
+                       SyntheticVoiceSource())  # fmt: skip
         source.gate = run.connected
         probes.append(_Probe(run))
         admins.append(admin)
@@ -666,6 +670,10 @@ async def _stored(db_url: str, visits: list[tuple[str, Path]]) -> dict[str, int]
         "stored_live": 0,
         "not_live_in_last_second": 0,  # of their stream: lost at the stream's end
         "not_live_elsewhere": 0,
+        # the audio session's units (counted apart: the figures above are the cameras')
+        "audio_units": 0,
+        "audio_stored_equal": 0,
+        "audio_live": 0,
     }
     engine = make_engine(db_url)
     try:
@@ -673,10 +681,17 @@ async def _stored(db_url: str, visits: list[tuple[str, Path]]) -> dict[str, int]
         for visit, spool_dir in visits:
             async with sessions() as db:
                 server = await visit_manifest(db, uuid.UUID(visit))
-                live = await db.scalar(
-                    select(func.count()).where(
-                        MediaFrame.encounter_id == uuid.UUID(visit), MediaFrame.live.is_(True)
-                    )
+                live_by_stream = dict(
+                    (
+                        await db.execute(
+                            select(MediaFrame.stream, func.count())
+                            .where(
+                                MediaFrame.encounter_id == uuid.UUID(visit),
+                                MediaFrame.live.is_(True),
+                            )
+                            .group_by(MediaFrame.stream)
+                        )
+                    ).tuples()
                 )
                 not_live = (
                     await db.execute(
@@ -701,15 +716,21 @@ async def _stored(db_url: str, visits: list[tuple[str, Path]]) -> dict[str, int]
                 for s in robot["streams"]
                 for f in s["frames"]
             }
-            out["robot_units"] += len(sent)
-            out["stored_equal"] += sum(held.get(k) == v for k, v in sent.items())
+            audio = {k: v for k, v in sent.items() if k[0] == "audio"}
+            video = {k: v for k, v in sent.items() if k[0] != "audio"}
+            out["robot_units"] += len(video)
+            out["stored_equal"] += sum(held.get(k) == v for k, v in video.items())
             out["stored_other"] += sum(k in held and held[k] != v for k, v in sent.items())
             out["server_extra"] += len(held.keys() - sent.keys())
-            out["stored_live"] += int(live or 0)
+            out["stored_live"] += sum(n for st, n in live_by_stream.items() if st != "audio")
+            out["audio_units"] += len(audio)
+            out["audio_stored_equal"] += sum(held.get(k) == v for k, v in audio.items())
+            out["audio_live"] += int(live_by_stream.get("audio", 0))
+            video_not_live = [(st, i) for st, i in not_live if st != "audio"]
             last = {s["stream"]: max(f["index"] for f in s["frames"]) for s in robot["streams"]}
-            tail = sum(i > last.get(st, 0) - FPS for st, i in not_live)
+            tail = sum(i > last.get(st, 0) - FPS for st, i in video_not_live)
             out["not_live_in_last_second"] += tail
-            out["not_live_elsewhere"] += len(not_live) - tail
+            out["not_live_elsewhere"] += len(video_not_live) - tail
     finally:
         await engine.dispose()
     return out
@@ -861,6 +882,15 @@ def _summarise(
         "frames_captured": captured,
         "frames_sent_live": total("frames_sent_live"),
         "frames_live": check["stored_live"],
+        "audio": {
+            "units": check["audio_units"],
+            "live": round(check["audio_live"] / check["audio_units"], 6)
+            if check["audio_units"]
+            else None,
+            "stored": round(check["audio_stored_equal"] / check["audio_units"], 6)
+            if check["audio_units"]
+            else None,
+        },
         "live": round(check["stored_live"] / captured, 6) if captured else 0.0,
         "stored": round(check["stored_equal"] / check["robot_units"], 6)
         if check["robot_units"]
@@ -890,7 +920,7 @@ def _summarise(
             for r in robots
             if r["failure"] or r["result"].get("error")
         ],
-        "reconnects": sum(max(0, r["stream_opens"] // CAMERAS - 1) for r in robots),
+        "reconnects": sum(max(0, r["stream_opens"] // (CAMERAS + 1) - 1) for r in robots),
         "rtx_packets": total("rtx_packets"),
         "nacks_received": total("nacks_received"),
         "key_frame_requests": total("key_frame_requests"),
@@ -925,6 +955,7 @@ def _summarise(
         fig["live"] >= LIVE_MUST
         and check["stored_equal"] == check["robot_units"]
         and check["robot_units"] == captured
+        and check["audio_stored_equal"] == check["audio_units"] > 0
         and fig["complete"]
     )
     return fig
