@@ -201,3 +201,31 @@ def server(
         quiet_wait_s=quiet_wait,
         out=out,
     )
+
+
+@app.command("viewer")
+def viewer(
+    receiver: Annotated[
+        list[str] | None, typer.Option(help="browser (headless Chromium) and/or aiortc")
+    ] = None,
+    seconds: Annotated[float, typer.Option(help="seconds of capture per visit")] = 30.0,
+    warmup: Annotated[float, typer.Option(help="seconds after the first frame left out")] = 2.0,
+    profile: Annotated[str, typer.Option(help="telemed netem link profile")] = "wifi",
+    clock: Annotated[
+        list[str] | None, typer.Option(help="RTP timestamps: capture and/or handover")
+    ] = None,
+    keep: Annotated[Path | None, typer.Option(help="keep the runs' folders (logs) here")] = None,
+    out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "viewer.json",
+) -> None:
+    """Live latency, robot capture to the frame decoded at the receiver (a counter drawn into
+    the simulated cameras, read back), through the Wi-Fi link and the WebRTC bridge."""
+    from benchmarks.viewer import RECEIVERS, run
+
+    chosen = receiver or list(RECEIVERS)
+    clocks = clock or ["capture"]
+    bad = [r for r in chosen if r not in RECEIVERS] + [
+        c for c in clocks if c not in ("capture", "handover")
+    ]
+    if bad:
+        raise typer.BadParameter(f"unknown receiver or clock: {', '.join(bad)}")
+    run(chosen, seconds, warmup, profile, out, keep, clocks)

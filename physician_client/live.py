@@ -69,6 +69,8 @@ RECONNECT_FOR_S = 60.0
 SAMPLES = 20_000
 
 Codec = Literal["VP8", "H264"]
+#: What the pictures' RTP timestamps follow: their capture, or their hand-over here.
+Clock = Literal["capture", "handover"]
 
 
 class LiveRefused(TelemedError):
@@ -373,18 +375,25 @@ class RelayFeed:
 
 
 class RelayVideoTrack(MediaStreamTrack):
-    """A video track of a :class:`RelayFeed`'s newest pictures, stamped with capture time.
+    """A video track of a :class:`RelayFeed`'s newest pictures, stamped with their capture
+    time (or with their hand-over to the encoder).
 
     Parameters
     ----------
     feed : RelayFeed
+    clock : {"capture", "handover"}, optional
+        ``"capture"``: the RTP timestamps are the capture times (the browser's jitter buffer
+        sees the capture cadence and smooths the path's jitter, at the cost of delay);
+        ``"handover"``: the times the pictures reach the encoder (the browser plays them as
+        they come).
     """
 
     kind = "video"
 
-    def __init__(self, feed: RelayFeed) -> None:
+    def __init__(self, feed: RelayFeed, clock: Clock = "capture") -> None:
         super().__init__()
         self.feed = feed
+        self.clock = clock
         self.handed: deque[tuple[int, float]] = deque(maxlen=SAMPLES)
         self._seq = 0
         self._t0: float | None = None
@@ -402,9 +411,10 @@ class RelayVideoTrack(MediaStreamTrack):
             raise MediaStreamError
         picture = await self.feed.picture_after(self._seq)
         self._seq = picture.seq
+        when = picture.captured_at if self.clock == "capture" else time.time()
         if self._t0 is None:
-            self._t0 = picture.captured_at
-        pts = round((picture.captured_at - self._t0) * VIDEO_CLOCK)
+            self._t0 = when
+        pts = round((when - self._t0) * VIDEO_CLOCK)
         self._pts = pts if pts > self._pts else self._pts + 1
         frame = picture.frame
         frame.pts = self._pts
@@ -422,6 +432,8 @@ class LiveBridge:
         The signed-in client of the hospital whose relay the views come from.
     codec : {"VP8", "H264"}, optional
         What the browser gets (see the module docstring for why VP8 is the default).
+    clock : {"capture", "handover"}, optional
+        What the RTP timestamps follow (:class:`RelayVideoTrack`).
 
     Examples
     --------
@@ -430,11 +442,16 @@ class LiveBridge:
     >>> await bridge.aclose()  # doctest: +SKIP
     """
 
-    def __init__(self, client: PhysicianClient, *, codec: Codec = "VP8") -> None:
+    def __init__(
+        self, client: PhysicianClient, *, codec: Codec = "VP8", clock: Clock = "capture"
+    ) -> None:
         if codec not in ("VP8", "H264"):
             raise InputError(f"codec must be VP8 or H264, not {codec!r}")
+        if clock not in ("capture", "handover"):
+            raise InputError(f"clock must be capture or handover, not {clock!r}")
         self.client = client
         self.codec = codec
+        self.clock = clock
         self.views: dict[RTCPeerConnection, tuple[RelayFeed, RelayVideoTrack]] = {}
         self._closed = False
 
@@ -480,7 +497,7 @@ class LiveBridge:
             raise InputError("the offer is not an SDP session description")
         feed = RelayFeed(self.client, visit, f"camera-{camera}")
         await feed.open()
-        track = RelayVideoTrack(feed)
+        track = RelayVideoTrack(feed, self.clock)
         pc = RTCPeerConnection()
         self.views[pc] = (feed, track)
 
