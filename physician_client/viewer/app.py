@@ -289,8 +289,8 @@ def _install_errors(app: FastAPI) -> None:
         status = exc.http_status if 400 <= exc.http_status < 500 else 502
         if status == 401:  # the hospital refused our token: the sign-in is over
             status = 403
-        log.info("hospital refused %s %s: HTTP %s", request.method, request.url.path,
-                 exc.http_status)  # fmt: skip
+        route = getattr(request.scope.get("route"), "path", "?")  # the template: no ids
+        log.info("hospital refused %s %s: HTTP %s", request.method, route, exc.http_status)
         return problem_response(status, "The hospital refused", exc.detail, "hospital-refused",
                                 request)  # fmt: skip
 
