@@ -212,7 +212,7 @@ def viewer(
     warmup: Annotated[float, typer.Option(help="seconds after the first frame left out")] = 2.0,
     profile: Annotated[str, typer.Option(help="telemed netem link profile")] = "wifi",
     clock: Annotated[
-        list[str] | None, typer.Option(help="RTP timestamps: capture and/or handover")
+        list[str] | None, typer.Option(help="RTP timestamps: handover and/or capture")
     ] = None,
     keep: Annotated[Path | None, typer.Option(help="keep the runs' folders (logs) here")] = None,
     out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "viewer.json",
@@ -222,7 +222,7 @@ def viewer(
     from benchmarks.viewer import RECEIVERS, run
 
     chosen = receiver or list(RECEIVERS)
-    clocks = clock or ["capture"]
+    clocks = clock or ["handover", "capture"]
     bad = [r for r in chosen if r not in RECEIVERS] + [
         c for c in clocks if c not in ("capture", "handover")
     ]

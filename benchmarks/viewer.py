@@ -532,7 +532,7 @@ def run(
         "runs": [],
     }
     for receiver in receivers:
-        for clock in clocks or ["capture"]:
+        for clock in clocks or ["handover", "capture"]:
             with contextlib.ExitStack() as stack:
                 if keep is not None:
                     root = keep / f"{receiver}-{clock}"

@@ -18,11 +18,16 @@ preset (``tune=zerolatency`` only) and is limited to Baseline level 3.1. ``codec
 is there for a browser that asks for it. The re-encoding happens on the physician's machine
 only; the relay and the recording never re-encode.
 
-Timing: each picture's RTP timestamp is its capture time (90 kHz, relative to the first
-picture), so the browser's jitter buffer sees the capture cadence; the track always hands
-the encoder the newest decoded picture (a picture the encoder had no time for is skipped,
-never queued), so delay does not build up. :attr:`RelayFeed.samples` keeps, per picture,
-the capture, arrival, decode and hand-over times (the viewer benchmark reads them).
+Timing: the track always hands the encoder the newest decoded picture (a picture the
+encoder had no time for is skipped, never queued), so delay does not build up. Each
+picture's RTP timestamp (90 kHz) is by default the time it is handed to the encoder
+(``clock="handover"``), so the browser plays pictures as they come; with
+``clock="capture"`` it is the picture's capture time, and the browser's jitter buffer then
+smooths the whole path's jitter (the robot's pipeline, the Wi-Fi link) by delaying every
+picture: ``telemed bench viewer`` measured headless Chromium's playout at ~90-120 ms p50
+after the bridge with capture timestamps, ~25 ms with hand-over timestamps, so live views
+default to hand-over (the capture time stays with each picture: :class:`LivePicture`,
+:attr:`RelayFeed.samples`, which keeps per picture the capture, arrival and decode times).
 
 Nothing is written to disk: units and pictures live in memory only.
 """
@@ -381,16 +386,16 @@ class RelayVideoTrack(MediaStreamTrack):
     Parameters
     ----------
     feed : RelayFeed
-    clock : {"capture", "handover"}, optional
-        ``"capture"``: the RTP timestamps are the capture times (the browser's jitter buffer
-        sees the capture cadence and smooths the path's jitter, at the cost of delay);
-        ``"handover"``: the times the pictures reach the encoder (the browser plays them as
-        they come).
+    clock : {"handover", "capture"}, optional
+        ``"handover"`` (default): the RTP timestamps are the times the pictures reach the
+        encoder (the browser plays them as they come); ``"capture"``: their capture times
+        (the browser's jitter buffer sees the capture cadence and smooths the path's
+        jitter, at the cost of delay).
     """
 
     kind = "video"
 
-    def __init__(self, feed: RelayFeed, clock: Clock = "capture") -> None:
+    def __init__(self, feed: RelayFeed, clock: Clock = "handover") -> None:
         super().__init__()
         self.feed = feed
         self.clock = clock
@@ -443,7 +448,7 @@ class LiveBridge:
     """
 
     def __init__(
-        self, client: PhysicianClient, *, codec: Codec = "VP8", clock: Clock = "capture"
+        self, client: PhysicianClient, *, codec: Codec = "VP8", clock: Clock = "handover"
     ) -> None:
         if codec not in ("VP8", "H264"):
             raise InputError(f"codec must be VP8 or H264, not {codec!r}")
