@@ -20,6 +20,7 @@ from typing import Any
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from sqlalchemy import select
 
+from file_server import bedside
 from file_server.context import ServerContext
 from file_server.ingest import IngestRefused, VisitState
 from file_server.measurements import store_measurement
@@ -157,9 +158,13 @@ class Connection:
                 refusal = ("not-booked", f"the appointment is {appt.status.value}")
             elif not appt.starts_at - EARLY <= now <= appt.ends_at + LATE:
                 refusal = ("outside-booking", "the appointment is not due now")
+            elif await bedside.wrong_patient(db, appt, m.bedside):
+                refusal = ("wrong-patient", "the wristband's code names another patient than "
+                           "the booking's: the visit is refused")  # fmt: skip
             if refusal is not None:
+                patient = appt.patient_id if appt and refusal[0] == "wrong-patient" else None
                 await append_audit(db, self.ctx.keys.audit_key, **self._entry(
-                    AuditAction.create, "Encounter", None, None, AuditOutcome.denied,
+                    AuditAction.create, "Encounter", None, patient, AuditOutcome.denied,
                     {"appointment_id": str(appointment_id), "reason": refusal[0]}))  # fmt: skip
                 await db.commit()
                 return msg.Error(re=m.id, code=refusal[0], detail=refusal[1])
@@ -192,9 +197,11 @@ class Connection:
                 await db.flush()
             elif visit.status != EncounterStatus.in_progress:
                 visit.status = EncounterStatus.in_progress
+            bedside.record(visit, appt, m.bedside, self.clock.to_server)
             await append_audit(db, self.ctx.keys.audit_key, **self._entry(
                 AuditAction.update if resumed else AuditAction.create, "Encounter", visit.id,
-                visit.patient_id, AuditOutcome.success, {"resumed": resumed}))  # fmt: skip
+                visit.patient_id, AuditOutcome.success,
+                {"resumed": resumed, "bedside": visit.bedside_method}))  # fmt: skip
             await db.commit()
         state = self.ctx.ingest.attach(visit.id, self.robot.id, visit.patient_id,
                                        self.device_key, self.send)  # fmt: skip

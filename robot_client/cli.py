@@ -54,11 +54,18 @@ def run(
             "(alsa:hw:1); default: sim with simulated cameras, else off"
         ),
     ] = None,
+    health: Annotated[
+        str | None,
+        typer.Option(help="serve GET /health on HOST:PORT (state, visit, spool, link; no PHI)"),
+    ] = None,
 ) -> None:
     """Follow the robot's agenda: capture, measure, stream and upload each booked visit."""
     from robot_client.credentials import load_credentials
+    from robot_client.health import parse_listen
     from shared.security.atrest import prepare_workdir
 
+    if health is not None:
+        parse_listen(health)  # a bad address is one line before anything starts
     logging.basicConfig(
         level=logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s %(message)s",
@@ -69,6 +76,7 @@ def run(
         "server_url": server_url,
         "visit_seconds": visit_seconds,
         "audio": audio,
+        "health": health,
     }
     settings = RobotSettings(workdir=workdir, **{k: v for k, v in values.items() if v is not None})
     creds = load_credentials(credentials)
@@ -81,9 +89,13 @@ def run(
 
 
 async def _serve(settings: RobotSettings, creds: Any, cameras: str, once: bool) -> dict[str, Any]:
+    import httpx
+
     from robot_client.agenda import AdminLink, parse_time
     from robot_client.audio import open_audio
+    from robot_client.bedside import BedsideError
     from robot_client.daemon import VisitRun, next_booking
+    from robot_client.health import DaemonStatus, HealthServer, parse_listen
     from robot_client.sources import open_source
     from robot_client.spool import Spool
 
@@ -99,29 +111,63 @@ async def _serve(settings: RobotSettings, creds: Any, cameras: str, once: bool) 
     loop.add_signal_handler(signal.SIGTERM, on_sigterm)
     admin = AdminLink(creds, settings.admin_url or creds.admin_url)
     spool = Spool(settings.workdir / SPOOL_DIR, creds.device_key, settings.spool_max_bytes)
+    status = DaemonStatus(spool)
+    health = HealthServer(status, *parse_listen(settings.health)) if settings.health else None
+    log = logging.getLogger(__name__)
     result: dict[str, Any] = {}
+    skip: set[str] = set()  # bookings whose visit failed for good
     try:
+        if health is not None:
+            await health.start()
         while True:
-            booking = await next_booking(admin, settings.agenda_wait_s if once else 3600.0)
+            try:
+                booking = await next_booking(
+                    admin, settings.agenda_wait_s if once else 3600.0, skip
+                )
+            except (httpx.HTTPError, OSError) as exc:
+                if once:
+                    raise
+                status.error("admin-unreachable")
+                log.warning("agenda not read (%s); retrying", type(exc).__name__)
+                await asyncio.sleep(10.0)
+                continue
             if booking is None:
                 if once:
                     raise NotFoundError("no booked visit for this robot is due")
                 continue
+            status.set("travelling")
             wait = parse_time(booking["starts_at"]) - time.time()
             if wait > 0:
-                logging.getLogger(__name__).info("next visit starts in %.0f s", wait)
+                log.info("next visit starts in %.0f s", wait)
                 await asyncio.sleep(wait)
             source = open_source(cameras, visit_seconds=settings.visit_seconds)
+            if settings.sim_wristband and hasattr(source, "wristband"):
+                source.wristband = settings.sim_wristband  # the nurse shows camera 1 the code
             simulated = cameras == "sim" or cameras.startswith("synthetic:")
             audio = open_audio(settings.audio or ("sim" if simulated else "off"))
             try:
                 run = VisitRun(settings, creds, admin, spool, source, booking,
                                settings.server_url or creds.server_url, audio)  # fmt: skip
+                status.run = run
                 result = await run.run()
+            except BedsideError as exc:
+                if once:
+                    raise
+                log.error("visit not started: %s", exc)
+                skip.add(str(booking["id"]))
+                status.error(exc.slug)
+                status.set("fault")
+                continue
             finally:
+                status.run = None
                 await source.aclose()
                 if audio is not None:
                     audio.stop()
+            if run.last_error is not None:
+                status.last_error = run.last_error
+            if run.failure:
+                skip.add(str(booking["id"]))
+            status.set("idle" if result.get("complete") and not run.failure else "fault")
             if once:
                 if run.failure:
                     raise ConfigurationError(f"the server refused the visit: {run.failure}")
@@ -131,6 +177,8 @@ async def _serve(settings: RobotSettings, creds: Any, cameras: str, once: bool) 
             raise
         return result
     finally:
+        if health is not None:
+            await health.aclose()
         await admin.aclose()
         spool.close()
 

@@ -43,6 +43,24 @@ class RobotSettings(ServiceSettings):
     sim_arrival_mm : float or None
         The simulator: where the robot stops at the bedside before positioning (laser to
         skin, mm); unset: the simulated patient's own distance.
+    bedside : str
+        How the nurse confirms the patient before capture (:mod:`robot_client.bedside`):
+        ``qr`` (the wristband's QR code shown to a camera), ``screen`` (a yes/no on the
+        robot's screen: the terminal), ``qr+screen`` (the screen when no code is in view),
+        ``off``.
+    require_bedside : bool
+        No confirmation, no visit (production): the visit does not start.
+    bedside_scan_s, bedside_screen_s : float
+        How long the cameras look for a wristband code, and the screen waits for the
+        nurse's answer, seconds.
+    bedside_verdict_s : float
+        How long the robot waits for the server's check of an MRN code (or to report a
+        mismatch) before it gives the visit up, seconds.
+    sim_wristband : str or None
+        The simulator: the text of the wristband code the nurse shows camera 1 (unset:
+        none in view).
+    health : str or None
+        ``HOST:PORT`` of the health endpoint (``GET /health``); unset: off.
     """
 
     model_config = SettingsConfigDict(
@@ -64,3 +82,10 @@ class RobotSettings(ServiceSettings):
     working_range_mm: tuple[float, float] = (300.0, 1500.0)
     positioning_steps: int = Field(default=40, ge=1, le=10_000)
     sim_arrival_mm: float | None = Field(default=None, gt=50, le=5000)
+    bedside: str = Field(default="qr", pattern=r"^(qr|screen|qr\+screen|off)$")
+    require_bedside: bool = False
+    bedside_scan_s: float = Field(default=1.0, ge=0, le=600)
+    bedside_screen_s: float = Field(default=120.0, gt=0, le=3600)
+    bedside_verdict_s: float = Field(default=60.0, gt=0, le=3600)
+    sim_wristband: str | None = Field(default=None, min_length=1, max_length=256)
+    health: str | None = Field(default=None, pattern=r"^\S+:\d{1,5}$")

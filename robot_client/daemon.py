@@ -23,6 +23,7 @@ import contextlib
 import logging
 import time
 import uuid
+from collections.abc import Container
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -33,6 +34,14 @@ from numpy.typing import NDArray
 from robot_client.agenda import AdminLink, parse_time
 from robot_client.audio import STREAM as AUDIO
 from robot_client.audio import AudioSource, OpusEncoder
+from robot_client.bedside import RECORD_KIND as BEDSIDE
+from robot_client.bedside import (
+    BedsideError,
+    Confirmation,
+    VerdictUnavailable,
+    WrongPatient,
+    confirm,
+)
 from robot_client.config import RobotSettings
 from robot_client.credentials import Credentials
 from robot_client.pipeline import (
@@ -134,6 +143,12 @@ class VisitRun:
         self.positioning: PositioningReport | None = None
         self.state = "idle"
         self._background: set[asyncio.Task[None]] = set()
+        #: The bedside confirmation (robot_client.bedside), spooled until the visit opens.
+        self.bedside: Confirmation | None = None
+        self._bedside_record: int | None = None
+        self._bedside_ready = asyncio.Event()
+        #: The newest failure worth reporting (the health endpoint): (code, Unix time).
+        self.last_error: tuple[str, float] | None = None
         #: The wound report (shared.wound): due on camera N-1 after the default ROI and
         #: after each redraw, computed on the next laser-off set in its own thread.
         self.last_distance_mm: float | None = None
@@ -151,9 +166,11 @@ class VisitRun:
         link = asyncio.create_task(self._maintain_link(), name="link")
         uploader = asyncio.create_task(self._upload_loop(), name="uploader")
         try:
-            await self._position()
-            await self._capture()
+            if await self._confirm_bedside():
+                await self._position()
+                await self._capture()
             self.capture_done = True
+            self.state = "uploading" if self.failure is None else "fault"
             await self._end_streams()
             deadline = time.monotonic() + self.settings.retry_s
             while time.monotonic() < deadline and self.failure is None:
@@ -184,6 +201,7 @@ class VisitRun:
             "records_pending": pending[1],
             "complete": not any(pending),
             "roi": self.roi_method,
+            "bedside": None if self.bedside is None else self.bedside.method,
         }
 
     def _pending(self) -> tuple[list[tuple[str, int]], int]:
@@ -370,6 +388,67 @@ class VisitRun:
     def _distance(self, pictures: list[Picture]) -> dict[str, Any] | None:
         return measure_distance(pictures, self.source.rig)
 
+    async def _confirm_bedside(self) -> bool:
+        """The bedside confirmation before capture (state ``positioning``: the robot is at
+        the bedside; :mod:`robot_client.bedside`), spooled until the visit opens with it. A
+        code the robot cannot check itself (an MRN), or one that names another patient,
+        waits for the server's verdict. False: the server refused the visit (no capture).
+
+        Raises
+        ------
+        WrongPatient
+            The wristband names another patient (or the nurse said no).
+        NotConfirmed
+            No confirmation where the settings require one.
+        VerdictUnavailable
+            An MRN code, and no server to check it within ``bedside_verdict_s``.
+        """
+        self.state = "positioning"
+        kept = [(r, b) for r, k, b in self.spool.pending_records(self.capture_id) if k == BEDSIDE]
+        if kept:  # the daemon restarted before the server had it
+            self._bedside_record, body = kept[-1]
+            self.bedside = Confirmation.from_body(body)
+        elif self.visit_id is None and self.spool.next_index(self.capture_id, CAMERAS[0]) == 0:
+            try:
+                self.bedside = await confirm(self.source, self.appointment, self.settings,
+                                             self.pool)  # fmt: skip
+            except BedsideError as exc:
+                self._error(exc.slug)
+                raise
+            self._bedside_record = self.spool.put_record(
+                self.capture_id, BEDSIDE, self.bedside.body()
+            )
+        # else: a capture resumed after a restart, confirmed (or not) before its first frame
+        self._bedside_ready.set()
+        verdict = None if self.bedside is None else self.bedside.verdict
+        if verdict not in ("mismatch", "server"):
+            return True
+        deadline = time.monotonic() + self.settings.bedside_verdict_s
+        while not self.connected.is_set() and self.failure is None:
+            if time.monotonic() >= deadline:
+                break
+            await asyncio.sleep(0.1)
+        if verdict == "mismatch" or (self.failure or "").startswith("wrong-patient"):
+            self._error("wrong-patient")
+            raise WrongPatient(
+                "the wristband names another patient than the booking's: the visit is "
+                "stopped, nothing was captured"
+            )
+        if self.failure is not None:
+            return False
+        if not self.connected.is_set():
+            self._error("bedside-unchecked")
+            raise VerdictUnavailable(
+                f"the server was not reached within {self.settings.bedside_verdict_s:g} s to "
+                "check the wristband's code: the visit does not start"
+            )
+        log.info("bedside: the server confirmed the wristband")
+        return True
+
+    def _error(self, code: str) -> None:
+        """Remember a failure for the health endpoint (a code, never PHI)."""
+        self.last_error = (code, time.time())
+
     async def _position(self) -> None:
         """The positioning phase before capture (state ``positioning``): the simulated rig
         moves to the prescribed distance (:mod:`robot_client.positioning`); file and device
@@ -416,12 +495,15 @@ class VisitRun:
                 log.warning("control channel closed; reconnecting")
             except VisitFailed as exc:
                 self.failure = str(exc)
+                self._error(self.failure.split(":")[0])
                 log.error("visit refused: %s", exc)
                 return
             except (OSError, ConnectionError, TimeoutError, httpx.HTTPError) as exc:
+                self._error("server-unreachable")
                 log.info("server not reachable (%s); retrying in %.1f s", type(exc).__name__,
                          backoff)  # fmt: skip
             except Exception as exc:
+                self._error("control-failed")
                 log.exception("control channel failed: %s", type(exc).__name__)
             self.connected.clear()
             await self._close_senders(drain=0.0)
@@ -438,21 +520,26 @@ class VisitRun:
         link = ControlClient(url + "/control", token, ssl_context, self._on_message)
         await link.connect()
         self.link = link
+        await self._bedside_ready.wait()  # the visit opens with its bedside confirmation
         try:
             opened = await link.request(
                 msg.OpenVisit, appointment_id=self.capture_id,
                 started_at=parse_time(self.appointment["starts_at"])
                 if self.frames_captured == 0 else time.time(),
+                bedside=None if self.bedside is None else self.bedside.wire(),
             )  # fmt: skip
         except ControlRefused as exc:
             log.warning("the server refused to open the visit: %s (%s)", exc.code, exc.detail)
-            if exc.code in ("not-booked", "outside-booking", "forbidden"):
+            if exc.code in ("not-booked", "outside-booking", "forbidden", "wrong-patient"):
                 raise VisitFailed(f"{exc.code}: {exc.detail}") from None
             raise ConnectionError(exc.code) from None
         if self.visit_id is not None and self.visit_id != opened.visit_id:
             raise VisitFailed("the server opened another visit than the one captured")
         self.visit_id = opened.visit_id
         self.spool.bind(self.capture_id, opened.visit_id)
+        if self._bedside_record is not None:  # the server holds the confirmation now
+            self.spool.acknowledge_record(self._bedside_record)
+            self._bedside_record = None
         if not self.capture_done:
             for stream, enc in self.encoders.items():
                 await self._open_stream(link, stream, enc)
@@ -461,7 +548,8 @@ class VisitRun:
         self.connected.set()
         log.info("visit %s %s", "resumed" if opened.resumed else "opened", self.visit_id)
         for record, kind, body in list(self.spool.pending_records(self.capture_id)):
-            await self._send_record(record, kind, body)
+            if kind != BEDSIDE:  # that one travels with open_visit
+                await self._send_record(record, kind, body)
         if self.capture_done:
             await self._end_streams()
 
@@ -559,6 +647,7 @@ class VisitRun:
             try:
                 sent = await self._upload_due()
             except (httpx.HTTPError, OSError) as exc:
+                self._error("upload-failed")
                 log.info("upload failed (%s); retrying", type(exc).__name__)
                 sent = 0
             await asyncio.sleep(0.05 if sent else 0.5)
@@ -623,15 +712,18 @@ def _iso(ts: float) -> str:
     return datetime.fromtimestamp(ts, UTC).isoformat().replace("+00:00", "Z")
 
 
-async def next_booking(admin: AdminLink, wait_s: float) -> dict[str, Any] | None:
+async def next_booking(
+    admin: AdminLink, wait_s: float, skip: Container[str] = ()
+) -> dict[str, Any] | None:
     """The current or next booking (one whose start has passed but whose end has not comes
-    first), polling with back-off for up to ``wait_s`` seconds."""
+    first), polling with back-off for up to ``wait_s`` seconds; bookings whose id is in
+    ``skip`` (visits that failed for good) are passed over."""
     deadline = time.monotonic() + wait_s
     backoff = 1.0
     while True:
         items = await admin.agenda()
         now = time.time()
-        items = [a for a in items if parse_time(a["ends_at"]) > now]
+        items = [a for a in items if parse_time(a["ends_at"]) > now and str(a["id"]) not in skip]
         if items:
             return min(items, key=lambda a: parse_time(a["starts_at"]))
         if time.monotonic() >= deadline:

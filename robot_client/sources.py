@@ -348,6 +348,9 @@ class SimSource:
         self._rendered_mm = 0.0  # the offset the base views were rendered at
         self._preview_count = 0
         self.truth: dict[str, Any] | None = self._truth(0, [])
+        #: The text of the wristband code the nurse holds up to camera 1 at the bedside
+        #: (:meth:`bedside_view`); None: no code in view.
+        self.wristband: str | None = None
 
     # -- scene geometry
 
@@ -536,6 +539,22 @@ class SimSource:
         self.truth = {**self._truth(0, spots), "index": -1, "time_s": t,
                       "distance_mm": self._spot(t)[0]}  # fmt: skip
         return pictures
+
+    def bedside_view(self) -> list[Picture]:
+        """What the cameras see at the bedside before capture, outside the visit's frames
+        (index -1, laser off, nothing counted): with :attr:`wristband` set, its QR code in
+        camera 1's picture (synchronous)."""
+        from shared.sim.wristband import show_on_planes
+
+        if not self._views or abs(self.offset_mm - self._rendered_mm) > RERENDER_MM:
+            self._prepare()
+        pictures, _ = self._render(0, time.time(), time_s=0.0)  # index 0: a photograph
+        out = [dataclasses.replace(p, index=-1) for p in pictures]
+        if self.wristband:
+            module = max(2, min(self.width, self.height) // 120)
+            planes = show_on_planes(out[0].planes, self.wristband, module)
+            out[0] = dataclasses.replace(out[0], planes=planes)
+        return out
 
     def truth_distance(self, time_s: float = 0.0) -> float:
         """The true laser-to-skin distance along the beam at scene time ``time_s`` with the
@@ -765,6 +784,14 @@ class FolderSource:
         self._pacer = _Pacer(self.fps, realtime)
         self._next = 0
         self._done = False
+        self._peeked: list[Picture] | None = None
+
+    def bedside_view(self) -> list[Picture] | None:
+        """The files' first set, shown before capture (a wristband code may be in view);
+        it stays the visit's frame 0. None once the visit's frames are read."""
+        if self._next == 0 and not self._done:
+            self._peeked = self._read(time.time())
+        return self._peeked
 
     def _read(self, captured_at: float) -> list[Picture] | None:
         got = [t.next() for t in self._tracks]
@@ -783,6 +810,9 @@ class FolderSource:
         if self._done:
             return None
         captured_at = await self._pacer.wait()
+        if self._peeked is not None:  # the set shown at the bedside: frame 0, stamped now
+            first, self._peeked = self._peeked, None
+            return [dataclasses.replace(p, captured_at=captured_at) for p in first]
         return await asyncio.to_thread(self._read, captured_at)
 
     def stop(self) -> None:
@@ -850,12 +880,20 @@ class V4L2Source:
         self.frames = round(visit_seconds * self.fps)
         self._next = 0
 
+    def bedside_view(self) -> list[Picture] | None:
+        """One set outside the visit's frames (index -1, not counted): what the cameras
+        see at the bedside before capture."""
+        return self._grab(-1) if self._caps else None
+
     def _read(self) -> list[Picture] | None:
+        index = self._next
+        self._next += 1
+        return self._grab(index)
+
+    def _grab(self, index: int) -> list[Picture] | None:
         if not all(cap.grab() for cap in self._caps):  # grab all first: near-simultaneous
             return None
         captured_at = time.time()
-        index = self._next
-        self._next += 1
         out = []
         for cam, cap in enumerate(self._caps, start=1):
             ok, image = cap.retrieve()

@@ -400,6 +400,15 @@ class Spool:
         rows.sort(key=lambda r: (_stream_order(r[0]), r[1]))
         return iter([(str(s), int(i)) for s, i in rows])
 
+    def pending_totals(self) -> tuple[int, int]:
+        """Units and records not yet acknowledged, over every capture."""
+        with self._lock:
+            units = self._db.execute("SELECT COUNT(*) FROM units WHERE payload IS NOT NULL")
+            n_units = int(units.fetchone()[0])
+            records = self._db.execute("SELECT COUNT(*) FROM records WHERE payload IS NOT NULL")
+            n_records = int(records.fetchone()[0])
+        return n_units, n_records
+
     def next_index(self, capture_id: str, stream: str) -> int:
         """One more than the highest index the spool ever took of a capture's stream
         (acknowledged units included; 0 for none): where a restarted daemon continues."""

@@ -35,7 +35,7 @@ from fastapi import APIRouter, Header, Path, Query, Request, Response
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import case, exists, func, select
 
-from file_server import frames
+from file_server import bedside, frames
 from file_server.context import ServerContext
 from file_server.manifest import STREAM_ORDER, iso, visit_manifest
 from file_server.storage.base import IntegrityError
@@ -90,6 +90,16 @@ class MediaIntegrityError(TelemedError):
 # --- bodies ------------------------------------------------------------------------------
 
 
+class BedsideView(BaseModel):
+    """How the patient was confirmed at the bedside before capture."""
+
+    method: Literal["qr", "screen", "none"] = Field(
+        description="qr: the wristband's code; screen: on the robot's screen; none: not confirmed"
+    )
+    confirmed_by: uuid.UUID | None = Field(description="the booking's nurse (null for none)")
+    confirmed_at: str | None = Field(description="server clock, UTC (null for none)")
+
+
 class VisitSummary(BaseModel):
     """Who and when of one visit."""
 
@@ -102,6 +112,9 @@ class VisitSummary(BaseModel):
     period_start: str
     duration_s: float | None
     appointment_id: uuid.UUID | None
+    bedside: BedsideView | None = Field(
+        default=None, description="the bedside confirmation (null: not opened by a robot)"
+    )
 
 
 class StreamSummary(BaseModel):
@@ -320,6 +333,7 @@ async def read_visit(
             period_start=iso(visit.period_start),
             duration_s=visit.duration_s,
             appointment_id=visit.appointment_id,
+            bedside=bedside.view(visit),
         ),
         streams=await _streams(db, visit.id),
         distance=[

@@ -8,7 +8,7 @@ import uuid
 from datetime import datetime
 from typing import TYPE_CHECKING
 
-from sqlalchemy import CheckConstraint, ForeignKey, Text, UniqueConstraint, select
+from sqlalchemy import CheckConstraint, ForeignKey, String, Text, UniqueConstraint, select
 from sqlalchemy.orm import Mapped, column_property, mapped_column
 
 from shared.db.base import Base, IdMixin, TimestampMixin, enum_type, utcnow
@@ -47,8 +47,10 @@ class EncounterComment(IdMixin, Base):
 
 
 class Encounter(IdMixin, TimestampMixin, Base):
-    """One visit: robot, nurse, physician, patient, start, duration, physician's comments
-    (the newest version of its :class:`EncounterComment` history, read-only here)."""
+    """One visit: robot, nurse, physician, patient, start, duration, the bedside
+    confirmation of the patient (how, by whom, when; ``bedside_method`` null: not opened
+    by a robot), physician's comments (the newest version of its :class:`EncounterComment`
+    history, read-only here)."""
 
     __tablename__ = "encounter"
     __table_args__ = (
@@ -68,6 +70,13 @@ class Encounter(IdMixin, TimestampMixin, Base):
     )
     period_start: Mapped[datetime] = mapped_column(comment="actualPeriod.start, UTC")
     duration_s: Mapped[float | None] = mapped_column(comment="seconds")
+    bedside_method: Mapped[str | None] = mapped_column(
+        String(8), comment="patient confirmed at the bedside by: qr, screen or none"
+    )
+    bedside_confirmed_by: Mapped[uuid.UUID | None] = mapped_column(
+        ForeignKey("user_account.id"), comment="the booking's nurse who confirmed"
+    )
+    bedside_confirmed_at: Mapped[datetime | None] = mapped_column(comment="UTC")
     if TYPE_CHECKING:
         #: The newest version of the comments (``None``: none yet); loaded with the visit.
         comments: str | None

@@ -15,7 +15,7 @@ import re
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
 #: Largest control message accepted, bytes (a wound report with its regions fits easily).
 MAX_MESSAGE = 256 * 1024
@@ -45,12 +45,32 @@ class _Request(_Message):
 # --- robot -> server ------------------------------------------------------------------------
 
 
+class Bedside(_Message):
+    """How the nurse confirmed the patient at the bedside (:mod:`shared.protocol.wristband`):
+    ``qr`` with the wristband's ``code``, ``screen``, or ``none`` (not confirmed)."""
+
+    method: Literal["qr", "screen", "none"]
+    code: str | None = Field(default=None, min_length=1, max_length=256)
+    confirmed_at: float | None = Field(default=None, ge=0, lt=2**33, description="robot clock")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Bedside:
+        if (self.method == "qr") != (self.code is not None):
+            raise ValueError("a code comes with method qr, and only with it")
+        if (self.method == "none") != (self.confirmed_at is None):
+            raise ValueError("confirmed_at comes with a confirmation, and only with one")
+        return self
+
+
 class OpenVisit(_Request):
     """Open (or resume) the visit of a booking the robot is booked on."""
 
     type: Literal["open_visit"] = "open_visit"
     appointment_id: Uuid
     started_at: float = Field(description="robot clock, Unix seconds, when capture began")
+    bedside: Bedside | None = Field(
+        default=None, description="the bedside confirmation (absent: a resumed capture)"
+    )
 
 
 class OpenStream(_Request):

@@ -216,10 +216,23 @@ class Hospital:
                 "--admin-url", self.admin_url,
                 "--server-url", server_url or self.server_url]  # fmt: skip
 
-    def start_robot(self, robot: int = 0, **kw: Any) -> subprocess.Popen[bytes]:
-        return self._spawn(f"robot-{robot}", self.robot_args(robot, **kw))
+    def start_robot(
+        self,
+        robot: int = 0,
+        *,
+        extra: tuple[str, ...] = (),
+        env: dict[str, str] | None = None,
+        **kw: Any,
+    ) -> subprocess.Popen[bytes]:
+        """``telemed robot run --once`` (``extra`` arguments after it, ``env`` on top of
+        the hospital's)."""
+        return self._spawn(f"robot-{robot}", [*self.robot_args(robot, **kw), *extra], env)
 
-    def robot_result(self, robot: int = 0, timeout: float = 600) -> dict[str, Any]:
+    def robot_result(
+        self, robot: int = 0, timeout: float = 600, exit_code: int = 0
+    ) -> dict[str, Any]:
+        """The robot's JSON line once it exited with ``exit_code`` (another: the test
+        fails; when a failure is expected, ``{}``)."""
         proc = self.procs[f"robot-{robot}"]
         try:
             proc.wait(timeout)
@@ -228,7 +241,9 @@ class Hospital:
                 f"robot did not finish: {self.log(f'robot-{robot}')[-1500:]}"
             ) from exc
         text = self.log(f"robot-{robot}")
-        assert proc.returncode == 0, f"robot exit {proc.returncode}: {text[-2000:]}"
+        assert proc.returncode == exit_code, f"robot exit {proc.returncode}: {text[-2000:]}"
+        if exit_code:
+            return {}
         lines = [ln for ln in text.splitlines() if ln.startswith("{")]
         return dict(json.loads(lines[-1]))
 
