@@ -130,7 +130,7 @@ def parse_unit(message: bytes) -> LiveUnit:
     if magic != MAGIC:
         raise LiveFormatError("not a live unit message (bad magic)")
     if version != VERSION:
-        raise LiveFormatError(f"live unit version {version} is not supported (this reads 1)")
+        raise LiveFormatError(f"live unit version {version} is not supported (reads {VERSION})")
     if flags & ~(FLAG_KEY | FLAG_RTP):
         raise LiveFormatError(f"unknown live unit flags 0x{flags:02x}")
     return LiveUnit(
