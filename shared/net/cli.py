@@ -7,6 +7,7 @@ This is the composition root of :mod:`shared.net`: the synthetic test stream
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -154,14 +155,22 @@ def netem(
     ],
     duration: Annotated[float, typer.Option(help="seconds to run")],
     profile: Annotated[
-        str, typer.Option(help="wifi, wimax, epon, none, random-P, bursty-P-B")
+        str, typer.Option(help="wifi, wimax, epon, lte, none, random-P, bursty-P-B")
     ] = "none",
     delay_ms: Annotated[float | None, typer.Option(help="override the one-way delay")] = None,
     rate_mbps: Annotated[float | None, typer.Option(help="override the bottleneck rate")] = None,
+    handover_every: Annotated[
+        float | None, typer.Option(help="override the mean seconds between handover gaps (0: none)")
+    ] = None,
+    handover_gap: Annotated[
+        float | None, typer.Option(help="override the mean handover gap, seconds")
+    ] = None,
     seed: Annotated[int | None, typer.Option(help="random seed")] = None,
 ) -> None:
     """Relay a session's two ports, or a range of session port pairs, through emulated
-    links (both directions, every port its own); prints the per-link counts at the end."""
+    links (both directions, every port its own; handover gaps on all at once); prints the
+    per-link counts at the end (after ``--duration``, or at SIGTERM / SIGINT)."""
+    import signal
     from dataclasses import replace
 
     from shared.net.netem import Relay
@@ -173,6 +182,10 @@ def netem(
         rate_mbps is not None and not rate_mbps > 0
     ):
         raise InputError("--delay-ms must be 0-10000 and --rate-mbps positive")
+    if (handover_every is not None and not 0 <= handover_every <= 86400) or (
+        handover_gap is not None and not 0 < handover_gap <= 3600
+    ):
+        raise InputError("--handover-every must be 0-86400 s and --handover-gap 0-3600 s")
     try:
         link = named(profile)
     except ValueError as exc:
@@ -181,6 +194,12 @@ def netem(
         link = replace(link, delay=delay_ms / 1000)
     if rate_mbps is not None:
         link = replace(link, rate_bps=rate_mbps * 1e6)
+    if handover_every is not None:
+        link = replace(link, handover_every=handover_every)
+    if handover_gap is not None:
+        link = replace(link, handover_gap=handover_gap)
+    if link.handover_every > 0 and link.handover_gap <= 0:
+        raise InputError("handover gaps need --handover-gap (the profile has none)")
     a_host, a_port, pairs = parse_port_range(listen, "--listen")
     b_host, b_port, b_pairs = parse_port_range(to, "--to")
     if pairs != b_pairs:
@@ -190,8 +209,13 @@ def netem(
     a, b = (a_host, a_port), (b_host, b_port)
 
     async def run() -> dict[str, Any]:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, stop.set)
         async with Relay(a, b, link, seed=seed, pairs=pairs) as relay:
-            await asyncio.sleep(duration)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), duration)
             return relay.stats()
 
     try:

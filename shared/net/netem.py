@@ -18,7 +18,18 @@ profile    rate        one-way   jitter   loss
 ``wifi``   30 Mbit/s   3 ms      2 ms     802.11 ward: 1.5 % in bursts of ~3 (GE)
 ``wimax``  12 Mbit/s   25 ms     8 ms     802.16e uplink: 3 % in bursts of ~4, 0.5 % reorder
 ``epon``   1 Gbit/s    0.5 ms    0.1 ms   EPON backbone: 0.01 % random
+``lte``    8 Mbit/s    30 ms     8 ms     ambulance uplink: 1 % in fades of ~8 packets, and
+                                          handover gaps (below)
 =========  ==========  ========  =======  ==============================================
+
+**Handover gaps** (``lte``): a moving robot (the seed's ambulances) changes cells, and at
+the edges of coverage the radio link drops and is re-established; meanwhile no packet
+passes, either way, on any port. :class:`Handovers` draws the gaps on the relay's clock:
+the first after an interval from the first packet, then one every ``handover_every``
+seconds on average (each interval uniform in 0.5-1.5 times it), each lasting
+``handover_gap`` on average (uniform in 0.5-1.5 times: 1.25-3.75 s for ``lte``'s 2.5 s,
+one every 10-30 s). Every link of one :class:`Relay` shares one schedule (one radio); a
+datagram offered during a gap is dropped (``gap_drops``).
 """
 
 from __future__ import annotations
@@ -61,6 +72,10 @@ class LinkProfile:
         The Gilbert-Elliott chain advances one step per packet *and* one per ``slot``
         seconds of idle time, so a burst is a few packets of a dense flow but a short span
         of time for a sparse one (RTCP feedback is not lost for seconds at a time).
+    handover_every : float
+        Mean seconds between handover gaps (0: none; see :class:`Handovers`).
+    handover_gap : float
+        Mean length of a handover gap, seconds.
     """
 
     name: str = "custom"
@@ -75,10 +90,12 @@ class LinkProfile:
     duplicate: float = 0.0
     queue: float = 0.25
     slot: float = 0.001
+    handover_every: float = 0.0
+    handover_gap: float = 0.0
 
     @property
     def mean_loss(self) -> float:
-        """Long-run loss probability of the model."""
+        """Long-run loss probability of the model outside handover gaps."""
         burst = 0.0
         if self.p_good_bad > 0:
             burst = self.p_good_bad / (self.p_good_bad + self.p_bad_good) * self.loss_bad
@@ -101,6 +118,16 @@ PROFILES: dict[str, LinkProfile] = {
         0.03, 4.0, name="wimax", rate_bps=12e6, delay=0.025, jitter=0.008, reorder=0.005
     ),
     "epon": LinkProfile(name="epon", rate_bps=1e9, delay=0.0005, jitter=0.0001, loss=0.0001),
+    "lte": bursty(
+        0.01,
+        8.0,
+        name="lte",
+        rate_bps=8e6,
+        delay=0.030,
+        jitter=0.008,
+        handover_every=20.0,
+        handover_gap=2.5,
+    ),
 }
 
 
@@ -121,6 +148,56 @@ def profile(name: str) -> LinkProfile:
     )
 
 
+class Handovers:
+    """The handover gaps of one radio link, drawn on the caller's clock (see the module
+    docstring); shared by every :class:`Link` of a relay.
+
+    Parameters
+    ----------
+    every : float
+        Mean seconds between gaps (> 0).
+    gap : float
+        Mean gap length, seconds (> 0).
+    seed : int, optional
+
+    Attributes
+    ----------
+    begun : int
+        Gaps that began by the latest time asked about.
+    """
+
+    def __init__(self, every: float, gap: float, seed: int | None = None) -> None:
+        if not (every > 0 and gap > 0):
+            raise ValueError("handover gaps need every > 0 and gap > 0")
+        self.every, self.gap = every, gap
+        self.rng = random.Random(seed)  # noqa: S311 (a simulation, not a secret)
+        self.start: float | None = None
+        self.end = 0.0
+        self.begun = 0
+        self._counted = False
+
+    def _next(self, after: float) -> None:
+        self.start = after + self.every * self.rng.uniform(0.5, 1.5)
+        self.end = self.start + self.gap * self.rng.uniform(0.5, 1.5)
+        self._counted = False
+
+    def blocked(self, now: float) -> bool:
+        """Whether ``now`` falls in a gap (times must not go back)."""
+        if self.start is None:
+            self._next(now)
+        while now >= self.end:
+            if not self._counted:
+                self.begun += 1
+            self._next(self.end)
+        assert self.start is not None
+        if now >= self.start:
+            if not self._counted:
+                self.begun += 1
+                self._counted = True
+            return True
+        return False
+
+
 class Link:
     """The pure model of one direction.
 
@@ -129,21 +206,34 @@ class Link:
     profile : LinkProfile
     seed : int, optional
         Random seed (reproducible runs).
+    handovers : Handovers, optional
+        The gap schedule this link shares with others (one radio); by default its own
+        when the profile has handover gaps.
     """
 
-    def __init__(self, profile: LinkProfile, seed: int | None = None) -> None:
+    def __init__(
+        self, profile: LinkProfile, seed: int | None = None, handovers: Handovers | None = None
+    ) -> None:
         self.profile = profile
         self.rng = random.Random(seed)  # noqa: S311 (a simulation, not a secret)
         self.bad = False
         self._last_step = 0.0
         self._free = 0.0  # when the bottleneck finishes its queue
         self._last_arrival = 0.0
-        self.offered = self.lost = self.duplicated = self.queue_drops = 0
+        self.offered = self.lost = self.duplicated = self.queue_drops = self.gap_drops = 0
+        if handovers is None and profile.handover_every > 0 and profile.handover_gap > 0:
+            handovers = Handovers(
+                profile.handover_every, profile.handover_gap, None if seed is None else ~seed
+            )
+        self.handovers = handovers
 
     def transit(self, size: int, now: float) -> list[float]:
         """Arrival times of a ``size``-byte datagram sent at ``now`` (empty: lost)."""
         p, rng = self.profile, self.rng
         self.offered += 1
+        if self.handovers is not None and self.handovers.blocked(now):
+            self.gap_drops += 1
+            return []
         if p.p_good_bad > 0:
             steps = 1
             if p.slot > 0 and self._last_step:
@@ -182,6 +272,7 @@ class Link:
             "offered": self.offered,
             "lost": self.lost,
             "queue_drops": self.queue_drops,
+            "gap_drops": self.gap_drops,
             "duplicated": self.duplicated,
         }
 
@@ -257,14 +348,22 @@ class Relay:
         self.pairs = pairs
         self.ports: list[_Port] = []
         self._transports: list[asyncio.DatagramTransport] = []
+        #: One gap schedule for every port and both directions (one radio), if any.
+        self.handovers: Handovers | None = None
+        with_gaps = [p for p in (forward, self.backward_profile) if p.handover_every > 0]
+        if with_gaps and with_gaps[0].handover_gap > 0:
+            first = with_gaps[0]
+            self.handovers = Handovers(first.handover_every, first.handover_gap,
+                                       None if seed is None else ~seed)  # fmt: skip
 
     async def __aenter__(self) -> Relay:
         loop = asyncio.get_running_loop()
         try:
             for i in range(2 * self.pairs):
                 seed = None if self.seed is None else self.seed * 4 * self.pairs + 2 * i
-                fwd = Link(self.forward_profile, seed)
-                bwd = Link(self.backward_profile, None if seed is None else seed + 1)
+                fwd = Link(self.forward_profile, seed, self.handovers)
+                bwd = Link(self.backward_profile, None if seed is None else seed + 1,
+                           self.handovers)  # fmt: skip
                 target = (self.target[0], self.target[1] + i)
                 port = _Port(target, fwd, bwd)
                 transport, _ = await loop.create_datagram_endpoint(
@@ -293,9 +392,12 @@ class Relay:
     def stats(self) -> dict[str, Any]:
         """Per-link counts. One pair: ``{"rtp": ..., "rtcp": ...}``; a range: the same
         summed over its pairs, plus ``"pairs"``: each pair's counts by its listen RTP
-        port."""
+        port. With handover gaps, ``"handovers"``: the gaps begun."""
         if self.pairs == 1:
-            return self.pair_stats(0)
+            one = self.pair_stats(0)
+            if self.handovers is not None:
+                one["handovers"] = self.handovers.begun
+            return one
         each = {str(self.listen[1] + 2 * j): self.pair_stats(j) for j in range(self.pairs)}
         total: dict[str, Any] = {}
         for name in ("rtp", "rtcp"):
@@ -307,4 +409,6 @@ class Relay:
                         summed[key] = summed.get(key, 0) + value
                 total[name][way] = summed
         total["pairs"] = each
+        if self.handovers is not None:
+            total["handovers"] = self.handovers.begun
         return total

@@ -6,7 +6,7 @@ import asyncio
 
 import pytest
 
-from shared.net.netem import PROFILES, Link, LinkProfile, Relay, bursty, profile
+from shared.net.netem import PROFILES, Handovers, Link, LinkProfile, Relay, bursty, profile
 
 
 def _run(link: Link, n: int = 40_000, gap: float = 0.0005) -> list[list[float]]:
@@ -121,3 +121,63 @@ async def test_relay_keeps_a_burst_in_order(unused_udp_port_pair: int) -> None:
         client.close()
     sink.close()
     assert got == list(range(200))
+
+
+# --- the LTE profile: handover gaps (virtual time) ----------------------------------------
+
+
+def _silences(arrivals: list[float], longer_than: float) -> list[tuple[float, float]]:
+    """Spans between consecutive arrivals longer than ``longer_than`` seconds."""
+    times = sorted(arrivals)
+    return [(a, b) for a, b in zip(times, times[1:], strict=False) if b - a > longer_than]
+
+
+def test_lte_handover_gaps_and_loss_outside_them() -> None:
+    p = profile("lte")
+    assert (p.rate_bps, p.delay, p.handover_every, p.handover_gap) == (8e6, 0.03, 20.0, 2.5)
+    link = Link(p, seed=11)
+    step, n = 0.004, 150_000  # 2 Mbit/s of 1000-byte packets for 600 s: under the rate
+    out = [link.transit(1000, i * step) for i in range(n)]
+    arrivals = [t for a in out for t in a]
+    gaps = _silences(arrivals, 0.5)  # nothing at all passes during a gap
+    assert link.handovers is not None
+    assert len(gaps) == link.handovers.begun - (1 if link.handovers.blocked(n * step) else 0)
+    assert 600 / (1.5 * 20 + 3.75) <= len(gaps) <= 600 / (0.5 * 20 + 1.25)  # one every 10-30 s
+    lengths = [b - a for a, b in gaps]
+    assert all(1.25 - 0.05 <= x <= 3.75 + 0.05 for x in lengths), lengths
+    assert abs(sum(lengths) / len(lengths) - 2.5) < 0.4
+    assert all(b - a >= 10.0 - 0.1 for (_, a), (b, _) in zip(gaps, gaps[1:], strict=False))
+    dropped = link.gap_drops / link.offered  # the share of time in gaps, 2.5 / 22.5 on average
+    assert abs(dropped - sum(lengths) / 600) < 0.01 and 0.06 < dropped < 0.17
+    outside = link.lost / (link.offered - link.gap_drops)  # the fades' loss between gaps
+    assert abs(outside - p.mean_loss) < 0.003 and p.mean_loss == pytest.approx(0.01)
+
+
+def test_lte_rate_between_gaps() -> None:
+    link = Link(profile("lte"), seed=12)
+    step, n, size = 0.0005, 240_000, 1000  # 16 Mbit/s offered for 120 s: twice the rate
+    got = [(i * step, link.transit(size, i * step)) for i in range(n)]
+    assert link.queue_drops > n // 3  # the bottleneck sheds what does not fit
+    assert link.handovers is not None and link.handovers.begun >= 3
+    delivered = sum(len(a) for _, a in got) * size * 8
+    open_s = 120 * (1 - link.gap_drops / link.offered)  # time the radio was up
+    rate = delivered / open_s
+    assert 0.95 * 8e6 * (1 - 0.01) < rate < 1.03 * 8e6, rate
+
+
+def test_one_radio_one_gap_schedule() -> None:
+    """Both directions of every port of a relay fall silent at the same moments."""
+    p = profile("lte")
+    shared = Handovers(p.handover_every, p.handover_gap, seed=3)
+    links = [Link(p, seed=k, handovers=shared) for k in range(4)]
+    for i in range(100_000):  # 200 s
+        t = i * 0.002
+        results = [lk.transit(200, t) for lk in links]
+        if shared.blocked(t):
+            assert not any(results)
+    drops = {lk.gap_drops for lk in links}
+    assert len(drops) == 1 and drops.pop() > 0  # the same datagrams' moments, all four links
+    assert Relay(("127.0.0.1", 1), ("127.0.0.1", 3), p, pairs=2).handovers is not None
+    assert Relay(("127.0.0.1", 1), ("127.0.0.1", 3), profile("wifi")).handovers is None
+    with pytest.raises(ValueError):
+        Handovers(0.0, 1.0)
