@@ -46,10 +46,11 @@ def test_four_robots_through_wifi_links(tmp_path: Path, db_url: str) -> None:
         for k, r in enumerate(results):
             server, robot = h.manifests(r["visit"], robot=k)
             fs, fr = frames(server), frames(robot)
-            assert sorted(fr) == ["camera-1", "camera-2", "camera-3", "camera-4"]
-            assert fs == fr
-            assert all(len(v) >= 100 for v in fr.values())  # 8 s at 15 fps
-            sent_to = {int(m) for m in re.findall(r"camera-\d -> 127\.0\.0\.1:(\d+)",
+            assert sorted(fr) == ["audio", "camera-1", "camera-2", "camera-3", "camera-4"]
+            assert fs == fr  # the four cameras and the voice, every unit once
+            assert all(len(fr[f"camera-{i}"]) >= 100 for i in range(1, 5))  # 8 s at 15 fps
+            assert len(fr["audio"]) >= 350  # 8 s in 20 ms packets
+            sent_to = {int(m) for m in re.findall(r"(?:camera-\d|audio) -> 127\.0\.0\.1:(\d+)",
                                                   h.log(f"robot-{k}"))}  # fmt: skip
             assert sent_to and all(announce <= p < announce + 40 for p in sent_to)
     finally:
