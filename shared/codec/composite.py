@@ -109,14 +109,39 @@ def _decode_mask(data: bytes, h: int, w: int) -> NDArray[np.bool_]:
     return bitmap.astype(np.bool_)
 
 
-def _flatten(planes: Planes, roi: NDArray[np.uint8]) -> Planes:
-    """Grey over the macroblocks wholly inside the ROI (the x264 layer need not code them)."""
-    out = [p.copy() for p in planes]
-    for i, p in enumerate(out):
+def _fills(roi: NDArray[np.uint8], shapes: list[tuple[int, ...]]) -> list[NDArray[np.bool_]]:
+    """Per plane, the samples of the macroblocks wholly inside the ROI (``roi``: the
+    macroblock map of :func:`~shared.codec.lossy._roi_map`)."""
+    out = []
+    for i, shape in enumerate(shapes):
         s = 16 if i == 0 else 8
-        m = np.kron(roi, np.ones((s, s), np.uint8)).astype(np.bool_)[: p.shape[0], : p.shape[1]]
+        m = np.repeat(np.repeat(roi.astype(np.bool_), s, axis=0), s, axis=1)
+        out.append(np.ascontiguousarray(m[: shape[0], : shape[1]]))
+    return out
+
+
+def _flatten_fills(planes: Planes, fills: list[NDArray[np.bool_]]) -> Planes:
+    """Grey over the samples of ``fills`` (see :func:`_flatten`)."""
+    out = [p.copy() for p in planes]
+    for p, m in zip(out, fills, strict=True):
         p[m] = 128
     return out
+
+
+def _flatten(planes: Planes, roi: NDArray[np.uint8]) -> Planes:
+    """Grey over the macroblocks wholly inside the ROI (the x264 layer need not code them)."""
+    return _flatten_fills(planes, _fills(roi, [p.shape for p in planes]))
+
+
+@dataclass
+class _Roi:
+    """What an encoder derives from one ROI mask, kept while the mask stays the same: the
+    planes' masks, the x264 layer's flattened samples, the coded mask."""
+
+    mask: NDArray[np.bool_]
+    masks: Masks
+    fills: list[NDArray[np.bool_]] | None = None
+    coded: bytes | None = None
 
 
 class CompositeEncoder:
@@ -161,6 +186,14 @@ class CompositeEncoder:
         self._sent: NDArray[np.bool_] | None = None
         self._sent_frame = NO_MASK
         self._key = False
+        self._roi: _Roi | None = None
+
+    def _roi_of(self, mask: NDArray[np.bool_]) -> _Roi:
+        """The derived masks of ``mask`` (computed again only when the mask changes)."""
+        roi = self._roi
+        if roi is None or not np.array_equal(roi.mask, mask):
+            roi = self._roi = _Roi(mask.copy(), _masks_of(mask))
+        return roi
 
     def request_key(self) -> None:
         """Make the next unit a key unit (a receiver lost one)."""
@@ -180,7 +213,7 @@ class CompositeEncoder:
         frame = self._frame
         self._frame += 1
         if self._seed is not None:
-            overlay = Overlay(_masks_of(mask), planes) if mask is not None else None
+            overlay = Overlay(self._roi_of(mask).masks, planes) if mask is not None else None
             self._waiting[frame] = (planes, mask)
             units = self._seed.encode(planes, overlay)
             return [self._wrap(u.frame, u.kind == KIND_I, u.data, u.planes) for u in units]
@@ -195,9 +228,12 @@ class CompositeEncoder:
         self._waiting[frame] = (planes, mask)
         lossy = planes
         if mask is not None:
-            h16, w16 = -(-h // 16) * 16, -(-w // 16) * 16
-            roi = _roi_map(Overlay(_masks_of(mask), planes), h16, w16)
-            lossy = _flatten(planes, roi)
+            roi = self._roi_of(mask)
+            if roi.fills is None:
+                h16, w16 = -(-h // 16) * 16, -(-w // 16) * 16
+                mbs = _roi_map(Overlay(roi.masks, planes), h16, w16)
+                roi.fills = _fills(mbs, [np.asarray(p).shape for p in planes])
+            lossy = _flatten_fills(planes, roi.fills)
         au, key = self._x264.encode_planes(lossy, key=self._key)
         self._key = False
         return [self._wrap(frame, key, au, None)]
@@ -217,13 +253,20 @@ class CompositeEncoder:
             if key:  # a decoder may start here: no later unit may lean on an earlier mask
                 self._sent = None
         else:
+            roi = self._roi_of(mask)
             if key or self._sent is None or not np.array_equal(mask, self._sent):
                 flags |= FLAG_MASK
-                coded = _code_mask(mask)
+                if roi.coded is None:
+                    roi.coded = _code_mask(roi.mask)
+                coded = roi.coded
                 mask_bytes = struct.pack(">I", len(coded)) + coded
                 self._sent, self._sent_frame = mask, frame
             mask_frame = self._sent_frame
-        layer = lossless.encode_masked(planes, list(_masks_of(mask))) if mask is not None else b""
+        layer = (
+            lossless.encode_masked(planes, list(self._roi_of(mask).masks))
+            if mask is not None
+            else b""
+        )
         head = _HEAD.pack(
             MAGIC, VERSION, CODECS[self.codec], frame, flags, mask_frame, self.width, self.height
         )

@@ -109,9 +109,12 @@ class AccessUnit:
 def chroma_mask(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
     """The 4:2:0 chroma samples of a luma mask: those whose 2x2 luma touch it."""
     h, w = mask.shape
-    m = np.zeros(((h + 1) // 2 * 2, (w + 1) // 2 * 2), np.bool_)
-    m[:h, :w] = mask
-    return np.asarray(m.reshape(m.shape[0] // 2, 2, m.shape[1] // 2, 2).any(axis=(1, 3)), np.bool_)
+    m = np.asarray(mask, np.bool_)
+    if h % 2 or w % 2:
+        m = np.zeros(((h + 1) // 2 * 2, (w + 1) // 2 * 2), np.bool_)
+        m[:h, :w] = mask
+    # the OR of the four strided quarters: the 2x2 blocks' any(), ~20x faster than a reduce
+    return np.asarray(m[0::2, 0::2] | m[1::2, 0::2] | m[0::2, 1::2] | m[1::2, 1::2], np.bool_)
 
 
 def overlay_for(mask: NDArray[np.bool_], planes: Planes) -> Overlay:

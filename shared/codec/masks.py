@@ -41,7 +41,7 @@ def polygon_mask(
     return canvas.astype(np.bool_)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # threads code planes side by side
 def code_mask(  # pragma: no cover - compiled
     mask: NDArray[np.uint8],
     decode: bool,

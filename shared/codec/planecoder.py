@@ -269,7 +269,7 @@ def _model(  # pragma: no cover - compiled
     return p, xt, c, flip, q, qz
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # threads code planes side by side
 def code_plane(  # noqa: PLR0913, PLR0912, PLR0915  # pragma: no cover - compiled
     plane: NDArray[np.int32],
     mask: NDArray[np.uint8],
@@ -314,16 +314,18 @@ def code_plane(  # noqa: PLR0913, PLR0912, PLR0915  # pragma: no cover - compile
         emax += 1
     bias_sum = np.zeros(_BIAS_CONTEXTS, np.int64)
     bias_n = np.zeros(_BIAS_CONTEXTS, np.int64)
-    r = np.zeros((h, w), np.int32)
+    r = np.full((h, w), mid, np.int32)
     gm = np.zeros(4, np.int64)
     gq = np.zeros(4, np.int64)
     gqz = np.zeros(4, np.int64)
-    for y in range(h):
+    lo, hi, rows = _span(mask, decode)
+    for y in range(rows):
         if decode and st[3] != 0:
             return  # ran off the end of the data (or a sample out of range): stop early
         ew = 0  # the residual at W (0 at the row start and after an uncoded pixel)
-        x = 0
-        while x < w:
+        x = lo[y]
+        stop = hi[y] + 1
+        while x < stop:
             if mask[y, x] == 0:
                 p, _, _ = _predict(r, y, x, w, mid, pred, scale)
                 r[y, x] = p
@@ -401,6 +403,58 @@ def code_plane(  # noqa: PLR0913, PLR0912, PLR0915  # pragma: no cover - compile
                 plane[y, x] = r[y, x]
 
 
+@numba.njit(cache=True)
+def _span(  # pragma: no cover - compiled
+    mask: NDArray[np.uint8], decode: bool
+) -> tuple[NDArray[np.int64], NDArray[np.int64], int]:
+    """The columns ``lo[y] .. hi[y]`` of each row, and the rows ``0 .. rows - 1``, whose
+    predictions the encoder must compute (the decoder: all of them, the plane it returns
+    holds the predictions outside the mask).
+
+    Outside the mask a pixel holds its prediction, a function of W, WW, N, NN, NW, NE and
+    NNE. A pixel none of whose neighbours differs from ``mid`` predicts ``mid`` itself (GAP
+    and MED of a constant are that constant, edges included), so left of ``lo[y] =
+    min(first coded x of row y, lo[y-1] - 1, lo[y-2] - 1)`` every pixel is ``mid``: the
+    ROI's influence spreads one column left per row (NE, NNE) and rightwards along the row
+    (W). Right of ``hi[y] = max(last coded x of row y, hi[y+1] + 1, hi[y+2] + 1)`` and below
+    the last coded row no pixel is read by a coded one. The encoder's output is the same as
+    when it visits every pixel."""
+    h, w = mask.shape
+    lo = np.zeros(h, np.int64)
+    hi = np.full(h, w - 1, np.int64)
+    if decode:
+        return lo, hi, h
+    first = np.full(h, w, np.int64)
+    last = np.full(h, -1, np.int64)
+    rows = 0
+    for y in range(h):
+        for x in range(w):
+            if mask[y, x]:
+                first[y] = x
+                break
+        if first[y] < w:
+            rows = y + 1
+            for x in range(w - 1, -1, -1):
+                if mask[y, x]:
+                    last[y] = x
+                    break
+    for y in range(h):
+        left = first[y]
+        if y >= 1:
+            left = min(left, lo[y - 1] - 1)
+        if y >= 2:
+            left = min(left, lo[y - 2] - 1)
+        lo[y] = max(left, 0)
+    for y in range(rows - 1, -1, -1):
+        right = last[y]
+        if y + 1 < rows:
+            right = max(right, hi[y + 1] + 1)
+        if y + 2 < rows:
+            right = max(right, hi[y + 2] + 1)
+        hi[y] = min(right, w - 1)
+    return lo, hi, rows
+
+
 @numba.njit(cache=True, inline="always")
 def _commit(  # pragma: no cover - compiled
     r: NDArray[np.int32],
@@ -430,7 +484,7 @@ def _commit(  # pragma: no cover - compiled
     return err
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # threads code planes side by side
 def residual_bits(  # pragma: no cover - compiled
     plane: NDArray[np.int32], mask: NDArray[np.uint8], maxval: int, pred: int
 ) -> float:

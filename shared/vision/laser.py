@@ -69,10 +69,13 @@ class SpotDetector:
         """Locate the spot in an (H, W, 3) uint8 image in **BGR** order (OpenCV's)."""
         if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
             raise SpotError("the laser spot needs a colour (H, W, 3) uint8 BGR image")
-        b, g, r = (image[..., i].astype(np.float32) for i in range(3))
-        redness = np.clip(r - np.maximum(g, b), 0, None)
+        b, g, r = cv2.split(np.ascontiguousarray(image))
+        # R - max(G, B) clipped at 0 is an integer 0..255: uint8 (saturating subtraction)
+        # holds it exactly, and the top-hat of integers is the same in uint8 as in float32
+        # (min/max and one subtraction that cannot go below 0), at a quarter of the cost
+        redness = cv2.subtract(r, cv2.max(g, b))
         disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (self.max_spot_px, self.max_spot_px))
-        contrast = cv2.morphologyEx(redness, cv2.MORPH_TOPHAT, disk)
+        contrast = cv2.morphologyEx(redness, cv2.MORPH_TOPHAT, disk).astype(np.float32)
         smooth = cv2.GaussianBlur(contrast, (0, 0), self.blur_sigma_px)
         peak = float(smooth.max())
         if peak < self.min_contrast:
