@@ -9,7 +9,9 @@ that digest (and the whole plaintext against the segment's), so damaged bytes ra
 
 The units of a camera stream are in coding order (= index order: the robot codes without B
 pictures), so decoding frame ``K`` takes the units from the latest key unit at or before
-``K`` up to ``K``. Decoding runs in a worker thread.
+``K`` up to ``K``. Decoding runs in a worker thread; the pure part (decoding a run of
+units, the y4m and PNG answers) is :mod:`shared.codec.frames`, shared with the physician's
+offline viewer.
 """
 
 from __future__ import annotations
@@ -20,10 +22,7 @@ import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
 from datetime import datetime
-from fractions import Fraction
-from io import BytesIO
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 from sqlalchemy import select
@@ -31,27 +30,29 @@ from sqlalchemy.ext.asyncio import AsyncSession
 
 from file_server.storage.base import BlobMissing, BlobStore, IntegrityError
 from file_server.storage.sealing import open_object
-from shared.codec.composite import CompositeDecoder, planes_image
+from shared.codec.frames import FrameNotDecodable, decode_run, mask_png, to_png, to_y4m
 from shared.codec.lossless import CodecError
 from shared.codec.lossy import MissingReference, Planes
-from shared.codec.stream import composite_frame_number
 from shared.db import MediaFrame, MediaSegment
-from shared.errors import NotFoundError, TelemedError
-from shared.vision.y4m import Y4MHeader, write_frame, write_header
+from shared.errors import NotFoundError
+
+__all__ = [
+    "CAMERA_STREAMS",
+    "DecodedFrame",
+    "FrameCache",
+    "FrameNotDecodable",
+    "decode_frame",
+    "load_unit",
+    "mask_png",
+    "to_png",
+    "to_y4m",
+]
 
 #: The camera streams of a visit.
 CAMERA_STREAMS = ("camera-1", "camera-2", "camera-3", "camera-4")
 #: Most units decoded for one frame (a key unit at least every GOP; a guard, not a limit
 #: any real stream reaches).
 MAX_DECODE_UNITS = 4096
-
-
-class FrameNotDecodable(TelemedError):
-    """A stored frame cannot be decoded: a unit it depends on is missing or not a picture."""
-
-    status = 409
-    title = "Frame not decodable"
-    slug = "not-decodable"
 
 
 @dataclass(frozen=True)
@@ -190,30 +191,6 @@ async def load_unit(
     return row, unit
 
 
-def _frame_number(unit: bytes) -> int:
-    try:
-        return composite_frame_number(unit)
-    except CodecError as exc:
-        raise FrameNotDecodable(f"a stored unit is not a composite picture: {exc}") from exc
-
-
-def _decode_run(units: list[bytes]) -> tuple[Planes, NDArray[np.bool_] | None]:
-    """Decode ``units`` (a key unit first) in order; the last picture and its mask."""
-    numbers = [_frame_number(u) for u in units]
-    for a, b in zip(numbers, numbers[1:], strict=False):
-        if b != a + 1:
-            raise FrameNotDecodable(
-                "a unit between the key unit and this frame was never stored "
-                f"(coded picture {a + 1} is missing)"
-            )
-    decoder = CompositeDecoder()
-    picture = None
-    for unit in units:
-        picture = decoder.decode(unit)
-    assert picture is not None
-    return picture.planes, picture.mask
-
-
 async def decode_frame(
     db: AsyncSession,
     store: BlobStore,
@@ -272,7 +249,7 @@ async def decode_frame(
         raise FrameNotDecodable(f"frame {index} is more than {MAX_DECODE_UNITS} units past a key")
     units = await _load_units(db, store, kek, rows)
     try:
-        planes, mask = await asyncio.to_thread(_decode_run, units)
+        planes, mask = await asyncio.to_thread(decode_run, units)
     except MissingReference as exc:
         raise FrameNotDecodable(f"frame {index} of {stream} cannot be decoded: {exc}") from exc
     except CodecError as exc:  # digests matched, so this is not damage in storage
@@ -314,45 +291,3 @@ class FrameCache:
         self._items.move_to_end((visit_id, stream, index))
         while len(self._items) > self.capacity:
             self._items.popitem(last=False)
-
-
-def to_y4m(planes: Planes, fps: float = 30.0) -> bytes:
-    """One-frame YUV4MPEG2 of 4:2:0 ``planes`` (``C420jpeg``, as :mod:`shared.vision.y4m`).
-
-    Parameters
-    ----------
-    planes : list of ndarray
-        Y, U, V (uint8; chroma half the luma size each way).
-    fps : float, optional
-        The stream's frame rate, written as a ratio.
-
-    Returns
-    -------
-    bytes
-        Header line, ``FRAME`` line and the planes, exactly.
-    """
-    h, w = planes[0].shape
-    rate = Fraction(fps if fps > 0 else 30.0).limit_denominator(1001)
-    header = Y4MHeader(w, h, (rate.numerator, rate.denominator), "p", (1, 1), "420jpeg")
-    out = BytesIO()
-    write_header(out, header)
-    write_frame(out, header, [np.asarray(p, np.uint8) for p in planes])
-    return out.getvalue()
-
-
-def _png(image: NDArray[np.uint8]) -> bytes:
-    ok, buf = cv2.imencode(".png", image)
-    if not ok:  # pragma: no cover - OpenCV encodes any uint8 image as PNG
-        raise ValueError("PNG encoding failed")
-    return bytes(buf.tobytes())
-
-
-def to_png(planes: Planes) -> bytes:
-    """The picture as an RGB PNG (BT.601, as :func:`shared.codec.composite.planes_image`)."""
-    rgb = planes_image(planes, rgb=True)
-    return _png(np.ascontiguousarray(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)))
-
-
-def mask_png(mask: NDArray[np.bool_]) -> bytes:
-    """The exact-ROI mask as an 8-bit gray PNG: 255 inside the ROI, 0 elsewhere."""
-    return _png(np.where(mask, 255, 0).astype(np.uint8))

@@ -13,6 +13,8 @@ visits, export a decoded frame, write comments, open the viewer.
     telemed physician comments VISIT_ID [--hospital NAME]
     telemed physician comment VISIT_ID TEXT [--hospital NAME]      (TEXT "-": standard input)
     telemed physician view [--hospital NAME] [--port P] [--no-browser]
+    telemed physician download VISIT_ID DIR [--use-passphrase] [--hospital NAME]
+    telemed physician open DIR [--port P] [--no-browser] [--check]
     telemed physician logout [--hospital NAME]
 
 The password comes from ``TELEMED_PASSWORD`` or a prompt, never the command line. Later
@@ -25,6 +27,10 @@ frames are plaintext files the physician asked for (the file server audits each 
 ``patients --all`` asks every hospital signed in to and lists a hospital that fails under
 ``errors`` (exit 0 while one answered). ``view`` serves the local viewer
 (:mod:`physician_client.viewer`) on 127.0.0.1, prints ``viewer: URL`` and opens the browser.
+``download`` copies a visit into DIR encrypted at rest (:mod:`physician_client.download`: the
+key in the OS keyring, else from the passphrase in ``TELEMED_DOWNLOAD_PASSPHRASE`` or a
+prompt, never the command line); ``open`` verifies it (exit 3 when a file is altered,
+missing or extra; 1 for a wrong passphrase) and shows it in the viewer with no hospital.
 """
 
 from __future__ import annotations
@@ -60,6 +66,8 @@ app = typer.Typer(
 
 #: The environment variable holding the password for ``login``.
 PASSWORD_ENV = "TELEMED_PASSWORD"  # noqa: S105 - a variable name, not a password
+#: The environment variable holding the passphrase of a download (``download``, ``open``).
+PASSPHRASE_ENV = "TELEMED_DOWNLOAD_PASSPHRASE"  # noqa: S105 - a variable name
 
 Hospital = Annotated[
     str | None,
@@ -130,6 +138,30 @@ def _password() -> str:
     if not password:
         raise InputError("no password given")
     return password
+
+
+def _download_passphrase(new: bool) -> str:
+    """The passphrase of a download: ``TELEMED_DOWNLOAD_PASSPHRASE``, else a prompt (asked
+    twice for a new download)."""
+    passphrase = os.environ.get(PASSPHRASE_ENV)
+    if passphrase:
+        return passphrase
+    if not sys.stdin.isatty():
+        raise ConfigurationError(f"set {PASSPHRASE_ENV} or run in a terminal to be asked")
+    passphrase = getpass.getpass("Download passphrase: ")
+    if new and passphrase and getpass.getpass("The same again: ") != passphrase:
+        raise InputError("the two passphrases differ")
+    if not passphrase:
+        raise InputError("no passphrase given")
+    return passphrase
+
+
+def _key_source(settings: PhysicianSettings) -> Any:
+    """Where download keys come from: the OS keyring (if one answers), else a passphrase."""
+    from physician_client.download import KeySource
+
+    backend = _store(settings).keyring_backend()
+    return KeySource(backend, _download_passphrase, timeout_s=settings.keyring_timeout_s)
 
 
 def _read_ca(path: Path | None) -> str | None:
@@ -413,6 +445,73 @@ def view(
         raise InputError(f"--port must be 0..65535, not {chosen}")
     serve(store, first_hospital=first, port=chosen, open_browser=not no_browser,
           timeout_s=settings.http_timeout_s)  # fmt: skip
+
+
+@app.command()
+def download(
+    visit_id: Annotated[str | None, typer.Argument(metavar="VISIT_ID")] = None,
+    directory: Annotated[
+        Path | None, typer.Argument(metavar="DIR", help="a new or empty folder")
+    ] = None,
+    use_passphrase: Annotated[
+        bool,
+        typer.Option(
+            "--use-passphrase",
+            help=f"protect with a passphrase ({PASSPHRASE_ENV} or a prompt) even where a "
+            "keyring exists, to open it on another computer",
+        ),
+    ] = False,
+    hospital: Hospital = None,
+) -> None:
+    """Copy a visit (media, measurements, comments) into DIR, encrypted (AES-256-GCM)."""
+    from physician_client.download import download_visit
+
+    vid = _visit_id(visit_id)
+    target = _required(directory, "DIR (a new or empty folder)")
+    keys = _key_source(_settings())
+
+    def go(client: PhysicianClient) -> Awaitable[dict[str, Any]]:
+        return download_visit(client, vid, target, keys, use_passphrase=use_passphrase)
+
+    _print(_signed_in(hospital, go))
+
+
+@app.command("open")
+def open_download(
+    directory: Annotated[
+        Path | None, typer.Argument(metavar="DIR", help="a folder `download` wrote")
+    ] = None,
+    port: Annotated[
+        int | None,
+        typer.Option("--port", metavar="P", help="port on 127.0.0.1 (default: a free one)"),
+    ] = None,
+    no_browser: Annotated[
+        bool, typer.Option("--no-browser", help="print the URL only, open no browser")
+    ] = False,
+    check: Annotated[
+        bool, typer.Option("--check", help="verify only: print JSON, serve nothing")
+    ] = False,
+) -> None:
+    """Verify a download and show it in the viewer offline (no hospital is asked)."""
+    from physician_client.download import open_download as open_dir
+    from physician_client.viewer.offline import OfflineHospitals
+    from physician_client.viewer.serve import serve
+
+    target = _required(directory, "DIR (a download's folder)")
+    settings = _settings()
+    chosen = settings.port if port is None else port
+    if not 0 <= chosen <= 65535:
+        raise InputError(f"--port must be 0..65535, not {chosen}")
+    opened = open_dir(target, _key_source(settings))
+    info = opened.info()
+    if check:
+        _print({**info, "verified": True})
+        return
+    units = sum(info["units"].values())
+    print(f"telemed physician: verified {units} units in {info['files']} files; offline: "
+          "nothing is sent to the hospital", file=sys.stderr, flush=True)  # fmt: skip
+    serve(None, hospitals=OfflineHospitals(opened), first_hospital=opened.hospital, port=chosen,
+          open_browser=not no_browser, offline=info)  # fmt: skip
 
 
 @app.command()

@@ -22,7 +22,7 @@ from __future__ import annotations
 import asyncio
 import ssl
 import time
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Literal
@@ -32,6 +32,8 @@ import httpx
 
 from physician_client.session import DEFAULT_HOSPITAL, NotSignedIn, Session
 from shared.errors import InputError, TelemedError
+from shared.protocol.errors import MalformedPacket
+from shared.protocol.upload import UnitReader, UploadUnit
 
 #: Renew the access token when it has less than this many seconds left.
 REFRESH_MARGIN_S = 30.0
@@ -432,6 +434,64 @@ class PhysicianClient:
         """The raw access unit, as the robot's encoder produced it."""
         path = f"/visits/{visit_id}/streams/{stream}/units/{index}"
         return (await self.request("GET", path)).content
+
+    async def stream_units(
+        self,
+        visit_id: str,
+        stream: str,
+        *,
+        first: int | None = None,
+        last: int | None = None,
+        download: str | None = None,
+    ) -> AsyncIterator[UploadUnit]:
+        """``GET /visits/{id}/streams/{stream}/units``: every stored unit of the stream
+        (``first`` .. ``last``), in index order, as ``(index, unit, key, captured_at)``
+        while the answer arrives (one request for the stream; ``download`` names the
+        download in the server's audit entry).
+
+        Raises
+        ------
+        ApiError
+            A refusal, or an answer that is not the framing.
+        Unreachable
+            The server did not answer, or the answer broke off.
+        """
+        url = f"{self.session.server_url}/visits/{visit_id}/streams/{stream}/units"
+        params = {k: str(v) for k, v in (("from", first), ("to", last), ("download", download))
+                  if v is not None}  # fmt: skip
+        token = await self._fresh_token()
+        for attempt in (1, 2):
+            headers = {"Authorization": f"Bearer {token}"}
+            request = self._http.build_request("GET", url, params=params, headers=headers)
+            try:
+                resp = await self._http.send(request, stream=True)
+            except httpx.TimeoutException as exc:
+                raise Unreachable(f"{url}: no answer in time ({type(exc).__name__})") from exc
+            except httpx.TransportError as exc:
+                reason = " ".join(str(exc).split()) or type(exc).__name__
+                raise Unreachable(f"cannot reach {url}: {reason}") from exc
+            if resp.status_code == 401 and attempt == 1:
+                await resp.aclose()
+                token = await self._fresh_token(stale=token)
+                continue
+            break
+        try:
+            if resp.status_code >= 300:
+                await resp.aread()
+                raise _problem(resp, url)
+            reader = UnitReader()
+            try:
+                async for chunk in resp.aiter_bytes():
+                    for unit in reader.feed(chunk):
+                        yield unit
+                reader.close()
+            except MalformedPacket as exc:
+                raise ApiError(f"{url}: the server's answer is not a stream of units: {exc}",
+                               502) from exc  # fmt: skip
+            except httpx.TransportError as exc:
+                raise Unreachable(f"{url}: the answer broke off ({type(exc).__name__})") from exc
+        finally:
+            await resp.aclose()
 
     async def robot_request(
         self,

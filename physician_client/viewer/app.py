@@ -8,7 +8,8 @@ token ever reaches the browser. Everything is behind :class:`~.guard.LocalGuard`
 route                                                       answer
 ==========================================================  ==================================
 ``GET /``, ``GET /static/{file}``                           the page
-``GET /api/session``                                        the hospitals signed in to
+``GET /api/session``                                        the hospitals signed in to;
+                                                            ``offline``: a download shown
 ``GET /api/patients``                                       every hospital's patients, each
                                                             marked; failing hospitals apart
 ``GET /api/patients/{id}/visits``                           the patient's visits
@@ -150,6 +151,9 @@ class ViewerState:
         imported when first needed).
     cache_bytes : int, optional
         Bound of the frame cache.
+    offline : dict, optional
+        What the page says of a downloaded visit shown offline (``telemed physician open``;
+        ``None``: online).
     """
 
     def __init__(
@@ -159,9 +163,11 @@ class ViewerState:
         first_hospital: str | None = None,
         live_factory: LiveFactory | None = None,
         cache_bytes: int | None = None,
+        offline: dict[str, Any] | None = None,
     ) -> None:
         self.hospitals = hospitals
         self.first_hospital = first_hospital
+        self.offline = offline
         self.frames = FrameCache(cache_bytes) if cache_bytes else FrameCache()
         self.where: dict[str, str] = {}  # patient or visit id -> hospital
         self.live_factory = live_factory or _default_live_factory
@@ -339,10 +345,11 @@ def create_api(state: ViewerState) -> FastAPI:
 
     @app.get("/api/session")
     async def session() -> dict[str, Any]:
-        """The hospitals signed in to (no tokens) and the one shown first."""
-        store = state.hospitals.store
-        names = await asyncio.to_thread(store.names)
-        return {"hospitals": names, "first": state.first_hospital or (names[0] if names else None)}
+        """The hospitals signed in to (no tokens), the one shown first, and ``offline``: the
+        download shown (``telemed physician open``) or null."""
+        names = await asyncio.to_thread(state.hospitals.names)
+        first = state.first_hospital or (names[0] if names else None)
+        return {"hospitals": names, "first": first, "offline": state.offline}
 
     @app.get("/api/patients")
     async def patients() -> dict[str, Any]:
@@ -498,6 +505,7 @@ def create_app(
     first_hospital: str | None = None,
     live_factory: LiveFactory | None = None,
     cache_bytes: int | None = None,
+    offline: dict[str, Any] | None = None,
 ) -> LocalGuard:
     """The viewer behind its guard.
 
@@ -515,6 +523,8 @@ def create_app(
         Makes a hospital's live bridge (tests; default :class:`physician_client.live.LiveBridge`).
     cache_bytes : int, optional
         Bound of the in-memory frame cache.
+    offline : dict, optional
+        The download shown offline (:mod:`.offline`), told to the page.
 
     Returns
     -------
@@ -522,5 +532,5 @@ def create_app(
         The ASGI app to serve (its ``app`` is the FastAPI app).
     """
     state = ViewerState(hospitals, first_hospital=first_hospital, live_factory=live_factory,
-                        cache_bytes=cache_bytes)  # fmt: skip
+                        cache_bytes=cache_bytes, offline=offline)  # fmt: skip
     return LocalGuard(create_api(state), port=port, token=token)

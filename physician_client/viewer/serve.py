@@ -16,6 +16,7 @@ import secrets
 import socket
 import sys
 import webbrowser
+from typing import Any
 
 import uvicorn
 
@@ -71,12 +72,14 @@ async def _run(server: uvicorn.Server, sock: socket.socket, url: str, open_brows
 
 
 def serve(
-    store: SessionStore,
+    store: SessionStore | None,
     *,
     first_hospital: str | None = None,
     port: int = 0,
     open_browser: bool = True,
     timeout_s: float = 60.0,
+    hospitals: Hospitals | None = None,
+    offline: dict[str, Any] | None = None,
 ) -> None:
     """Serve the viewer until interrupted.
 
@@ -92,12 +95,21 @@ def serve(
         Open the URL in the default browser.
     timeout_s : float, optional
         Per-request timeout towards the hospitals.
+    hospitals : Hospitals, optional
+        What the viewer shows instead of ``store``'s sign-ins (``telemed physician open``:
+        :class:`~.offline.OfflineHospitals`).
+    offline : dict, optional
+        The download shown offline, told to the page.
     """
+    if hospitals is None:
+        if store is None:
+            raise ConfigurationError("the viewer needs the sign-ins or a download to show")
+        hospitals = Hospitals(store, timeout_s=timeout_s)
     sock = bind(port)
     actual = int(sock.getsockname()[1])
     token = secrets.token_urlsafe(32)
-    app = create_app(Hospitals(store, timeout_s=timeout_s), port=actual, token=token,
-                     first_hospital=first_hospital)  # fmt: skip
+    app = create_app(hospitals, port=actual, token=token, first_hospital=first_hospital,
+                     offline=offline)  # fmt: skip
     config = uvicorn.Config(
         app, host=HOST, port=actual, log_level="warning", access_log=False, lifespan="on",
         ws="none", server_header=False, proxy_headers=False,

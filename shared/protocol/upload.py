@@ -38,3 +38,46 @@ def parse_units(body: bytes) -> list[UploadUnit]:
         out.append((index, body[pos : pos + length], bool(flags & 1), captured))
         pos += length
     return out
+
+
+class UnitReader:
+    """The units of a framed body that arrives in pieces (a streamed answer), as
+    :func:`parse_units` reads a whole one.
+
+    Examples
+    --------
+    >>> reader = UnitReader()
+    >>> reader.feed(frame_units([(7, b"abc", True, 1.5)])[:5])
+    []
+    >>> reader.feed(frame_units([(7, b"abc", True, 1.5)])[5:])
+    [(7, b'abc', True, 1.5)]
+    >>> reader.close()
+    """
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+
+    def feed(self, data: bytes) -> list[UploadUnit]:
+        """The units completed by ``data``; raises :class:`MalformedPacket` on any defect."""
+        self._buf += data
+        out: list[UploadUnit] = []
+        pos = 0
+        buf = self._buf
+        while len(buf) - pos >= UNIT_HEAD.size:
+            index, flags, captured, length = UNIT_HEAD.unpack_from(buf, pos)
+            if length > MAX_UNIT:
+                raise MalformedPacket("upload-length", f"unit {index} claims {length} bytes")
+            if flags & ~1 or not 0 < captured < 2**33:
+                raise MalformedPacket("upload-header", f"unit {index}: bad flags or time")
+            end = pos + UNIT_HEAD.size + length
+            if end > len(buf):
+                break
+            out.append((index, bytes(buf[pos + UNIT_HEAD.size : end]), bool(flags & 1), captured))
+            pos = end
+        del buf[:pos]
+        return out
+
+    def close(self) -> None:
+        """Raise :class:`MalformedPacket` if a unit was cut off."""
+        if self._buf:
+            raise MalformedPacket("upload-truncated", f"{len(self._buf)} bytes of a cut unit")

@@ -192,7 +192,7 @@
     $("slider").value = "0";
     showAt(0);
     banner("");
-    if (v.status === "in-progress") startLive();
+    if (v.status === "in-progress" && !document.body.dataset.offline) startLive();
   }
 
   // --- frames ----------------------------------------------------------------------------
@@ -869,7 +869,7 @@
       S.camera = Number($("camera").value);
       S.cur = null;
       S.roi.points = [];
-      const live = S.visit && S.visit.visit.status === "in-progress";
+      const live = S.visit && S.visit.visit.status === "in-progress" && !document.body.dataset.offline;
       stopLive();
       updateSlider();
       showAt(Math.min(S.time, S.duration));
@@ -905,6 +905,25 @@
       el("span", { class: "note" }, " · recomputed wound area: "), el("span", { id: "roi-wound", "data-testid": "roi-wound" }, "–"));
   }
 
+  // A downloaded visit shown by `telemed physician open`: marked, and nothing offered that
+  // would need the hospital (comments, sensors, the robot, live video).
+  async function loadSession() {
+    let s = null;
+    try { s = await getJSON("/api/session"); } catch (_) { return; }
+    if (!s || !s.offline) return;
+    const o = s.offline;
+    document.body.dataset.offline = "1";
+    const badge = $("offline-badge");
+    badge.hidden = false;
+    badge.dataset.visit = o.visit || "";
+    const when = o.downloaded_at ? new Date(o.downloaded_at).toLocaleString() : "?";
+    badge.after(el("span", { id: "offline-note", "data-testid": "offline-note" },
+      `downloaded copy from ${o.hospital}, ${when}: nothing is sent to the hospital`));
+    for (const id of ["request-sensors", "comment-text", "roi-send", "roi-clear"]) $(id).disabled = true;
+    for (const b of document.querySelectorAll("#comment-form button")) b.disabled = true;
+  }
+
   wire();
+  loadSession();
   loadPatients();
 })();
