@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import io
 import json
+import time
 import uuid
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO, cast
 
 import numpy as np
 import pytest
@@ -132,14 +133,13 @@ async def test_screen() -> None:
     assert await ask_screen(BOOKING, 5, io.StringIO(""), io.StringIO()) is None  # end of input
     assert await ask_screen(BOOKING, 5, io.StringIO("maybe\n"), io.StringIO()) is None
 
-    class Silent(io.StringIO):
-        def readline(self, size: int | None = -1) -> str:
-            import time
-
+    class Silent:
+        def readline(self) -> str:
             time.sleep(1.0)
             return ""
 
-    assert await ask_screen(BOOKING, 0.1, Silent(), io.StringIO()) is None  # no answer in time
+    silent = cast(TextIO, Silent())
+    assert await ask_screen(BOOKING, 0.1, silent, io.StringIO()) is None  # no answer in time
     s = _settings(bedside="screen")
     got = await confirm(object(), BOOKING, s, stdin=io.StringIO("y\n"))
     assert (got.method, got.verdict, got.code) == ("screen", "match", None)
