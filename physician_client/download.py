@@ -632,7 +632,7 @@ class OpenedDownload:
             "hospital": self.hospital,
             "downloaded_at": self.header.get("created_at"),
             "key": (self.header.get("key") or {}).get("source"),
-            "files": len(self.sealed_manifest.get("files") or {}) + 1,
+            "files": len(self.sealed_manifest.get("files") or {}) + 2,  # + manifest, header
             "units": {s: len(u) for s, u in self.units.items()},
         }
 

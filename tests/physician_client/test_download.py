@@ -25,6 +25,7 @@ from physician_client.viewer.app import create_app
 from physician_client.viewer.offline import OfflineHospitals
 from shared.codec.frames import mask_png
 from shared.db import AuditEvent
+from shared.errors import InputError
 from tests.conftest import TEST_PASSWORD
 from tests.file_server.test_records_api import FIRST_INDEX, N_FRAMES, STREAM, Coded, Server
 from tests.physician_client.test_viewer_app import ORIGIN, PORT, TOKEN, Router
@@ -104,6 +105,8 @@ async def test_download_is_sealed_and_opens(
     assert v1 in header["visit"] and "MRN" not in json.dumps(header)
 
     opened = dl.open_download(target, _keys())
+    assert opened.info()["files"] == got["files"] == len(names) == 4
+    assert got["bytes"] == sum(p.stat().st_size for p in _files(target))
     server_manifest = (await server.http.get(f"/visits/{v1}/manifest",
                                              headers=server.h("doc1"))).json()  # fmt: skip
     assert opened.server_manifest == server_manifest  # per-unit SHA-256 as the server's
@@ -217,7 +220,7 @@ async def test_who_may_not_download(
     full.mkdir()
     (full / "x").write_text("x")
     async with _doctor(client, server) as doctor:
-        with pytest.raises(dl.InputError, match="not empty"):
+        with pytest.raises(InputError, match="not empty"):
             await dl.download_visit(doctor, server.world["v1"], full, _keys())
 
 
@@ -271,10 +274,10 @@ async def test_offline_viewer(client: httpx.AsyncClient, server: Server, tmp_pat
             assert mask.content == online.content
         comments = (await http.get(f"/api/visits/{v1}/comments")).json()["comments"]
         assert [c["body"] for c in comments] == ["Granulating well"]
-        post = {"headers": {"Origin": ORIGIN}}
-        r = await http.post(f"/api/visits/{v1}/comments", json={"body": "x"}, **post)
+        post = {"Origin": ORIGIN}
+        r = await http.post(f"/api/visits/{v1}/comments", json={"body": "x"}, headers=post)
         assert r.status_code == 409 and r.json()["type"] == "urn:telemed:problem:offline"
-        r = await http.post(f"/api/visits/{v1}/requests", json={"what": "sensors"}, **post)
+        r = await http.post(f"/api/visits/{v1}/requests", json={"what": "sensors"}, headers=post)
         assert r.status_code == 409
         assert (await http.get(f"/api/visits/{uuid.uuid4()}")).status_code == 404
         assert (await http.get(f"/api/visits/{v1}/frames/{CAMERA}/99999")).status_code == 404
