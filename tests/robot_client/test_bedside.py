@@ -13,9 +13,11 @@ from typing import Any, TextIO, cast
 import numpy as np
 import pytest
 
+from robot_client.agenda import AdminLink
 from robot_client.bedside import (
     Confirmation,
     NotConfirmed,
+    VerdictUnavailable,
     WrongPatient,
     ask_screen,
     confirm,
@@ -23,8 +25,13 @@ from robot_client.bedside import (
     read_codes,
 )
 from robot_client.config import RobotSettings
+from robot_client.credentials import Credentials
+from robot_client.daemon import BEDSIDE, VisitRun
+from robot_client.pipeline import EncodedUnit
 from robot_client.sources import FolderSource, Picture, SimSource, sim_rig
+from robot_client.spool import Spool
 from shared.protocol.wristband import token_for
+from shared.security.tls import ensure_local_tls
 from shared.sim.wristband import render_code, show_on_planes
 from shared.vision import y4m
 
@@ -189,3 +196,62 @@ async def test_file_source_first_frame_shown_and_kept(tmp_path: Path) -> None:
         assert source.bedside_view() is None
     finally:
         await source.aclose()
+
+
+# ------------------------------------------------------------------ the daemon's side
+
+
+def _creds(tmp_path: Path) -> Credentials:
+    ca = ensure_local_tls(tmp_path / "tls").ca_cert.read_text()
+    url = "https://127.0.0.1:9"  # nobody: the server is never reached here
+    return Credentials(uuid.uuid4(), "R-1", "s", bytes(32), ca, url, url)
+
+
+async def _confirmed(run: Any) -> bool:
+    try:
+        return bool(await run._confirm_bedside())
+    finally:
+        await run.http.aclose()
+        await run.admin.aclose()
+        for pool in (run.pool, run.analysis, run.spool_writer):
+            pool.shutdown(wait=False)
+
+
+async def test_daemon_spools_the_confirmation_and_reuses_it(tmp_path: Path, sim: SimSource) -> None:
+    creds = _creds(tmp_path)
+    spool = Spool(tmp_path / "spool", bytes(32), 1 << 24)
+    settings = _settings(bedside_verdict_s=0.3)
+
+    def run(source: Any, booking: dict[str, Any] = BOOKING) -> Any:
+        return VisitRun(settings, creds, AdminLink(creds, creds.admin_url), spool, source,
+                        booking, creds.server_url)  # fmt: skip
+
+    try:
+        first = run(_Shown(_pictures(sim, token_for(PATIENT))))
+        assert await _confirmed(first) and first.bedside.verdict == "match"
+        assert first.state == "positioning" and first._bedside_ready.is_set()
+        kept = [(k, b) for _, k, b in spool.pending_records(BOOKING["id"])]
+        assert kept == [(BEDSIDE, first.bedside.body())]  # sealed in the spool
+
+        again = run(_Shown(None))  # a restart before the server had it: no second look
+        assert await _confirmed(again) and again.bedside == first.bedside
+        assert again._bedside_record == first._bedside_record
+
+        spool.acknowledge_record(first._bedside_record)  # the server holds it, frames exist
+        spool.put_units(BOOKING["id"], [EncodedUnit("camera-1", 0, b"u", True, 1.0)])
+        resumed = run(_Shown(_pictures(sim, token_for(uuid.uuid4()))))
+        assert await _confirmed(resumed) and resumed.bedside is None  # not looked at again
+
+        other = {**BOOKING, "id": str(uuid.uuid4())}  # another patient's band, no server
+        wrong = run(_Shown(_pictures(sim, token_for(uuid.uuid4()))), other)
+        with pytest.raises(WrongPatient, match="another patient"):
+            await _confirmed(wrong)
+        assert wrong.last_error is not None and wrong.last_error[0] == "wrong-patient"
+
+        mrn = {**BOOKING, "id": str(uuid.uuid4())}  # an MRN only the server can check
+        unchecked = run(_Shown(_pictures(sim, "MRN-1001")), mrn)
+        with pytest.raises(VerdictUnavailable, match="not reached"):
+            await _confirmed(unchecked)
+        assert unchecked.frames_captured == 0
+    finally:
+        spool.close()
