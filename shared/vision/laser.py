@@ -85,7 +85,14 @@ class SpotDetector:
             )
         mask = (smooth >= 0.5 * peak).astype(np.uint8)
         count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        strengths = [float(smooth[labels == i].max()) for i in range(1, count)]
+
+        def box(i: int) -> tuple[slice, slice]:  # component i's bounding box
+            x, y, w, h = (int(v) for v in stats[i, :4])
+            return slice(y, y + h), slice(x, x + w)
+
+        # per component within its box: the same values as over the whole image, a
+        # fraction of the work (the centroid's sums are of integers, exact in any order)
+        strengths = [float(smooth[box(i)][labels[box(i)] == i].max()) for i in range(1, count)]
         order = np.argsort(strengths)[::-1]
         best = int(order[0]) + 1
         if len(order) > 1 and strengths[order[1]] >= self.ambiguity_ratio * strengths[order[0]]:
@@ -95,17 +102,18 @@ class SpotDetector:
                 f"({stats[best, 0]}, {stats[best, 1]}) and ({stats[second, 0]}, "
                 f"{stats[second, 1]}) of similar strength"
             )
-        blob = labels == best
-        if float(np.mean(image[..., 2][blob] == 255)) > self.max_saturated:
+        rows, cols = box(best)
+        blob = labels[rows, cols] == best
+        if float(np.mean(image[rows, cols, 2][blob] == 255)) > self.max_saturated:
             raise SpotError("the laser spot is saturated (clipped red): lower the exposure")
-        weights = np.where(blob, contrast, 0.0)
+        weights = np.where(blob, contrast[rows, cols], 0.0)
         total = float(weights.sum())
         if total <= 0:
             raise SpotError("no laser spot: the red blob has no weight")
-        ys, xs = np.indices(redness.shape)
+        ys, xs = np.indices(blob.shape)
         return Spot(
-            x=float((weights * xs).sum() / total),
-            y=float((weights * ys).sum() / total),
-            peak=float(contrast[blob].max()),
+            x=float((weights * (xs + cols.start)).sum() / total),
+            y=float((weights * (ys + rows.start)).sum() / total),
+            peak=float(contrast[rows, cols][blob].max()),
             area_px=int(blob.sum()),
         )
