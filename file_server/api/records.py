@@ -319,10 +319,17 @@ async def read_visit(
     """The visit, what it holds per stream, its distance, wound and sensor measurements,
     and the same patient's previous visit with media (``null`` if none)."""
     visit, flagged, reason = await _visible(db, principal, audit, visit_id)
+    view = await visit_view(db, principal, visit, flagged)
+    await _record(audit, visit, flagged, reason, view="visit")
+    return view
+
+
+async def visit_view(db: DbDep, principal: Principal, visit: Encounter, flagged: bool) -> VisitView:
+    """The ``GET /visits/{id}`` body of a visit the caller may see (nothing audited here)."""
     distances = await _measurements(db, DistanceMeasurement, visit.id)
     wounds = await _measurements(db, WoundMeasurement, visit.id)
     sensors = await _measurements(db, SensorReading, visit.id)
-    view = VisitView(
+    return VisitView(
         visit=VisitSummary(
             id=visit.id,
             patient_id=visit.patient_id,
@@ -377,8 +384,6 @@ async def read_visit(
         ],
         previous_visit=await _previous_visit(db, principal, visit, flagged),
     )
-    await _record(audit, visit, flagged, reason, view="visit")
-    return view
 
 
 @router.get("/visits/{visit_id}/manifest")
