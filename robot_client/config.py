@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
@@ -61,6 +63,20 @@ class RobotSettings(ServiceSettings):
         none in view).
     health : str or None
         ``HOST:PORT`` of the health endpoint (``GET /health``); unset: off.
+    lossy_codec : "x264" or "seed"
+        The composite units' lossy layer: libx264 (live) or the seed's coder (not real time
+        for four cameras).
+    x264_preset : str
+        The x264 preset of the lossy layer: ``superfast`` costs ~40 % less CPU than
+        ``veryfast`` for the same bits at QP 27 (0.2 dB less; ``telemed bench robot``).
+    exact_fps : float
+        Pictures per second per camera that carry the ROI exactly (the lossless layer), at
+        least: every ``floor(fps / exact_fps)``-th picture, and every key picture; 0: the key
+        pictures only. ``telemed bench robot`` measures what the cameras sustain.
+    measure_hz : float
+        Distance measurements per second at most: a source whose every frame shows the laser
+        spot (recorded files) is measured on a laser set only this often (the simulator's
+        measurement slots come every ``laser_every`` frames anyway).
     """
 
     model_config = SettingsConfigDict(
@@ -82,6 +98,12 @@ class RobotSettings(ServiceSettings):
     working_range_mm: tuple[float, float] = (300.0, 1500.0)
     positioning_steps: int = Field(default=40, ge=1, le=10_000)
     sim_arrival_mm: float | None = Field(default=None, gt=50, le=5000)
+    lossy_codec: Literal["x264", "seed"] = "x264"
+    x264_preset: Literal[
+        "ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower"
+    ] = "superfast"
+    exact_fps: float = Field(default=5.0, ge=0, le=240)
+    measure_hz: float = Field(default=2.0, gt=0, le=240)
     bedside: str = Field(default="qr", pattern=r"^(qr|screen|qr\+screen|off)$")
     require_bedside: bool = False
     bedside_scan_s: float = Field(default=1.0, ge=0, le=600)

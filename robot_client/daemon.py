@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import time
 import uuid
 from collections.abc import Container
@@ -155,6 +156,10 @@ class VisitRun:
         self._wound_due: int | None = None
         self._wound_task: asyncio.Task[None] | None = None
         self.analysis = ThreadPoolExecutor(max_workers=1, thread_name_prefix="wound")
+        #: Distance measurements: one at a time in their own thread (see _maybe_measure).
+        self.measurer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="measure")
+        self._measure_task: asyncio.Task[None] | None = None
+        self._measured_at: float | None = None
 
     # --- the whole visit -----------------------------------------------------------------
 
@@ -190,6 +195,7 @@ class VisitRun:
             await self.http.aclose()
             self.pool.shutdown(wait=False, cancel_futures=True)
             self.analysis.shutdown(wait=False, cancel_futures=True)
+            self.measurer.shutdown(wait=False, cancel_futures=True)
             self.spool_writer.shutdown(wait=True)
         pending = self._pending()
         frames_pending = sum(1 for stream, _ in pending[0] if stream != AUDIO)
@@ -222,11 +228,24 @@ class VisitRun:
             if callable(make_encoder):
                 self.encoders[stream] = make_encoder(i + 1)
             else:
-                self.encoders[stream] = CameraEncoder(i + 1, src.width, src.height, src.fps)
+                self.encoders[stream] = CameraEncoder(
+                    i + 1, src.width, src.height, src.fps, **self._encoder_options(i, src.cameras)
+                )
         if self.audio is not None:
             first = self.spool.next_index(self.capture_id, AUDIO)
             self.audio_encoder = OpusEncoder(first_index=first)
             self.next_index[AUDIO] = first
+
+    def _encoder_options(self, camera: int, cameras: int) -> dict[str, Any]:
+        """Camera ``camera``'s (0-based, of ``cameras``) encoder settings: the lossy layer,
+        its preset, the exact-ROI schedule (at least ``exact_fps`` exact pictures per second,
+        the cameras' schedules shifted apart so that one set carries few of them)."""
+        s = self.settings
+        if s.exact_fps <= 0:  # the key pictures only
+            return {"codec": s.lossy_codec, "preset": s.x264_preset}
+        every = max(1, math.floor(self.source.fps / s.exact_fps + 1e-9))
+        return {"codec": s.lossy_codec, "preset": s.x264_preset, "exact_every": every,
+                "exact_offset": camera * every // max(1, cameras)}  # fmt: skip
 
     async def _capture(self) -> None:
         loop = asyncio.get_running_loop()
@@ -240,23 +259,33 @@ class VisitRun:
             if audio is not None and self.audio is not None:
                 self.audio.stop()
                 await audio
+            if self._measure_task is not None:  # its record spooled before the visit ends
+                await self._measure_task
             if self._wound_task is not None:  # its record spooled before the visit ends
                 await self._wound_task
 
     async def _capture_video(self, loop: asyncio.AbstractEventLoop) -> None:
         src = self.source
+        # one set's units spooled and sent while the next set is read and encoded (the
+        # spool's sync to disk off the capture path); never more than one: back-pressure
+        emitting: asyncio.Task[None] | None = None
         while True:
             pictures = await src.read()
             self.video_started.set()
             if pictures is None:
                 break
             if pictures[0].laser_on:
-                await self._measure(pictures)
+                self._maybe_measure(pictures)
             if self.roi_method is None:  # the first set: frame 0 carries the exact ROI
                 await self._default_rois(pictures)
             self._maybe_report_wound(pictures)
             jobs = [loop.run_in_executor(self.pool, self._encode, p) for p in pictures]
-            await self._emit([u for units in await asyncio.gather(*jobs) for u in units])
+            units = [u for units in await asyncio.gather(*jobs) for u in units]
+            if emitting is not None:
+                await emitting
+            emitting = asyncio.create_task(self._emit(units))
+        if emitting is not None:
+            await emitting
         for stream, enc in self.encoders.items():
             await self._emit(await loop.run_in_executor(self.pool, enc.flush))
             log.info("%s: %d units", stream, self.next_index[stream])
@@ -311,11 +340,25 @@ class VisitRun:
         self._wound_due = 0
         log.info("default ROI: %s", self.roi_method)
 
+    def _maybe_measure(self, pictures: list[Picture]) -> None:
+        """Measure this laser set off the capture loop, in its own thread, unless one
+        measurement is still running or the last one began less than ``1 / measure_hz``
+        before (on the source's clock): recorded files show the spot in every frame, and
+        measuring each (~0.1 s of CPU per 720p set) would hold back the encoders."""
+        if self._measure_task is not None and not self._measure_task.done():
+            return
+        at = pictures[0].captured_at
+        period = 1.0 / self.settings.measure_hz
+        if self._measured_at is not None and at - self._measured_at < 0.999 * period:
+            return
+        self._measured_at = at
+        self._measure_task = asyncio.create_task(self._measure(pictures))
+
     async def _measure(self, pictures: list[Picture]) -> None:
         loop = asyncio.get_running_loop()
         try:
             result = await loop.run_in_executor(
-                self.pool, measure_distance, pictures, self.source.rig
+                self.measurer, measure_distance, pictures, self.source.rig
             )
         except Exception as exc:  # a measurement failing must not stop the visit
             log.warning("distance measurement failed: %s", type(exc).__name__)

@@ -12,13 +12,14 @@ Encoding
     rides on every ``exact_every``-th picture only (default: the GOP length, i.e. the
     regular key pictures; 2.3-3 ms per picture on average then) and on forced key
     pictures; picture 0 always carries it. The other pictures are coded lossy, unmasked.
+    The daemon sets the schedule from ``TELEMED_ROBOT_EXACT_FPS`` (default 5 exact
+    pictures per second per camera, the cameras' schedules shifted apart by
+    ``exact_offset``) and the preset from ``TELEMED_ROBOT_X264_PRESET`` (``superfast``).
 
-    libx264 runs its own threads (and releases the GIL), the lossless layer's numba kernels
-    hold it: two Python threads over four encoders gave 1.0-1.65x (noisy) for the lossy
-    layer alone and ~1.2x with the exact layer on every picture. :class:`SetEncoder`
-    therefore encodes a set's pictures one after the other, in one worker thread; with the
-    simulator, distance measurement on every laser set and four encoders the robot used
-    ~62 % of one core for a real-time 15 frames/s visit.
+    libx264 releases the GIL, and so do the lossless layer's numba kernels (``nogil``):
+    the daemon encodes a set's four pictures in two worker threads. ``telemed bench robot``
+    measures the whole pipeline (four cameras from files, per stage CPU) on this machine.
+    :class:`SetEncoder` encodes a set's pictures one after the other (tests, tools).
 
 Distance
     :func:`measure_distance`: the laser spot per view (sub-pixel), the camera's ray, the
@@ -117,6 +118,11 @@ class CameraEncoder:
         Carry the exact ROI on every ``exact_every``-th picture (counting from 0 and again
         from each forced key picture, where the lossy GOP restarts; default: ``gop``, so on
         the regular key pictures) and on forced key pictures.
+    exact_offset : int
+        Shift of that schedule (``0 <= exact_offset < exact_every``): the pictures
+        ``exact_offset``, ``exact_offset + exact_every``, ... after the start or a forced key
+        picture (which carry it anyway). A rig's cameras take different shifts so that
+        their exact pictures, the costly ones, fall on different sets.
     qp : int
         Lossy QP (constant QP when ``bitrate`` is None).
     bitrate : float, optional
@@ -136,6 +142,7 @@ class CameraEncoder:
         preset: str = "veryfast",
         gop: int | None = None,
         exact_every: int | None = None,
+        exact_offset: int = 0,
         qp: int = 27,
         bitrate: float | None = None,
         bframes: int = 0,
@@ -152,6 +159,9 @@ class CameraEncoder:
         self.exact_every = exact_every or self.gop
         if self.gop < 1 or self.exact_every < 1:
             raise InputError("gop and exact_every must be at least 1")
+        if not 0 <= exact_offset < self.exact_every:
+            raise InputError(f"exact_offset {exact_offset} is outside 0..{self.exact_every - 1}")
+        self.exact_offset = exact_offset
         self._enc = CompositeEncoder(
             width, height, codec=codec, qp=qp, gop=self.gop, bitrate=bitrate, fps=fps,
             preset=preset, bframes=bframes,
@@ -187,8 +197,9 @@ class CameraEncoder:
         n = self.stats.pictures
         if self._key_pending:  # the encoder's GOP restarts here: the exact pictures with it
             self._phase = n
+        k = n - self._phase
         exact = roi_mask is not None and (
-            (n - self._phase) % self.exact_every == 0 or self._key_pending
+            k == 0 or k % self.exact_every == self.exact_offset or self._key_pending
         )
         self._key_pending = False
         self._waiting[n] = (picture.index, picture.captured_at)
