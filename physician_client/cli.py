@@ -8,6 +8,7 @@ visits, export a decoded frame, write comments, open the viewer.
     telemed physician visits [PATIENT_ID] [--hospital NAME]
     telemed physician show VISIT_ID [--hospital NAME]
     telemed physician compare VISIT_ID [PREVIOUS_ID] [--hospital NAME]
+    telemed physician export VISIT_ID --camera N OUT.mp4 [--hospital NAME]
     telemed physician frame VISIT_ID --camera N --index K OUT [--mask-out MASK.png]
                             [--hospital NAME]
     telemed physician comments VISIT_ID [--hospital NAME]
@@ -23,7 +24,8 @@ the one hospital signed in to, or the first. ``login`` without ``--hospital`` re
 sign-in to the same server, else replaces the one named ``default`` (so signing in to a
 moved or restarted server never leaves a stale sign-in first in line). Results are JSON on
 standard output; errors are one line on standard error with a non-zero exit status. Exported
-frames are plaintext files the physician asked for (the file server audits each export).
+frames and videos (``export``: H.264 MP4, written as it arrives, renamed into place once
+whole) are plaintext files the physician asked for (the file server audits each export).
 ``patients --all`` asks every hospital signed in to and lists a hospital that fails under
 ``errors`` (exit 0 while one answered). ``view`` serves the local viewer
 (:mod:`physician_client.viewer`) on 127.0.0.1, prints ``viewer: URL`` and opens the browser.
@@ -373,6 +375,45 @@ def visits(
     name = _store().pick(hospital)
     found = _signed_in(name, lambda c: c.visits() if pid is None else c.patient_visits(pid))
     _print({"hospital": name, "patient": pid, "visits": with_hospital(found, name)})
+
+
+@app.command()
+def export(
+    visit_id: Annotated[str | None, typer.Argument(metavar="VISIT_ID")] = None,
+    out: Annotated[Path | None, typer.Argument(metavar="OUT", help="an .mp4 file")] = None,
+    camera: Annotated[str | None, typer.Option("--camera", metavar="N", help="camera 1..4")] = None,
+    hospital: Hospital = None,
+) -> None:
+    """Export a camera's video of the visit as H.264 MP4 (plays in any player; plaintext)."""
+    vid = _visit_id(visit_id)
+    stream = _camera(camera)
+    target = _required(out, "OUT (an .mp4 file)")
+    if target.suffix.lower() != ".mp4":
+        raise InputError(f"OUT must end in .mp4, not {target.name!r}")
+    part = target.with_name(target.name + ".part")
+
+    async def fetch(client: PhysicianClient) -> int:
+        size = 0
+        try:
+            with part.open("wb") as sink:
+                async for chunk in client.export_mp4(vid, stream):
+                    sink.write(chunk)
+                    size += len(chunk)
+        except OSError as exc:
+            part.unlink(missing_ok=True)
+            raise InputError(f"cannot write {target}: {exc.strerror or exc}") from exc
+        except BaseException:
+            part.unlink(missing_ok=True)  # a cut file is never left looking whole
+            raise
+        return size
+
+    size = _signed_in(hospital, fetch)
+    try:
+        part.replace(target)
+    except OSError as exc:
+        part.unlink(missing_ok=True)
+        raise InputError(f"cannot write {target}: {exc.strerror or exc}") from exc
+    _print({"visit": vid, "stream": stream, "out": str(target), "format": "mp4", "bytes": size})
 
 
 @app.command()

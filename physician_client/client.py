@@ -493,6 +493,49 @@ class PhysicianClient:
         finally:
             await resp.aclose()
 
+    async def export_mp4(
+        self, visit_id: str, stream: str, *, first: int | None = None, last: int | None = None
+    ) -> AsyncIterator[bytes]:
+        """``GET /visits/{id}/streams/{stream}/export.mp4``: the camera stream as H.264
+        MP4, in chunks as the server encodes it (a plaintext export the server audits).
+
+        Raises
+        ------
+        ApiError
+            A refusal.
+        Unreachable
+            The server did not answer, or the answer broke off (the file is not whole).
+        """
+        url = f"{self.session.server_url}/visits/{visit_id}/streams/{stream}/export.mp4"
+        params = {k: str(v) for k, v in (("from", first), ("to", last)) if v is not None}
+        token = await self._fresh_token()
+        for attempt in (1, 2):
+            headers = {"Authorization": f"Bearer {token}", "Accept": "video/mp4"}
+            request = self._http.build_request("GET", url, params=params, headers=headers)
+            try:
+                resp = await self._http.send(request, stream=True)
+            except httpx.TimeoutException as exc:
+                raise Unreachable(f"{url}: no answer in time ({type(exc).__name__})") from exc
+            except httpx.TransportError as exc:
+                reason = " ".join(str(exc).split()) or type(exc).__name__
+                raise Unreachable(f"cannot reach {url}: {reason}") from exc
+            if resp.status_code == 401 and attempt == 1:
+                await resp.aclose()
+                token = await self._fresh_token(stale=token)
+                continue
+            break
+        try:
+            if resp.status_code >= 300:
+                await resp.aread()
+                raise _problem(resp, url)
+            try:
+                async for chunk in resp.aiter_bytes():
+                    yield chunk
+            except httpx.TransportError as exc:
+                raise Unreachable(f"{url}: the answer broke off ({type(exc).__name__})") from exc
+        finally:
+            await resp.aclose()
+
     async def robot_request(
         self,
         visit_id: str,

@@ -32,6 +32,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
 from sqlalchemy import select
+from sqlalchemy.ext.asyncio import AsyncSession
 
 from file_server.api.records import (
     AnyStream,
@@ -105,6 +106,36 @@ async def _body(
         return
 
 
+async def unit_rows(
+    db: AsyncSession, visit_id: uuid.UUID, stream: str, first: int = 0, last: int = MAX_INDEX
+) -> list[_Row]:
+    """The index rows of a stream's units ``first`` .. ``last``, in index order, with
+    their segments' (what :func:`_body` reads)."""
+    found = await db.execute(
+        select(
+            MediaFrame.frame_index,
+            MediaFrame.is_keyframe,
+            MediaFrame.captured_at,
+            MediaFrame.byte_offset,
+            MediaFrame.size_bytes,
+            MediaFrame.sha256,
+            MediaSegment.id,
+            MediaSegment.storage_key,
+            MediaSegment.size_bytes,
+            MediaSegment.sha256,
+        )
+        .join(MediaSegment, MediaSegment.id == MediaFrame.segment_id)
+        .where(
+            MediaFrame.encounter_id == visit_id,
+            MediaFrame.stream == stream,
+            MediaFrame.frame_index >= first,
+            MediaFrame.frame_index <= last,
+        )
+        .order_by(MediaFrame.frame_index)
+    )
+    return [tuple(r) for r in found.all()]
+
+
 @router.get(
     "/visits/{visit_id}/streams/{stream}/units",
     response_class=StreamingResponse,
@@ -127,29 +158,7 @@ async def read_units(
     the spool upload's framing (``X-Units``: how many)."""
     ctx = _ctx(request)
     visit, flagged, reason = await _visible(db, principal, audit, visit_id)
-    found = await db.execute(
-        select(
-            MediaFrame.frame_index,
-            MediaFrame.is_keyframe,
-            MediaFrame.captured_at,
-            MediaFrame.byte_offset,
-            MediaFrame.size_bytes,
-            MediaFrame.sha256,
-            MediaSegment.id,
-            MediaSegment.storage_key,
-            MediaSegment.size_bytes,
-            MediaSegment.sha256,
-        )
-        .join(MediaSegment, MediaSegment.id == MediaFrame.segment_id)
-        .where(
-            MediaFrame.encounter_id == visit.id,
-            MediaFrame.stream == stream,
-            MediaFrame.frame_index >= first,
-            MediaFrame.frame_index <= last,
-        )
-        .order_by(MediaFrame.frame_index)
-    )
-    rows: list[_Row] = [tuple(r) for r in found.all()]
+    rows = await unit_rows(db, visit.id, stream, first, last)
     length = sum(UNIT_HEAD.size + r[4] for r in rows)
     detail: dict[str, object] = {"view": "units", "stream": stream, "units": len(rows)}
     if rows:
