@@ -289,10 +289,24 @@ class CompositeDecoder:
         self._seed = SeedDecoder()
         self._h264: H264Decoder | None = None
         self._mask: NDArray[np.bool_] | None = None
+        self._mask_raw: bytes | None = None  # the coded mask, until it is needed
         self._mask_frame = NO_MASK
+        self._shape: tuple[int, int] | None = None
 
-    def decode(self, data: bytes) -> CompositeFrame:
+    def _current_mask(self, h: int, w: int) -> NDArray[np.bool_]:
+        if self._mask is None and self._mask_raw is not None:
+            self._mask = _decode_mask(self._mask_raw, h, w)
+        assert self._mask is not None
+        return self._mask
+
+    def decode(self, data: bytes, exact: bool = True) -> CompositeFrame:
         """Decode one unit.
+
+        ``exact=False`` skips what later units do not depend on: with the x264 layer, the
+        lossless ROI layer (and the mask, decoded only once a unit needs it), so the
+        picture comes back lossy everywhere with ``mask`` ``None``. Use it for the units
+        before the one wanted (decoding from a key unit to a frame); the seed layer's
+        references hold the exact samples, so there it decodes in full anyway.
 
         Raises
         ------
@@ -324,16 +338,22 @@ class CompositeDecoder:
             raise CodecError("corrupt composite unit: checksum mismatch (damaged or truncated)")
         rd = lossless._Reader(data[:-4])
         rd.pos = _HEAD.size
+        skip = not exact and codec == CODECS["x264"]
         mask: NDArray[np.bool_] | None = None
+        raw: bytes | None = None
         if flags & FLAG_MASK:
             (n,) = rd.unpack(">I", "the ROI mask length")
-            mask = _decode_mask(rd.take(n, "the ROI mask"), h, w)
+            raw = rd.take(n, "the ROI mask")
             if mask_frame != frame:
                 raise CodecError("corrupt composite unit: a mask carried by another unit")
+            if not skip:
+                mask = _decode_mask(raw, h, w)
         elif mask_frame != NO_MASK:
-            if mask_frame != self._mask_frame or self._mask is None or self._mask.shape != (h, w):
+            held = self._mask if self._mask is not None else self._mask_raw
+            if mask_frame != self._mask_frame or held is None or self._shape != (h, w):
                 raise MissingReference(f"the ROI mask of picture {mask_frame} was not received")
-            mask = self._mask
+            if not skip:
+                mask = self._current_mask(h, w)
         (n,) = rd.unpack(">I", "the lossless layer length")
         layer = rd.take(n, "the lossless layer")
         (n,) = rd.unpack(">I", "the lossy layer length")
@@ -341,10 +361,13 @@ class CompositeDecoder:
         if rd.pos != len(rd.data):
             raise CodecError("corrupt composite unit: bytes after the lossy layer")
         overlay = None
-        if mask is not None:
+        if skip:
+            if layer and mask_frame == NO_MASK:
+                raise CodecError("corrupt composite unit: a lossless layer without a mask")
+        elif mask is not None:
             ms = _masks_of(mask)
-            exact = lossless.decode_masked(layer, list(ms))
-            overlay = Overlay(ms, exact)
+            samples = lossless.decode_masked(layer, list(ms))
+            overlay = Overlay(ms, samples)
         elif layer:
             raise CodecError("corrupt composite unit: a lossless layer without a mask")
         if codec == CODECS["seed"]:
@@ -355,7 +378,8 @@ class CompositeDecoder:
         else:
             planes = self._decode_h264(lossy, w, h, overlay)
         if flags & FLAG_MASK:
-            self._mask, self._mask_frame = mask, frame
+            self._mask, self._mask_raw, self._mask_frame = mask, raw, frame
+            self._shape = (h, w)
         return CompositeFrame(frame, planes, mask)
 
     def _decode_h264(self, au: bytes, w: int, h: int, overlay: Overlay | None) -> Planes:

@@ -83,10 +83,9 @@ def decode_run(
         raise FrameNotDecodable("no units to decode")
     check_run(units)
     dec = decoder or CompositeDecoder()
-    picture = None
-    for unit in units:
-        picture = dec.decode(unit)
-    assert picture is not None
+    for unit in units[:-1]:  # only their lossy layer feeds the next (the x264 layer)
+        dec.decode(unit, exact=False)
+    picture = dec.decode(units[-1])
     return picture.planes, picture.mask
 
 
