@@ -30,7 +30,15 @@ from sqlalchemy.ext.asyncio import AsyncSession
 
 from file_server.storage.base import BlobMissing, BlobStore, IntegrityError
 from file_server.storage.sealing import open_object
-from shared.codec.frames import FrameNotDecodable, decode_run, mask_png, to_png, to_y4m
+from shared.codec.composite import CompositeDecoder
+from shared.codec.frames import (
+    FrameNotDecodable,
+    decode_run,
+    frame_number,
+    mask_png,
+    to_png,
+    to_y4m,
+)
 from shared.codec.lossless import CodecError
 from shared.codec.lossy import MissingReference, Planes
 from shared.db import MediaFrame, MediaSegment
@@ -39,6 +47,7 @@ from shared.errors import NotFoundError
 __all__ = [
     "CAMERA_STREAMS",
     "DecodedFrame",
+    "DecoderCache",
     "FrameCache",
     "FrameNotDecodable",
     "decode_frame",
@@ -191,6 +200,23 @@ async def load_unit(
     return row, unit
 
 
+async def _run_rows(
+    db: AsyncSession, visit_id: uuid.UUID, stream: str, start: int, index: int
+) -> list[MediaFrame]:
+    rows = await db.scalars(
+        select(MediaFrame)
+        .where(
+            MediaFrame.encounter_id == visit_id,
+            MediaFrame.stream == stream,
+            MediaFrame.frame_index >= start,
+            MediaFrame.frame_index <= index,
+        )
+        .order_by(MediaFrame.frame_index)
+        .limit(MAX_DECODE_UNITS + 1)
+    )
+    return list(rows.all())
+
+
 async def decode_frame(
     db: AsyncSession,
     store: BlobStore,
@@ -198,6 +224,7 @@ async def decode_frame(
     visit_id: uuid.UUID,
     stream: str,
     index: int,
+    decoders: DecoderCache | None = None,
 ) -> DecodedFrame:
     """Decode frame ``index`` of a camera stream from the latest key unit at or before it.
 
@@ -205,6 +232,10 @@ async def decode_frame(
     ----------
     db, store, kek, visit_id, stream, index
         As for :func:`load_unit`.
+    decoders : DecoderCache, optional
+        Decoders left where earlier requests stopped: one of this key unit's that stopped
+        before ``index`` goes on from there (playing, stepping or scrubbing forward costs
+        the units in between, not the whole run from the key unit).
 
     Returns
     -------
@@ -231,33 +262,79 @@ async def decode_frame(
     )
     if key_index is None:
         raise FrameNotDecodable(f"no key unit of {stream} at or before frame {index}")
-    rows = list(
-        (
-            await db.scalars(
-                select(MediaFrame)
-                .where(
-                    *same_stream,
-                    MediaFrame.frame_index >= key_index,
-                    MediaFrame.frame_index <= index,
-                )
-                .order_by(MediaFrame.frame_index)
-                .limit(MAX_DECODE_UNITS + 1)
-            )
-        ).all()
-    )
+    held = decoders.take(visit_id, stream, int(key_index), index) if decoders else None
+    rows = await _run_rows(db, visit_id, stream, int(key_index) if held is None else held[1] + 1,
+                           index)  # fmt: skip
     if len(rows) > MAX_DECODE_UNITS:
         raise FrameNotDecodable(f"frame {index} is more than {MAX_DECODE_UNITS} units past a key")
     units = await _load_units(db, store, kek, rows)
+    if held is not None and frame_number(units[0]) != held[2] + 1:  # not where it stopped
+        held = None
+        rows = await _run_rows(db, visit_id, stream, int(key_index), index)
+        if len(rows) > MAX_DECODE_UNITS:
+            raise FrameNotDecodable(
+                f"frame {index} is more than {MAX_DECODE_UNITS} units past a key"
+            )
+        units = await _load_units(db, store, kek, rows)
+    decoder = CompositeDecoder() if held is None else held[0]
     try:
-        planes, mask = await asyncio.to_thread(decode_run, units)
+        planes, mask = await asyncio.to_thread(decode_run, units, decoder)
     except MissingReference as exc:
         raise FrameNotDecodable(f"frame {index} of {stream} cannot be decoded: {exc}") from exc
     except CodecError as exc:  # digests matched, so this is not damage in storage
         raise FrameNotDecodable(f"frame {index} of {stream} is not a picture: {exc}") from exc
+    if decoders is not None:
+        decoders.put(visit_id, stream, int(key_index), index, frame_number(units[-1]), decoder)
     h, w = planes[0].shape
     if mask is None:
         mask = np.zeros((h, w), np.bool_)
     return DecodedFrame(planes, mask, bool(mask.any()), target.captured_at, int(key_index))
+
+
+class DecoderCache:
+    """Decoder states per stream, least recently used dropped first, in memory only: each
+    a :class:`~shared.codec.composite.CompositeDecoder` that decoded a stream from a key
+    unit up to some frame (it holds the references of that point). A decoder is taken out
+    while in use, so two requests never share one; one that failed is not put back.
+
+    Parameters
+    ----------
+    capacity : int, optional
+        Decoders kept (a 720p x264 decoder holds a few MiB of references).
+    """
+
+    def __init__(self, capacity: int = 16) -> None:
+        self.capacity = capacity
+        self._items: OrderedDict[tuple[uuid.UUID, str, int], tuple[CompositeDecoder, int, int]] = (
+            OrderedDict()
+        )
+        self.hits = self.misses = 0
+
+    def take(
+        self, visit_id: uuid.UUID, stream: str, key_index: int, index: int
+    ) -> tuple[CompositeDecoder, int, int] | None:
+        """A decoder of the key unit ``key_index`` that stopped before ``index`` (removed
+        from the cache), with the index and the coded picture number it stopped at;
+        ``None`` if there is none."""
+        key = (visit_id, stream, key_index)
+        found = self._items.get(key)
+        if found is None or found[1] >= index:
+            self.misses += 1
+            return None
+        self.hits += 1
+        return self._items.pop(key)
+
+    def put(
+        self, visit_id: uuid.UUID, stream: str, key_index: int, index: int, number: int,
+        decoder: CompositeDecoder,
+    ) -> None:  # fmt: skip
+        """Keep ``decoder``, which has decoded from ``key_index`` up to ``index`` (coded
+        picture ``number``)."""
+        key = (visit_id, stream, key_index)
+        self._items[key] = (decoder, index, number)
+        self._items.move_to_end(key)
+        while len(self._items) > self.capacity:
+            self._items.popitem(last=False)
 
 
 class FrameCache:

@@ -15,6 +15,8 @@ route                                               answer
 ``GET /visits/{id}/streams/{s}/frames/{k}``         one decoded frame: RGB PNG (default) or
                                                     one-frame y4m (``Accept:
                                                     video/x-yuv4mpeg`` or ``?format=y4m``)
+``GET /visits/{id}/streams/{s}/frames?at=TIME``     the frame shown at TIME (the latest
+                                                    captured at or before it), as above
 ``GET /visits/{id}/streams/{s}/frames/{k}/roi.png`` the exact-ROI mask (255 exact, 0 else)
 ``GET /visits/{id}/streams/{s}/units/{k}``          the raw access unit
 ==================================================  ==========================================
@@ -28,7 +30,7 @@ from __future__ import annotations
 import logging
 import uuid
 from collections.abc import Sequence
-from datetime import datetime
+from datetime import UTC, datetime
 from typing import Annotated, Any, Literal, TypeVar
 
 from fastapi import APIRouter, Header, Path, Query, Request, Response
@@ -445,8 +447,13 @@ async def _decoded(
     frame = cache.get(visit.id, stream, index)
     if frame is not None:
         return visit, flagged, reason, frame
+    decoders: frames.DecoderCache | None = getattr(request.app.state, "decoders", None)
+    if decoders is None:
+        decoders = request.app.state.decoders = frames.DecoderCache()
     try:
-        frame = await frames.decode_frame(db, ctx.store, ctx.keys.kek, visit.id, stream, index)
+        frame = await frames.decode_frame(
+            db, ctx.store, ctx.keys.kek, visit.id, stream, index, decoders
+        )
     except IntegrityError as exc:
         raise await _integrity_failure(
             audit, visit, exc, view=view, stream=stream, index=index
@@ -500,6 +507,46 @@ async def read_frame(
     await _record(audit, visit, flagged, reason, view="frame", stream=stream, index=index,
                   format=kind)  # fmt: skip
     return Response(body, media_type=media_type, headers=_frame_headers(frame, index))
+
+
+@router.get(
+    "/visits/{visit_id}/streams/{stream}/frames",
+    response_class=Response,
+    responses={
+        200: {"content": {"image/png": {}, Y4M_MEDIA_TYPE: {}}, "description": "the frame"},
+        **problem_responses(409, 500),
+    },
+)
+async def read_frame_at(
+    request: Request,
+    visit_id: VisitId,
+    stream: Camera,
+    at: Annotated[datetime, Query(description="a time (ISO 8601, with its zone)")],
+    db: DbDep,
+    principal: ClinicianDep,
+    audit: AuditDep,
+    fmt: Annotated[Literal["png", "y4m"] | None, Query(alias="format")] = None,
+    accept: Annotated[str | None, Header()] = None,
+) -> Response:
+    """The frame shown at time ``at``: the latest captured at or before it (server clock),
+    answered as ``GET .../frames/{index}`` (``X-Frame-Index`` names it); 404 before the
+    stream's first frame."""
+    visit, _, _ = await _visible(db, principal, audit, visit_id)
+    moment = at if at.tzinfo else at.replace(tzinfo=UTC)
+    index = await db.scalar(
+        select(MediaFrame.frame_index)
+        .where(
+            MediaFrame.encounter_id == visit.id,
+            MediaFrame.stream == stream,
+            MediaFrame.captured_at <= moment.astimezone(UTC),
+        )
+        .order_by(MediaFrame.captured_at.desc(), MediaFrame.frame_index.desc())
+        .limit(1)
+    )
+    if index is None:
+        raise NotFoundError(f"the visit holds no frame of {stream} at or before {iso(moment)}")
+    return await read_frame(request, visit_id, stream, int(index), db, principal, audit,
+                            fmt, accept)  # fmt: skip
 
 
 @router.get(

@@ -35,9 +35,11 @@ class Case:
     route: str
     expected: dict[str, int]
     body: bytes | None = None
+    query: str = ""
 
     def path(self, s: Server) -> str:
-        return self.route.format(v1=s.world["v1"], stream=STREAM, k=FIRST_INDEX, seq=1)
+        path = self.route.format(v1=s.world["v1"], stream=STREAM, k=FIRST_INDEX, seq=1)
+        return path + self.query
 
 
 CASES = [
@@ -46,6 +48,7 @@ CASES = [
     Case("GET", "/visits/{v1}/compare", READ),
     Case("GET", "/visits/{v1}/fhir", READ),
     Case("GET", "/visits/{v1}/streams/{stream}/frames/{k}", READ),
+    Case("GET", "/visits/{v1}/streams/{stream}/frames", READ, query="?at=2027-03-01T09:00:01Z"),
     Case("GET", "/visits/{v1}/streams/{stream}/frames/{k}/roi.png", READ),
     Case("GET", "/visits/{v1}/streams/{stream}/units/{k}", READ),
     Case("GET", "/visits/{v1}/streams/{stream}/units", READ),
@@ -101,7 +104,8 @@ async def test_matrix(server: Server) -> None:
 
 async def test_another_visit_is_404_to_all(server: Server) -> None:
     s = server
-    for case in CASES[:11]:
+    for case in CASES[:12]:
         path = case.route.format(v1=uuid.uuid4(), stream=STREAM, k=FIRST_INDEX, seq=1)
+        path += case.query
         r = await s.http.get(path, headers=s.h("doc1"))
         assert r.status_code == 404, (case.route, r.text)
