@@ -50,6 +50,13 @@ Records
     rows in one executemany, one commit per batch) on PostgreSQL (a database created and
     dropped here) and on SQLite (WAL, ``synchronous = FULL``), in batches like the flusher's:
     1, 4 and 16 segments of 16 frames (a 30 fps stream seals every 0.5 s).
+
+Frame at a time
+    :mod:`benchmarks.frame_at`: a decoded frame at a time (``GET .../frames?at=T``, the
+    planes and the PNG) of a stored 720p stream, libx264 layer at GOP 60 and the seed's at
+    GOP 50, served by the file server app in-process on one core, random times and
+    playback; p50/p99 beside the must (p99 <= 150 ms) and the machine's load average.
+    ``python -m benchmarks.frame_at`` runs this section alone.
 """
 
 from __future__ import annotations
@@ -1415,9 +1422,11 @@ def run(
     disk_spool_robots: int,
     quiet_wait_s: float,
     out: Path,
+    frame_at: bool = True,
 ) -> dict[str, Any]:
-    """Ingest (N robots in turn, while the must holds past ``MUST_ROBOTS``), storage, records;
-    prints the tables and writes the JSON."""
+    """Ingest (N robots in turn, while the must holds past ``MUST_ROBOTS``), storage, records,
+    the frame at a time of a stored 720p visit (:mod:`benchmarks.frame_at`); prints the
+    tables and writes the JSON."""
     global _PAYLOAD_SHARE
     started = time.monotonic()
     report: dict[str, Any] = {
@@ -1445,6 +1454,12 @@ def run(
         _print_storage(report["storage"])
         report["records"] = records(root, postgres_url, record_shapes, record_seconds)
         _print_records(report["records"])
+    if frame_at:
+        from benchmarks import frame_at as frames
+
+        clip = Path(__file__).resolve().parents[2] / "shared" / "data" / "video" / "Megamind.avi"
+        report["frame_at"] = frames.run(clip)
+        frames.print_table(report["frame_at"])
     report["total_s"] = round(time.monotonic() - started, 1)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1) + "\n")
