@@ -140,7 +140,8 @@ async def _serve(settings: RobotSettings, creds: Any, cameras: str, once: bool) 
             if wait > 0:
                 log.info("next visit starts in %.0f s", wait)
                 await asyncio.sleep(wait)
-            source = open_source(cameras, visit_seconds=settings.visit_seconds)
+            source = open_source(cameras, visit_seconds=settings.visit_seconds,
+                                 healing_day=settings.sim_healing_day)  # fmt: skip
             if settings.sim_wristband and hasattr(source, "wristband"):
                 source.wristband = settings.sim_wristband  # the nurse shows camera 1 the code
             simulated = cameras == "sim" or cameras.startswith("synthetic:")
@@ -150,6 +151,9 @@ async def _serve(settings: RobotSettings, creds: Any, cameras: str, once: bool) 
                                settings.server_url or creds.server_url, audio)  # fmt: skip
                 status.run = run
                 result = await run.run()
+                truth = _sim_truth(source)
+                if truth is not None:
+                    result["sim_truth"] = truth
             except BedsideError as exc:
                 if once:
                     raise
@@ -181,6 +185,18 @@ async def _serve(settings: RobotSettings, creds: Any, cameras: str, once: bool) 
             await health.aclose()
         await admin.aclose()
         spool.close()
+
+
+def _sim_truth(source: Any) -> dict[str, float] | None:
+    """The simulator's truth after a visit (None for other sources): the wound's true skin
+    area and the laser-to-skin distance along the beam at mid-breath with the rig where it
+    ended (breathing moves the skin by ``breathing_mm`` either side of it)."""
+    patient = getattr(source, "patient", None)
+    if patient is None or not callable(getattr(source, "truth_distance", None)):
+        return None
+    return {"wound_area_mm2": float(patient.wound.area_mm2),
+            "distance_mm": float(source.truth_distance(0.0)),
+            "breathing_mm": float(patient.breathing_mm)}  # fmt: skip
 
 
 @app.command()

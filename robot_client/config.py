@@ -45,6 +45,10 @@ class RobotSettings(ServiceSettings):
     sim_arrival_mm : float or None
         The simulator: where the robot stops at the bedside before positioning (laser to
         skin, mm); unset: the simulated patient's own distance.
+    sim_healing_day : float or None
+        The simulator: the wound that many days into its healing
+        (:func:`shared.sim.scene.healing`: smaller, less red; its true area is in ``--once``'s
+        ``sim_truth``); unset: the scene's wound as it is.
     bedside : str
         How the nurse confirms the patient before capture (:mod:`robot_client.bedside`):
         ``qr`` (the wristband's QR code shown to a camera), ``screen`` (a yes/no on the
@@ -98,6 +102,7 @@ class RobotSettings(ServiceSettings):
     working_range_mm: tuple[float, float] = (300.0, 1500.0)
     positioning_steps: int = Field(default=40, ge=1, le=10_000)
     sim_arrival_mm: float | None = Field(default=None, gt=50, le=5000)
+    sim_healing_day: float | None = Field(default=None, ge=0, le=3650)
     lossy_codec: Literal["x264", "seed"] = "x264"
     x264_preset: Literal[
         "ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower"

@@ -423,9 +423,10 @@ def wound_report(
     laser-off set of the four cameras.
 
     The wound is the segmentation inside the ROI (the default ROI is the dilated
-    segmentation; a physician's redraw narrows or moves it); where the segmentation finds
-    fewer than ``min_pixels`` inside, the ROI itself is taken as the wound's outline (the
-    physician drew it). Area in 3-D from the four views (:func:`shared.wound.area.measure_wound`),
+    segmentation; a physician's redraw narrows or moves it), snapped to the photograph's
+    edges (:func:`shared.wound.segment.snap`); where the segmentation finds fewer than
+    ``min_pixels`` inside, the ROI itself is taken as the wound's outline (the physician
+    drew it). Area in 3-D from the four views (:func:`shared.wound.area.measure_wound`),
     tissue, redness and infected regions (:func:`shared.wound.report.analyse`).
 
     Parameters
@@ -450,12 +451,13 @@ def wound_report(
 
     from shared.wound.records import measurement
     from shared.wound.report import analyse
-    from shared.wound.segment import segment
+    from shared.wound.segment import segment, snap
 
     photos = [planes_to_bgr(p.planes) for p in pictures]
     order = [reference, *(i for i in range(len(photos)) if i != reference)]
     wound = np.asarray(segment(photos[reference]), bool) & roi
-    mask = wound if int(wound.sum()) >= min_pixels else roi
+    found = int(wound.sum()) >= min_pixels
+    mask = snap(photos[reference], roi, wound) if found else roi
     loaded = Rig.from_json(rig)
     ordered = replace(loaded, cameras=tuple(loaded.cameras[i] for i in order))
     report = analyse(ordered, [photos[i] for i in order], mask, distance_mm)

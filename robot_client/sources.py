@@ -280,6 +280,10 @@ class SimSource:
         ~1-4 s; 2 smooths the skin's pores, which alias at 640x480, for ~4x the start-up).
     seed : int
         Sensor noise.
+    healing_day : float, optional
+        The patient's wound that many days into its healing
+        (:func:`shared.sim.scene.healing`: smaller, its periwound skin less red); None:
+        the scene's wound as it is.
     realtime : bool
         Pace sets at ``fps`` (``False``: as fast as they render, for tests and batch work).
         Sets are stamped with their moment on the source's frame clock; a consumer up to
@@ -314,8 +318,9 @@ class SimSource:
         supersample: int = 1,
         seed: int = 0,
         realtime: bool = True,
+        healing_day: float | None = None,
     ) -> None:
-        from shared.sim.scene import Patient
+        from shared.sim.scene import Patient, healing
 
         if width % 2 or height % 2 or width < 16 or height < 16:
             raise InputError(
@@ -328,6 +333,11 @@ class SimSource:
         )
         if self.patient.shape != "plane":
             raise InputError("the simulated source animates plane skin only")
+        if healing_day is not None:
+            if not (math.isfinite(healing_day) and healing_day >= 0):
+                raise InputError(f"the healing day must be >= 0, not {healing_day}")
+            wound = healing(healing_day, self.patient.wound)
+            self.patient = dataclasses.replace(self.patient, wound=wound)
         self.fps, self.width, self.height = float(fps), width, height
         self.rig = sim_rig(width, height)
         self.cameras = len(self.rig["cameras"])
@@ -927,6 +937,7 @@ def open_source(
     fps: float | None = None,
     realtime: bool = True,
     rig: Path | None = None,
+    healing_day: float | None = None,
 ) -> FrameSource:
     """Open the camera source ``spec`` names.
 
@@ -943,6 +954,8 @@ def open_source(
         Pace sets in real time (simulator and files; devices pace themselves).
     rig : Path, optional
         RIG.json of live devices (required for ``v4l2:``).
+    healing_day : float, optional
+        The simulator's wound that many days into its healing (:class:`SimSource`).
 
     Raises
     ------
@@ -950,7 +963,8 @@ def open_source(
         The spec or what it names is unusable (one line says why).
     """
     if spec == "sim":
-        return SimSource(visit_seconds=visit_seconds, fps=fps or 15.0, realtime=realtime)
+        return SimSource(visit_seconds=visit_seconds, fps=fps or 15.0, realtime=realtime,
+                         healing_day=healing_day)  # fmt: skip
     if spec.startswith("synthetic:"):
         from robot_client.synthetic import open_synthetic
 

@@ -7,11 +7,15 @@ the pixel centres, and the wound's true skin area (exact: the wound is drawn in 
 surface's isometric (u, v) coordinates, where its area has a closed form).
 
 Tissue labels: 0 skin, 1 granulation (red), 2 slough (yellow), 3 necrosis (dark).
+
+Healing (:func:`healing`): the wound some days into its healing, smaller (area
+``A0 exp(-k day)``) and its periwound skin less red (:attr:`Wound.erythema` decaying), with
+the truth (its area) exact as before; the demo's two visits are two days of it.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -29,6 +33,8 @@ COLOURS = {
     SLOUGH: (0.25, 0.62, 0.72),
     NECROSIS: (0.07, 0.07, 0.09),
 }
+#: How much periwound erythema of strength 1 takes off the skin's blue and green (linear).
+ERYTHEMA_BGR = (0.30, 0.42, 0.0)
 
 
 @dataclass(frozen=True)
@@ -37,7 +43,9 @@ class Wound:
     ``centre`` in surface mm, for k = 2, 3, ... (by default beside the laser spot, which
     the nurse aims at the wound's margin).
 
-    Its area is ``pi radius^2 (1 + sum_k amp_k^2 / 2)`` exactly.
+    Its area is ``pi radius^2 (1 + sum_k amp_k^2 / 2)`` exactly. ``erythema`` (0: none, 1:
+    strong) reddens the skin around it, fading as a Gaussian of the distance from the edge
+    (``erythema_mm``, measured along the radius).
     """
 
     centre: tuple[float, float] = (28.0, 6.0)
@@ -45,6 +53,8 @@ class Wound:
     amplitudes: tuple[float, ...] = (0.18, 0.1, 0.06)
     phases: tuple[float, ...] = (0.3, 1.9, 4.0)
     seed: int = 0
+    erythema: float = 0.0
+    erythema_mm: float = 6.0
 
     @property
     def area_mm2(self) -> float:
@@ -57,6 +67,12 @@ class Wound:
         for k, (a, p) in enumerate(zip(self.amplitudes, self.phases, strict=True), start=2):
             r = r + a * np.cos(k * angle + p)
         return np.asarray(self.radius_mm * r, np.float64)
+
+    def edge_distance(self, u: F64, v: F64) -> F64:
+        """How far (mm, along the radius) each surface point lies outside the boundary
+        (negative inside)."""
+        du, dv = u - self.centre[0], v - self.centre[1]
+        return np.asarray(np.hypot(du, dv) - self.boundary(np.arctan2(dv, du)), np.float64)
 
     def tissue(self, u: F64, v: F64) -> NDArray[np.int8]:
         """Tissue label of each surface point."""
@@ -132,6 +148,11 @@ class Patient:
         """Linear BGR reflectance (N, 3) at surface points."""
         label = self.wound.tissue(u, v)
         base = np.asarray([COLOURS[int(k)] for k in range(4)])[label]
+        if self.wound.erythema > 0:
+            d = np.clip(self.wound.edge_distance(u, v), 0.0, None)
+            red = self.wound.erythema * np.exp(-0.5 * (d / self.wound.erythema_mm) ** 2)
+            red = np.where(label == SKIN, red, 0.0)
+            base = base * (1.0 - red[:, None] * np.asarray(ERYTHEMA_BGR))
         skin_tone = 1 + 0.08 * _waves(u, v, self.seed, count=10, shortest_mm=3.0, longest_mm=60.0)
         pores = 1 + 0.04 * _waves(u, v, self.seed + 7, count=6, shortest_mm=0.6, longest_mm=1.5)
         return np.asarray(base * (skin_tone * pores)[:, None], np.float64)
@@ -141,6 +162,27 @@ class Patient:
         r2 = (u - spot_uv[0]) ** 2 + (v - spot_uv[1]) ** 2
         glow = np.exp(-r2 / (2 * self.spot_sigma_mm**2))
         return np.asarray(glow[:, None] * np.array([0.03, 0.05, 1.0]), np.float64)
+
+
+#: The healing model of :func:`healing`: area decay per day, the first day's erythema and
+#: the days over which it fades (e-folding).
+HEAL_DECAY_PER_DAY = 0.045
+HEAL_ERYTHEMA = 0.9
+HEAL_ERYTHEMA_DAYS = 4.0
+
+
+def healing(day: float, wound: Wound | None = None) -> Wound:
+    """``wound`` (default :class:`Wound`) ``day`` days into its healing: its area
+    ``A0 exp(-HEAL_DECAY_PER_DAY day)`` (the radius scaled, the shape and centre kept) and
+    its periwound erythema ``HEAL_ERYTHEMA exp(-day / HEAL_ERYTHEMA_DAYS)``; day 0 is the
+    wound as first seen. The truth stays exact: the returned wound's :attr:`Wound.area_mm2`.
+    """
+    if not np.isfinite(day) or day < 0:
+        raise ValueError(f"a healing day must be finite and >= 0, not {day}")
+    base = wound or Wound()
+    scale = float(np.exp(-0.5 * HEAL_DECAY_PER_DAY * day))
+    return replace(base, radius_mm=base.radius_mm * scale,
+                   erythema=HEAL_ERYTHEMA * float(np.exp(-day / HEAL_ERYTHEMA_DAYS)))  # fmt: skip
 
 
 @dataclass

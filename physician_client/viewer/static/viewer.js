@@ -923,7 +923,16 @@
     for (const b of document.querySelectorAll("#comment-form button")) b.disabled = true;
   }
 
+  // A link may name the patient to open (`telemed demo`'s does): #patient=ID. The fragment
+  // never reaches the server; it survives the token's redirect.
+  async function openLinkedPatient() {
+    const want = new URLSearchParams(location.hash.slice(1)).get("patient");
+    if (!want) return;
+    const li = [...document.querySelectorAll('[data-testid="patient"]')].find((x) => x.dataset.patient === want);
+    if (li) li.click();
+  }
+
   wire();
   loadSession();
-  loadPatients();
+  loadPatients().then(openLinkedPatient);
 })();
