@@ -4,8 +4,9 @@
 layer, :class:`~shared.codec.composite.CompositeDecoder`) and encodes the pictures with
 libx264 (High profile, yuv420p, CRF 18) into **fragmented MP4** (``frag_keyframe +
 empty_moov + default_base_moof``): the header comes first and each fragment follows its
-key frame, so the file is written front to back with no seek and nothing held but the
-encoder's look-ahead; :meth:`Mp4Stream.take` hands out what was written so far. Any
+key frame (every two seconds), so the file is written front to back with no seek and
+nothing held but the encoder's look-ahead and the fragment being filled;
+:meth:`Mp4Stream.take` hands out what was written so far. Any
 player that reads MP4 (browsers, VLC, QuickTime, FFmpeg) plays fragmented MP4.
 
 Why not remux the units' H.264 layer without re-encoding: in the composite unit the x264
@@ -62,12 +63,18 @@ class Mp4Stream:
         libx264's preset.
     threads : int, optional
         Encoder threads (0: libx264's choice).
+    gop : int, optional
+        Frames between key frames, i.e. per fragment (default: two seconds' worth), so a
+        fragment's bytes go out every so often and a player seeks to any of them.
     """
 
     def __init__(
-        self, rate: Fraction, crf: int = 18, preset: str = "veryfast", threads: int = 0
-    ) -> None:
+        self, rate: Fraction, crf: int = 18, preset: str = "veryfast", threads: int = 0,
+        gop: int | None = None,
+    ) -> None:  # fmt: skip
         self.rate = Fraction(rate)
+        self.gop = gop or max(1, round(2 * float(self.rate)))
+        self._time_base = 1 / self.rate
         self.crf, self.preset, self.threads = crf, preset, threads
         self._sink = _Sink()
         self._out: av.container.OutputContainer | None = None
@@ -83,9 +90,9 @@ class Mp4Stream:
         out = av.open(self._sink, "w", format="mp4", options=_FRAGMENTED)
         video = out.add_stream("libx264", rate=self.rate)
         video.width, video.height, video.pix_fmt = width, height, "yuv420p"
-        video.time_base = 1 / self.rate
+        video.time_base = self._time_base
         video.options = {"crf": str(self.crf), "preset": self.preset, "profile": "high",
-                         "threads": str(self.threads)}  # fmt: skip
+                         "threads": str(self.threads), "g": str(self.gop)}  # fmt: skip
         self._out, self._video = out, video
         return video
 
@@ -109,7 +116,8 @@ class Mp4Stream:
             self.skipped += 1  # a stream does not change size; a unit that does is not shown
             return False
         frame = planes_to_frame(picture.planes)
-        frame.pts, frame.time_base = pts, video.time_base
+        # the frames' own time base: the stream's becomes the muxer's once the header is out
+        frame.pts, frame.time_base = pts, self._time_base
         assert self._out is not None
         for packet in video.encode(frame):
             self._out.mux(packet)

@@ -168,3 +168,34 @@ def test_cli_writes_the_file_whole(
 )
 def test_cli_bad_input(tmp_path: Path, args: list[str], message: str) -> None:
     assert message in one_line_error(physician(tmp_path, *args))
+
+
+def test_mp4_stream_of_many_frames_with_gaps() -> None:
+    """Past the encoder's look-ahead (the muxer's header out, its time base in force), with
+    indices that skip (a dropped frame keeps its gap in time) and a unit that does not decode."""
+    from fractions import Fraction
+
+    from shared.codec.composite import CompositeEncoder
+    from shared.codec.mp4 import Mp4Stream
+
+    enc = CompositeEncoder(64, 48, codec="x264", qp=30, gop=12, bframes=0)
+    rng = np.random.default_rng(5)
+    units = []
+    for k in range(60):
+        y = rng.integers(0, 256, (48, 64)).astype(np.uint8) // 4 + np.uint8(k * 3 % 128)
+        chroma = np.full((24, 32), 128, np.uint8)
+        units += [u.data for u in enc.encode([y, chroma, chroma.copy()])]
+    mp4 = Mp4Stream(Fraction(30000, 1001), gop=12)
+    indices = [i + (i // 10) for i in range(60)]  # a gap after every tenth
+    chunks = []
+    for index, unit in zip(indices, units, strict=True):
+        assert mp4.add(index, unit)
+        chunks.append(mp4.take())
+    assert not mp4.add(999, b"not a unit") and mp4.skipped == 1
+    chunks.append(mp4.close())
+    assert sum(1 for c in chunks[:-1] if c) > 2  # written as it goes, not at the end
+    _, frames = _frames(b"".join(chunks))
+    assert len(frames) == 60
+    start = frames[0][0]
+    got = [round((t - start) * 30000 / 1001) for t, _ in frames]
+    assert got == [i - indices[0] for i in indices]
