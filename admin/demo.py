@@ -579,6 +579,7 @@ def demo(
         raise _Stop
 
     previous = signal.signal(signal.SIGTERM, on_term)
+    serving = interrupted = False
     try:
         run.prepare()
         run.start_services()
@@ -601,6 +602,7 @@ def demo(
                       f"(trust {run.ca}); logs in {run.logs}")  # fmt: skip
         if serve:
             run.live(day=DAYS_APART)
+            serving = True
             progress.line("Serving; Ctrl-C stops every process.")
             while True:
                 for name in ("admin", "server", "netem", "viewer"):
@@ -609,6 +611,7 @@ def demo(
     except (KeyboardInterrupt, _Stop):
         progress.line("")
         progress.line("stopping ...")
+        interrupted = not serving  # while serving, Ctrl-C is how the demo ends
     finally:
         signal.signal(signal.SIGTERM, previous)
         started = time.monotonic()
@@ -619,3 +622,5 @@ def demo(
                 started,
                 ", ".join(_stopped(n, rc) for n, rc in stopped.items()),
             )
+    if interrupted:
+        raise typer.Exit(130)
