@@ -16,11 +16,15 @@ httpx's ASGI transport, ``GET /visits/{id}/streams/camera-1/frames?at=T`` is tim
   each request goes on from the decoder the previous one left);
 
 as the decoded planes (``format=y4m``, what ``telemed physician frame`` takes) and as RGB
-PNG. The same for the seed's lossy layer (GOP 50, its longest; no B pictures, as a stored
-stream is decoded in index order), whose references hold the exact ROI, so every unit
+PNG; then the whole stream's MP4 export (``GET .../export.mp4``, read as it streams):
+frames per second of decoding + libx264 encoding on that one core. The same for the
+seed's lossy layer (GOP 50, its longest; no B pictures, as a stored stream is decoded in
+index order), whose references hold the exact ROI, so every unit
 from the key unit is decoded in full. The whole process runs on ONE core
 (``sched_setaffinity``: the event loop, the decoding thread, FFmpeg's decoder), after
-warm-up; the machine's load average is recorded beside the figures (its cores are shared).
+warm-up; the machine's load average and busy cores are recorded beside the figures (its
+cores are shared with other work, which lengthens the wall times), and each request's CPU
+time (the process's, all threads) beside its wall time: what the request costs one core.
 """
 
 from __future__ import annotations
@@ -209,14 +213,16 @@ async def _serve(
             base = f"/visits/{ids['visit']}/streams/camera-1/frames"
             async with httpx.AsyncClient(transport=transport, base_url="http://files") as http:
 
-                async def one(t: float, fmt: str) -> tuple[float, int]:
+                async def one(t: float, fmt: str) -> tuple[float, int, float]:
                     at = (T0 + timedelta(seconds=t)).isoformat()
-                    started = time.perf_counter()
+                    started, cpu = time.perf_counter(), time.process_time()
                     r = await http.get(base, params={"at": at, "format": fmt}, headers=headers)
                     took = (time.perf_counter() - started) * 1000
+                    cpu_ms = (time.process_time() - cpu) * 1000
                     if r.status_code != 200:
                         raise RuntimeError(f"frame at {at}: {r.status_code} {r.text[:200]}")
-                    return took, int(r.headers["x-frame-index"]) - int(r.headers["x-key-index"])
+                    after = int(r.headers["x-frame-index"]) - int(r.headers["x-key-index"])
+                    return took, after, cpu_ms
 
                 duration = (len(units) - 1) / FPS
                 rng = random.Random(seed)
@@ -228,10 +234,24 @@ async def _serve(
                     got = [await one(rng.uniform(0, duration), fmt) for _ in range(requests)]
                     after_key = round(statistics.fmean(g[1] for g in got), 1)
                     out[f"random_{fmt}"] = {**_stats([g[0] for g in got]),
-                                            "units_after_key_mean": after_key}  # fmt: skip
+                                            "units_after_key_mean": after_key,
+                                            "cpu": _stats([g[2] for g in got])}  # fmt: skip
                 start = rng.uniform(0, max(0.0, duration - playback / FPS))
                 got = [await one(start + k / FPS + 0.001, "y4m") for k in range(playback)]
-                out["playback_y4m"] = _stats([g[0] for g in got])
+                out["playback_y4m"] = {**_stats([g[0] for g in got]),
+                                       "cpu": _stats([g[2] for g in got])}  # fmt: skip
+                # the MP4 export of the whole stream, streamed through the same app
+                started = time.perf_counter()
+                size = 0
+                async with http.stream("GET", f"/visits/{ids['visit']}/streams/camera-1/"
+                                       "export.mp4", headers=headers) as r:  # fmt: skip
+                    if r.status_code != 200:
+                        raise RuntimeError(f"export: {r.status_code}")
+                    async for chunk in r.aiter_bytes():
+                        size += len(chunk)
+                took = time.perf_counter() - started
+                out["export_mp4"] = {"frames": len(units), "seconds": round(took, 2),
+                                     "fps": round(len(units) / took, 1), "bytes": size}  # fmt: skip
                 decoders = getattr(app.state, "decoders", None)
                 if decoders is not None:
                     out["decoder_cache"] = {"hits": decoders.hits, "misses": decoders.misses}
@@ -256,6 +276,7 @@ def run(
     os.sched_setaffinity(0, {chosen})
     try:
         load_before = os.getloadavg()
+        busy_before = _cpu_ticks()
         frames = pictures(clip, max(x264_frames, seed_frames))
         report: dict[str, Any] = {
             "size": f"{W}x{H}", "fps": FPS, "roi_share": 0.10, "exact_every": EXACT_EVERY,
@@ -278,26 +299,47 @@ def run(
         )
         report["load_average"] = {"before": [round(x, 2) for x in load_before],
                                   "after": [round(x, 2) for x in os.getloadavg()]}  # fmt: skip
+        report["machine_busy_cores"] = round(_busy_cores(busy_before), 2)
         return report
     finally:
         os.sched_setaffinity(0, set(cpus))
+
+
+def _cpu_ticks() -> tuple[float, float]:
+    """(busy, total) jiffies of the whole machine (``/proc/stat``)."""
+    fields = [float(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0.0)
+    return sum(fields) - idle, sum(fields)
+
+
+def _busy_cores(before: tuple[float, float]) -> float:
+    """Cores the whole machine kept busy on average since ``before``."""
+    busy, total = _cpu_ticks()
+    share = (busy - before[0]) / max(1.0, total - before[1])
+    return share * (os.cpu_count() or 1)
 
 
 def print_table(fa: dict[str, Any]) -> None:
     """The section's table."""
     print(f"\nframe at a time, {fa['size']} stored, served on one core (core {fa['core']}); "
           f"load average before {fa['load_average']['before']}, after "
-          f"{fa['load_average']['after']}")  # fmt: skip
-    print(f"{'layer':6} {'GOP':>4} {'request':14} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8}")
+          f"{fa['load_average']['after']}, the machine's cores busy {fa['machine_busy_cores']} "
+          f"of {os.cpu_count()} (this run included)")  # fmt: skip
+    print(f"{'layer':6} {'GOP':>4} {'request':14} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} "
+          f"{'CPU p50':>8} {'CPU p99':>8}")  # fmt: skip
     for layer in ("x264", "seed"):
         r = fa[layer]
         for kind in ("random_y4m", "random_png", "playback_y4m"):
             s = r[kind]
             print(f"{layer:6} {r['gop']:>4} {kind:14} {s['p50_ms']:>8} {s['p99_ms']:>8} "
-                  f"{s['max_ms']:>8}")  # fmt: skip
-    print(
-        f"must (x264 p99 <= {fa['must_p99_ms']:.0f} ms): {'met' if fa['must_met'] else 'NOT met'}"
-    )
+                  f"{s['max_ms']:>8} {s['cpu']['p50_ms']:>8} {s['cpu']['p99_ms']:>8}")  # fmt: skip
+    for layer in ("x264", "seed"):
+        e = fa[layer].get("export_mp4")
+        if e:
+            print(f"{layer:6} MP4 export: {e['frames']} frames in {e['seconds']} s = {e['fps']} "
+                  f"fps, {e['bytes']} bytes")  # fmt: skip
+    verdict = "met" if fa["must_met"] else "NOT met"
+    print(f"must (x264 p99 <= {fa['must_p99_ms']:.0f} ms): {verdict}")
 
 
 def main() -> None:
