@@ -7,6 +7,11 @@ stored units; the FHIR Bundle validates; the pair view has no previous visit."""
 from __future__ import annotations
 
 import hashlib
+import os
+import re
+import shutil
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -126,3 +131,34 @@ def test_frame_at_ranges_fhir_compare(hospital: tuple[Hospital, str]) -> None:
         assert [c["stream"] for c in pair["cameras"]] == ["camera-1", "camera-2", "camera-3",
                                                           "camera-4"]  # fmt: skip
         assert all(np.isfinite(pair["current"]["distance_summary"]["distance_mm"]) for _ in [0])
+
+
+FUZZ_EXAMPLES = int(os.environ.get("TELEMED_FUZZ_EXAMPLES", "12"))
+NEW_ROUTES = (
+    r"/visits/\{visit_id\}/(compare|fhir|streams/\{stream\}/(segments.*|export\.mp4|frames))$"
+)
+
+
+def test_schema_fuzzing_of_the_new_routes(hospital: tuple[Hospital, str], tmp_path: Path) -> None:
+    """schemathesis against the served schema, signed in as the visit's physician: the pair
+    view, FHIR, segments and their ranges, the export and the frame at a time answer no 5xx
+    and only what their schema says, to generated and malformed requests alike."""
+    h, _ = hospital
+    st = shutil.which("st", path=str(Path(sys.executable).parent)) or shutil.which("st")
+    assert st, "schemathesis (the [dev] extra) is required"
+    with _http(h) as http:
+        token = http.headers["Authorization"]
+    proc = subprocess.run(  # noqa: S603
+        [st, "run", h.server_url + "/openapi.json", "-H", f"Authorization: {token}",
+         "--tls-verify", str(h.ca), "--include-path-regex", NEW_ROUTES,
+         "--checks", "all", "--exclude-checks", "positive_data_acceptance",
+         "--max-examples", str(FUZZ_EXAMPLES), "--workers", "1", "--seed", "20261217",
+         "--no-color", "--generation-database", "none"],
+        capture_output=True, text=True, timeout=600, check=False, cwd=tmp_path,
+    )  # fmt: skip
+    summary = proc.stdout[-3000:]
+    print(f"schemathesis (the new file server routes): {summary}")  # shown with pytest -s
+    assert proc.returncode == 0, summary
+    assert " passed" in summary and "failures" not in summary.split("Test cases:")[-1]
+    selected = re.search(r"Selected: (\d+)/", summary)
+    assert selected is not None and int(selected.group(1)) == 6, summary  # every new route
