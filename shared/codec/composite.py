@@ -303,8 +303,9 @@ class CompositeDecoder:
         """Decode one unit.
 
         ``exact=False`` skips what later units do not depend on: with the x264 layer, the
-        lossless ROI layer (and the mask, decoded only once a unit needs it), so the
-        picture comes back lossy everywhere with ``mask`` ``None``. Use it for the units
+        lossless ROI layer (and the mask, decoded only once a unit needs it) and the copy
+        of the picture out of the decoder, so ``planes`` comes back empty and ``mask``
+        ``None``. Use it for the units
         before the one wanted (decoding from a key unit to a frame); the seed layer's
         references hold the exact samples, so there it decodes in full anyway.
 
@@ -375,12 +376,24 @@ class CompositeDecoder:
             if pic.frame != frame:
                 raise CodecError("corrupt composite unit: the layers disagree on the picture")
             planes = pic.planes
+        elif skip:
+            planes = self._skip_h264(lossy, w, h)
         else:
             planes = self._decode_h264(lossy, w, h, overlay)
         if flags & FLAG_MASK:
             self._mask, self._mask_raw, self._mask_frame = mask, raw, frame
             self._shape = (h, w)
         return CompositeFrame(frame, planes, mask)
+
+    def _skip_h264(self, au: bytes, w: int, h: int) -> Planes:
+        from shared.codec.x264 import H264Decoder as Decoder
+
+        if self._h264 is None:
+            self._h264 = Decoder()
+        frame = self._h264.decode_frame(au)
+        if frame is None or (frame.height, frame.width) != (h, w):
+            raise MissingReference("the H.264 layer gave no picture (no key frame yet, or damaged)")
+        return []
 
     def _decode_h264(self, au: bytes, w: int, h: int, overlay: Overlay | None) -> Planes:
         from shared.codec.x264 import H264Decoder as Decoder

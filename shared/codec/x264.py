@@ -130,8 +130,14 @@ class H264Decoder:
 
     def decode(self, au: bytes) -> list[NDArray[np.uint8]] | None:
         """Decode one access unit; ``None`` when it gives no picture (damaged, no key yet)."""
+        frame = self.decode_frame(au)
+        return frame_to_planes(frame) if frame is not None else None
+
+    def decode_frame(self, au: bytes) -> av.VideoFrame | None:
+        """As :meth:`decode`, the picture left as FFmpeg's frame (no copy into planes: for a
+        unit decoded only as the next one's reference)."""
         try:
             frames = self._ctx.decode(av.Packet(au))
         except av.FFmpegError:
             return None
-        return frame_to_planes(frames[-1]) if frames else None
+        return frames[-1] if frames else None
