@@ -79,6 +79,7 @@ def run(
         "health": health,
     }
     settings = RobotSettings(workdir=workdir, **{k: v for k, v in values.items() if v is not None})
+    apply_threads(settings)
     creds = load_credentials(credentials)
     prepare_workdir(workdir, "")  # umask 077: the spool and logs are the robot's alone
     result = asyncio.run(_serve(settings, creds, cameras, once))
@@ -86,6 +87,14 @@ def run(
         _print(result)
         if not result.get("complete"):
             raise VisitIncomplete("the server has not acknowledged everything of the visit")
+
+
+def apply_threads(settings: RobotSettings) -> None:
+    """The daemon process's OpenCV pool (``TELEMED_ROBOT_OPENCV_THREADS``; 0: OpenCV's
+    default)."""
+    import cv2
+
+    cv2.setNumThreads(settings.opencv_threads or -1)
 
 
 async def _serve(settings: RobotSettings, creds: Any, cameras: str, once: bool) -> dict[str, Any]:

@@ -81,6 +81,11 @@ class RobotSettings(ServiceSettings):
         Distance measurements per second at most: a source whose every frame shows the laser
         spot (recorded files) is measured on a laser set only this often (the simulator's
         measurement slots come every ``laser_every`` frames anyway).
+    opencv_threads : int
+        Threads of OpenCV's own pool in the daemon's process (0: OpenCV's default, one per
+        core). 1 by default: the daemon runs its stages in threads of its own (encoders,
+        measurement, analysis), and OpenCV's pool beside them cost ~15 % more CPU per set
+        on this 2-core machine (``telemed bench robot``).
     """
 
     model_config = SettingsConfigDict(
@@ -109,6 +114,7 @@ class RobotSettings(ServiceSettings):
     ] = "superfast"
     exact_fps: float = Field(default=5.0, ge=0, le=240)
     measure_hz: float = Field(default=2.0, gt=0, le=240)
+    opencv_threads: int = Field(default=1, ge=0, le=256)
     bedside: str = Field(default="qr", pattern=r"^(qr|screen|qr\+screen|off)$")
     require_bedside: bool = False
     bedside_scan_s: float = Field(default=1.0, ge=0, le=600)
