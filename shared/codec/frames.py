@@ -113,13 +113,15 @@ def to_y4m(planes: Planes, fps: float = 30.0) -> bytes:
     return out.getvalue()
 
 
-#: zlib level of the PNGs: 1 writes a 720p frame in ~35 ms where the default 3 takes ~55
-#: (the file ~8 % larger), which the frame-at-time answer feels.
-PNG_LEVEL = 1
+#: How the PNGs are deflated: zlib level 1 with run-length matches writes a 720p frame in
+#: ~28 ms where OpenCV's default (level 3) takes ~55, and smaller (~380 KB instead of ~460
+#: for a 720p video frame), which the frame-at-time answer feels.
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY,
+              cv2.IMWRITE_PNG_STRATEGY_RLE]  # fmt: skip
 
 
 def _png(image: NDArray[np.uint8]) -> bytes:
-    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, PNG_LEVEL])
+    ok, buf = cv2.imencode(".png", image, PNG_PARAMS)
     if not ok:  # pragma: no cover - OpenCV encodes any uint8 image as PNG
         raise ValueError("PNG encoding failed")
     return bytes(buf.tobytes())
