@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import statistics
 import time
+import uuid
 from datetime import datetime
 from pathlib import Path
 
@@ -147,9 +149,15 @@ def test_storage_full_refuses_cleanly(tmp_path: Path, db_url: str) -> None:
     so to the robot, which keeps them in its spool; nothing stored before is damaged; a new
     visit is refused while storage is below its floor."""
     h = Hospital(tmp_path, database_url=db_url)
-    free = os.statvfs(tmp_path).f_bavail * os.statvfs(tmp_path).f_frsize
-    h.env["TELEMED_SERVER_STORAGE_RESERVE_BYTES"] = str(free - (3 << 20))
-    h.env["TELEMED_SERVER_STORAGE_FLOOR_BYTES"] = str(free - (1 << 20))
+    # The volume on a filesystem of its own (tmpfs), so that only the server's writes move
+    # its free space (the robot's spool, the database and the logs stay in tmp_path).
+    shm = Path("/dev/shm")  # noqa: S108 (a fresh 0700 folder of a random name: mkdir fails if taken)
+    volume = shm / f"telemed-volume-{uuid.uuid4().hex}" if shm.is_dir() else tmp_path / "vol"
+    volume.mkdir(mode=0o700)
+    h.env["TELEMED_SERVER_STORAGE_URL"] = str(volume)
+    free = os.statvfs(volume).f_bavail * os.statvfs(volume).f_frsize
+    h.env["TELEMED_SERVER_STORAGE_RESERVE_BYTES"] = str(free - (512 << 10))
+    h.env["TELEMED_SERVER_STORAGE_FLOOR_BYTES"] = str(free - (256 << 10))
     h.env["TELEMED_ROBOT_RETRY_S"] = "4"
     try:
         h.setup(robots=2)
@@ -176,6 +184,7 @@ def test_storage_full_refuses_cleanly(tmp_path: Path, db_url: str) -> None:
         assert "storage-full" in h.log("robot-1")
     finally:
         h.stop()
+        shutil.rmtree(volume, ignore_errors=True)
 
 
 @pytest.mark.parametrize("backend", ["sqlite"])
