@@ -22,6 +22,9 @@ import asyncio
 import contextlib
 import logging
 import math
+import os
+import sys
+import threading
 import time
 import uuid
 from collections.abc import Container
@@ -155,7 +158,9 @@ class VisitRun:
         self.last_distance_mm: float | None = None
         self._wound_due: int | None = None
         self._wound_task: asyncio.Task[None] | None = None
-        self.analysis = ThreadPoolExecutor(max_workers=1, thread_name_prefix="wound")
+        self.analysis = ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix="wound", initializer=background_priority
+        )
         #: Distance measurements: one at a time in their own thread (see _maybe_measure).
         self.measurer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="measure")
         self._measure_task: asyncio.Task[None] | None = None
@@ -747,6 +752,23 @@ def _rois(pictures: list[Picture]) -> list[tuple[NDArray[np.bool_], str]]:
             log.warning("wound segmentation failed (%s): centred ellipse", type(exc).__name__)
             out.append((centred_ellipse(p.width, p.height), "centred-ellipse"))
     return out
+
+
+#: How much less the wound analysis's thread gets the CPU than the live pipeline (nice).
+BACKGROUND_NICE = 10
+
+
+def background_priority() -> None:
+    """Lower the calling thread's scheduling priority by :data:`BACKGROUND_NICE` (Linux,
+    where a thread has its own nice value; elsewhere nothing). The wound report (~1.5 s of
+    CPU for a 720p set) then takes what the live encoders leave instead of holding back
+    their frames (``telemed bench robot``: 720p capture-to-sent p99 with a report running)."""
+    if not sys.platform.startswith("linux"):
+        return
+    with contextlib.suppress(OSError):
+        tid = threading.get_native_id()
+        nice = os.getpriority(os.PRIO_PROCESS, tid)
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, nice + BACKGROUND_NICE))
 
 
 def _iso(ts: float) -> str:
