@@ -698,7 +698,9 @@ async def _stored(db_url: str, visits: list[tuple[str, Path]]) -> dict[str, int]
                             )
                             .group_by(MediaFrame.stream)
                         )
-                    ).tuples()
+                    )
+                    .tuples()
+                    .all()
                 )
                 not_live = (
                     await db.execute(
@@ -1560,6 +1562,7 @@ def _print_point(p: dict[str, Any]) -> None:
         f"live {100 * p['live']:8.3f} % stored {100 * p['stored']:8.3f} % "
         f"(sent >200 ms late {100 * p['sent_over_200ms_after_capture']:.2f} %, queued "
         f">200 ms {100 * p['server_queue_over_200ms']:.2f} %) "
+        f"{_audio_part(p.get('audio'))}"
         f"uploaded {p['frames_uploaded']:5d}  ack p50/p99 {p['ack_ms_p50']}/"
         f"{p['ack_ms_p99_worst_robot']} ms  queue max {k['rtp_queue_max_ms']} ms  "
         f"drops {k['server_socket_drops']}  cpu server {p['server_cpu_cores']:.2f} "
@@ -1568,6 +1571,13 @@ def _print_point(p: dict[str, Any]) -> None:
         f"(PSI {p['cpu_pressure']:.2f})  {'holds' if p['holds'] else 'DOES NOT HOLD'}",
         flush=True,
     )
+
+
+def _audio_part(audio: dict[str, Any] | None) -> str:
+    if not audio or not audio.get("units"):
+        return ""
+    return (f"audio {audio['units']} units live {100 * audio['live']:.3f} % "
+            f"stored {100 * audio['stored']:.3f} % ")  # fmt: skip
 
 
 def _print_ingest(ingest: dict[str, Any]) -> None:
