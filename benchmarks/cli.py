@@ -229,3 +229,52 @@ def viewer(
     if bad:
         raise typer.BadParameter(f"unknown receiver or clock: {', '.join(bad)}")
     run(chosen, seconds, warmup, profile, out, keep, clocks)
+
+
+@app.command("robot")
+def robot(
+    size: Annotated[
+        list[str] | None, typer.Option(help="640x480, 720p, 1080p (repeatable; default all)")
+    ] = None,
+    seconds: Annotated[float, typer.Option(help="seconds of video rendered and run live")] = 15.0,
+    throughput_seconds: Annotated[
+        float, typer.Option(help="seconds of video of the unpaced x264 run")
+    ] = 6.0,
+    seed_sets: Annotated[
+        int, typer.Option(help="sets of the unpaced seed-coder run (0: no run)")
+    ] = 8,
+    roi_fraction: Annotated[float, typer.Option(help="share of the picture in the ROI")] = 0.10,
+    exact_fps: Annotated[
+        float | None, typer.Option(help="exact-ROI pictures/s per camera (default: the robot's)")
+    ] = None,
+    preset: Annotated[str | None, typer.Option(help="x264 preset (default: the robot's)")] = None,
+    quiet_wait: Annotated[
+        float,
+        typer.Option(help="seconds to wait, before each run, for other processes to leave"),
+    ] = 0.0,
+    keep: Annotated[Path | None, typer.Option(help="keep the rendered camera folders here")] = None,
+    out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "robot.json",
+) -> None:
+    """The robot daemon's pipeline, four cameras from simulator-rendered files: frames/s,
+    capture-to-sent/-received latency, exact-ROI rate, CPU per stage; the rendering apart."""
+    from benchmarks.robot import SIZES, run
+
+    sizes = size or list(SIZES)
+    bad = [s for s in sizes if s not in SIZES]
+    if bad:
+        raise typer.BadParameter(f"unknown size: {', '.join(bad)} (640x480, 720p, 1080p)")
+    if not 0.0 < roi_fraction <= 0.9:
+        raise typer.BadParameter("--roi-fraction is a share of the picture, 0..0.9")
+    run(
+        sizes=sizes,
+        seconds=seconds,
+        throughput_seconds=throughput_seconds,
+        seed_sets=seed_sets,
+        roi_fraction=roi_fraction,
+        exact_fps=exact_fps,
+        preset=preset,
+        quiet_wait_s=quiet_wait,
+        keep=keep,
+        clip=DATA / "video" / "Megamind.avi",
+        out=out,
+    )

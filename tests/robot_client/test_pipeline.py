@@ -84,6 +84,22 @@ def test_request_key_forces_key_with_exact_roi(sim: SimSource) -> None:
     assert not enc.encode(sets[3][0], None)[0].key
 
 
+def test_exact_schedule_shifted_and_restarted_by_a_key() -> None:
+    mask = _box()
+    enc = CameraEncoder(1, W, H, fps=10.0, gop=50, exact_every=3, exact_offset=1)
+    exact = []
+    for n in range(10):
+        before = enc.stats.exact_pictures
+        if n == 6:
+            enc.request_key()  # the schedule restarts here, shifted as before
+        enc.encode(_grey(n), mask)
+        exact.append(enc.stats.exact_pictures > before)
+    # picture 0 (the start), then 1, 4 (the shift); 6 (the forced key), then 7 (its shift)
+    assert [n for n, e in enumerate(exact) if e] == [0, 1, 4, 6, 7]
+    with pytest.raises(InputError, match="exact_offset"):
+        CameraEncoder(1, W, H, fps=10.0, exact_every=3, exact_offset=3)
+
+
 def test_encoder_refusals() -> None:
     enc = CameraEncoder(1, W, H, fps=10.0)
     with pytest.raises(InputError, match="camera 2"):
