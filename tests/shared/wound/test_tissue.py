@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from shared.wound import colour
 from shared.wound.tissue import OUTPUTS, TissueNet, classify, features
@@ -15,6 +16,8 @@ DFUTISSUE = Path(__file__).resolve().parents[4] / "shared" / "data" / "wound" / 
 
 
 def test_held_out_agreement_beats_the_rules() -> None:
+    if not DFUTISSUE.is_dir():
+        pytest.skip("DFUTissue (../shared/data/wound/dfutissue) not present")
     test = load(DFUTISSUE, "Test")
     assert len(test) == 16
     got = accuracy(TissueNet.load(), test)
