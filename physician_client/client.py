@@ -459,22 +459,7 @@ class PhysicianClient:
         url = f"{self.session.server_url}/visits/{visit_id}/streams/{stream}/units"
         params = {k: str(v) for k, v in (("from", first), ("to", last), ("download", download))
                   if v is not None}  # fmt: skip
-        token = await self._fresh_token()
-        for attempt in (1, 2):
-            headers = {"Authorization": f"Bearer {token}"}
-            request = self._http.build_request("GET", url, params=params, headers=headers)
-            try:
-                resp = await self._http.send(request, stream=True)
-            except httpx.TimeoutException as exc:
-                raise Unreachable(f"{url}: no answer in time ({type(exc).__name__})") from exc
-            except httpx.TransportError as exc:
-                reason = " ".join(str(exc).split()) or type(exc).__name__
-                raise Unreachable(f"cannot reach {url}: {reason}") from exc
-            if resp.status_code == 401 and attempt == 1:
-                await resp.aclose()
-                token = await self._fresh_token(stale=token)
-                continue
-            break
+        resp = await self._streamed_get(url, params)
         try:
             if resp.status_code >= 300:
                 await resp.aread()
@@ -493,6 +478,35 @@ class PhysicianClient:
         finally:
             await resp.aclose()
 
+    async def _streamed_get(
+        self, url: str, params: dict[str, str], headers: dict[str, str] | None = None
+    ) -> httpx.Response:
+        """A streamed ``GET`` (the caller reads and closes it), signed in again once on a
+        401 like :meth:`request`.
+
+        Raises
+        ------
+        Unreachable
+            No answer, or the connection failed.
+        """
+        token = await self._fresh_token()
+        for attempt in (1, 2):
+            sent = {"Authorization": f"Bearer {token}", **(headers or {})}
+            request = self._http.build_request("GET", url, params=params, headers=sent)
+            try:
+                resp = await self._http.send(request, stream=True)
+            except httpx.TimeoutException as exc:
+                raise Unreachable(f"{url}: no answer in time ({type(exc).__name__})") from exc
+            except httpx.TransportError as exc:
+                reason = " ".join(str(exc).split()) or type(exc).__name__
+                raise Unreachable(f"cannot reach {url}: {reason}") from exc
+            if resp.status_code == 401 and attempt == 1:
+                await resp.aclose()
+                token = await self._fresh_token(stale=token)
+                continue
+            return resp
+        raise AssertionError("unreachable")  # pragma: no cover (the loop returns)
+
     async def export_mp4(
         self, visit_id: str, stream: str, *, first: int | None = None, last: int | None = None
     ) -> AsyncIterator[bytes]:
@@ -508,22 +522,7 @@ class PhysicianClient:
         """
         url = f"{self.session.server_url}/visits/{visit_id}/streams/{stream}/export.mp4"
         params = {k: str(v) for k, v in (("from", first), ("to", last)) if v is not None}
-        token = await self._fresh_token()
-        for attempt in (1, 2):
-            headers = {"Authorization": f"Bearer {token}", "Accept": "video/mp4"}
-            request = self._http.build_request("GET", url, params=params, headers=headers)
-            try:
-                resp = await self._http.send(request, stream=True)
-            except httpx.TimeoutException as exc:
-                raise Unreachable(f"{url}: no answer in time ({type(exc).__name__})") from exc
-            except httpx.TransportError as exc:
-                reason = " ".join(str(exc).split()) or type(exc).__name__
-                raise Unreachable(f"cannot reach {url}: {reason}") from exc
-            if resp.status_code == 401 and attempt == 1:
-                await resp.aclose()
-                token = await self._fresh_token(stale=token)
-                continue
-            break
+        resp = await self._streamed_get(url, params, {"Accept": "video/mp4"})
         try:
             if resp.status_code >= 300:
                 await resp.aread()
