@@ -44,7 +44,11 @@ def test_report_cli(tmp_path: Path) -> None:
     )  # fmt: skip
     assert again.returncode == 0, again.stderr
     changes = json.loads((tmp_path / "r2.json").read_text())["changes_since_previous"]
-    assert abs(sum(changes["tissue_fraction"].values())) < 1e-9  # the same wound again
+    # The same wound again: every class's change is ~0, not only their sum (which is 0 by
+    # construction, the fractions summing to 1).
+    assert max(abs(d) for d in changes["tissue_fraction"].values()) < 1e-9
+    assert max(abs(d) for d in changes["tissue_mm2"].values()) < 1e-6
+    assert abs(changes["redness_delta_a"]) < 1e-9
     assert changes["infection_grade"] == 0
     picture = cv2.imread(str(out_png))
     assert picture is not None and picture.shape[1] > 640
