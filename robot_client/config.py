@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field
@@ -86,6 +87,13 @@ class RobotSettings(ServiceSettings):
         core). 1 by default: the daemon runs its stages in threads of its own (encoders,
         measurement, analysis), and OpenCV's pool beside them cost ~15 % more CPU per set
         on this 2-core machine (``telemed bench robot``).
+    tap_dir : Path or None
+        An acceptance and diagnostic setting (``TELEMED_ROBOT_TAP_DIR``), **off in
+        production**: it writes pictures of the patient (PHI) unencrypted. When set, the
+        daemon writes the first two input pictures per camera and visit whose ROI is coded
+        exactly (the pixels handed to the encoder) as ``TAP/VISIT_ID/camera-N/INDEX.y4m``
+        (:mod:`robot_client.tap`; files 0600, folders 0700), for an end-to-end check
+        against the physician's exported frame. Unset (the default): off.
     """
 
     model_config = SettingsConfigDict(
@@ -122,3 +130,4 @@ class RobotSettings(ServiceSettings):
     bedside_verdict_s: float = Field(default=60.0, gt=0, le=3600)
     sim_wristband: str | None = Field(default=None, min_length=1, max_length=256)
     health: str | None = Field(default=None, pattern=r"^\S+:\d{1,5}$")
+    tap_dir: Path | None = None

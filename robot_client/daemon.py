@@ -61,6 +61,7 @@ from robot_client.positioning import PositioningReport, positioner_for, settings
 from robot_client.sensors import SensorSet, open_sensors, sensor_body
 from robot_client.sources import FrameSource, Picture
 from robot_client.spool import Spool
+from robot_client.tap import Tap
 from shared.errors import InputError
 from shared.net.control import ControlClient, ControlRefused
 from shared.net.media import MediaSender
@@ -165,6 +166,13 @@ class VisitRun:
         self.measurer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="measure")
         self._measure_task: asyncio.Task[None] | None = None
         self._measured_at: float | None = None
+        #: The acceptance tap (robot_client.tap; TELEMED_ROBOT_TAP_DIR, off by default):
+        #: the first exact pictures' planes, written in a thread of their own.
+        self.tap: Tap | None = None
+        self.tap_writer: ThreadPoolExecutor | None = None
+        if settings.tap_dir is not None:
+            self.tap = Tap(settings.tap_dir, source.fps)
+            self.tap_writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tap")
 
     # --- the whole visit -----------------------------------------------------------------
 
@@ -202,6 +210,9 @@ class VisitRun:
             self.analysis.shutdown(wait=False, cancel_futures=True)
             self.measurer.shutdown(wait=False, cancel_futures=True)
             self.spool_writer.shutdown(wait=True)
+            self._tap_write()
+            if self.tap_writer is not None:
+                self.tap_writer.shutdown(wait=True)
         pending = self._pending()
         frames_pending = sum(1 for stream, _ in pending[0] if stream != AUDIO)
         return {
@@ -286,6 +297,7 @@ class VisitRun:
             self._maybe_report_wound(pictures)
             jobs = [loop.run_in_executor(self.pool, self._encode, p) for p in pictures]
             units = [u for units in await asyncio.gather(*jobs) for u in units]
+            self._tap_write()
             if emitting is not None:
                 await emitting
             emitting = asyncio.create_task(self._emit(units))
@@ -314,7 +326,26 @@ class VisitRun:
 
     def _encode(self, picture: Picture) -> list[EncodedUnit]:
         stream = f"camera-{picture.camera}"
-        return self.encoders[stream].encode(picture, self.rois.get(stream))
+        enc, roi, tap = self.encoders[stream], self.rois.get(stream), self.tap
+        stats = getattr(enc, "stats", None)
+        if tap is None or roi is None or stats is None or not tap.wants(picture.camera):
+            return enc.encode(picture, roi)
+        # the acceptance tap: the planes as handed to the encoder (copied first: whatever
+        # it does with its input), kept when it coded this picture's ROI exactly
+        planes = (picture.planes[0].copy(), picture.planes[1].copy(), picture.planes[2].copy())
+        exact = stats.exact_pictures
+        units = enc.encode(picture, roi)
+        if stats.exact_pictures > exact:
+            tap.take(picture.camera, picture.index, planes)
+        return units
+
+    def _tap_write(self) -> None:
+        """Hand the tap's pictures to its writer thread once the visit has its id."""
+        tap, writer = self.tap, self.tap_writer
+        if tap is None or writer is None or not tap.pending or self.visit_id is None:
+            return
+        future = writer.submit(tap.write, self.visit_id)
+        future.add_done_callback(_tap_written)
 
     async def _emit(self, units: list[EncodedUnit]) -> None:
         """Spool the units (one transaction, off the event loop: the sync to disk must not
@@ -741,6 +772,14 @@ class VisitRun:
         resp.raise_for_status()
         stored = msg.expand([tuple(r) for r in resp.json()["stored"]])
         return self.spool.acknowledge(self.capture_id, stream, stored)
+
+
+def _tap_written(future: Any) -> None:
+    exc = future.exception()
+    if exc is not None:  # a diagnostic: it must not stop the visit
+        log.warning("acceptance tap not written: %s", exc)
+    elif future.result():
+        log.info("acceptance tap: %d exact pictures written", len(future.result()))
 
 
 def _rois(pictures: list[Picture]) -> list[tuple[NDArray[np.bool_], str]]:
