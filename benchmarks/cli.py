@@ -2,12 +2,45 @@
 
 from __future__ import annotations
 
+import functools
+import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
-app = typer.Typer(help="Benchmarks (our code beside its anchor, in one run).", no_args_is_help=True)
+from benchmarks.machine import machine, stamp
+
+
+class _BenchTyper(typer.Typer):
+    """Every command's results file records the machine it ran on.
+
+    Each benchmark command takes ``out`` (its JSON results file); the machine block
+    (:func:`benchmarks.machine.machine`) is taken as the command starts and put under
+    ``machine`` in ``out`` once the command has written it. A command that fails, or
+    writes no file, leaves ``out`` as it was.
+    """
+
+    def command(self, *args: Any, **kwargs: Any) -> Callable[[Callable[..., Any]], Any]:
+        register = super().command(*args, **kwargs)
+
+        def decorator(fn: Callable[..., Any]) -> Any:
+            @functools.wraps(fn)
+            def recorded(*a: Any, **kw: Any) -> Any:
+                block, began = machine(), time.time()
+                result = fn(*a, **kw)
+                out = kw.get("out")
+                if isinstance(out, Path) and out.exists() and out.stat().st_mtime >= began - 1:
+                    stamp(out, block)
+                return result
+
+            return register(recorded)
+
+        return decorator
+
+
+app = _BenchTyper(help="Benchmarks (our code beside its anchor, in one run).", no_args_is_help=True)
 
 RESULTS = Path(__file__).parent / "results"
 #: The shared data sets beside the repository (../shared/data).

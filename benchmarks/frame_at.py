@@ -350,11 +350,14 @@ def main() -> None:
     clip = (
         Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "video" / "Megamind.avi"
     )
+    from benchmarks.machine import machine
+
+    block = machine()
     fa = run(clip)
     print_table(fa)
     out = Path(sys.argv[1]) if len(sys.argv) > 1 else (
         Path(__file__).resolve().parent / "results" / "frame_at.json")  # fmt: skip
-    out.write_text(json.dumps({"benchmark": "server.frame_at",
+    out.write_text(json.dumps({"machine": block, "benchmark": "server.frame_at",
                                "date": datetime.now(UTC).isoformat(timespec="seconds"),
                                "frame_at": fa}, indent=1) + "\n")  # fmt: skip
     print(f"wrote {out}")
