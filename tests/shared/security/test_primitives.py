@@ -8,6 +8,7 @@ import secrets
 import ssl
 import stat
 import uuid
+from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
@@ -73,14 +74,20 @@ def test_tokens(tmp_path: Path) -> None:
         verify_access_token(keys.verify_key, old)
     with pytest.raises(AuthenticationError, match="not valid"):
         verify_access_token(keys.verify_key, _tampered(tok))
+    # any one bit of the 64-byte signature flipped, not only the last byte's
+    for bit in range(0, 512, 7):
+        with pytest.raises(AuthenticationError, match="not valid"):
+            verify_access_token(keys.verify_key, _tampered(tok, bit))
 
 
-def _tampered(token: str) -> str:
-    """``token`` with one bit of its decoded signature flipped (editing the base64url text
-    may not change the signature: the last character's low bits carry nothing)."""
+def _tampered(token: str, bit: int = 504) -> str:
+    """``token`` with bit ``bit`` of its decoded signature flipped (default: the last byte's
+    lowest). Editing the base64url text may not change the signature: the last character's
+    low bits carry nothing, so replacing it with ``A`` often leaves the bytes as they were."""
     header, payload, sig = token.split(".")
     raw = bytearray(base64.urlsafe_b64decode(sig + "=" * (-len(sig) % 4)))
-    raw[-1] ^= 0x01
+    assert len(raw) == 64  # Ed25519
+    raw[bit // 8] ^= 1 << (bit % 8)
     flipped = base64.urlsafe_b64encode(bytes(raw)).rstrip(b"=").decode()
     return f"{header}.{payload}.{flipped}"
 
@@ -135,9 +142,74 @@ def test_local_ca_signs_a_server_certificate(tmp_path: Path) -> None:
     cert.verify_directly_issued_by(ca)
     sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     assert "localhost" in sans.get_values_for_type(x509.DNSName)
-    ctx = ssl.create_default_context(cafile=str(files.ca_cert))
-    ctx.load_verify_locations(cafile=str(files.ca_cert))
-    server = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
-    server.load_cert_chain(files.cert, files.key)
     assert stat.S_IMODE(os.stat(files.key).st_mode) == 0o600
     assert ensure_local_tls(tmp_path / "tls") == files  # idempotent
+
+    # A real handshake (in memory), the server with its certificate as `admin serve` loads
+    # it, the client trusting ca.pem as the clients do; then data both ways.
+    server_ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    server_ctx.minimum_version = ssl.TLSVersion.TLSv1_2
+    server_ctx.load_cert_chain(files.cert, files.key)
+    trusting = ssl.create_default_context(cadata=files.ca_cert.read_text())
+    for host in ("localhost", "127.0.0.1"):
+        client, server = _handshake(trusting, server_ctx, host)
+        peer = client.tls.getpeercert()
+        assert peer is not None
+        assert (("commonName", "localhost"),) in peer["subject"], peer
+        assert client.tls.version() in ("TLSv1.2", "TLSv1.3")
+        assert client.tls.cipher() == server.tls.cipher()
+        client.tls.write(b"ping")
+        _pump(client, server)
+        assert server.tls.read(100) == b"ping"
+        server.tls.write(b"pong")
+        _pump(server, client)
+        assert client.tls.read(100) == b"pong"
+
+    # refused: a client that does not trust the local CA; a name the certificate lacks
+    with pytest.raises(ssl.SSLCertVerificationError, match="self.signed|unable to get local"):
+        _handshake(ssl.create_default_context(cafile=None, capath=None, cadata=None), server_ctx)
+    with pytest.raises(ssl.SSLCertVerificationError, match="mismatch"):
+        _handshake(trusting, server_ctx, "example.org")
+    # another local CA's certificate is not this one's
+    other = ensure_local_tls(tmp_path / "other")
+    other_ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    other_ctx.load_cert_chain(other.cert, other.key)
+    with pytest.raises(ssl.SSLCertVerificationError):
+        _handshake(trusting, other_ctx)
+
+
+@dataclass
+class _End:
+    """One end of an in-memory TLS connection: its TLS object and the bytes in and out."""
+
+    tls: ssl.SSLObject
+    incoming: ssl.MemoryBIO
+    outgoing: ssl.MemoryBIO
+
+
+def _pump(src: _End, dst: _End) -> None:
+    """Move what ``src`` has written to ``dst``'s incoming side."""
+    dst.incoming.write(src.outgoing.read())
+
+
+def _handshake(
+    client_ctx: ssl.SSLContext, server_ctx: ssl.SSLContext, host: str = "localhost"
+) -> tuple[_End, _End]:
+    """A TLS handshake between two in-memory ends; the ends, handshake done."""
+    c_in, c_out, s_in, s_out = (ssl.MemoryBIO() for _ in range(4))
+    client = _End(client_ctx.wrap_bio(c_in, c_out, server_hostname=host), c_in, c_out)
+    server = _End(server_ctx.wrap_bio(s_in, s_out, server_side=True), s_in, s_out)
+    done = [False, False]
+    for _ in range(10):
+        for i, end in enumerate((client, server)):
+            if not done[i]:
+                try:
+                    end.tls.do_handshake()
+                    done[i] = True
+                except ssl.SSLWantReadError:
+                    pass
+        _pump(client, server)
+        _pump(server, client)
+        if all(done):
+            return client, server
+    raise AssertionError("the handshake did not finish")
