@@ -62,15 +62,57 @@ def test_too_many_losses_is_not_a_guess() -> None:
     assert fec.recover(10, 2, have, parity) is None
 
 
+def _gf_mul(a: int, b: int) -> int:
+    """GF(2^8) product, shift and add (reduced by x^8 + x^4 + x^3 + x^2 + 1): a reference
+    apart from the module's log/exp tables."""
+    r = 0
+    while b:
+        if b & 1:
+            r ^= a
+        a <<= 1
+        if a & 0x100:
+            a ^= 0x11D
+        b >>= 1
+    return r
+
+
+def _gf_matmul(a: np.ndarray, b: np.ndarray) -> list[list[int]]:
+    n, inner, cols = a.shape[0], a.shape[1], b.shape[1]
+    out = [[0] * cols for _ in range(n)]
+    for i in range(n):
+        for j in range(cols):
+            for t in range(inner):
+                out[i][j] ^= _gf_mul(int(a[i, t]), int(b[t, j]))
+    return out
+
+
+def test_field_tables_match_a_reference() -> None:
+    for a in range(256):
+        assert [int(v) for v in fec.MUL[a]] == [_gf_mul(a, b) for b in range(256)], a
+        if a:
+            assert _gf_mul(a, int(fec.INV[a])) == 1, a
+    c = fec.cauchy(20, 6)  # C[i, j] (x_i + y_j) = 1, x_i = k + i, y_j = j
+    assert all(_gf_mul(int(c[i, j]), (20 + i) ^ j) == 1 for i in range(6) for j in range(20))
+
+
 def test_cauchy_generator_is_mds_for_small_blocks() -> None:
-    # every square submatrix of a Cauchy matrix is invertible: spot-check many
+    # every square submatrix of a Cauchy matrix is invertible: spot-check many, each
+    # inverse checked (A A^-1 = A^-1 A = I over GF(2^8), the product computed apart)
     rng = np.random.default_rng(0)
     c = fec.cauchy(20, 6)
     for _ in range(200):
         n = int(rng.integers(1, 7))
         rows = rng.choice(6, n, replace=False)
         cols = rng.choice(20, n, replace=False)
-        fec._invert(c[np.ix_(rows, cols)])  # raises StopIteration if singular
+        a = c[np.ix_(rows, cols)]
+        inv = fec._invert(a)  # raises StopIteration if singular
+        eye = np.eye(n, dtype=int).tolist()
+        assert _gf_matmul(a, inv) == eye and _gf_matmul(inv, a) == eye, (rows, cols)
+    # zeros on the diagonal (the pivot search swaps rows), and a singular matrix refused
+    a = np.array([[0, 7, 1], [3, 0, 9], [5, 2, 0]], np.uint8)
+    assert _gf_matmul(a, fec._invert(a)) == np.eye(3, dtype=int).tolist()
+    with pytest.raises(StopIteration):
+        fec._invert(np.array([[2, 4], [2, 4]], np.uint8))
 
 
 def test_parity_count_grows_with_loss() -> None:
@@ -98,7 +140,7 @@ def _x264_access_units(n: int = 12) -> list[bytes]:
     codec.width, codec.height, codec.pix_fmt = 320, 240, "yuv420p"
     codec.options = {"preset": "ultrafast", "tune": "zerolatency", "g": "6"}
     rng = np.random.default_rng(3)
-    out = []
+    out: list[bytes] = []
     for i in range(n):
         img = rng.integers(0, 255, (240, 320, 3), np.uint8)
         frame = av.VideoFrame.from_ndarray(img, format="rgb24").reformat(format="yuv420p")
