@@ -148,8 +148,19 @@ def test_every_unit_decodes_from_its_last_key_unit(codec: str) -> None:
     units += enc.flush()
     keys = [u.frame for u in units if u.key]
     assert 2 in keys
+    whole = CompositeDecoder()
+    clean = {(o := whole.decode(u.data)).frame: o for u in units}
     dec = CompositeDecoder()
     start = units.index(next(u for u in units if u.frame == 2))
     out = sorted((dec.decode(u.data) for u in units[start:]), key=lambda o: o.frame)
     assert [o.frame for o in out] == [2, 3, 4, 5]
-    assert all(np.array_equal(o.planes[0][mask], frames[o.frame][0][mask]) for o in out[1:])
+    assert out[0].mask is None  # the key unit carries no ROI
+    for o in out[1:]:
+        assert o.mask is not None and np.array_equal(o.mask, mask)
+        assert np.array_equal(o.planes[0][mask], frames[o.frame][0][mask])
+    # from the key unit on, each picture is the one the whole stream's decode gives
+    for o in out:
+        assert all(
+            np.array_equal(a, b) for a, b in zip(o.planes, clean[o.frame].planes, strict=True)
+        ), o.frame
+        assert (o.mask is None) == (clean[o.frame].mask is None)
