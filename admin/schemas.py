@@ -355,6 +355,23 @@ class WoundMeasurementPublic(Public):
     tissue_fractions: dict[str, float] | None
     infected_regions: list[dict[str, Any]] | None
     method: str
+    prediction: dict[str, Any] | None = None
+
+
+class DistanceMeasurementPublic(Public):
+    """A stored laser distance (mm) with its interval, estimator and consistency spread."""
+
+    id: uuid.UUID
+    encounter_id: uuid.UUID
+    measured_at: datetime
+    distance_mm: float
+    interval_low_mm: float | None
+    interval_high_mm: float | None
+    confidence: float | None
+    method: str
+    per_camera_mm: list[float] | None
+    estimator: str | None
+    spread_mm: float | None
 
 
 # --- audit -----------------------------------------------------------------------------------

@@ -10,7 +10,17 @@ from typing import Any
 from fastapi import FastAPI, Request, Response
 
 from file_server import metrics
-from file_server.api import compare, downloads, ehr, exports, live, records, segments, uploads
+from file_server.api import (
+    compare,
+    downloads,
+    ehr,
+    exports,
+    live,
+    progress,
+    records,
+    segments,
+    uploads,
+)
 from file_server.config import FileServerSettings
 from file_server.context import ServerContext
 from file_server.control import router as control_router
@@ -82,6 +92,7 @@ def create_app(settings: FileServerSettings | None = None, keys: Keyring | None 
     app.include_router(records.router)
     app.include_router(downloads.router)
     app.include_router(compare.router)
+    app.include_router(progress.router)
     app.include_router(segments.router)
     app.include_router(ehr.router)
     app.include_router(exports.router)

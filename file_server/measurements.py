@@ -23,7 +23,9 @@ from shared.records.bodies import (
     DistanceCreate,
     SensorBatch,
     WoundMeasurementCreate,
+    region_rows,
 )
+from shared.records.progress import stored_prediction
 
 RECORD_NAMESPACE = uuid.UUID("6f1d3c2e-8a57-4b3e-9d61-0c2a7e5b9f40")
 Entry = Callable[..., dict[str, Any]]
@@ -57,12 +59,12 @@ async def store_measurement(
         rows.append(DistanceMeasurement(
             id=row_id, encounter_id=state.visit_id, measured_at=d.measured_at,
             distance_mm=d.distance_mm, interval_low_mm=lo, interval_high_mm=hi,
-            confidence=d.confidence, method=d.method, per_camera_mm=d.per_camera_mm))  # fmt: skip
+            confidence=d.confidence, method=d.method, per_camera_mm=d.per_camera_mm,
+            estimator=d.estimator, spread_mm=d.spread_mm))  # fmt: skip
     elif m.kind == "wound":
         w = _validate(WoundMeasurementCreate, m.body)
         data = w.model_dump()
-        if data["infected_regions"] is not None:
-            data["infected_regions"] = [dict(r) for r in data["infected_regions"]]
+        data["infected_regions"] = region_rows(w.infected_regions)
         rows.append(WoundMeasurement(id=row_id, encounter_id=state.visit_id, **data))
     elif m.kind == "sensors":
         batch = _validate(SensorBatch, m.body)
@@ -94,6 +96,9 @@ async def store_measurement(
             return {"stored": False}
         db.add_all(rows)
         await db.flush()
+        if m.kind == "wound":
+            rows[0].prediction = await stored_prediction(db, state.patient_id, rows[0])
+            await db.flush()
         await append_audit(db, ctx.keys.audit_key, **entry(
             AuditAction.create, entity, row_id, state.patient_id, AuditOutcome.success,
             {"kind": m.kind, "records": len(rows)}))  # fmt: skip

@@ -139,6 +139,8 @@ class DistanceView(BaseModel):
     interval_mm: list[float | None]
     confidence: float | None
     method: str
+    estimator: str | None = Field(default=None, description="law-of-sines, closest-approach, ...")
+    spread_mm: float | None = Field(default=None, description="the estimators' largest difference")
 
 
 class WoundView(BaseModel):
@@ -352,6 +354,8 @@ async def visit_view(db: DbDep, principal: Principal, visit: Encounter, flagged:
                 interval_mm=[d.interval_low_mm, d.interval_high_mm],
                 confidence=d.confidence,
                 method=d.method,
+                estimator=d.estimator,
+                spread_mm=d.spread_mm,
             )
             for d in distances
         ],

@@ -97,6 +97,12 @@ class DistanceMeasurement(IdMixin, Base):
     confidence: Mapped[float | None] = mapped_column(comment="fraction, e.g. 0.99")
     method: Mapped[str] = mapped_column(String(32))
     per_camera_mm: Mapped[list[float] | None] = mapped_column(JSON)
+    estimator: Mapped[str | None] = mapped_column(
+        String(32), comment="law-of-sines, closest-approach or least-squares"
+    )
+    spread_mm: Mapped[float | None] = mapped_column(
+        comment="largest difference between the estimators, mm"
+    )
 
 
 class WoundMeasurement(IdMixin, Base):
@@ -124,6 +130,9 @@ class WoundMeasurement(IdMixin, Base):
     method: Mapped[str] = mapped_column(String(64))
     drawn_by_id: Mapped[uuid.UUID | None] = mapped_column(
         ForeignKey("user_account.id"), comment="physician who redrew the ROI, if any"
+    )
+    prediction: Mapped[dict[str, Any] | None] = mapped_column(
+        JSON, comment="healing fit from the visits up to this one"
     )
 
 

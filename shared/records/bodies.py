@@ -18,6 +18,7 @@ from pydantic import (
     ConfigDict,
     Field,
     StringConstraints,
+    model_validator,
 )
 
 from shared.db.base import check_instant
@@ -59,6 +60,20 @@ class InfectedRegion(Strict):
     bbox: Annotated[
         list[Annotated[int, Field(ge=0, le=100_000)]], Field(min_length=4, max_length=4)
     ]
+    area_3d_mm2: Annotated[float, Field(ge=0, le=1e6, description="on the skin surface")] | None = (
+        None
+    )
+    volume_mm3: (
+        Annotated[float, Field(ge=0, le=1e7, description="swelling above or crater below the skin")]
+        | None
+    ) = None
+    height_mm: (
+        Annotated[float, Field(ge=-100, le=100, description="peak elevation (+) or depth (-)")]
+        | None
+    ) = None
+    colour_grade: Annotated[int, Field(ge=0, le=3, description="the colour-only grade")] | None = (
+        None
+    )
 
 
 class WoundMeasurementCreate(Strict):
@@ -78,6 +93,10 @@ class WoundMeasurementCreate(Strict):
     method: Annotated[str, StringConstraints(min_length=1, max_length=64)]
 
 
+#: The distance estimators (:mod:`shared.vision.distance`).
+Estimator = Literal["law-of-sines", "closest-approach", "least-squares"]
+
+
 class DistanceCreate(Strict):
     """A laser distance with its tolerance interval (seed 3.3), millimetres."""
 
@@ -87,6 +106,23 @@ class DistanceCreate(Strict):
     confidence: Fraction | None = None
     method: Annotated[str, StringConstraints(min_length=1, max_length=32)]
     per_camera_mm: Annotated[list[float], Field(max_length=16)] | None = None
+    estimator: Estimator | None = None
+    spread_mm: Annotated[float, Field(ge=0, le=10_000)] | None = None
+
+    @model_validator(mode="after")
+    def _interval_in_order(self) -> DistanceCreate:
+        if self.interval_mm is not None and self.interval_mm[0] > self.interval_mm[1]:
+            raise ValueError("interval_mm must be [low, high] with low <= high")
+        if self.per_camera_mm is not None and not all(0 < v <= 10_000 for v in self.per_camera_mm):
+            raise ValueError("per_camera_mm must be distances in (0, 10000] mm")
+        return self
+
+
+def region_rows(regions: list[InfectedRegion] | None) -> list[dict[str, object]] | None:
+    """The infected regions as stored (JSON): fields not measured are left out."""
+    if regions is None:
+        return None
+    return [r.model_dump(exclude_none=True) for r in regions]
 
 
 SensorCode = Literal["heart-rate", "spo2", "body-temp"]

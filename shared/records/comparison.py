@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.wound.progress import HEALED_MM2, ProgressError, progress
+from shared.wound.progress import HEALED_MM2, ProgressError, change, progress
 
 #: Points of the fitted area curve handed to the viewer's plot.
 CURVE_POINTS = 48
@@ -62,11 +62,13 @@ def distance_summary(distance: Sequence[dict[str, Any]]) -> dict[str, Any] | Non
 
 
 def latest_wound(wound: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
-    """The visit's latest wound measurement (a redrawn ROI's recomputation comes last)."""
+    """The visit's latest wound measurement (a redrawn ROI's recomputation comes last; of
+    two measured at the same moment, the later in the records' order, as
+    :func:`shared.wound.history.latest_per_visit` chooses)."""
     rows = [w for w in wound if isinstance(w.get("area_mm2"), int | float)]
     if not rows:
         return None
-    return max(rows, key=lambda w: str(w.get("measured_at") or ""))
+    return max(rows[::-1], key=lambda w: str(w.get("measured_at") or ""))
 
 
 def visit_summary(view: dict[str, Any]) -> dict[str, Any]:
@@ -92,13 +94,6 @@ def visit_summary(view: dict[str, Any]) -> dict[str, Any]:
         "wound_latest": latest_wound(wound),
         "previous_visit": view.get("previous_visit"),
     }
-
-
-def _change(now: float | None, before: float | None) -> dict[str, float | None]:
-    if now is None or before is None:
-        return {"change": None, "change_pct": None}
-    pct = 100.0 * (now - before) / before if before else None
-    return {"change": now - before, "change_pct": pct}
 
 
 def compare(current: dict[str, Any], previous: dict[str, Any] | None) -> dict[str, Any]:
@@ -134,12 +129,12 @@ def compare(current: dict[str, Any], previous: dict[str, Any] | None) -> dict[st
             "area_mm2": {
                 "current": area(now),
                 "previous": area(before),
-                **_change(area(now), area(before)),
+                **change(area(now), area(before)),
             },
             "distance_mm": {
                 "current": dist(now),
                 "previous": dist(before),
-                **_change(dist(now), dist(before)),
+                **change(dist(now), dist(before)),
             },
         },  # fmt: skip
     }

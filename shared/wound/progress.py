@@ -59,6 +59,24 @@ class Progress:
         }
 
 
+def change(now: float | None, before: float | None) -> dict[str, float | None]:
+    """The change from ``before`` to ``now``: ``{"change": now - before, "change_pct": % of
+    before}`` (``None`` where a value is missing; ``change_pct`` ``None`` when ``before`` is 0).
+
+    The one rule for every visit-to-visit change (wound area in :func:`progress`, the
+    records' comparison and wound progress, infected area and volume, distance).
+    """
+    if now is None or before is None:
+        return {"change": None, "change_pct": None}
+    pct = 100.0 * (now - before) / before if before else None
+    return {"change": now - before, "change_pct": pct}
+
+
+def par_pct(area_mm2: float, first_mm2: float) -> float:
+    """Percent area reduction since the first visit (positive: smaller)."""
+    return 100.0 * (1.0 - area_mm2 / first_mm2)
+
+
 def progress(
     days: Sequence[float],
     areas_mm2: Sequence[float],
@@ -76,7 +94,7 @@ def progress(
         raise ProgressError("visit days must increase")
     if not 0 < confidence < 1:
         raise ProgressError("confidence must be between 0 and 1")
-    change = float(a[-1] - a[-2])
+    delta = change(float(a[-1]), float(a[-2]))
     fit = stats.linregress(t, np.log(a))
     k = float(-fit.slope)
     log_a0 = float(fit.intercept)
@@ -93,9 +111,9 @@ def progress(
         at_4w = np.exp(log_a0 - k * (t[0] + FOUR_WEEKS_DAYS))
         par_ok = bool(1 - at_4w / a[0] >= 0.5)
     return Progress(
-        change_mm2=change,
-        change_pct=100 * change / float(a[-2]),
-        par_pct=100 * (1 - float(a[-1] / a[0])),
+        change_mm2=float(delta["change"] or 0.0),
+        change_pct=float(delta["change_pct"] or 0.0),
+        par_pct=par_pct(float(a[-1]), float(a[0])),
         decay_per_day=k,
         healing_day=healing_day,
         healing_interval_days=interval,

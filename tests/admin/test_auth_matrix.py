@@ -132,6 +132,13 @@ def cases(w: World) -> list[Case]:
             body={"measured_at": T0.isoformat(), "area_mm2": 100.0, "method": "matrix"},
         ),
         Case("GET", "/visits/{v1}/wound-measurements", {"doc1": 200, "nurse1": 200}),
+        Case(
+            "POST",
+            "/visits/{v1}/distance-measurements",
+            {"doc1": 201, "nurse1": 201, "robot1": 201},
+            body={"measured_at": T0.isoformat(), "distance_mm": 600.0, "method": "matrix"},
+        ),
+        Case("GET", "/visits/{v1}/distance-measurements", {"doc1": 200, "nurse1": 200}),
         Case("GET", "/visits/{v1}/comments", {"doc1": 200}),
         Case("POST", "/visits/{v1}/comments", {"doc1": 201}, body={"body": "noted"}),
         Case("GET", "/audit", only_admin()),

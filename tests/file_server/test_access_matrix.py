@@ -38,7 +38,9 @@ class Case:
     query: str = ""
 
     def path(self, s: Server) -> str:
-        path = self.route.format(v1=s.world["v1"], stream=STREAM, k=FIRST_INDEX, seq=1)
+        path = self.route.format(
+            v1=s.world["v1"], p1=s.world["p1"], stream=STREAM, k=FIRST_INDEX, seq=1
+        )
         return path + self.query
 
 
@@ -62,6 +64,8 @@ CASES = [
         {**READ, "doc1": 409, "nurse1": 403, "nurse2": 403},
         body=b'{"what": "key_frame", "stream": "camera-2"}',
     ),  # fmt: skip
+    # a patient's wound progress: the care team; another physician's or nurse's patient 403
+    Case("GET", "/patients/{p1}/wound-progress", {**READ, "doc2": 403, "nurse2": 403}),
     # uploads are robots' only, for a visit they opened on the control channel
     Case(
         "POST",

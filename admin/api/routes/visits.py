@@ -17,6 +17,7 @@ from sqlalchemy.orm.attributes import set_committed_value
 
 from admin.api.paging import PageDep, fetch_page
 from admin.schemas import (
+    DistanceMeasurementPublic,
     Instant,
     Page,
     VisitCommentCreate,
@@ -31,8 +32,10 @@ from shared.api.access import check_patient, sees_comments, visit_filter
 from shared.api.deps import (
     AdminDep,
     AuditDep,
+    AuditRecorder,
     ClinicianDep,
     DbDep,
+    Principal,
     PrincipalDep,
     StaffDep,
     audit_refusals,
@@ -40,6 +43,7 @@ from shared.api.deps import (
 from shared.api.problems import problem_responses
 from shared.db import (
     Appointment,
+    DistanceMeasurement,
     Encounter,
     EncounterStatus,
     Patient,
@@ -51,7 +55,8 @@ from shared.db import (
 from shared.db.audit import AuditAction
 from shared.db.encounters import EncounterComment
 from shared.errors import AccessDenied, ConflictError, NotFoundError, RuleViolation
-from shared.records.bodies import WoundMeasurementCreate
+from shared.records.bodies import DistanceCreate, WoundMeasurementCreate, region_rows
+from shared.records.progress import stored_prediction
 
 
 async def _visit_patient(db: AsyncSession, visit_id: uuid.UUID) -> uuid.UUID | None:
@@ -306,6 +311,21 @@ async def add_comment(
     return comment
 
 
+async def _measuring_visit(
+    db: AsyncSession, principal: Principal, audit: AuditRecorder, visit_id: uuid.UUID, what: str
+) -> tuple[Encounter, bool]:
+    """The visit a measurement is recorded for: the robot's own, or one a physician or nurse
+    may see (an admin schedules, but does not measure)."""
+    if principal.kind == "robot":
+        visit = await db.get(Encounter, visit_id)
+        if visit is None or visit.robot_id != principal.id:
+            raise NotFoundError("no such visit among this robot's")
+        return visit, False
+    if principal.role in (Role.physician, Role.nurse):
+        return await _visible(db, principal, audit, visit_id, AuditAction.create)
+    raise AccessDenied(f"{what} come from the visit's robot, physician or nurse")
+
+
 @router.post(
     "/{visit_id}/wound-measurements",
     status_code=201,
@@ -321,20 +341,13 @@ async def add_wound_measurement(
 ) -> WoundMeasurementPublic:
     """Record a wound analysis: by the visit's robot, or a physician or nurse who may see
     the visit (an admin schedules, but does not measure)."""
-    if principal.kind == "robot":
-        visit = await db.get(Encounter, visit_id)
-        if visit is None or visit.robot_id != principal.id:
-            raise NotFoundError("no such visit among this robot's")
-        flagged = False
-    elif principal.role in (Role.physician, Role.nurse):
-        visit, flagged = await _visible(db, principal, audit, visit_id, AuditAction.create)
-    else:
-        raise AccessDenied("wound measurements come from the visit's robot, physician or nurse")
+    visit, flagged = await _measuring_visit(db, principal, audit, visit_id, "wound measurements")
     data = body.model_dump()
-    if data["infected_regions"] is not None:
-        data["infected_regions"] = [dict(r) for r in data["infected_regions"]]
+    data["infected_regions"] = region_rows(body.infected_regions)
     row = WoundMeasurement(id=uuid.uuid4(), encounter_id=visit.id, **data)
     db.add(row)
+    await db.flush()
+    row.prediction = await stored_prediction(db, visit.patient_id, row)
     await db.flush()
     await audit.record(
         AuditAction.create,
@@ -374,3 +387,76 @@ async def list_wound_measurements(
     )
     await audit.commit()
     return [WoundMeasurementPublic.model_validate(r) for r in rows]
+
+
+@router.post(
+    "/{visit_id}/distance-measurements",
+    status_code=201,
+    response_model=DistanceMeasurementPublic,
+    responses=problem_responses(404),
+)
+async def add_distance_measurement(
+    visit_id: uuid.UUID,
+    body: DistanceCreate,
+    db: DbDep,
+    principal: PrincipalDep,
+    audit: AuditDep,
+) -> DistanceMeasurementPublic:
+    """Record a laser distance (``telemed vision measure``'s JSON: distance, per-camera
+    values, interval, confidence, method, estimator and the estimators' spread), with the
+    wound measurements' rules: by the visit's robot, or a physician or nurse who may see it."""
+    visit, flagged = await _measuring_visit(db, principal, audit, visit_id, "distances")
+    low, high = body.interval_mm if body.interval_mm else (None, None)
+    row = DistanceMeasurement(
+        id=uuid.uuid4(),
+        encounter_id=visit.id,
+        measured_at=body.measured_at,
+        distance_mm=body.distance_mm,
+        interval_low_mm=low,
+        interval_high_mm=high,
+        confidence=body.confidence,
+        method=body.method,
+        per_camera_mm=body.per_camera_mm,
+        estimator=body.estimator,
+        spread_mm=body.spread_mm,
+    )
+    db.add(row)
+    await db.flush()
+    await audit.record(
+        AuditAction.create,
+        "DistanceMeasurement",
+        row.id,
+        patient_id=visit.patient_id,
+        break_glass=flagged,
+    )
+    await audit.commit()
+    return DistanceMeasurementPublic.model_validate(row)
+
+
+@router.get(
+    "/{visit_id}/distance-measurements",
+    response_model=list[DistanceMeasurementPublic],
+    responses=problem_responses(404),
+)
+async def list_distance_measurements(
+    visit_id: uuid.UUID, db: DbDep, principal: ClinicianDep, audit: AuditDep
+) -> list[DistanceMeasurementPublic]:
+    """A visit's distance measurements, oldest first (physicians and nurses who may see it)."""
+    visit, flagged = await _visible(db, principal, audit, visit_id)
+    rows = (
+        await db.scalars(
+            select(DistanceMeasurement)
+            .where(DistanceMeasurement.encounter_id == visit.id)
+            .order_by(DistanceMeasurement.measured_at, DistanceMeasurement.id)
+        )
+    ).all()
+    await audit.record(
+        AuditAction.read,
+        "DistanceMeasurement",
+        None,
+        patient_id=visit.patient_id,
+        break_glass=flagged,
+        detail={"visit": str(visit.id), "count": len(rows)},
+    )
+    await audit.commit()
+    return [DistanceMeasurementPublic.model_validate(r) for r in rows]
