@@ -1,4 +1,5 @@
-"""``telemed server``: serve the file server, print a visit's manifest, scrub the storage."""
+"""``telemed server``: serve the file server, print a visit's manifest, scrub the storage,
+back up and restore."""
 
 from __future__ import annotations
 
@@ -185,3 +186,37 @@ async def _scrub(settings: FileServerSettings, kek: bytes) -> dict[str, Any]:
     finally:
         await store.aclose()
         await engine.dispose()
+
+
+@app.command()
+def backup(
+    out: Annotated[Path, typer.Argument(help="the backup folder to create (must not exist)")],
+    workdir: Workdir = DEFAULT_WORKDIR,
+) -> None:
+    """Back up the database, the stored media, the keys and the audit head log together,
+    consistently, while visits go on; sealed under ``TELEMED_BACKUP_PASSPHRASE``."""
+    from file_server.backup import passphrase_from_env, take_backup
+
+    passphrase = passphrase_from_env()
+    _print(asyncio.run(take_backup(_settings(workdir), out, passphrase)))
+
+
+@app.command()
+def restore(
+    backup: Annotated[Path, typer.Argument(help="a folder written by `telemed server backup`")],
+    workdir: Workdir = DEFAULT_WORKDIR,
+) -> None:
+    """Restore a backup into an empty workdir (and an empty database with
+    ``TELEMED_DATABASE_URL``), checking every file first and scrubbing the result.
+    Exit status 3 when the backup is damaged or a restored object fails the scrub."""
+    from file_server.backup import passphrase_from_env, restore_backup
+
+    passphrase = passphrase_from_env()
+    report = asyncio.run(restore_backup(backup, FileServerSettings(workdir=workdir), passphrase))
+    _print(report)
+    scrubbed = report["scrub"]
+    if scrubbed["corrupt"] or scrubbed["missing"]:
+        raise ScrubFailed(
+            f"restored, but {len(scrubbed['corrupt'])} corrupt and "
+            f"{len(scrubbed['missing'])} missing object(s)"
+        )
