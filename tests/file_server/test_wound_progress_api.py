@@ -5,6 +5,7 @@ the care team reads it, refusals audited."""
 
 from __future__ import annotations
 
+import math
 import uuid
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
@@ -23,6 +24,7 @@ from file_server.config import FileServerSettings
 from shared.db import AuditEvent
 from shared.security.keys import Keyring
 from shared.wound.history import from_record, series
+from shared.wound.progress import progress
 from shared.wound.records import measurement
 from tests.admin.world import T0, World, build_world, ok
 
@@ -108,6 +110,19 @@ async def test_progress_from_the_records_equals_the_offline_computation(files: F
             assert entry[key] == pytest.approx(want[key])
         assert entry["change"] == _approx(want["change"])
         assert entry["prediction"] == _approx(want["prediction"])
+    # ... and what `telemed wound report --history [[day, mm2], ...] --day D` reports
+    # offline for each visit (its "progress": shared.wound.progress.progress)
+    days = [float(d) for d, _ in VISITS]
+    areas = [r["area_mm2"] for _, r in VISITS]
+    for i, entry in enumerate(got["series"][1:], start=2):
+        report = progress(days[:i], areas[:i]).to_json()
+        assert entry["change"]["area_mm2"]["change"] == pytest.approx(report["change_mm2"])
+        assert entry["change"]["area_mm2"]["change_pct"] == pytest.approx(report["change_pct"])
+        assert entry["change"]["par_pct"] == pytest.approx(report["par_pct"])
+        interval = report["healing_interval_days"]
+        if interval is not None:
+            report["healing_interval_days"] = [x if math.isfinite(x) else None for x in interval]
+        assert {k: entry["prediction"][k] for k in report} == _approx(report)
     first, second, third = got["series"]
     assert first["change"] is None and first["prediction"] is None
     assert first["infected_area_mm2"] == pytest.approx(110.0)
