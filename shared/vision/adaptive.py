@@ -19,7 +19,10 @@ All arithmetic is integer (taps scaled by 2^13), so the output is deterministic 
 machines. Measured against FFmpeg's ``bwdif`` in ``telemed bench deinterlace``.
 
 The loops are compiled with numba (one pass per pixel; a per-pixel Python loop would be
-~1000x slower); the first call in a process compiles them (cached on disk afterwards).
+~1000x slower); the first call in a process compiles them (cached on disk afterwards). The
+row loop has no branch: both spatial predictions and the clip are computed for every pixel
+and selected, so LLVM vectorises it (the branching loop it replaced did not, and ran at a
+fraction of bwdif's SIMD speed on AVX2 machines; output bit-identical, tested).
 """
 
 from __future__ import annotations
@@ -51,6 +54,67 @@ def mirror_index(index: NDArray[np.int64], n: int) -> NDArray[np.int64]:
     return np.where(index >= n, period - index, index)
 
 
+_I = np.int32
+
+
+@numba.njit(cache=True, nogil=True)
+def _row(  # noqa: PLR0913 - the 22 rows one output row reads, the taps, the output
+    cm3: NDArray[np.uint8],
+    cm2: NDArray[np.uint8],
+    cm1: NDArray[np.uint8],
+    c0: NDArray[np.uint8],
+    c1: NDArray[np.uint8],
+    c2: NDArray[np.uint8],
+    c3: NDArray[np.uint8],
+    c4: NDArray[np.uint8],
+    pa: NDArray[np.uint8],
+    pb: NDArray[np.uint8],
+    na: NDArray[np.uint8],
+    nb: NDArray[np.uint8],
+    pm4: NDArray[np.uint8],
+    pm2: NDArray[np.uint8],
+    p0: NDArray[np.uint8],
+    pp2: NDArray[np.uint8],
+    pp4: NDArray[np.uint8],
+    nm4: NDArray[np.uint8],
+    nm2: NDArray[np.uint8],
+    n0: NDArray[np.uint8],
+    np2: NDArray[np.uint8],
+    np4: NDArray[np.uint8],
+    t0: np.int32,
+    t1: np.int32,
+    t2: np.int32,
+    t3: np.int32,
+    row: NDArray[np.uint8],
+) -> None:  # pragma: no cover - compiled; exercised through interpolate_missing
+    """One output row, branch-free: every prediction is computed for every pixel and the
+    answer selected, all in int32, so LLVM vectorises the loop (AVX2: 8 pixels a step)."""
+    for x in range(row.shape[0]):
+        c, e, p, n = _I(c0[x]), _I(c1[x]), _I(p0[x]), _I(n0[x])
+        d = (p + n) >> 1
+        td0 = abs(p - n)
+        td1 = (abs(_I(pa[x]) - c) + abs(_I(pb[x]) - e)) >> 1
+        td2 = (abs(_I(na[x]) - c) + abs(_I(nb[x]) - e)) >> 1
+        still = max(td0 >> 1, max(td1, td2))  # 0: static, the temporal value is the answer
+        up = _I(pm2[x]) + _I(nm2[x])
+        down = _I(pp2[x]) + _I(np2[x])
+        b = (up >> 1) - c
+        f = (down >> 1) - e
+        hi = max(d - e, max(d - c, min(b, f)))
+        lo = min(d - e, min(d - c, max(b, f)))
+        diff = max(still, max(lo, -hi))
+        far = _I(pm4[x]) + _I(nm4[x]) + _I(pp4[x]) + _I(np4[x])
+        high = (_I(_HF0) * (p + n) - _I(_HF1) * (up + down) + _I(_HF2) * far) >> 2
+        near = _I(cm1[x]) + _I(c2[x])
+        edge = (high + _I(_LF0) * (c + e) - _I(_LF1) * near) >> 13
+        acc = t0 * (c + e) + t1 * near + t2 * (_I(cm2[x]) + _I(c3[x]))
+        lanczos = (acc + t3 * (_I(cm3[x]) + _I(c4[x])) + _I(4096)) >> 13
+        value = edge if abs(c - e) > td0 else lanczos
+        value = min(max(value, d - diff), d + diff)
+        value = min(max(value, _I(0)), _I(255))
+        row[x] = np.uint8(d if still == 0 else value)
+
+
 @numba.njit(cache=True, nogil=True)
 def _kernel(  # noqa: PLR0913 - five fields, two index tables and the output
     prev2: NDArray[np.uint8],
@@ -63,54 +127,15 @@ def _kernel(  # noqa: PLR0913 - five fields, two index tables and the output
     taps: NDArray[np.int32],
     out: NDArray[np.uint8],
 ) -> None:  # pragma: no cover - compiled; exercised through interpolate_missing
-    count, width = out.shape
-    t0, t1, t2, t3 = taps[3], taps[2], taps[1], taps[0]
-    for m in range(count):
+    t0, t1, t2, t3 = _I(taps[3]), _I(taps[2]), _I(taps[1]), _I(taps[0])
+    for m in range(out.shape[0]):
         r = cur_rows[m]
         o = other_rows[m]
-        cm3, cm2, cm1, c0 = cur[r[0]], cur[r[1]], cur[r[2]], cur[r[3]]
-        c1, c2, c3, c4 = cur[r[4]], cur[r[5]], cur[r[6]], cur[r[7]]
-        pa, pb = prev2[r[3]], prev2[r[4]]
-        na, nb = next2[r[3]], next2[r[4]]
-        pm4, pm2, p0, pp2, pp4 = prev1[o[0]], prev1[o[1]], prev1[o[2]], prev1[o[3]], prev1[o[4]]
-        nm4, nm2, n0, np2, np4 = next1[o[0]], next1[o[1]], next1[o[2]], next1[o[3]], next1[o[4]]
-        row = out[m]
-        for x in range(width):
-            c = np.int32(c0[x])
-            e = np.int32(c1[x])
-            p = np.int32(p0[x])
-            n = np.int32(n0[x])
-            d = (p + n) >> 1
-            td0 = abs(p - n)
-            td1 = (abs(np.int32(pa[x]) - c) + abs(np.int32(pb[x]) - e)) >> 1
-            td2 = (abs(np.int32(na[x]) - c) + abs(np.int32(nb[x]) - e)) >> 1
-            diff = max(td0 >> 1, td1, td2)
-            if diff == 0:
-                row[x] = d
-                continue
-            up = np.int32(pm2[x]) + np.int32(nm2[x])
-            down = np.int32(pp2[x]) + np.int32(np2[x])
-            b = (up >> 1) - c
-            f = (down >> 1) - e
-            dc = d - c
-            de = d - e
-            hi = max(de, dc, min(b, f))
-            lo = min(de, dc, max(b, f))
-            diff = max(diff, lo, -hi)
-            if abs(c - e) > td0:
-                far = np.int32(pm4[x]) + np.int32(nm4[x]) + np.int32(pp4[x]) + np.int32(np4[x])
-                high = (_HF0 * (p + n) - _HF1 * (up + down) + _HF2 * far) >> 2
-                value = (high + _LF0 * (c + e) - _LF1 * (np.int32(cm1[x]) + np.int32(c2[x]))) >> 13
-            else:
-                acc = (
-                    t0 * (c + e)
-                    + t1 * (np.int32(cm1[x]) + np.int32(c2[x]))
-                    + t2 * (np.int32(cm2[x]) + np.int32(c3[x]))
-                    + t3 * (np.int32(cm3[x]) + np.int32(c4[x]))
-                )
-                value = (acc + 4096) >> 13
-            value = min(max(value, d - diff), d + diff)
-            row[x] = min(max(value, 0), 255)
+        _row(cur[r[0]], cur[r[1]], cur[r[2]], cur[r[3]], cur[r[4]], cur[r[5]], cur[r[6]],
+             cur[r[7]], prev2[r[3]], prev2[r[4]], next2[r[3]], next2[r[4]],
+             prev1[o[0]], prev1[o[1]], prev1[o[2]], prev1[o[3]], prev1[o[4]],
+             next1[o[0]], next1[o[1]], next1[o[2]], next1[o[3]], next1[o[4]],
+             t0, t1, t2, t3, out[m])  # fmt: skip
 
 
 def interpolate_missing(
