@@ -14,7 +14,9 @@ What it does, one line of progress per step (with its time):
    sim``, its media through the emulated Wi-Fi link), :data:`DAYS_APART` days apart in the
    records and in the wound: the simulator's wound heals in between
    (``TELEMED_ROBOT_SIM_HEALING_DAY``: :func:`shared.sim.scene.healing`, smaller and less
-   red), with its truth kept;
+   red), with its truth kept; the robot's acceptance tap on (``TELEMED_ROBOT_TAP_DIR`` =
+   ``robot/tap``: its first exact-ROI input pictures per camera and visit, demo data like
+   the rest, for a check against the physician's exported frames);
 4. the comparison report, as the physician's client reads it (:mod:`admin.demo_report`);
 5. the physician's viewer (``telemed physician view``), signed in: the line ``viewer: URL``;
 6. unless ``--no-serve``: a third visit kept live (the viewer's live view and ROI redraw),
@@ -256,6 +258,12 @@ class Demo:
         return f"https://127.0.0.1:{self.server_port}"
 
     @property
+    def tap_dir(self) -> Path:
+        """The robot's acceptance tap (:mod:`robot_client.tap`: its first exact-ROI input
+        pictures per camera and visit, for the end-to-end test's bit-exact check)."""
+        return self.workdir / "robot" / "tap"
+
+    @property
     def ca(self) -> Path:
         return self.workdir / "tls" / "ca.pem"
 
@@ -368,7 +376,8 @@ class Demo:
             "--credentials", str(self.robot_credentials), "--cameras", "sim", "--once",
             "--visit-seconds", str(seconds), "--admin-url", self.admin_url,
             "--server-url", self.server_url,
-        ], env={"TELEMED_ROBOT_SIM_HEALING_DAY": str(day)}, stdout=True)  # fmt: skip
+        ], env={"TELEMED_ROBOT_SIM_HEALING_DAY": str(day),
+                "TELEMED_ROBOT_TAP_DIR": str(self.tap_dir)}, stdout=True)  # fmt: skip
 
     def visit(self, number: int, day: float, backdate_days: float) -> None:
         started, wall = time.monotonic(), time.time()

@@ -6,7 +6,9 @@ JSON, ``GET /visits/{id}``, and their manifests) and what the robot printed for 
 measurements are summarised exactly as the physician's CLI and viewer do it
 (:mod:`physician_client.comparison`: the visit's median laser distance with the median
 bounds of its intervals, its latest wound measurement, the area history with the healing
-fit of :mod:`shared.wound.progress`).
+fit of :mod:`shared.wound.progress`). The ``trend`` is the second visit's area change
+against the first's under the wound series' own rule (:func:`shared.wound.history.verdict`:
+beyond +-5 % an improvement or a regression), its ``stable`` named ``unchanged`` here.
 """
 
 from __future__ import annotations
@@ -15,6 +17,16 @@ from collections.abc import Sequence
 from typing import Any
 
 from physician_client.comparison import area_history, compare, visit_summary
+from shared.wound.history import verdict
+
+#: :func:`shared.wound.history.verdict`'s words as the report's ``trend``.
+TRENDS = {"improvement": "improvement", "regression": "regression", "stable": "unchanged"}
+
+
+def trend(area_change_pct: float | None) -> str | None:
+    """``improvement``, ``regression`` or ``unchanged`` for the area's relative change (%)
+    (the wound series' rule); None when either visit has no area."""
+    return None if area_change_pct is None else TRENDS[verdict(area_change_pct)]
 
 
 def camera_frames(manifest: dict[str, Any]) -> int:
@@ -53,7 +65,9 @@ def build(
     dict
         ``{"visits": [{"id", "started_at", "distance_mm", "interval_mm", "area_mm2",
         "true_area_mm2", "infection_grade", "frames_stored", "frames_captured", ...}],
-        "par", "predicted_healing_day", ..., "viewer_url"}``: ``par`` the percent area
+        "trend", "par", "predicted_healing_day", ..., "viewer_url"}``: ``trend`` the
+        verdict on the area's change (:func:`trend`: ``improvement``, ``regression`` or
+        ``unchanged``; None without both areas), ``par`` the percent area
         reduction since the first visit, ``predicted_healing_day`` days after the first
         visit's wound measurement (the fit's origin), None where the fit gives none.
     """
@@ -88,6 +102,7 @@ def build(
         "days": [p["day"] for p in history["points"]],
         "area_change_mm2": change["area_mm2"]["change"],
         "area_change_pct": change["area_mm2"]["change_pct"],
+        "trend": trend(change["area_mm2"]["change_pct"]),
         "par": fit.get("par_pct"),
         "decay_per_day": fit.get("decay_per_day"),
         "predicted_healing_day": fit.get("healing_day"),
@@ -166,7 +181,7 @@ def text(report: dict[str, Any]) -> str:
         when = f"healed (< 5 mm2) predicted on day {healing:.0f} after visit 1 ({span})"
     lines.append(
         f"  change: area {_num(report.get('area_change_mm2'), '+.0f', ' mm2')}"
-        f" ({_num(report.get('area_change_pct'), '+.1f', ' %')}), "
+        f" ({_num(report.get('area_change_pct'), '+.1f', ' %')}): {report.get('trend') or '-'}, "
         f"PAR {_num(report.get('par'), '.1f', ' %')}; {when}"
     )
     return "\n".join(lines)

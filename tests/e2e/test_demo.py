@@ -4,12 +4,22 @@ the demo patient's two visits, and what a hospital would check of them.
 
 - SQLite (the embedded default), ``--no-serve --json-out``: the report's JSON (two visits,
   every captured frame stored, distances within 2 mm and areas within 5 % of the
-  simulator's truth, the second visit's wound smaller and less red, PAR > 0), the robot's
-  and the server's manifests equal unit for unit, the audit trail verifying.
+  simulator's truth, the second visit's wound smaller and less red, PAR > 0, the verdict
+  "improvement"), the robot's and the server's manifests equal unit for unit, the exact
+  ROI bit-exact end to end (below; the services started again on the demo's workdir), the
+  audit trail verifying.
 - PostgreSQL (``TELEMED_DATABASE_URL``), serving: the report, the viewer's link opened in
   headless Chromium showing the latest visit beside the previous one (a screenshot for the
-  README under ``tests/artifacts/``), the live visit running, then Ctrl-C stopping every
-  process.
+  README under ``tests/artifacts/``), the live visit running, the exact ROI bit-exact end to
+  end, then Ctrl-C stopping every process.
+
+The exact ROI end to end: the robot's acceptance tap (``TELEMED_ROBOT_TAP_DIR``, which the
+demo sets: :mod:`robot_client.tap`) holds the first two pictures per camera and visit whose
+ROI the encoder coded exactly, as it was handed them; for each of one visit's (the SQLite
+test the first visit's, the PostgreSQL test the second's), ``telemed physician frame
+VISIT --camera N --index K OUT.y4m --mask-out ROI.png`` (signed in as the demo's physician)
+must give the same Y samples under the mask and the same U, V samples under its 4:2:0 chroma
+mask (a chroma sample whose 2x2 luma touch the ROI, as the lossless layer codes them).
 """
 
 from __future__ import annotations
@@ -30,20 +40,22 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.e2e.hospital import CHEAP_ARGON, frames
+from tests.e2e.hospital import CHEAP_ARGON, Hospital, frames
 
 pytestmark = pytest.mark.slow
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
 DAYS_APART = 5.0
+STAFF_PASSWORD = "demo-e2e-staff-passphrase"  # noqa: S105 (the test's own)
+CAMERAS = ["camera-1", "camera-2", "camera-3", "camera-4"]
 
 
 def _env(database_url: str | None = None) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("TELEMED_")}
     env.update(CHEAP_ARGON)
     env["TELEMED_ADMIN_PASSWORD"] = "demo-e2e-admin-passphrase"
-    env["TELEMED_DEMO_PASSWORD"] = "demo-e2e-staff-passphrase"
+    env["TELEMED_DEMO_PASSWORD"] = STAFF_PASSWORD
     if database_url:
         env["TELEMED_DATABASE_URL"] = database_url
     return env
@@ -54,6 +66,69 @@ def _telemed(*args: str, env: dict[str, str]) -> Any:
                        text=True, env=env, timeout=120, check=False)  # fmt: skip
     assert r.returncode == 0, f"telemed {' '.join(args[:3])}: {r.stderr[-800:]}"
     return json.loads(r.stdout)
+
+
+def _y4m_planes(path: Path) -> list[np.ndarray]:
+    from shared.vision import y4m
+
+    with path.open("rb") as fh:
+        _header, pictures = y4m.read(fh)
+        (planes,) = list(pictures)
+    return [np.asarray(p) for p in planes]
+
+
+def _physician(tmp_path: Path, server_url: str, ca: Path) -> dict[str, str]:
+    """The environment of ``telemed physician`` signed in as the demo's physician (a sign-in
+    of the test's own, beside the demo's viewer's)."""
+    env = _env()
+    env["TELEMED_PHYSICIAN_HOME"] = str(tmp_path / "physician-e2e")
+    env["TELEMED_PHYSICIAN_USE_KEYRING"] = "0"
+    env["TELEMED_PASSWORD"] = STAFF_PASSWORD
+    _telemed("physician", "login", "--url", server_url, "--user", "dr.demo", "--ca-file",
+             str(ca), env=env)  # fmt: skip
+    return env
+
+
+def _check_exact_roi(work: Path, visit: str, env: dict[str, str], out: Path) -> str:
+    """The robot's tapped input pictures of ``visit`` (two per camera) against the
+    physician's exported frames: the samples under the exact ROI equal; a summary line.
+    (One visit per test: each ``telemed physician frame`` is a process start, seconds.)"""
+    import cv2
+
+    from shared.codec.lossy import chroma_mask
+
+    out.mkdir(parents=True, exist_ok=True)
+    found = sorted(
+        (work / "robot" / "tap" / visit).glob("camera-*/*.y4m"),
+        key=lambda p: (p.parent.name, int(p.stem)),
+    )
+    cameras: dict[str, list[int]] = {}
+    for path in found:
+        cameras.setdefault(path.parent.name, []).append(int(path.stem))
+    assert sorted(cameras) == CAMERAS and all(len(k) == 2 for k in cameras.values()), found
+    samples = {"Y": 0, "U": 0, "V": 0}
+    for path in found:
+        camera, index = path.parent.name.split("-")[1], path.stem
+        frame, mask_png = out / f"{camera}-{index}.y4m", out / f"{camera}-{index}.png"
+        got = _telemed("physician", "frame", visit, "--camera", camera, "--index", index,
+                       str(frame), "--mask-out", str(mask_png), env=env)  # fmt: skip
+        assert got["roi_exact"] is True, got
+        gray = cv2.imread(str(mask_png), cv2.IMREAD_GRAYSCALE)
+        assert gray is not None
+        mask = np.asarray(gray > 127)
+        robot, exported = _y4m_planes(path), _y4m_planes(frame)
+        assert [p.shape for p in robot] == [p.shape for p in exported]
+        assert mask.shape == robot[0].shape and mask.any(), (path, int(mask.sum()))
+        chroma = chroma_mask(mask)
+        for plane, a, b in zip("YUV", robot, exported, strict=True):
+            under = mask if plane == "Y" else chroma
+            bad = int(np.count_nonzero(a[under] != b[under]))
+            assert bad == 0, f"camera {camera} frame {index}: {bad} {plane} samples differ"
+            samples[plane] += int(under.sum())
+    shown = ", ".join(f"{c} {k}" for c, k in cameras.items())
+    return (f"exact ROI bit-exact end to end, visit {visit}: {len(found)} frames ({shown}), "
+            f"{sum(samples.values())} samples compared (Y {samples['Y']}, U {samples['U']}, "
+            f"V {samples['V']})")  # fmt: skip
 
 
 def _check_report(report: dict[str, Any]) -> None:
@@ -74,6 +149,7 @@ def _check_report(report: dict[str, Any]) -> None:
         datetime.fromisoformat(first["started_at"].replace("Z", "+00:00"))  # fmt: skip
     assert abs(apart.total_seconds() / 86400 - DAYS_APART) < 0.05  # the first one backdated
     assert report["par"] > 0 and report["area_change_mm2"] < 0
+    assert report["trend"] == "improvement"
     assert report["predicted_healing_day"] > DAYS_APART
     assert report["viewer_url"].startswith("http://127.0.0.1:")
 
@@ -96,12 +172,29 @@ def test_demo_no_serve_json(tmp_path: Path, backend: str) -> None:
     lines = r.stdout.splitlines()
     viewer = [ln for ln in lines if ln.startswith("viewer: ")]
     assert viewer == [f"viewer: {report['viewer_url']}"]
+    assert any(ln.strip().startswith("change:") and ": improvement," in ln for ln in lines)
     assert any("every process stopped" in ln for ln in lines)
     for v in report["visits"]:  # every unit the robot captured, stored once, byte for byte
         server = _telemed("server", "manifest", v["id"], "--workdir", str(work), env=env)
         robot = _telemed("robot", "manifest", v["id"], "--workdir", str(work / "robot"), env=env)
         fs, fr = frames(server), frames(robot)
         assert fs == fr and sorted(fr) == ["audio", "camera-1", "camera-2", "camera-3", "camera-4"]
+    # the services again on the demo's workdir (it stopped them), for the physician's export
+    again = Hospital(tmp_path / "again")
+    again.root.mkdir()
+    again.workdir = work
+    again.env = {**env, "TELEMED_SERVER_MEDIA_FIRST_PORT": str(again.media_first),
+                 "TELEMED_SERVER_MEDIA_LAST_PORT": str(again.media_first + 39)}  # fmt: skip
+    try:
+        again.start_admin()
+        again.start_server()
+        started = time.monotonic()
+        physician = _physician(tmp_path, again.server_url, work / "tls" / "ca.pem")
+        first = report["visits"][0]["id"]  # the backdated one; the other test the second
+        print(_check_exact_roi(work, first, physician, tmp_path / "exported"),
+              f"({time.monotonic() - started:.1f} s)")  # fmt: skip
+    finally:
+        again.stop()
     audit = subprocess.run([sys.executable, "-m", "shared.cli_entry", "admin", "audit", "verify",
                             "--workdir", str(work)], capture_output=True, text=True, env=env,
                            timeout=120, check=False)  # fmt: skip
@@ -210,6 +303,11 @@ def test_demo_serves_viewer_and_stops(tmp_path: Path, db_url: str) -> None:
                 assert errors == []
             finally:
                 browser.close()
+        started = time.monotonic()
+        credentials = json.loads((work / "robot-credentials.json").read_text())
+        physician = _physician(tmp_path, credentials["server_url"], work / "tls" / "ca.pem")
+        print(_check_exact_roi(work, second, physician, tmp_path / "exported"),
+              f"({time.monotonic() - started:.1f} s)")  # fmt: skip
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C
