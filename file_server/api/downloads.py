@@ -27,7 +27,7 @@ import logging
 import uuid
 from collections.abc import AsyncIterator
 from datetime import UTC, datetime
-from typing import Annotated
+from typing import Annotated, cast
 
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
@@ -133,7 +133,7 @@ async def unit_rows(
         )
         .order_by(MediaFrame.frame_index)
     )
-    return [tuple(r) for r in found.all()]
+    return [cast(_Row, tuple(r)) for r in found.all()]
 
 
 @router.get(

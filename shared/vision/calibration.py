@@ -111,7 +111,7 @@ def detect_points(
         corners, ids, _, _ = detector.detectBoard(gray)
         if ids is None or len(ids) < CHARUCO_MIN_CORNERS:
             return None
-        obj = board.object_points(square_mm)[np.asarray(ids).ravel()]
+        obj = board.object_points(square_mm)[np.asarray(ids, dtype=np.intp).ravel()]
         return obj, np.asarray(corners, np.float32).reshape(-1, 2)
     found = detect(gray, board)
     return None if found is None else (board.object_points(square_mm), found)
