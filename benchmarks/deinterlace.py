@@ -109,15 +109,32 @@ def runners() -> dict[str, Callable[[Frames], Frames]]:
     return {m: ours(m) for m in METHODS} | {n: theirs(n) for n in FFMPEG}
 
 
-def mpx_per_s(run: Callable[[Frames], Frames], frames: Frames, repeat: int = 3) -> float:
-    """Best of ``repeat`` runs: output luma megapixels per second."""
-    run(frames[:4])  # warm-up (numba compiles on the first call)
-    best = float("inf")
+def interleaved_speed(
+    methods: dict[str, Callable[[Frames], Frames]], frames: Frames, repeat: int = 5
+) -> dict[str, dict[str, float]]:
+    """Output luma megapixels per second of every method, repetitions interleaved.
+
+    Each repetition runs every method once in turn (ours, then FFmpeg's), so a change in the
+    machine's load falls on all of them alike; the best, median and worst rate are kept.
+    """
+    pixels = 0
+    for run in methods.values():
+        run(frames[:4])  # warm-up (numba compiles on the first call)
+    times: dict[str, list[float]] = {name: [] for name in methods}
     for _ in range(repeat):
-        start = time.perf_counter()
-        outs = run(frames)
-        best = min(best, time.perf_counter() - start)
-    return sum(o.size for o in outs) / best / 1e6
+        for name, run in methods.items():
+            start = time.perf_counter()
+            outs = run(frames)
+            times[name].append(time.perf_counter() - start)
+            pixels = sum(o.size for o in outs)
+    return {
+        name: {
+            "best": round(pixels / min(t) / 1e6, 1),
+            "median": round(pixels / float(np.median(t)) / 1e6, 1),
+            "worst": round(pixels / max(t) / 1e6, 1),
+        }
+        for name, t in times.items()
+    }
 
 
 def run(clips: list[Path], speed_frames: int, out: Path) -> None:
@@ -130,11 +147,13 @@ def run(clips: list[Path], speed_frames: int, out: Path) -> None:
         inter = list(interlace(truth))
         quality[clip.name] = {name: score(fn(inter), truth) for name, fn in methods.items()}
     speed: dict[str, dict[str, float]] = {}
+    spread: dict[str, dict[str, dict[str, float]]] = {}
     for clip in clips:
         first = read_luma(clip, limit=2 * speed_frames)
         scaled = [np.asarray(cv2.resize(f, (1920, 1080)), dtype=np.uint8) for f in first]
         big = list(interlace(scaled))
-        speed[clip.name] = {name: round(mpx_per_s(fn, big), 1) for name, fn in methods.items()}
+        spread[clip.name] = interleaved_speed(methods, big)
+        speed[clip.name] = {name: v["best"] for name, v in spread[clip.name].items()}
     result: dict[str, Any] = {
         "benchmark": "deinterlace",
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
@@ -145,6 +164,11 @@ def run(clips: list[Path], speed_frames: int, out: Path) -> None:
             for name in methods
         },
         "speed_mpx_s": speed,
+        "speed_repetitions": "5, interleaved (every method once per repetition)",
+        "speed_spread_mpx_s": spread,
+        "default_vs_bwdif_speed": {
+            c: round(speed[c]["motion-adaptive"] / speed[c]["ffmpeg-bwdif"], 3) for c in speed
+        },
     }
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
