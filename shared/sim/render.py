@@ -137,6 +137,14 @@ class Plane(Surface):
         u, v = np.atleast_1d(u), np.atleast_1d(v)
         return np.asarray(self.origin + u[:, None] * self.u_axis + v[:, None] * self.v_axis)
 
+    def locate(self, points: F64) -> tuple[F64, F64, F64]:
+        """(u, v, height) of (N, 3) points: the foot on the plane and the signed distance
+        towards the viewer's side (the side the rig's origin is on)."""
+        rel = points - self.origin
+        n = self.normal
+        side = 1.0 if (-self.origin) @ n > 0 else -1.0
+        return rel @ self.u_axis, rel @ self.v_axis, side * (rel @ n)
+
 
 @dataclass(frozen=True)
 class Cylinder(Surface):
@@ -179,6 +187,69 @@ class Cylinder(Surface):
         angle = u / self.radius_mm
         radial = np.cos(angle)[:, None] * toward + np.sin(angle)[:, None] * side
         return np.asarray(self.centre + self.radius_mm * radial + v[:, None] * self.axis)
+
+    def locate(self, points: F64) -> tuple[F64, F64, F64]:
+        """(u, v, height) of (N, 3) points: the foot on the cylinder and the radial height
+        above it (outwards positive)."""
+        rel = points - self.centre
+        v = rel @ self.axis
+        perp = rel - v[:, None] * self.axis
+        toward, side = self._frame()
+        angle = np.arctan2(perp @ side, perp @ toward)
+        return self.radius_mm * angle, v, np.linalg.norm(perp, axis=1) - self.radius_mm
+
+
+@dataclass(frozen=True)
+class Displaced(Surface):
+    """A :class:`Plane` or :class:`Cylinder` displaced along its normal (towards the viewer)
+    by ``height(u, v)`` mm, zero outside ``(u - cu)^2 + (v - cv)^2 <= reach^2`` of each
+    ``(cu, cv, reach)`` in ``supports``; (u, v) of a hit are its foot on the base, so a
+    texture painted in base coordinates sits on the bump."""
+
+    base: Plane | Cylinder
+    height: Texture
+    supports: tuple[tuple[float, float, float], ...]
+
+    def intersect(self, origin: F64, dirs: F64) -> tuple[F64, F64, F64]:
+        s, u, v = self.base.intersect(origin, dirs)
+        near = np.zeros(len(s), bool)
+        for cu, cv, reach in self.supports:  # the bump's slope shifts hits by ~h tan(view)
+            with np.errstate(invalid="ignore"):
+                near |= (u - cu) ** 2 + (v - cv) ** 2 <= (reach + 6.0) ** 2
+        idx = np.nonzero(near)[0]
+        if len(idx) == 0:
+            return s, u, v
+        d, t = dirs[idx], s[idx].copy()
+
+        def gap(t: F64) -> tuple[F64, F64, F64]:
+            fu, fv, h = self.base.locate(origin + t[:, None] * d)
+            return h - self.height(fu, fv), fu, fv
+
+        f, fu, fv = gap(t)
+        step = np.full(len(t), 1e-3)
+        t_prev, f_prev = t - step, gap(t - step)[0]
+        for _ in range(40):  # secant on the ray length: height above the base = the bump's
+            slope = (f - f_prev) / np.where(np.abs(t - t_prev) < 1e-12, 1e-12, t - t_prev)
+            slope = np.where(np.abs(slope) < 1e-6, -1.0, slope)
+            t_new = t - np.clip(f / slope, -4.0, 4.0)
+            t_prev, f_prev, t = t, f, t_new
+            f, fu, fv = gap(t)
+            if np.all(np.abs(f) < 1e-7):
+                break
+        s, u, v = s.copy(), u.copy(), v.copy()
+        s[idx], u[idx], v[idx] = t, fu, fv
+        return s, u, v
+
+    def point(self, u: F64, v: F64) -> F64:
+        u, v = np.atleast_1d(u), np.atleast_1d(v)
+        base = self.base.point(u, v)
+        e = 1e-3
+        du = self.base.point(u + e, v) - self.base.point(u - e, v)
+        dv = self.base.point(u, v + e) - self.base.point(u, v - e)
+        n = np.cross(du, dv)
+        n = n / np.linalg.norm(n, axis=1, keepdims=True)
+        n = np.where((np.sum(-base * n, axis=1) > 0)[:, None], n, -n)  # towards the origin
+        return np.asarray(base + self.height(u, v)[:, None] * n, np.float64)
 
 
 @dataclass

@@ -11,6 +11,12 @@ Tissue labels: 0 skin, 1 granulation (red), 2 slough (yellow), 3 necrosis (dark)
 Healing (:func:`healing`): the wound some days into its healing, smaller (area
 ``A0 exp(-k day)``) and its periwound skin less red (:attr:`Wound.erythema` decaying), with
 the truth (its area) exact as before; the demo's two visits are two days of it.
+
+Infected regions (:class:`Swelling`, :attr:`Patient.regions`): red periwound skin over a
+raised (swelling) or sunken (crater) patch, the skin displaced along its normal by
+``h(r) = height (1 - r^2 / R^2)^2`` inside the circle of radius R on the surface (smooth, zero
+with zero slope at the rim); its area (on the skin around it) is ``pi R^2`` and its volume
+``pi R^2 |height| / 3`` exactly; :attr:`Capture.regions` reports them.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.sim.cross import CrossRig
-from shared.sim.render import Camera, Cylinder, Plane, Surface, render
+from shared.sim.render import Camera, Cylinder, Displaced, Plane, Surface, render
 
 F64 = NDArray[np.float64]
 SKIN, GRANULATION, SLOUGH, NECROSIS = 0, 1, 2, 3
@@ -86,6 +92,57 @@ class Wound:
         return label
 
 
+@dataclass(frozen=True)
+class Swelling:
+    """An infected region: skin reddened by ``redness`` (as :attr:`Wound.erythema`, uniform
+    inside the rim) and displaced by ``height_mm`` at its centre (> 0 raised, a swelling;
+    < 0 sunken, a crater; 0 a flat red patch) over a circle of ``area_mm2`` about ``centre``
+    (surface mm). The profile is ``height (1 - r^2 / R^2)^2``.
+    """
+
+    centre: tuple[float, float]
+    area_mm2: float = 60.0
+    height_mm: float = 1.5
+    redness: float = 0.8
+
+    @property
+    def radius_mm(self) -> float:
+        return float(np.sqrt(self.area_mm2 / np.pi))
+
+    @property
+    def volume_mm3(self) -> float:
+        """True volume between the displaced skin and the skin around it, mm^3 (>= 0)."""
+        return float(self.area_mm2 * abs(self.height_mm) / 3.0)
+
+    def inside(self, u: F64, v: F64) -> NDArray[np.bool_]:
+        r2 = (u - self.centre[0]) ** 2 + (v - self.centre[1]) ** 2
+        return np.asarray(r2 < self.radius_mm**2)
+
+    def height(self, u: F64, v: F64) -> F64:
+        r2 = ((u - self.centre[0]) ** 2 + (v - self.centre[1]) ** 2) / self.radius_mm**2
+        return np.asarray(np.where(r2 < 1, self.height_mm * (1 - r2) ** 2, 0.0), np.float64)
+
+    def truth(self) -> dict[str, float | str]:
+        kind = "raised" if self.height_mm > 0 else "sunken" if self.height_mm < 0 else "flat"
+        return {"area_mm2": self.area_mm2, "volume_mm3": self.volume_mm3,
+                "height_mm": self.height_mm, "kind": kind}  # fmt: skip
+
+
+def beside(
+    wound: Wound, angle_rad: float, area_mm2: float, height_mm: float,
+    gap_mm: float = 2.0, redness: float = 0.8,
+) -> Swelling:  # fmt: skip
+    """An infected region of ``area_mm2`` whose rim lies ``gap_mm`` outside ``wound``'s edge
+    in the direction ``angle_rad`` from its centre (the periwound skin)."""
+    radius = float(np.sqrt(area_mm2 / np.pi))
+    reach = float(wound.boundary(np.array([angle_rad]))[0]) + gap_mm + radius
+    centre = (
+        wound.centre[0] + reach * np.cos(angle_rad),
+        wound.centre[1] + reach * np.sin(angle_rad),
+    )
+    return Swelling(centre, area_mm2, height_mm, redness)
+
+
 def _waves(u: F64, v: F64, seed: int, count: int, shortest_mm: float, longest_mm: float) -> F64:
     """A smooth random field (sum of plane waves, about -1..1) at surface points."""
     rng = np.random.default_rng(seed)
@@ -129,9 +186,26 @@ class Patient:
     breathing_s: float = 4.0
     spot_sigma_mm: float = 2.0
     seed: int = 0
+    regions: tuple[Swelling, ...] = ()
 
     def surface(self, time_s: float = 0.0) -> Surface:
-        """The skin surface at ``time_s`` (breathing moves it along z)."""
+        """The skin surface at ``time_s`` (breathing moves it along z), displaced by the
+        :attr:`regions`."""
+        base = self._base(time_s)
+        if not self.regions:
+            return base
+        regions = self.regions
+
+        def height(u: F64, v: F64) -> F64:
+            out = np.zeros(np.shape(u))
+            for r in regions:
+                out = out + r.height(u, v)
+            return out
+
+        supports = tuple((r.centre[0], r.centre[1], r.radius_mm) for r in regions)
+        return Displaced(base, height, supports)
+
+    def _base(self, time_s: float) -> Plane | Cylinder:
         z = self.distance_mm + self.breathing_mm * np.sin(2 * np.pi * time_s / self.breathing_s)
         ax, ay = np.radians(self.tilt_deg)
         rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
@@ -152,6 +226,9 @@ class Patient:
             d = np.clip(self.wound.edge_distance(u, v), 0.0, None)
             red = self.wound.erythema * np.exp(-0.5 * (d / self.wound.erythema_mm) ** 2)
             red = np.where(label == SKIN, red, 0.0)
+            base = base * (1.0 - red[:, None] * np.asarray(ERYTHEMA_BGR))
+        for region in self.regions:
+            red = np.where(region.inside(u, v) & (label == SKIN), region.redness, 0.0)
             base = base * (1.0 - red[:, None] * np.asarray(ERYTHEMA_BGR))
         skin_tone = 1 + 0.08 * _waves(u, v, self.seed, count=10, shortest_mm=3.0, longest_mm=60.0)
         pores = 1 + 0.04 * _waves(u, v, self.seed + 7, count=6, shortest_mm=0.6, longest_mm=1.5)
@@ -198,12 +275,15 @@ class View:
         The wound at each pixel centre.
     tissue : (H, W) int8
         Tissue labels at the pixel centres (-1 where the ray misses the skin).
+    region_labels : (H, W) int16 or None
+        k + 1 where the pixel centre sees the patient's infected region k, else 0.
     """
 
     image: NDArray[np.uint8]
     spot_px: F64
     wound_mask: NDArray[np.bool_]
     tissue: NDArray[np.int8]
+    region_labels: NDArray[np.int16] | None = None
 
 
 @dataclass
@@ -213,6 +293,7 @@ class Capture:
     views: list[View]
     distance_mm: float
     area_mm2: float
+    regions: list[dict[str, float | str]] = field(default_factory=list)
 
 
 def rig_cameras(rig: CrossRig) -> list[Camera]:
@@ -312,5 +393,9 @@ def capture(
         spot_px = cam.project(spot_world)[0]
         if not (0 <= spot_px[0] < cam.size[0] and 0 <= spot_px[1] < cam.size[1]):
             spot_px = np.full(2, np.nan)
-        views.append(View(image, spot_px, tissue > SKIN, tissue))
-    return Capture(views, distance, patient.wound.area_mm2)
+        regions = np.zeros(u.shape, np.int16)
+        for k, region in enumerate(patient.regions):
+            regions[hit] = np.where(region.inside(u[hit], v[hit]), k + 1, regions[hit])
+        views.append(View(image, spot_px, tissue > SKIN, tissue, regions))
+    truth = [r.truth() for r in patient.regions]
+    return Capture(views, distance, patient.wound.area_mm2, truth)

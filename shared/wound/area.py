@@ -69,9 +69,9 @@ def _project(cam: RigCamera, points: F64) -> F64:
     return np.asarray(px.reshape(-1, 2), np.float64)
 
 
-def _patches(gray: NDArray[np.float32], pixels: F64) -> NDArray[np.float32]:
-    """(N, PATCH*PATCH) bilinear patches around (N, 2) pixels, each zero-mean unit-norm."""
-    r = PATCH // 2
+def _patches(gray: NDArray[np.float32], pixels: F64, patch: int = PATCH) -> NDArray[np.float32]:
+    """(N, patch*patch) bilinear patches around (N, 2) pixels, each zero-mean unit-norm."""
+    r = patch // 2
     offs = np.arange(-r, r + 1, dtype=np.float32)
     ox, oy = np.meshgrid(offs, offs)
     mx = (pixels[:, 0, None] + ox.ravel()[None]).astype(np.float32)
@@ -92,44 +92,52 @@ def surface_points(
     rig: Rig,
     grays: Sequence[NDArray[np.uint8]],
     seeds_px: F64,
-    depth_mm: float,
+    depth_mm: float | F64,
     span_mm: float = 60.0,
     step_mm: float = 0.25,
     reference: int = 0,
     min_ncc: float = 0.7,
+    keep_all: bool = False,
+    patch: int = PATCH,
 ) -> F64:
     """3-D points (M, 3), rig frame, of the skin seen at ``seeds_px`` in the reference view.
 
     Depths along each seed's ray from ``depth_mm - span/2`` to ``depth_mm + span/2`` (mm from
-    the reference camera's centre) are scored by the mean NCC of the patch in every other
-    view; a point is kept when its best score exceeds ``min_ncc`` and is a clear peak.
+    the reference camera's centre; one depth for all seeds or one per seed) are scored by the
+    mean NCC of the patch in every other view; a point is kept when its best score exceeds
+    ``min_ncc`` and is a clear peak.
+    With ``keep_all`` the result has one row per seed, NaN where none was kept; ``patch`` is
+    the NCC window's side, pixels.
     """
     ref = rig.cameras[reference]
     imgs = [np.asarray(g, np.float32) for g in grays]
     centre = _camera_centre(ref)
     dirs = _rays(ref, seeds_px)
-    ref_patch = _patches(imgs[reference], seeds_px)
-    depths = np.arange(depth_mm - span_mm / 2, depth_mm + span_mm / 2, step_mm)
-    score = np.zeros((len(depths), len(seeds_px)), np.float32)
+    ref_patch = _patches(imgs[reference], seeds_px, patch)
+    offsets = np.arange(-span_mm / 2, span_mm / 2, step_mm)
+    base = np.broadcast_to(np.asarray(depth_mm, np.float64), (len(seeds_px),))
+    score = np.zeros((len(offsets), len(seeds_px)), np.float32)
     others = [i for i in range(len(rig.cameras)) if i != reference]
-    for k, d in enumerate(depths):
-        pts = centre + d * dirs
+    for k, off in enumerate(offsets):
+        pts = centre + (base + off)[:, None] * dirs
         total = np.zeros(len(seeds_px), np.float32)
         for i in others:
-            patch = _patches(imgs[i], _project(rig.cameras[i], pts))
-            total += np.nan_to_num(np.sum(patch * ref_patch, axis=1), nan=-1.0)
+            other = _patches(imgs[i], _project(rig.cameras[i], pts), patch)
+            total += np.nan_to_num(np.sum(other * ref_patch, axis=1), nan=-1.0)
         score[k] = total / len(others)
     best = np.argmax(score, axis=0)
     cols = np.arange(len(seeds_px))
     peak = score[best, cols]
-    ok = (peak > min_ncc) & (best > 0) & (best < len(depths) - 1)
+    ok = (peak > min_ncc) & (best > 0) & (best < len(offsets) - 1)
     # Sub-step refinement: the parabola through the peak and its neighbours.
-    b = np.clip(best, 1, len(depths) - 2)
+    b = np.clip(best, 1, len(offsets) - 2)
     s0, s1, s2 = score[b - 1, cols], score[b, cols], score[b + 1, cols]
     denom = s0 - 2 * s1 + s2
     shift = np.where(np.abs(denom) > 1e-9, 0.5 * (s0 - s2) / np.where(denom == 0, 1, denom), 0.0)
-    d_best = depths[b] + np.clip(shift, -1, 1) * step_mm
+    d_best = base + offsets[b] + np.clip(shift, -1, 1) * step_mm
     pts = centre + d_best[:, None] * dirs
+    if keep_all:
+        return np.asarray(np.where(ok[:, None], pts, np.nan), np.float64)
     return np.asarray(pts[ok], np.float64)
 
 

@@ -134,6 +134,16 @@ def infected_regions(
     min_area_mm2: float = 4.0,
 ) -> list[InfectedRegion]:
     """Each red region around the wound, graded, worst first (see the module docstring)."""
+    return [r for r, _ in infected_region_masks(image, mask, px_per_mm, min_area_mm2)]
+
+
+def infected_region_masks(
+    image: NDArray[np.uint8],
+    mask: NDArray[np.bool_],
+    px_per_mm: float,
+    min_area_mm2: float = 4.0,
+) -> list[tuple[InfectedRegion, NDArray[np.bool_]]]:
+    """:func:`infected_regions` with each region's pixels (bool mask), same order."""
     _check(image, mask)
     if not px_per_mm > 0:
         raise ColourError("px_per_mm must be positive")
@@ -160,17 +170,16 @@ def infected_regions(
         values = excess[pixels]
         mean = float(values.mean())
         box = tuple(int(v) for v in stats[i, :4])
-        out.append(
-            InfectedRegion(
-                grade=int(np.searchsorted(GRADE_STEPS, mean, side="right")),
-                area_mm2=float(area),
-                mean_delta_a=mean,
-                peak_delta_a=float(np.percentile(values, 95)),
-                reach_mm=float(dist_mm[pixels].max()),
-                bbox=(box[0], box[1], box[2], box[3]),
-            )
+        region = InfectedRegion(
+            grade=int(np.searchsorted(GRADE_STEPS, mean, side="right")),
+            area_mm2=float(area),
+            mean_delta_a=mean,
+            peak_delta_a=float(np.percentile(values, 95)),
+            reach_mm=float(dist_mm[pixels].max()),
+            bbox=(box[0], box[1], box[2], box[3]),
         )
-    return sorted(out, key=lambda r: (-r.grade, -r.area_mm2))
+        out.append((region, pixels))
+    return sorted(out, key=lambda r: (-r[0].grade, -r[0].area_mm2))
 
 
 def _check(image: NDArray[np.uint8], mask: NDArray[np.bool_]) -> None:

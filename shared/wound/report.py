@@ -11,8 +11,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.vision.rig import Rig
-from shared.wound import colour
-from shared.wound.area import measure_wound
+from shared.wound import colour, volume
+from shared.wound.area import AreaError, measure_wound
 from shared.wound.progress import progress
 from shared.wound.tissue import classify
 
@@ -38,6 +38,12 @@ def analyse(
 ) -> dict[str, Any]:
     """Measure the wound (``mask`` in camera 1's photograph) and put it in its history.
 
+    The infected regions carry their 3-D area (``area_3d_mm2``) and volume (``volume_mm3``)
+    and the grade from colour and volume (:mod:`shared.wound.volume`), ``infection`` the
+    whole's (:func:`shared.wound.volume.summary`); where a region is larger than
+    :data:`shared.wound.volume.MAX_AREA_MM2` (diffuse periwound erythema, not a region) or
+    its skin cannot be matched, the colour regions stand alone and ``infection`` is ``None``.
+
     ``history`` holds earlier visits as (day, area mm^2); ``day`` is this visit's;
     ``previous`` is the last visit's result (this function's output), for the change of each
     tissue class (fractions and mm^2) and of the redness.
@@ -50,6 +56,15 @@ def analyse(
     total = max(sum(counts.values()), 1)
     redness = colour.infection_grade(photos[0], mask, px_per_mm)
     regions = colour.infected_regions(photos[0], mask, px_per_mm)
+    region_rows: list[dict[str, Any]] = [r.to_json() for r in regions]
+    infection = None
+    if regions and all(r.area_mm2 <= volume.MAX_AREA_MM2 for r in regions):
+        try:  # each region's 3-D area and volume, graded from colour and volume
+            found = volume.measure_regions(rig, photos, mask, distance_mm)
+            region_rows = [r.to_json() for r in found]
+            infection = volume.summary(found, redness.grade)
+        except AreaError:
+            pass  # the colour regions stand, without volumes
     bed_a = float(colour.lab(photos[0])[..., 1][mask].mean())
     visits = [*history, (day, geometry.area_mm2)]
     trend = (
@@ -85,7 +100,8 @@ def analyse(
             "erythema_index": redness.erythema_index,
             "wound_bed_a": bed_a,
         },  # fmt: skip
-        "infected_regions": [r.to_json() for r in regions],
+        "infected_regions": region_rows,
+        "infection": infection,
         "progress": trend,
         "changes_since_previous": changes,
         "history": [{"day": d, "area_mm2": a} for d, a in visits],

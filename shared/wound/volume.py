@@ -1,0 +1,410 @@
+"""Infected regions in 3-D: each red region's area on the skin surface and its volume.
+
+What is measured (CLARIFICATIONS: "from the 3-D surface, the elevation or depth of each region
+relative to the surrounding skin fitted as a smooth surface, in mm^3, reported per region"):
+
+1. **The regions** are those of :func:`shared.wound.colour.infected_region_masks` (periwound
+   skin at least 3 a* redder than the far skin), each redrawn at its own *half maximum*: the
+   pixels, connected to it, whose excess a* (smoothed over one pixel) reaches half the
+   region's 90th-percentile excess. The half-maximum outline of a red patch lies on its true
+   edge, where the colour rule's fixed threshold after 1 mm of smoothing draws it wider or
+   narrower with the patch's redness.
+2. **The surrounding skin**: the project has no dense four-view surface, so points are
+   triangulated with the plane sweep of :func:`shared.wound.area.surface_points` (a 15x15
+   NCC patch of the reference view searched along its ray in the other three views, the peak
+   refined by a parabola) on a grid of the reference view: first on a ring of skin around the
+   region (outside the region dilated by the patch's half width, not on the wound or another
+   region), to which a quadratic height field is fitted robustly (Huber IRLS,
+   :func:`shared.wound.area.fit_surface`): the skin as it would be without the region.
+3. **Elevation**: points on a 2-px grid over the region dilated by the patch's half width
+   (a patch straddling the rim sees part of the bump, so the measured relief spreads by up
+   to half a patch; integrating over the dilated region keeps its volume) are swept in a
+   narrow band about the fitted skin; each point's height is its distance from the skin
+   surface (towards the cameras positive). **Volume** = the sum over grid cells of height x
+   the cell's area on the fitted skin (cells whose match failed take the mean of the rest);
+   its magnitude is reported as ``volume_mm3``, its sign as ``kind`` (raised: a swelling;
+   sunken: a crater; ``flat`` when the mean elevation is under :data:`FLAT_MM`).
+4. **3-D area**: every region pixel's ray meets the fitted skin surface, and the area is the
+   sum of the pixels' Jacobian parallelograms there (as the wound's, in
+   :mod:`shared.wound.area`): the area on the skin around the region, not the image plane.
+
+**Grade** (``grade_method="colour+volume"``, the default): the larger of the colour grade
+(:data:`shared.wound.colour.GRADE_STEPS` on the region's mean excess a*) and a volume grade,
+0 below 5 mm^3, 1 from 5, 2 from 25, 3 from 100 mm^3 (:data:`VOLUME_STEPS`). Source: the
+IWGDF/IDSA classification of diabetic-foot infection (Lipsky et al., Clin Infect Dis 2012;
+IWGDF guideline 2019/2023) counts local swelling or induration as a sign of infection on a par
+with erythema, and the seed asks for "a degree of infection based on the volume of each one of
+the infected areas"; the volume steps are ours (set so the simulator's range, 20-200 mm^2 at
+0.5-3 mm, spans the grades), not a clinical validation. ``grade_method="colour"`` keeps the
+colour-only grade. The whole: the regions' 3-D areas and volumes summed, its grade the worst
+of the regions' and the periwound ring's colour grade (:func:`summary`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.interpolate import griddata
+
+from shared.vision.rig import Rig
+from shared.wound import colour
+from shared.wound.area import (
+    PATCH,
+    AreaError,
+    HeightField,
+    _camera_centre,
+    _poly,
+    _project,
+    _rays,
+    fit_surface,
+    surface_points,
+)
+
+F64 = NDArray[np.float64]
+GradeMethod = Literal["colour+volume", "colour"]
+#: Volume grade steps, mm^3 (grade 1, 2, 3 from each).
+VOLUME_STEPS = (5.0, 25.0, 100.0)
+#: A region whose mean elevation is under this (mm) is ``flat``.
+FLAT_MM = 0.1
+#: Sweep band about the fitted skin for the region's points, mm (+-).
+BAND_MM = 5.0
+#: The NCC window (pixels) and its score threshold over the region: smaller than the wound
+#: area's (15 px), so the relief spreads less (measured on the simulated swellings: 15 px
+#: lost ~45 % of a crater's volume, 11 px ~8 %).
+CORE_PATCH = 9
+CORE_NCC = 0.5
+#: Gaussian blur (pixels) of the matched channel.
+MATCH_BLUR_PX = 0.8
+#: The least width of the ring of skin fitted around a region, pixels.
+RING_PX = 20
+#: Regions larger than this (mm^2, in the photograph's plane) are diffuse erythema, not
+#: measured in 3-D by the visit report.
+MAX_AREA_MM2 = 400.0
+#: Surface-guided matching passes over the region (:func:`_refine`).
+REFINE_PASSES = 2
+
+
+@dataclass(frozen=True)
+class RegionGeometry:
+    """One infected region in 3-D (see the module docstring)."""
+
+    colour: colour.InfectedRegion
+    area_3d_mm2: float
+    volume_mm3: float
+    mean_elevation_mm: float
+    peak_elevation_mm: float
+    kind: str
+    grade: int
+    grade_colour: int
+    grade_volume: int
+    grade_method: str
+    surface_points: int
+    skin_rms_mm: float
+
+    def to_json(self) -> dict[str, object]:
+        out = self.colour.to_json()
+        out.update(
+            {
+                "grade": self.grade,
+                "grade_colour": self.grade_colour,
+                "grade_volume": self.grade_volume,
+                "grade_method": self.grade_method,
+                "area_3d_mm2": round(self.area_3d_mm2, 2),
+                "volume_mm3": round(self.volume_mm3, 2),
+                "mean_elevation_mm": round(self.mean_elevation_mm, 3),
+                "peak_elevation_mm": round(self.peak_elevation_mm, 3),
+                "kind": self.kind,
+                "surface_points": self.surface_points,
+                "skin_rms_mm": round(self.skin_rms_mm, 3),
+            }
+        )
+        return out
+
+
+def volume_grade(volume_mm3: float) -> int:
+    """0-3 by :data:`VOLUME_STEPS`."""
+    return int(np.searchsorted(VOLUME_STEPS, abs(volume_mm3), side="right"))
+
+
+def grade(colour_grade: int, volume_mm3: float, method: GradeMethod = "colour+volume") -> int:
+    """A region's grade by ``method`` (see the module docstring)."""
+    if method == "colour":
+        return int(colour_grade)
+    if method == "colour+volume":
+        return max(int(colour_grade), volume_grade(volume_mm3))
+    raise ValueError(f"unknown grade method {method!r}")
+
+
+def half_max_masks(
+    image: NDArray[np.uint8],
+    wound_mask: NDArray[np.bool_],
+    px_per_mm: float,
+    seeds: Sequence[NDArray[np.bool_]],
+) -> list[NDArray[np.bool_]]:
+    """Each colour region redrawn at its half maximum (step 1 of the module docstring)."""
+    dist_mm = cv2.distanceTransform((~wound_mask).astype(np.uint8), cv2.DIST_L2, 5) / px_per_mm
+    far = (dist_mm > 12) & (dist_mm <= 24)
+    a = colour.lab(image)[..., 1]
+    skin = (~wound_mask).astype(np.float32)
+    weight = cv2.GaussianBlur(skin, (0, 0), 1.0)
+    smooth = cv2.GaussianBlur(a * skin, (0, 0), 1.0) / np.maximum(weight, 1e-6)
+    excess = smooth - float(np.median(a[far]))
+    grow = max(3, int(round(4 * px_per_mm)))
+    out = []
+    for seed in seeds:
+        peak = float(np.percentile(excess[seed], 90))
+        thr = max(colour.GRADE_STEPS[0], 0.5 * peak)
+        near = cv2.dilate(seed.astype(np.uint8), np.ones((2 * grow + 1, 2 * grow + 1), np.uint8))
+        cand = ((excess >= thr) & (near > 0) & (dist_mm > 0.5)).astype(np.uint8)
+        n, labels = cv2.connectedComponents(cand, connectivity=8)
+        keep = np.unique(labels[seed & (cand > 0)])
+        region = np.isin(labels, keep[keep > 0])
+        closed = cv2.morphologyEx(
+            region.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)
+        )
+        out.append(np.asarray((closed > 0) & ~wound_mask) if region.any() else seed)
+    return out
+
+
+def _disc(radius: int) -> NDArray[np.uint8]:
+    return np.asarray(cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1,) * 2))
+
+
+def _grid(mask: NDArray[np.bool_], step: int) -> F64:
+    ys, xs = np.nonzero(mask)
+    sel = (xs % step == 0) & (ys % step == 0)
+    return np.stack([xs[sel], ys[sel]], axis=1).astype(np.float64)
+
+
+def _height(surface: HeightField, points: F64, viewer: F64) -> F64:
+    """Signed height of ``points`` above ``surface`` (towards ``viewer`` positive)."""
+    local = (points - surface.origin) @ surface.axes.T
+    h = local[:, 2] - _poly(surface.coeffs, local[:, 0], local[:, 1])
+    side = 1.0 if surface.axes[2] @ (viewer - surface.origin) > 0 else -1.0
+    return np.asarray(side * h, np.float64)
+
+
+def _pixel_areas(surface: HeightField, centre: F64, cam: Any, pixels: F64, half: float) -> F64:
+    """Area on ``surface`` of the 2 half x 2 half pixel cell about each pixel."""
+
+    def at(dx: float, dy: float) -> F64:
+        return surface.intersect(centre, _rays(cam, pixels + np.array([dx, dy])))
+
+    du = at(half, 0) - at(-half, 0)
+    dv = at(0, half) - at(0, -half)
+    return np.asarray(np.linalg.norm(np.cross(du, dv), axis=1), np.float64)
+
+
+def _refine(
+    rig: Rig,
+    grays: Sequence[NDArray[np.uint8]],
+    reference: int,
+    skin: HeightField,
+    grid_px: F64,
+    heights: F64,
+    span_mm: float = 1.2,
+    step_mm: float = 0.05,
+) -> F64:
+    """One pass of surface-guided matching: each grid point's patch is laid on the current
+    relief (``heights`` on ``grid_px``, interpolated to every patch pixel, zero outside),
+    and the patch's height offset that maximises the mean NCC in the other views is added to
+    the point's height (parabola-refined; kept only where the peak is inside the sweep)."""
+    cam = rig.cameras[reference]
+    centre = _camera_centre(cam)
+    r = CORE_PATCH // 2
+    ox, oy = np.meshgrid(np.arange(-r, r + 1.0), np.arange(-r, r + 1.0))
+    offs = np.stack([ox.ravel(), oy.ravel()], axis=1)
+    n, p = len(grid_px), len(offs)
+    pix = (grid_px[:, None, :] + offs[None]).reshape(-1, 2)
+    dirs = _rays(cam, pix)
+    base = skin.intersect(centre, dirs)
+    h = griddata(grid_px, heights, pix, method="linear", fill_value=0.0)
+    up = skin.axes[2] if skin.axes[2] @ (centre - skin.origin) > 0 else -skin.axes[2]
+    per_mm = -1.0 / np.minimum(dirs @ up, -1e-3)  # ray length per mm of height (the ray runs down)
+    imgs = [np.asarray(g, np.float32) for g in grays]
+
+    def sample(img: NDArray[np.float32], xy: F64) -> NDArray[np.float32]:
+        mx = xy[:, 0].reshape(n, p).astype(np.float32)
+        my = xy[:, 1].reshape(n, p).astype(np.float32)
+        vals = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        vals = vals - vals.mean(axis=1, keepdims=True)
+        norm = np.sqrt(np.sum(vals * vals, axis=1, keepdims=True))
+        return np.asarray(vals / np.maximum(norm, 1e-6), np.float32)
+
+    ref = sample(imgs[reference], pix)
+    others = [i for i in range(len(rig.cameras)) if i != reference]
+    deltas = np.arange(-span_mm / 2, span_mm / 2 + 1e-9, step_mm)
+    score = np.zeros((len(deltas), n), np.float32)
+    for k, d in enumerate(deltas):
+        pts = base - dirs * ((h + d) * per_mm)[:, None]
+        for i in others:
+            score[k] += np.sum(sample(imgs[i], _project(rig.cameras[i], pts)) * ref, axis=1)
+    best = np.argmax(score, axis=0)
+    cols = np.arange(n)
+    b = np.clip(best, 1, len(deltas) - 2)
+    s0, s1, s2 = score[b - 1, cols], score[b, cols], score[b + 1, cols]
+    denom = s0 - 2 * s1 + s2
+    shift = np.where(np.abs(denom) > 1e-9, 0.5 * (s0 - s2) / np.where(denom == 0, 1, denom), 0.0)
+    delta = deltas[b] + np.clip(shift, -1, 1) * step_mm
+    inside = (best > 0) & (best < len(deltas) - 1)
+    return np.asarray(heights + np.where(inside, delta, 0.0), np.float64)
+
+
+def region_geometry(
+    rig: Rig,
+    grays: Sequence[NDArray[np.uint8]],
+    region: NDArray[np.bool_],
+    excluded: NDArray[np.bool_],
+    depth_mm: float,
+    reference: int = 0,
+) -> tuple[float, float, float, float, int, float]:
+    """(3-D area mm^2, signed volume mm^3, mean and peak signed elevation mm, points used,
+    skin fit rms mm) of one region mask of the reference view (steps 2-4 of the module
+    docstring); ``excluded`` pixels (the wound, other regions) are not skin."""
+    cam = rig.cameras[reference]
+    centre = _camera_centre(cam)
+    h, w = region.shape
+    r_core = CORE_PATCH // 2 + 1
+    core = cv2.dilate(region.astype(np.uint8), _disc(r_core)) > 0
+    ring_w = max(RING_PX, int(np.sqrt(region.sum() / np.pi)))
+    outer = cv2.dilate(core.astype(np.uint8), _disc(ring_w)) > 0
+    inside = np.zeros_like(region)
+    inside[PATCH : h - PATCH, PATCH : w - PATCH] = True
+    ring = outer & ~core & ~excluded & inside
+    coarse = surface_points(rig, grays, _grid(ring, 4), depth_mm, span_mm=60.0, step_mm=0.5,
+                            reference=reference)  # fmt: skip
+    skin = fit_surface(coarse, order=1)
+    ring_px = _grid(ring, 2)
+    ring_d = np.linalg.norm(skin.intersect(centre, _rays(cam, ring_px)) - centre, axis=1)
+    ring_pts = surface_points(rig, grays, ring_px, ring_d, span_mm=4.0, step_mm=0.1,
+                              reference=reference, min_ncc=CORE_NCC,
+                              patch=CORE_PATCH)  # fmt: skip
+    skin = fit_surface(ring_pts, order=2)
+    core_px = _grid(core & ~excluded & inside, 2)
+    if len(core_px) == 0:
+        raise AreaError("the infected region lies at the edge of the view")
+    base = skin.intersect(centre, _rays(cam, core_px))
+    pts = surface_points(rig, grays, core_px, np.linalg.norm(base - centre, axis=1),
+                         span_mm=2 * BAND_MM, step_mm=0.1, reference=reference,
+                         min_ncc=CORE_NCC, keep_all=True, patch=CORE_PATCH)  # fmt: skip
+    ok = ~np.isnan(pts[:, 0])
+    if ok.sum() < max(4, len(core_px) // 3):
+        raise AreaError("too few points matched over the infected region")
+    heights = _height(skin, pts[ok], centre)
+    if not ok.all():  # a failed match takes its matched neighbours' height (linear, nearest)
+        missing = core_px[~ok]
+        fill = griddata(core_px[ok], heights, missing, method="linear")
+        near = griddata(core_px[ok], heights, missing, method="nearest")
+        all_h = np.empty(len(core_px))
+        all_h[ok], all_h[~ok] = heights, np.where(np.isnan(fill), near, fill)
+    else:
+        all_h = heights
+    # The ring goes through the same surface-guided passes, and the skin is re-levelled on
+    # it (a quadratic in the pixel coordinates of the ring's residual heights), so the region
+    # and its surroundings are measured alike.
+    ring_sub = _grid(ring, 4)
+    grid = np.vstack([core_px, ring_sub])
+    h_all = np.concatenate([all_h, np.zeros(len(ring_sub))])
+    for _pass in range(REFINE_PASSES):
+        h_all = _refine(rig, grays, reference, skin, grid, h_all)
+    rx, ry = ring_sub[:, 0] - core_px[:, 0].mean(), ring_sub[:, 1] - core_px[:, 1].mean()
+    terms = np.stack([np.ones_like(rx), rx, ry, rx * rx, rx * ry, ry * ry], axis=1)
+    coef = np.linalg.lstsq(terms, h_all[len(core_px) :], rcond=None)[0]
+    cx, cy = core_px[:, 0] - core_px[:, 0].mean(), core_px[:, 1] - core_px[:, 1].mean()
+    level = np.stack([np.ones_like(cx), cx, cy, cx * cx, cx * cy, cy * cy], axis=1) @ coef
+    all_h = h_all[: len(core_px)] - level
+    heights = all_h[ok]
+    cells = _pixel_areas(skin, centre, cam, core_px, 1.0)
+    volume = float(np.sum(all_h * cells))
+    ys, xs = np.nonzero(region)
+    pixels = np.stack([xs, ys], axis=1).astype(np.float64)
+    area = float(_pixel_areas(skin, centre, cam, pixels, 0.5).sum())
+    on = region[core_px[ok, 1].astype(int), core_px[ok, 0].astype(int)]
+    inner = heights[on] if on.any() else heights
+    sign = 1.0 if volume >= 0 else -1.0
+    peak = sign * float(np.percentile(sign * inner, 95))
+    return area, volume, volume / area, peak, int(len(ring_pts) + ok.sum()), skin.rms_mm
+
+
+def measure_regions(
+    rig: Rig,
+    images: Sequence[NDArray[np.uint8]],
+    wound_mask: NDArray[np.bool_],
+    distance_mm: float,
+    reference: int = 0,
+    grade_method: GradeMethod = "colour+volume",
+    min_area_mm2: float = 4.0,
+) -> list[RegionGeometry]:
+    """The infected regions around ``wound_mask`` (reference view) with their 3-D area,
+    volume and grade, worst first (see the module docstring). ``distance_mm`` is the laser
+    distance. A region whose skin cannot be matched raises :class:`AreaError`."""
+    if len(images) != len(rig.cameras):
+        raise AreaError(f"the rig has {len(rig.cameras)} cameras, got {len(images)} images")
+    cam = rig.cameras[reference]
+    f = float(np.sqrt(cam.camera_matrix[0, 0] * cam.camera_matrix[1, 1]))
+    px_per_mm = f / distance_mm
+    photo = images[reference]
+    found = colour.infected_region_masks(photo, wound_mask, px_per_mm, min_area_mm2)
+    if not found:
+        return []
+    masks = half_max_masks(photo, wound_mask, px_per_mm, [m for _, m in found])
+    # Matched on the red channel: erythema (haemoglobin absorbing green and blue) changes it
+    # least, so the region's rim, at the skin's height, does not dominate the patches there.
+    # Blurred a little: the skin's finest texture (pores, ~0.6-1.5 mm) is near the pixel
+    # pitch at these distances, aliased differently in each view, and biased the matches
+    # towards the fitted skin (a swelling's volume came out ~20 % low without it).
+    grays = [
+        np.asarray(cv2.GaussianBlur(np.ascontiguousarray(g if g.ndim == 2 else g[..., 2]),
+                                    (0, 0), MATCH_BLUR_PX), np.uint8)
+        for g in images
+    ]  # fmt: skip
+    laser_point = rig.laser_origin + distance_mm * rig.laser_direction
+    depth = float(np.linalg.norm(laser_point - _camera_centre(cam)))
+    cores = [cv2.dilate(m.astype(np.uint8), _disc(PATCH // 2)) > 0 for m in masks]
+    out = []
+    for k, ((region, _), m) in enumerate(zip(found, masks, strict=True)):
+        excluded = wound_mask.copy()
+        for j, c in enumerate(cores):
+            if j != k:
+                excluded |= c
+        area, volume, mean, peak, used, rms = region_geometry(
+            rig, grays, m, excluded, depth, reference
+        )
+        kind = "flat" if abs(mean) < FLAT_MM else "raised" if volume > 0 else "sunken"
+        g_vol = volume_grade(volume)
+        out.append(
+            RegionGeometry(
+                colour=region,
+                area_3d_mm2=area,
+                volume_mm3=abs(volume),
+                mean_elevation_mm=mean,
+                peak_elevation_mm=peak,
+                kind=kind,
+                grade=grade(region.grade, volume, grade_method),
+                grade_colour=region.grade,
+                grade_volume=g_vol,
+                grade_method=grade_method,
+                surface_points=used,
+                skin_rms_mm=rms,
+            )
+        )
+    return sorted(out, key=lambda r: (-r.grade, -r.area_3d_mm2))
+
+
+def summary(
+    regions: Sequence[RegionGeometry], ring_grade: int, grade_method: GradeMethod = "colour+volume"
+) -> dict[str, Any]:
+    """The whole: summed 3-D area and volume, and the worst grade (regions' and the
+    periwound ring's colour grade)."""
+    return {
+        "grade": max([ring_grade, *[r.grade for r in regions]]),
+        "grade_method": grade_method,
+        "regions": len(regions),
+        "infected_area_3d_mm2": float(sum(r.area_3d_mm2 for r in regions)),
+        "infected_volume_mm3": float(sum(r.volume_mm3 for r in regions)),
+    }

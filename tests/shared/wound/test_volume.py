@@ -1,0 +1,92 @@
+"""Infected regions in 3-D on the rendered rig: a swelling's and a crater's volume and area on
+the skin recovered, a flat red patch of volume ~0; the grade from colour and volume; the
+report's regions carry what the progress series reads."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from shared.sim.cross import CrossRig
+from shared.sim.scene import PHOTO, Capture, Patient, Swelling, Wound, beside, capture
+from shared.vision.rig import Rig
+from shared.wound.history import region_totals
+from shared.wound.volume import RegionGeometry, grade, measure_regions, summary, volume_grade
+
+WOUND = Wound()
+REGIONS = (
+    beside(WOUND, 0.0, 120.0, 2.0),  # a swelling
+    beside(WOUND, 1.7, 40.0, -1.5),  # a crater
+    beside(WOUND, -1.6, 80.0, 0.0),  # a flat red patch
+)
+
+
+@pytest.fixture(scope="module")
+def measured() -> tuple[Capture, list[RegionGeometry]]:
+    patient = Patient(distance_mm=400.0, tilt_deg=(10.0, -8.0), wound=WOUND, regions=REGIONS)
+    shot = capture(patient, exposure=PHOTO, seed=3)
+    rig = Rig.from_json(CrossRig().rig_json())
+    view = shot.views[0]
+    found = measure_regions(rig, [v.image for v in shot.views], view.wound_mask, shot.distance_mm)
+    return shot, found
+
+
+def _match(shot: Capture, region: RegionGeometry) -> int:
+    """The simulated region under a measured one (the most pixels of its box)."""
+    labels = shot.views[0].region_labels
+    assert labels is not None
+    x, y, w, h = region.colour.bbox
+    ids, counts = np.unique(labels[y : y + h, x : x + w], return_counts=True)
+    keep = ids > 0
+    return int(ids[keep][np.argmax(counts[keep])]) - 1
+
+
+def test_volume_and_area_on_the_skin(measured: tuple[Capture, list[RegionGeometry]]) -> None:
+    shot, found = measured
+    assert len(found) == 3
+    errors = []
+    for region in found:
+        truth = shot.regions[_match(shot, region)]
+        assert abs(region.area_3d_mm2 / float(truth["area_mm2"]) - 1) < 0.05
+        if truth["kind"] == "flat":
+            assert region.kind == "flat" and region.volume_mm3 < 0.1 * region.area_3d_mm2
+            continue
+        assert region.kind == truth["kind"]
+        errors.append(abs(region.volume_mm3 / float(truth["volume_mm3"]) - 1))
+    assert max(errors) < 0.25 and float(np.median(errors)) < 0.15
+
+
+def test_grades_and_totals(measured: tuple[Capture, list[RegionGeometry]]) -> None:
+    _, found = measured
+    for region in found:
+        assert region.grade_colour == region.colour.grade
+        assert region.grade == max(region.grade_colour, region.grade_volume)
+        assert grade(region.grade_colour, region.volume_mm3, "colour") == region.grade_colour
+    whole = summary(found, ring_grade=0)
+    assert whole["grade"] == max(r.grade for r in found)
+    rows = [r.to_json() for r in found]
+    area, volume = region_totals(rows)
+    assert area == pytest.approx(whole["infected_area_3d_mm2"], abs=0.05)
+    assert volume == pytest.approx(whole["infected_volume_mm3"], abs=0.05)
+
+
+def test_volume_grade_steps() -> None:
+    assert [volume_grade(v) for v in (0.0, 4.9, 5.0, 30.0, 100.0, -120.0)] == [0, 0, 1, 2, 3, 3]
+    assert grade(1, 120.0) == 3 and grade(2, 1.0) == 2 and grade(1, 120.0, "colour") == 1
+    with pytest.raises(ValueError, match="unknown grade method"):
+        grade(1, 1.0, "volume")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("shape", ["plane", "cylinder"])
+def test_simulated_relief_is_exact(shape: str) -> None:
+    """The rendered surface carries the closed-form relief: the ray along the axis meets the
+    swelling's top, and the profile integrates to the stated volume."""
+    bump = Swelling((0.0, 0.0), area_mm2=50.0, height_mm=-2.0)
+    surface = Patient(shape=shape, distance_mm=400.0, regions=(bump,)).surface()  # type: ignore[arg-type]
+    s, u, v = surface.intersect(np.zeros(3), np.array([[0.0, 0.0, 1.0]]))
+    assert s[0] == pytest.approx(402.0) and abs(u[0]) < 1e-9 and abs(v[0]) < 1e-9
+    step = 0.02
+    gu, gv = np.meshgrid(np.arange(-5, 5, step), np.arange(-5, 5, step))
+    heights = bump.height(gu.ravel(), gv.ravel())
+    assert -heights.sum() * step * step == pytest.approx(bump.volume_mm3, rel=1e-3)
+    assert bump.inside(gu.ravel(), gv.ravel()).sum() * step * step == pytest.approx(50.0, rel=2e-3)
