@@ -1,11 +1,12 @@
 """Fuzzing the lossless decoder: random, truncated, corrupted and hostile streams raise
-CodecError (never another exception), in bounded time (CPU time: wall-clock time on a loaded
-machine says nothing about the decoder); past crashers stay as tests."""
+CodecError (never another exception); hostile headers are refused before the work they
+claim (counted as the memory the decoder sets up, the same on any machine however loaded);
+past crashers stay as tests."""
 
 from __future__ import annotations
 
 import struct
-import time
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -81,8 +82,9 @@ def test_every_truncation_and_every_bit_flip_of_a_payload_byte_is_caught() -> No
 
 
 def test_hostile_headers_are_refused_before_any_work() -> None:
+    decode(STREAMS[0])  # loaded and compiled outside the count
     header = struct.pack(">4sBBBII", MAGIC, VERSION, 0, 0, 60_000, 60_000)
-    start = time.process_time()
+    tracemalloc.start()
     with pytest.raises(CodecError, match="exceeds the decoder's limit"):
         decode(header + bytes(64))
     with pytest.raises(CodecError, match="version 9"):
@@ -97,7 +99,17 @@ def test_hostile_headers_are_refused_before_any_work() -> None:
     big = struct.pack(">4sBBBII", MAGIC, VERSION, 0, 0, 2048, 2048) + b"\x00" + bytes(4) + b"\x01"
     with pytest.raises(CodecError, match="truncated"):
         decode(big + struct.pack(">I", 0))
-    assert time.process_time() - start < 5.0
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 256 << 10, peak  # the 4 Mpx image alone would be 4 MB
+
+    # the count can fail: a valid 2048x2048 image does set it up
+    valid = encode(np.zeros((2048, 2048), np.uint8), None, LosslessOptions())
+    tracemalloc.start()
+    decode(valid)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak > 4 << 20, peak
 
 
 def test_corpus_is_there() -> None:

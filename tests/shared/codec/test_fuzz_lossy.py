@@ -1,12 +1,17 @@
 """Fuzzing the lossy and composite decoders: mutated units (checksums made right again, so
 the range decoder itself meets the garbage), truncations and random bytes raise CodecError
-or give a picture of the right size, never another exception, in bounded time (CPU time,
-which a loaded machine does not stretch); the decoder stays usable."""
+or give a picture of the right size, never another exception, with bounded work; the
+decoder stays usable.
+
+Work is counted, not timed: the memory a decode sets up (tracemalloc's peak: the pictures and
+references it allocates, which its work grows with) is bounded, the same on any machine
+however loaded. A CPU-time backstop catches a loop that allocates nothing."""
 
 from __future__ import annotations
 
 import struct
 import time
+import tracemalloc
 import zlib
 
 import numpy as np
@@ -51,7 +56,16 @@ def _reseal(data: bytearray) -> bytes:
     return body + struct.pack(">I", zlib.crc32(body) & 0xFFFFFFFF)
 
 
+#: Most bytes one fuzzed decode may allocate at its peak. A valid 64x48 unit takes ~0.25 MB;
+#: a mutated header may claim a larger picture the unit's bytes still pay for (a few MB); a
+#: decoder that took a 4096x4096 claim from a 470-byte unit would set up ~43 MB.
+WORK_BYTES = 24 << 20
+#: CPU seconds a decode may take at most (~2-20 ms here): a backstop, not the measure.
+CPU_BACKSTOP_S = 20.0
+
+
 def _check(dec: SeedDecoder | CompositeDecoder, data: bytes) -> None:
+    tracemalloc.start()
     t0 = time.process_time()
     try:
         out = dec.decode(data)
@@ -60,7 +74,28 @@ def _check(dec: SeedDecoder | CompositeDecoder, data: bytes) -> None:
     else:  # a mutation may make another valid unit: the picture is the size it says
         w, h = struct.unpack_from(">HH", data, 18 if data[:2] == b"TV" else 13)
         assert out.planes[0].shape == (h, w) and out.planes[1].shape == (h // 2, w // 2)
-    assert time.process_time() - t0 < 2.0
+    finally:
+        cpu = time.process_time() - t0
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    assert peak < WORK_BYTES, peak
+    assert cpu < CPU_BACKSTOP_S, cpu
+
+
+def test_the_work_count_sees_a_large_picture() -> None:
+    """The measure can fail: a valid unit of a larger picture sets up more than a 64x48 one."""
+    small = SeedEncoder(64, 48, qp=30).encode(FRAMES[0])[0].data
+    frame = [np.tile(p, (8, 8)) for p in FRAMES[0]]  # 512x384
+    large = SeedEncoder(512, 384, qp=30).encode(frame)[0].data
+    peaks = []
+    for data in (small, large):
+        dec = SeedDecoder()
+        dec.decode(small)  # compiled and warm
+        tracemalloc.start()
+        dec.decode(data)
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+    assert peaks[0] < 1 << 20 and peaks[1] > 8 * peaks[0], peaks  # 64 times the pixels
 
 
 def _primed(kind: type, upto: int = 1) -> SeedDecoder | CompositeDecoder:
