@@ -37,7 +37,7 @@ async def test_round_trip(db_url: str) -> None:
     engine = make_engine(db_url)
     try:
         async with engine.connect() as conn:
-            assert await current_revision(conn) == "0007"
+            assert await current_revision(conn) == "0008"
     finally:
         await engine.dispose()
 
@@ -48,7 +48,7 @@ async def test_models_match_migrations(db_url: str) -> None:
         async with engine.connect() as conn:
 
             def diff(sync_conn: Any) -> list[Any]:
-                ctx = MigrationContext.configure(sync_conn, opts={"compare_type": False})
+                ctx = MigrationContext.configure(sync_conn, opts={"compare_type": True})
                 return list(compare_metadata(ctx, Base.metadata))
 
             assert await conn.run_sync(diff) == []
