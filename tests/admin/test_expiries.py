@@ -117,10 +117,11 @@ async def test_a_lockout_ends_by_itself(
 ) -> None:
     who = User.id == uuid.UUID(world["nurse2"])
     # locked (a row as count_failure leaves it): the right password is refused
-    await _set(settings, update(User).where(who).values(locked_until=utcnow() + timedelta(minutes=5)))
+    lock = update(User).where(who)
+    await _set(settings, lock.values(locked_until=utcnow() + timedelta(minutes=5)))
     assert (await _sign_in(client, "nurse2")).status_code == 400
     # the lockout's end has passed: the right password signs in and clears it
-    await _set(settings, update(User).where(who).values(locked_until=utcnow() - timedelta(seconds=1)))
+    await _set(settings, lock.values(locked_until=utcnow() - timedelta(seconds=1)))
     await ok(await _sign_in(client, "nurse2"))
     async with _db(settings) as db:
         user = (await db.scalars(select(User).where(who))).one()
