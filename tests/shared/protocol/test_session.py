@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import os
 import random
+from typing import Any
 
 import pytest
 
@@ -22,6 +23,7 @@ from shared.protocol.session import (
 from shared.protocol.srtp import KEY_ID_EXTENSION, SENDER, SrtpEndpoint
 from shared.protocol.stats import ntp_from_unix
 from shared.protocol.sync import MediaClock, playout_offsets
+from shared.sim.stream import SyntheticStream
 
 from .harness import KEY, simulate
 
@@ -228,3 +230,39 @@ def test_the_latency_sample_is_bounded() -> None:
     median = sample.quantile(0.5)
     assert median is not None and 0.35 < median < 0.65
     assert Reservoir().quantile(0.5) is None
+
+
+class _DeafStream(SyntheticStream):
+    """A source that never makes a key frame when asked (only its scheduled ones)."""
+
+    def next(self, capture_time: float, key: bool | None = None) -> tuple[bytes, bool]:
+        return super().next(capture_time, None)
+
+
+def _pli_run(
+    stream: SyntheticStream,
+) -> tuple[dict[str, Any], dict[str, Any], list[tuple[int, bool, str]]]:
+    # no repair, so a lost packet loses its frame; no scheduled key frame after the first
+    link = LinkProfile(delay=DELAY, loss=0.004)
+    tx, rx, frames = simulate(link, 20, SenderConfig(fec="off", nack=False), stream=stream)
+    return tx, rx, [(f.number, f.key, fate) for f, fate in frames]
+
+
+def test_a_lost_frame_brings_a_key_frame_through_pli() -> None:
+    """The PLI loop at session level: the receiver's jitter buffer gives a frame up, sends a
+    PLI, the sender's next frame is a key frame, and the stream is decodable again."""
+    tx, rx, frames = _pli_run(SyntheticStream(gop=100_000, bitrate=1e6))
+    lost = [n for n, _, fate in frames if fate == "lost"]
+    keys = [n for n, key, _ in frames if key]
+    last = frames[-1][0]
+    assert len(lost) >= 5 and rx["plis_sent"] >= 5
+    assert tx["key_frame_requests"] >= 0.8 * rx["plis_sent"]  # a PLI may itself be lost
+    # every loss is answered by a key frame within ~0.4 s (12 frames at 30/s) ...
+    for n in lost:
+        if n < last - 12:
+            assert any(n < k <= n + 12 for k in keys), (n, keys)
+    # ... and every key frame after the first answers a loss
+    assert keys[0] == 0 and all(any(k - 12 <= n < k for n in lost) for k in keys[1:]), keys
+    # the same link with a source deaf to PLIs: the losses stay unanswered
+    _, deaf_rx, deaf = _pli_run(_DeafStream(gop=100_000, bitrate=1e6))
+    assert deaf_rx["plis_sent"] >= 5 and [n for n, key, _ in deaf if key] == [0]
