@@ -116,7 +116,7 @@ def _row(  # noqa: PLR0913 - the 22 rows one output row reads, the taps, the out
 
 
 @numba.njit(cache=True, nogil=True)
-def _kernel(  # noqa: PLR0913 - five fields, two index tables and the output
+def _kernel(  # noqa: PLR0913 - five frames, three index tables and the output
     prev2: NDArray[np.uint8],
     prev1: NDArray[np.uint8],
     cur: NDArray[np.uint8],
@@ -124,39 +124,50 @@ def _kernel(  # noqa: PLR0913 - five fields, two index tables and the output
     next2: NDArray[np.uint8],
     cur_rows: NDArray[np.int64],
     other_rows: NDArray[np.int64],
+    out_rows: NDArray[np.int64],
     taps: NDArray[np.int32],
     out: NDArray[np.uint8],
 ) -> None:  # pragma: no cover - compiled; exercised through interpolate_missing
     t0, t1, t2, t3 = _I(taps[3]), _I(taps[2]), _I(taps[1]), _I(taps[0])
-    for m in range(out.shape[0]):
+    for m in range(out_rows.shape[0]):
         r = cur_rows[m]
         o = other_rows[m]
         _row(cur[r[0]], cur[r[1]], cur[r[2]], cur[r[3]], cur[r[4]], cur[r[5]], cur[r[6]],
              cur[r[7]], prev2[r[3]], prev2[r[4]], next2[r[3]], next2[r[4]],
              prev1[o[0]], prev1[o[1]], prev1[o[2]], prev1[o[3]], prev1[o[4]],
              next1[o[0]], next1[o[1]], next1[o[2]], next1[o[3]], next1[o[4]],
-             t0, t1, t2, t3, out[m])  # fmt: skip
+             t0, t1, t2, t3, out[out_rows[m]])  # fmt: skip
 
 
 def interpolate_missing(
-    fields: tuple[Any, Any, Any, Any, Any], parity: int, out: NDArray[np.uint8]
+    frames: tuple[Any, Any, Any, Any, Any], parity: int, out: NDArray[np.uint8]
 ) -> None:
-    """Fill ``out`` with the missing rows of the middle field.
+    """Fill the missing rows of the middle frame's field into ``out``.
 
     Parameters
     ----------
-    fields : five (h, W) uint8 arrays
-        Fields ``t-2, t-1, t, t+1, t+2``; ``t-2, t, t+2`` have parity ``parity``, ``t-1`` and
-        ``t+1`` the other parity.
+    frames : five (H, W) uint8 arrays
+        The frames holding fields ``t-2, t-1, t, t+1, t+2``: fields ``t-2, t, t+2`` are the
+        rows of parity ``parity`` of the first, third and fifth frame, ``t-1`` and ``t+1``
+        the other parity's rows of the second and fourth. Whole frames, not field views:
+        the rows the kernel reads then have unit stride, which its vectorised loop needs.
     parity : {0, 1}
         0 when field ``t`` is the top field (even frame rows).
-    out : (count, W) uint8 array
-        The missing rows in frame order (frame rows ``1 - parity, 3 - parity, ...``).
+    out : (H, W) uint8 array, C-contiguous
+        Its rows ``1 - parity, 3 - parity, ...`` (the missing rows) are written; the
+        others are left as they are.
     """
-    prev2, prev1, cur, next1, next2 = fields
-    count = out.shape[0]
+    planes = tuple(np.ascontiguousarray(f) for f in frames)  # no copy for whole planes
+    height = planes[2].shape[0]
+    n_cur = len(range(parity, height, 2))
+    count = len(range(1 - parity, height, 2))
     m = np.arange(count, dtype=np.int64)
-    # Missing row m lies between field rows m - parity and m - parity + 1.
-    cur_rows = mirror_index((m - parity)[:, None] + np.arange(-3, 5), cur.shape[0])
-    other_rows = mirror_index(m[:, None] + np.arange(-2, 3), prev1.shape[0])
-    _kernel(prev2, prev1, cur, next1, next2, cur_rows, other_rows, LANCZOS4_TAPS, out)
+    # Missing row m lies between field rows m - parity and m - parity + 1; field row k of
+    # parity q is frame row 2 k + q.
+    cur_rows = 2 * mirror_index((m - parity)[:, None] + np.arange(-3, 5), n_cur) + parity
+    other = 1 - parity
+    other_rows = 2 * mirror_index(m[:, None] + np.arange(-2, 3), count) + other
+    prev2, prev1, cur, next1, next2 = planes
+    _kernel(
+        prev2, prev1, cur, next1, next2, cur_rows, other_rows, 2 * m + other, LANCZOS4_TAPS, out
+    )

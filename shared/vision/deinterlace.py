@@ -233,12 +233,13 @@ class Deinterlacer:
         around = [self._fields[field(j + k)][0] for k in (-2, -1, 0, 1, 2)]
         out = np.empty_like(frame)
         out[parity::2] = frame[parity::2]
-        channels = [...] if frame.ndim == 2 else [np.s_[..., c] for c in range(frame.shape[2])]
-        for ch in channels:
-            fields = tuple(
-                f[ch][q::2] for f, q in zip(around, [parity, 1 - parity] * 3, strict=False)
-            )
-            interpolate_missing(fields, parity, out[ch][1 - parity :: 2])  # type: ignore[arg-type]
+        if frame.ndim == 2:
+            interpolate_missing(tuple(around), parity, out)  # type: ignore[arg-type]
+        else:  # one channel at a time, each as a plane of its own (unit-stride rows)
+            for c in range(frame.shape[2]):
+                plane = np.ascontiguousarray(out[..., c])
+                interpolate_missing(tuple(f[..., c] for f in around), parity, plane)  # type: ignore[arg-type]
+                out[..., c] = plane
         self._emitted = j + 1
         for old in [k for k in self._fields if k < j - 1]:
             del self._fields[old]
