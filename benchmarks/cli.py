@@ -144,11 +144,14 @@ def lossy(
 @app.command("wound")
 def wound(
     out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "wound.json",
+    only: Annotated[
+        str | None, typer.Option(help="run one section only (volume), keeping the file's rest")
+    ] = None,
 ) -> None:
     """Wound segmentation: Dice/IoU/precision/recall on held-out FUSeg and on Medetec."""
     from benchmarks.wound import run
 
-    run(data=DATA / "wound", out=out)
+    run(data=DATA / "wound", out=out, only=only)
 
 
 @app.command("transport")

@@ -155,6 +155,89 @@ def healing_series(trials: int, seed: int) -> dict[str, Any]:
     return out
 
 
+#: The grid of infected regions: areas (mm^2) x heights (mm, raised and sunken).
+VOLUME_AREAS = (20.0, 60.0, 200.0)
+VOLUME_HEIGHTS = (0.5, 1.5, 3.0)
+
+
+def infected_volume(seed: int) -> dict[str, Any]:
+    """Infected regions in 3-D (:mod:`shared.wound.volume`) on the simulated rig: every
+    area of :data:`VOLUME_AREAS` at every height of :data:`VOLUME_HEIGHTS`, raised and
+    sunken, and a flat red patch of each area, three regions per scene around the wound
+    (periwound, 2 mm outside its edge), on a tilted plane and on the limb (radius 45 mm),
+    400 mm away, photograph exposure (sensor noise 1.5 levels); the search is centred on the
+    true laser distance. Per surface: median and p90 of the absolute relative volume error
+    and 3-D area error, and the flat patches' mean |elevation| (mm)."""
+    from shared.sim.cross import CrossRig
+    from shared.sim.scene import PHOTO, Patient, Wound, beside, capture
+    from shared.vision.rig import Rig
+    from shared.wound.area import AreaError
+    from shared.wound.volume import measure_regions
+
+    sim = CrossRig()
+    rig = Rig.from_json(sim.rig_json())
+    specs = [(a, h) for a in VOLUME_AREAS for v in VOLUME_HEIGHTS for h in (v, -v)]
+    specs += [(a, 0.0) for a in VOLUME_AREAS]
+    out: dict[str, Any] = {}
+    for shape in ("plane", "cylinder"):
+        wound = Wound() if shape == "plane" else Wound(centre=(6.0, 12.0), radius_mm=10.0)
+        tilt = (10.0, -8.0) if shape == "plane" else (12.0, 0.0)
+        vol_err, area_err, flat, rows, failed, start = [], [], [], [], 0, time.perf_counter()
+        for k in range(0, len(specs), 3):
+            group = specs[k : k + 3]
+            angles = (0.0, 2.1, -2.1)
+            regions = tuple(beside(wound, t, a, h) for t, (a, h) in zip(angles, group, strict=True))
+            patient = Patient(shape=shape, distance_mm=400.0, tilt_deg=tilt, wound=wound,
+                              regions=regions)  # fmt: skip
+            shot = capture(patient, sim, exposure=PHOTO, seed=seed + k)
+            view = shot.views[0]
+            try:
+                found = measure_regions(
+                    rig, [v.image for v in shot.views], view.wound_mask, shot.distance_mm
+                )
+            except AreaError:
+                failed += len(group)
+                continue
+            labels = view.region_labels
+            assert labels is not None
+            seen = set()
+            for region in found:
+                x, y, bw, bh = region.colour.bbox
+                ids, counts = np.unique(labels[y : y + bh, x : x + bw], return_counts=True)
+                if not (ids > 0).any():
+                    continue
+                j = int(ids[ids > 0][np.argmax(counts[ids > 0])]) - 1
+                if j in seen:
+                    continue
+                seen.add(j)
+                truth = shot.regions[j]
+                a_err = abs(region.area_3d_mm2 / float(truth["area_mm2"]) - 1)
+                area_err.append(a_err)
+                row = {"area_mm2": truth["area_mm2"], "height_mm": truth["height_mm"],
+                       "area_3d_mm2": round(region.area_3d_mm2, 2),
+                       "volume_mm3": round(region.volume_mm3, 2),
+                       "true_volume_mm3": round(float(truth["volume_mm3"]), 2),
+                       "kind": region.kind}  # fmt: skip
+                if truth["kind"] == "flat":
+                    flat.append(abs(region.mean_elevation_mm))
+                else:
+                    vol_err.append(abs(region.volume_mm3 / float(truth["volume_mm3"]) - 1))
+                rows.append(row)
+            failed += len(group) - len(seen)
+        out[shape] = {
+            "regions": len(rows),
+            "failed": failed,
+            "volume_median_pct": round(100 * float(np.median(vol_err)), 1),
+            "volume_p90_pct": round(100 * float(np.percentile(vol_err, 90)), 1),
+            "area_3d_median_pct": round(100 * float(np.median(area_err)), 2),
+            "area_3d_p90_pct": round(100 * float(np.percentile(area_err, 90)), 2),
+            "flat_mean_abs_elevation_mm": round(float(np.mean(flat)), 3) if flat else None,
+            "seconds_per_scene": round((time.perf_counter() - start) / (len(specs) / 3), 1),
+            "per_region": rows,
+        }
+    return out
+
+
 DFU_CLASSES = {1: "fibrin", 2: "granulation", 3: "callus"}
 #: Our colour classes for DFUTissue's labels: fibrin is the yellow slough, callus is neither.
 DFU_TO_OURS = {1: "slough", 2: "granulation", 3: "other"}
@@ -198,8 +281,20 @@ def tissue_agreement(root: Path) -> dict[str, Any]:
     }
 
 
-def run(data: Path, out: Path, area_count: int = 12) -> None:
+def run(data: Path, out: Path, area_count: int = 12, only: str | None = None) -> None:
     cv2.setNumThreads(1)
+    if only == "volume":  # this section alone, the rest of the results file kept
+        result: dict[str, Any] = (
+            json.loads(out.read_text()) if out.exists() else {"benchmark": "wound"}
+        )
+        result["volume"] = infected_volume(seed=2026)
+        result["volume"]["date"] = datetime.now(UTC).isoformat(timespec="seconds")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n")
+        print(volume_table(result["volume"]))
+        return
+    if only is not None:
+        raise ValueError(f"unknown section {only!r} (volume)")
     split = json.loads((MODEL.parent / "split.json").read_text())
     fuseg = data / "fuseg-train"
     held = [
@@ -222,10 +317,31 @@ def run(data: Path, out: Path, area_count: int = 12) -> None:
         "area": area_poses(area_count, seed=2026),
         "healing": healing_series(2000, seed=2026),
         "tissue_dfutissue": tissue_agreement(data / "dfutissue"),
+        "volume": infected_volume(seed=2026),
     }
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
     print(table(result))
+
+
+def volume_table(volume: dict[str, Any]) -> str:
+    """The infected-region rows: volume and 3-D area errors per surface."""
+    lines = [
+        "| surface | regions (failed) | volume median / p90 error | 3-D area median / p90 error "
+        "| flat patch mean abs elevation |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for shape in ("plane", "cylinder"):
+        r = volume.get(shape)
+        if not r:
+            continue
+        flat = r["flat_mean_abs_elevation_mm"]
+        lines.append(
+            f"| {shape} | {r['regions']} ({r['failed']}) | {r['volume_median_pct']:.1f} % / "
+            f"{r['volume_p90_pct']:.1f} % | {r['area_3d_median_pct']:.2f} % / "
+            f"{r['area_3d_p90_pct']:.2f} % | {'-' if flat is None else f'{flat:.3f} mm'} |"
+        )
+    return "\n".join(lines)
 
 
 def table(result: dict[str, Any]) -> str:
@@ -262,6 +378,8 @@ def table(result: dict[str, Any]) -> str:
         )
         err = f"{r['median_abs_error_days']:.1f} / {r['p90_abs_error_days']:.1f} days"
         lines.append(f"| {visits} | {err} | {cov} |")
+    if result.get("volume"):
+        lines += ["", volume_table(result["volume"])]
     tissue = result.get("tissue_dfutissue")
     if tissue:
         head = (

@@ -20,7 +20,9 @@ erythema index ``100 log10(R / G)`` of the ring is reported beside it.
 over ~1 mm of skin only, exceeds the far skin's median a* by at least 3, split into connected
 regions of at least 4 mm^2; each region is graded like the whole (0-3 by its mean excess
 a*) and reported with its area (mm^2, in the photograph's plane at the measured distance),
-peak excess, how far it reaches from the wound edge, and its bounding box in pixels.
+peak excess, how far it reaches from the wound edge, and its bounding box in pixels. Their
+area on the skin surface, volume and the grade from colour and volume:
+:mod:`shared.wound.volume`.
 
 Tissue classes by these colour rules are the fallback and the simulator's reference; the
 visit report uses the trained classifier of :mod:`shared.wound.tissue`.
