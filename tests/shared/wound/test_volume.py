@@ -1,6 +1,10 @@
 """Infected regions in 3-D on the rendered rig: a swelling's and a crater's volume and area on
 the skin recovered, a flat red patch of volume ~0; the grade from colour and volume; the
-report's regions carry what the progress series reads."""
+report's regions carry what the progress series reads.
+
+The bounds are this scene's (1.5-2 mm high regions of 40-120 mm^2); over the benchmark's grid
+(``telemed bench wound --only volume``) the volume's median error is 17.6 % (plane) and 17.7 %
+(limb), above the issue's 15 %: shallow 0.5 mm regions sit near a ~2-9 mm^3 noise floor."""
 
 from __future__ import annotations
 
