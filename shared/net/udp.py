@@ -24,16 +24,32 @@ log = logging.getLogger(__name__)
 _SEARCH = (20_000, 32_768)
 
 
+def ephemeral_ports() -> tuple[int, int]:
+    """The system's ephemeral port range (Linux's ``ip_local_port_range``; its default
+    ``32768 60999`` elsewhere)."""
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            low, high = (int(v) for v in f.read().split())
+    except (OSError, ValueError):
+        return 32_768, 60_999
+    return low, high
+
+
 def free_udp_ports(count: int = 2, host: str = "127.0.0.1") -> int:
     """An even port P with P .. P+count-1 all free on ``host`` (for RTP/RTCP pairs).
 
     The ports are released again before this returns: a test helper, racy by nature;
-    services bind through :func:`open_pair`, which holds what it finds.
+    services bind through :func:`open_pair`, which holds what it finds. The search stays
+    below the system's ephemeral range (:func:`ephemeral_ports`), so a port found free is not
+    handed, before its user binds it, to some process's outgoing socket.
     """
     rng = random.SystemRandom()
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    low, high = _SEARCH[0], min(_SEARCH[1], ephemeral_ports()[0]) - count
+    if high <= low:
+        low, high = 1024, ephemeral_ports()[0] - count
     for _ in range(200):
-        base = rng.randrange(20_000, 60_000, 2)
+        base = rng.randrange(low, high, 2)
         socks = []
         try:
             for i in range(count):

@@ -23,6 +23,7 @@ from shared.net.endpoints import StreamPlan, free_udp_ports, receive_stream, sen
 from shared.protocol.session import ReceiverConfig, SenderConfig, SenderSession
 from shared.protocol.srtp import SENDER, master_key
 from shared.sim.stream import SyntheticStream
+from tests.shared.net.ready import wait_bound, wait_bound_async
 
 TSHARK = shutil.which("tshark")
 needs_tshark = pytest.mark.skipif(
@@ -36,7 +37,7 @@ async def _session(port: int, srtp: bool) -> tuple[dict, dict]:
     plan = StreamPlan(3.0, SyntheticStream(bitrate=2e6), drain=0.3)
     rx_cfg, tx_cfg = ReceiverConfig(srtp=srtp), SenderConfig(srtp=srtp)
     receiver = asyncio.create_task(receive_stream(("127.0.0.1", port), key, 10.0, rx_cfg))
-    await asyncio.sleep(0.2)
+    await wait_bound_async(port, port + 1)
     sent = await send_stream(("127.0.0.1", port), key, plan, tx_cfg)
     return sent, await receiver
 
@@ -133,7 +134,7 @@ def test_ffmpeg_receives_and_decodes_our_srtp_h264(tmp_path: Path) -> None:
             errors.append(repr(exc))
 
     threading.Thread(target=receive, daemon=True).start()
-    time.sleep(1.0)
+    wait_bound(port)  # FFmpeg's RTP socket: it receives from here on
     import socket
 
     cfg = SenderConfig(

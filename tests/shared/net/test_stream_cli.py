@@ -7,12 +7,12 @@ import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
 from shared.net.endpoints import free_udp_ports
+from tests.shared.net.ready import wait_bound
 
 TELEMED = [sys.executable, "-m", "shared.cli_entry"]
 
@@ -54,7 +54,8 @@ def test_send_receive_through_a_lossy_relay(key_file: Path) -> None:
         "netem", "--listen", f"127.0.0.1:{relay}", "--to", f"127.0.0.1:{port}",
         "--profile", "random-0.05", "--delay-ms", "20", "--duration", "12", "--seed", "4",
     )  # fmt: skip
-    time.sleep(1.5)
+    wait_bound(port, port + 1, process=rx)  # the receiver's RTP/RTCP pair
+    wait_bound(relay, relay + 1, process=em)  # the relay's listening pair
     tx = _sender(relay, key_file, "6")
     sent, got, link = _json(tx), _json(rx), _json(em)
     assert sent["frames_sent"] == 180
@@ -73,12 +74,12 @@ def test_wrong_key_receives_nothing_and_says_so(key_file: Path, tmp_path: Path) 
     port = free_udp_ports(12)
     other = tmp_path / "other.key"
     other.write_bytes(os.urandom(32))
-    rx = _receiver(port, other, "3")
-    time.sleep(1.0)
+    rx = _receiver(port, other, "6")  # its whole duration: a BYE it cannot authenticate
+    wait_bound(port, port + 1, process=rx)
     tx = _sender(port, key_file, "1", "--drain", "0.2")
     _json(tx)
     got = _json(rx)
-    assert got["frames_complete"] == 0 and got["dropped"]["srtp-auth"] > 50
+    assert got["frames_complete"] == 0 and got["dropped"].get("srtp-auth", 0) > 50, got
 
 
 @pytest.mark.parametrize(
