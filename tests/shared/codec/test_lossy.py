@@ -208,12 +208,17 @@ def test_lost_pictures_and_recovery_at_the_next_i() -> None:
         assert all(np.array_equal(a, b) for a, b in zip(d.planes, u.planes, strict=True))
     second_i = [u.frame for u in units if u.kind == KIND_I][1]
     assert failed and max(failed) < second_i <= min(f for f in decoded if f > max(failed))
-    # a lost B picture costs nothing else
+    # A lost B picture costs nothing else: every other picture decodes, each the same as
+    # the decode of the whole stream (no B is a reference).
+    whole = SeedDecoder()
+    clean = {d.frame: d.planes for d in (whole.decode(u.data) for u in units)}
+    assert sorted(clean) == list(range(20))
     dec = SeedDecoder()
     lost_b = next(u for u in units if u.kind == KIND_B)
-    for u in units:
-        if u is not lost_b:
-            dec.decode(u.data)
+    got = {d.frame: d.planes for d in (dec.decode(u.data) for u in units if u is not lost_b)}
+    assert sorted(got) == sorted(set(range(20)) - {lost_b.frame})
+    for frame, planes in got.items():
+        assert all(np.array_equal(a, b) for a, b in zip(planes, clean[frame], strict=True))
 
 
 def test_damaged_units_are_refused_and_decoding_goes_on() -> None:
