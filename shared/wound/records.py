@@ -47,12 +47,33 @@ def measurement(
             "periwound_delta_a": _opt(redness.get("delta_a")),
             "infection_grade": int(redness["grade"]),
             "tissue_fractions": {k: float(v) for k, v in report["tissue_fractions"].items()},
-            "infected_regions": report.get("infected_regions"),
+            "infected_regions": _regions(report.get("infected_regions")),
             "method": method,
         }
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise InputError(f"not a wound report: {type(exc).__name__} {exc}") from None
     return body
+
+
+#: The report's region keys that a stored region keeps, under the record's names
+#: (:class:`shared.records.bodies.InfectedRegion`); the rest (matching diagnostics) stay in
+#: the report.
+_REGION_FIELDS = {
+    "grade": "grade", "area_mm2": "area_mm2", "mean_delta_a": "mean_delta_a",
+    "peak_delta_a": "peak_delta_a", "reach_mm": "reach_mm", "bbox": "bbox",
+    "area_3d_mm2": "area_3d_mm2", "volume_mm3": "volume_mm3",
+    "peak_elevation_mm": "height_mm", "grade_colour": "colour_grade",
+}  # fmt: skip
+
+
+def _regions(regions: Any) -> list[dict[str, Any]] | None:
+    """The report's infected regions as the records API takes them."""
+    if regions is None:
+        return None
+    return [
+        {name: region[key] for key, name in _REGION_FIELDS.items() if region.get(key) is not None}
+        for region in regions
+    ]
 
 
 def _opt(value: Any) -> float | None:
