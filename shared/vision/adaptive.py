@@ -15,14 +15,17 @@ the field pixels above and below:
 3. The prediction is clipped to ``[d - diff, d + diff]``, so it may move away from the
    temporal value only as far as the local motion allows.
 
-All arithmetic is integer (taps scaled by 2^13), so the output is deterministic across
-machines. Measured against FFmpeg's ``bwdif`` in ``telemed bench deinterlace``.
+The formula is integer arithmetic (taps scaled by 2^13), evaluated exactly (in float32 on
+integers below 2^24, see :func:`_row`), so the output is the same on every machine.
+Measured against FFmpeg's ``bwdif`` in ``telemed bench deinterlace``.
 
 The loops are compiled with numba (one pass per pixel; a per-pixel Python loop would be
 ~1000x slower); the first call in a process compiles them (cached on disk afterwards). The
 row loop has no branch: both spatial predictions and the clip are computed for every pixel
-and selected, so LLVM vectorises it (the branching loop it replaced did not, and ran at a
-fraction of bwdif's SIMD speed on AVX2 machines; output bit-identical, tested).
+and selected, in float32 (8 lanes of AVX2; numba widens int32 arithmetic to int64), with
+no NaN handling in min/max, so LLVM vectorises it; the rows it reads are whole-frame rows
+of unit stride. The branching int loop it replaced ran at ~0.1-0.2x bwdif on an AVX2 EPYC;
+the output is bit-identical (tested against the per-pixel reference).
 """
 
 from __future__ import annotations
@@ -54,10 +57,13 @@ def mirror_index(index: NDArray[np.int64], n: int) -> NDArray[np.int64]:
     return np.where(index >= n, period - index, index)
 
 
-_I = np.int32
+_F = np.float32
+_HALF = _F(0.5)
+_INV_8192 = _F(1.0 / 8192)
+_QUARTER = _F(0.25)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, fastmath={"nnan", "ninf", "nsz"})
 def _row(  # noqa: PLR0913 - the 22 rows one output row reads, the taps, the output
     cm3: NDArray[np.uint8],
     cm2: NDArray[np.uint8],
@@ -81,37 +87,44 @@ def _row(  # noqa: PLR0913 - the 22 rows one output row reads, the taps, the out
     n0: NDArray[np.uint8],
     np2: NDArray[np.uint8],
     np4: NDArray[np.uint8],
-    t0: np.int32,
-    t1: np.int32,
-    t2: np.int32,
-    t3: np.int32,
+    t0: np.float32,
+    t1: np.float32,
+    t2: np.float32,
+    t3: np.float32,
     row: NDArray[np.uint8],
 ) -> None:  # pragma: no cover - compiled; exercised through interpolate_missing
     """One output row, branch-free: every prediction is computed for every pixel and the
-    answer selected, all in int32, so LLVM vectorises the loop (AVX2: 8 pixels a step)."""
+    answer selected, so LLVM vectorises the loop.
+
+    The integer formula is evaluated in float32, exactly: every intermediate is an integer
+    below 2^24 in magnitude (the largest, bwdif's high band, stays under 2^23), and each
+    right shift by k is a floor of a division by 2^k, also exact. float32, because numba
+    widens int32 arithmetic to int64 (4 lanes of AVX2 instead of 8); ``fastmath`` only as
+    far as no NaN, no infinity and no signed zero (plain vminps/vmaxps), never reassociation.
+    """
     for x in range(row.shape[0]):
-        c, e, p, n = _I(c0[x]), _I(c1[x]), _I(p0[x]), _I(n0[x])
-        d = (p + n) >> 1
+        c, e, p, n = _F(c0[x]), _F(c1[x]), _F(p0[x]), _F(n0[x])
+        d = np.floor((p + n) * _HALF)
         td0 = abs(p - n)
-        td1 = (abs(_I(pa[x]) - c) + abs(_I(pb[x]) - e)) >> 1
-        td2 = (abs(_I(na[x]) - c) + abs(_I(nb[x]) - e)) >> 1
-        still = max(td0 >> 1, max(td1, td2))  # 0: static, the temporal value is the answer
-        up = _I(pm2[x]) + _I(nm2[x])
-        down = _I(pp2[x]) + _I(np2[x])
-        b = (up >> 1) - c
-        f = (down >> 1) - e
+        td1 = np.floor((abs(_F(pa[x]) - c) + abs(_F(pb[x]) - e)) * _HALF)
+        td2 = np.floor((abs(_F(na[x]) - c) + abs(_F(nb[x]) - e)) * _HALF)
+        still = max(np.floor(td0 * _HALF), max(td1, td2))  # 0: static, temporal value
+        up = _F(pm2[x]) + _F(nm2[x])
+        down = _F(pp2[x]) + _F(np2[x])
+        b = np.floor(up * _HALF) - c
+        f = np.floor(down * _HALF) - e
         hi = max(d - e, max(d - c, min(b, f)))
         lo = min(d - e, min(d - c, max(b, f)))
         diff = max(still, max(lo, -hi))
-        far = _I(pm4[x]) + _I(nm4[x]) + _I(pp4[x]) + _I(np4[x])
-        high = (_I(_HF0) * (p + n) - _I(_HF1) * (up + down) + _I(_HF2) * far) >> 2
-        near = _I(cm1[x]) + _I(c2[x])
-        edge = (high + _I(_LF0) * (c + e) - _I(_LF1) * near) >> 13
-        acc = t0 * (c + e) + t1 * near + t2 * (_I(cm2[x]) + _I(c3[x]))
-        lanczos = (acc + t3 * (_I(cm3[x]) + _I(c4[x])) + _I(4096)) >> 13
+        far = _F(pm4[x]) + _F(nm4[x]) + _F(pp4[x]) + _F(np4[x])
+        high = np.floor((_F(_HF0) * (p + n) - _F(_HF1) * (up + down) + _F(_HF2) * far) * _QUARTER)
+        near = _F(cm1[x]) + _F(c2[x])
+        edge = np.floor((high + _F(_LF0) * (c + e) - _F(_LF1) * near) * _INV_8192)
+        acc = t0 * (c + e) + t1 * near + t2 * (_F(cm2[x]) + _F(c3[x]))
+        lanczos = np.floor((acc + t3 * (_F(cm3[x]) + _F(c4[x])) + _F(4096)) * _INV_8192)
         value = edge if abs(c - e) > td0 else lanczos
         value = min(max(value, d - diff), d + diff)
-        value = min(max(value, _I(0)), _I(255))
+        value = min(max(value, _F(0)), _F(255))
         row[x] = np.uint8(d if still == 0 else value)
 
 
@@ -128,7 +141,7 @@ def _kernel(  # noqa: PLR0913 - five frames, three index tables and the output
     taps: NDArray[np.int32],
     out: NDArray[np.uint8],
 ) -> None:  # pragma: no cover - compiled; exercised through interpolate_missing
-    t0, t1, t2, t3 = _I(taps[3]), _I(taps[2]), _I(taps[1]), _I(taps[0])
+    t0, t1, t2, t3 = _F(taps[3]), _F(taps[2]), _F(taps[1]), _F(taps[0])
     for m in range(out_rows.shape[0]):
         r = cur_rows[m]
         o = other_rows[m]

@@ -70,7 +70,23 @@ def moving_scene(frames: int, h: int, w: int, seed: int) -> list[np.ndarray]:
 @pytest.mark.parametrize("order", ["tff", "bff"])
 @pytest.mark.parametrize("shape", [(14, 11), (13, 9)])
 def test_matches_the_reference_pixel_by_pixel(order: str, shape: tuple[int, int]) -> None:
-    truth = moving_scene(8, *shape, seed=shape[0])
+    check_against_reference(moving_scene(8, *shape, seed=shape[0]), order)
+
+
+@pytest.mark.parametrize("kind", ["noise", "extremes"])
+def test_matches_the_reference_on_full_range_input(kind: str) -> None:
+    """Independent full-range noise, and frames of only 0 and 255: the largest differences,
+    edges and bwdif high bands the kernel's arithmetic can meet (it runs in float32)."""
+    rng = np.random.default_rng(7)
+    if kind == "noise":
+        truth = [rng.integers(0, 256, (18, 23), np.uint8) for _ in range(8)]
+    else:
+        truth = [(rng.integers(0, 2, (18, 23)) * 255).astype(np.uint8) for _ in range(8)]
+    for order in ("tff", "bff"):
+        check_against_reference(truth, order)
+
+
+def check_against_reference(truth: list[np.ndarray], order: str) -> None:
     inter = list(interlace(truth, order))  # type: ignore[arg-type]
     got = list(deinterlace(inter, "motion-adaptive", order))  # type: ignore[arg-type]
     assert len(got) == 2 * len(inter) == len(truth) // 2 * 2
