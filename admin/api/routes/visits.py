@@ -7,7 +7,8 @@ Comments are append-only: each write is a new version (author, time, break-glass
 from __future__ import annotations
 
 import uuid
-from typing import Annotated
+from collections.abc import Sequence
+from typing import Annotated, TypeVar
 
 from fastapi import APIRouter, Query
 from sqlalchemy import func, select
@@ -369,23 +370,7 @@ async def list_wound_measurements(
     visit_id: uuid.UUID, db: DbDep, principal: ClinicianDep, audit: AuditDep
 ) -> list[WoundMeasurementPublic]:
     """A visit's wound measurements, oldest first (physicians and nurses who may see it)."""
-    visit, flagged = await _visible(db, principal, audit, visit_id)
-    rows = (
-        await db.scalars(
-            select(WoundMeasurement)
-            .where(WoundMeasurement.encounter_id == visit.id)
-            .order_by(WoundMeasurement.measured_at, WoundMeasurement.id)
-        )
-    ).all()
-    await audit.record(
-        AuditAction.read,
-        "WoundMeasurement",
-        None,
-        patient_id=visit.patient_id,
-        break_glass=flagged,
-        detail={"visit": str(visit.id), "count": len(rows)},
-    )
-    await audit.commit()
+    rows = await _measurements(db, principal, audit, visit_id, WoundMeasurement)
     return [WoundMeasurementPublic.model_validate(r) for r in rows]
 
 
@@ -442,21 +427,36 @@ async def list_distance_measurements(
     visit_id: uuid.UUID, db: DbDep, principal: ClinicianDep, audit: AuditDep
 ) -> list[DistanceMeasurementPublic]:
     """A visit's distance measurements, oldest first (physicians and nurses who may see it)."""
+    rows = await _measurements(db, principal, audit, visit_id, DistanceMeasurement)
+    return [DistanceMeasurementPublic.model_validate(r) for r in rows]
+
+
+_Measurement = TypeVar("_Measurement", WoundMeasurement, DistanceMeasurement)
+
+
+async def _measurements(
+    db: DbDep,
+    principal: PrincipalDep,
+    audit: AuditDep,
+    visit_id: uuid.UUID,
+    model: type[_Measurement],
+) -> Sequence[_Measurement]:
+    """A visit's measurements of one kind, oldest first, the read audited with the patient."""
     visit, flagged = await _visible(db, principal, audit, visit_id)
     rows = (
         await db.scalars(
-            select(DistanceMeasurement)
-            .where(DistanceMeasurement.encounter_id == visit.id)
-            .order_by(DistanceMeasurement.measured_at, DistanceMeasurement.id)
+            select(model)
+            .where(model.encounter_id == visit.id)
+            .order_by(model.measured_at, model.id)
         )
     ).all()
     await audit.record(
         AuditAction.read,
-        "DistanceMeasurement",
+        model.__name__,
         None,
         patient_id=visit.patient_id,
         break_glass=flagged,
         detail={"visit": str(visit.id), "count": len(rows)},
     )
     await audit.commit()
-    return [DistanceMeasurementPublic.model_validate(r) for r in rows]
+    return rows
