@@ -70,6 +70,9 @@ class StreamBuffer:
     oldest: float | None = None
     next_sequence: int = 0
     waiters: list[asyncio.Future[None]] = field(default_factory=list)
+    #: The waiters of the batch being sealed now (None when none is), so a flush that finds
+    #: nothing pending still waits for the units already taken.
+    sealing: list[asyncio.Future[None]] | None = None
 
     def offer(self, unit: Unit) -> str:
         """``"new"``, ``"duplicate"`` (already held with the same bytes) or ``"conflict"``
@@ -205,10 +208,16 @@ class Recorder:
         return verdict
 
     async def flush(self, buf: StreamBuffer) -> None:
-        """Seal what ``buf`` holds now and wait until it is durable (or refused)."""
+        """Seal what ``buf`` holds now and wait until it is durable (or refused), and
+        until the batch of ``buf`` being sealed now, if any, is."""
         if not buf.pending:
+            if buf.sealing is None:
+                return
+            fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+            buf.sealing.append(fut)  # resolved with the batch in flight
+            await fut
             return
-        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        fut = asyncio.get_running_loop().create_future()
         buf.waiters.append(fut)
         buf.oldest = 0.0  # due at once
         self._wake.set()
@@ -252,8 +261,21 @@ class Recorder:
 
     async def _seal(self, due: list[StreamBuffer]) -> None:
         batches = [(buf, buf.take(), buf.waiters) for buf in due]
-        for buf in due:
+        for buf, _, waiters in batches:
             buf.waiters = []
+            buf.sealing = waiters
+        try:
+            await self._seal_batches(batches)
+        finally:  # waiters never hang, even when sealing failed (the units stay unacked)
+            for buf, _, waiters in batches:
+                buf.sealing = None
+                for fut in waiters:
+                    if not fut.done():
+                        fut.set_result(None)
+
+    async def _seal_batches(
+        self, batches: list[tuple[StreamBuffer, list[Unit], list[asyncio.Future[None]]]]
+    ) -> None:
         written: list[tuple[StreamBuffer, list[Unit], MediaSegment]] = []
         refused: list[tuple[StreamBuffer, str]] = []
         results = await asyncio.gather(
@@ -282,10 +304,6 @@ class Recorder:
             await self.on_stored(buf.visit_id, buf.stream, indices)
         for buf, reason in refused:
             await self.on_refused(buf.visit_id, reason)
-        for _, _, waiters in batches:
-            for fut in waiters:
-                if not fut.done():
-                    fut.set_result(None)
 
     async def _put(self, buf: StreamBuffer, units: list[Unit]) -> MediaSegment:
         seg_id = uuid.uuid4()

@@ -350,3 +350,44 @@ async def test_a_stalled_viewer_never_holds_back_the_recording(live_server: Live
     stalled.transport.abort()
     await asyncio.wait_for(stalled.wait_closed(), 10)
     await reader.close()
+
+
+async def test_flush_waits_for_the_batch_already_being_sealed(live_server: LiveServer) -> None:
+    """A flush that finds nothing pending, because the recorder already took the units into
+    a seal still in flight, returns only once that seal is durable (it returned at once, and
+    the stalled-viewer test above lost its last segment's rows on a slower PostgreSQL)."""
+    s = live_server
+    recorder = s.ctx.ingest.recorder
+    buf = await recorder.stream(s.visit_id, "camera-2", MediaKind.video, "composite")
+    store, release, entered = recorder.store, asyncio.Event(), asyncio.Event()
+    real_put = store.put
+
+    async def held_put(key: str, data: bytes) -> None:  # the real volume, once released
+        entered.set()
+        await release.wait()
+        await real_put(key, data)
+
+    store.put = held_put  # type: ignore[method-assign]
+    try:
+        now = datetime.now(UTC)
+        for i in range(3):
+            recorder.add(buf, Unit(i, bytes([i]) * 1000, i == 0, now, None, True))
+        sealing = asyncio.create_task(recorder.flush(buf))
+        await asyncio.wait_for(entered.wait(), 10)  # the units are taken, their put is held
+        assert not buf.pending and buf.sealing is not None
+        flushed = asyncio.create_task(recorder.flush(buf))
+        await asyncio.sleep(0.3)
+        assert not flushed.done()  # waits for the batch in flight
+        release.set()
+        await asyncio.wait_for(asyncio.gather(sealing, flushed), 20)
+        async with s.ctx.sessions() as db:
+            rows = (
+                await db.scalars(
+                    select(MediaFrame.frame_index).where(
+                        MediaFrame.encounter_id == s.visit_id, MediaFrame.stream == "camera-2"
+                    )
+                )
+            ).all()
+        assert sorted(rows) == [0, 1, 2] and buf.sealing is None
+    finally:
+        store.put = real_put  # type: ignore[method-assign]
