@@ -50,19 +50,33 @@ def _with_db(url: str, name: str) -> str:
     return f"{base}/{name}"
 
 
-async def _pg_exec(sql: str) -> None:
-    conn = await asyncpg.connect(_dsn(PG_URL), timeout=5)
-    try:
-        await conn.execute(sql)
-    finally:
-        await conn.close()
+async def _pg_exec(sql: str, attempts: int = 3) -> None:
+    """Run one statement on the server's maintenance database.
+
+    A connection that does not come up within 20 s is tried again (``attempts`` in all): on a
+    loaded CI machine a connect once took over 5 s and failed a test's teardown. Errors the
+    server returns are not retried.
+    """
+    for attempt in range(1, attempts + 1):
+        try:
+            conn = await asyncpg.connect(_dsn(PG_URL), timeout=20)
+        except (TimeoutError, OSError):
+            if attempt == attempts:
+                raise
+            await asyncio.sleep(1.0)
+            continue
+        try:
+            await conn.execute(sql)
+        finally:
+            await conn.close()
+        return
 
 
 @pytest.fixture(scope="session")
 def pg_template() -> Iterator[str | None]:
     """A migrated template database on the PostgreSQL server, or None without a server."""
     try:
-        asyncio.run(_pg_exec("SELECT 1"))
+        asyncio.run(_pg_exec("SELECT 1", attempts=1))
     except (OSError, asyncpg.PostgresError, TimeoutError) as exc:
         message = f"PostgreSQL at {PG_URL} does not answer ({exc}): PostgreSQL tests SKIPPED"
         print(f"\n{'!' * 20} {message} {'!' * 20}", file=sys.stderr)
