@@ -17,6 +17,7 @@ from shared.db.media import (
     WoundMeasurement,
 )
 from shared.db.people import AdministrativeGender, CareTeamMember, Patient, Role, User
+from shared.db.radiology import RadiologyInstance
 from shared.db.scheduling import RELEASED_STATUSES, Appointment, AppointmentStatus
 
 __all__ = [
@@ -37,6 +38,7 @@ __all__ = [
     "MediaKind",
     "MediaSegment",
     "Patient",
+    "RadiologyInstance",
     "RefreshToken",
     "Robot",
     "RobotStatus",
