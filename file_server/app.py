@@ -19,8 +19,10 @@ from file_server.api import (
     progress,
     records,
     segments,
+    stored,
     uploads,
 )
+from file_server.completion import Completion
 from file_server.config import FileServerSettings
 from file_server.context import ServerContext
 from file_server.control import router as control_router
@@ -66,8 +68,9 @@ def create_app(settings: FileServerSettings | None = None, keys: Keyring | None 
         )  # fmt: skip
         recorder.start()
         app.state.ctx = ServerContext(
-            settings, keys, sessions, writer, store, ingest, settings.admin_url
-        )
+            settings, keys, sessions, writer, store, ingest, settings.admin_url,
+            Completion(sessions),
+        )  # fmt: skip
         log.info("file server up (database %s)", engine.dialect.name)
         try:
             yield
@@ -97,6 +100,7 @@ def create_app(settings: FileServerSettings | None = None, keys: Keyring | None 
     app.include_router(ehr.router)
     app.include_router(exports.router)
     app.include_router(live.router)
+    app.include_router(stored.router)
 
     @app.get("/health", tags=["health"])
     async def health(request: Request) -> dict[str, Any]:

@@ -12,13 +12,15 @@ from shared.db.audit import AuditWriter
 from shared.security.keys import Keyring
 
 if TYPE_CHECKING:
+    from file_server.completion import Completion
     from file_server.ingest import Ingest
     from file_server.storage.base import BlobStore
 
 
 @dataclass
 class ServerContext:
-    """The service's state: settings, keys, database, audit, blob store and the ingest."""
+    """The service's state: settings, keys, database, audit, blob store, the ingest and the
+    store-and-forward notices (:class:`~file_server.completion.Completion`)."""
 
     settings: FileServerSettings
     keys: Keyring
@@ -27,3 +29,4 @@ class ServerContext:
     store: BlobStore
     ingest: Ingest
     admin_url: str | None
+    completion: Completion

@@ -225,6 +225,7 @@ class Connection:
                     AuditAction.update, "Encounter", visit.id, visit.patient_id,
                     AuditOutcome.success, {"ended": True, "frames": m.frames}))  # fmt: skip
                 await db.commit()
+        await self.ctx.completion.expect(state.visit_id, dict(m.frames))
 
     async def probe_clock(self) -> None:
         """NTP-style probes: three quick ones, then one every few seconds."""

@@ -410,6 +410,13 @@ class PhysicianClient:
         """``GET /visits/{id}/manifest``."""
         return (await self.request("GET", f"/visits/{visit_id}/manifest")).json()
 
+    async def stored_visits(self, after: str | None = None, wait: float = 0.0) -> Any:
+        """``GET /stored-visits``: the visits stored completely after the cursor ``after``
+        (store and forward), ``{"visits": [...], "cursor"}``; waits up to ``wait`` seconds
+        (at most 50) for one when there is none yet."""
+        params = {"wait": str(wait), **({"after": after} if after is not None else {})}
+        return (await self.request("GET", "/stored-visits", params=params)).json()
+
     async def frame(self, visit_id: str, stream: str, index: int, fmt: str = "png") -> FrameData:
         """One decoded frame: ``fmt`` ``"png"`` (RGB) or ``"y4m"`` (the planes exactly)."""
         accept = Y4M_MEDIA_TYPE if fmt == "y4m" else "image/png"

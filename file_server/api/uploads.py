@@ -77,6 +77,8 @@ async def upload_units(visit_id: uuid.UUID, stream: Stream, request: Request) ->
         raise ConflictError(
             "units with these indices are stored with other bytes", indices=result["conflicts"]
         )
+    if result["stored"]:
+        await ctx.completion.check(visit_id)
     return result
 
 

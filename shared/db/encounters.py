@@ -8,7 +8,7 @@ import uuid
 from datetime import datetime
 from typing import TYPE_CHECKING
 
-from sqlalchemy import CheckConstraint, ForeignKey, String, Text, UniqueConstraint, select
+from sqlalchemy import JSON, CheckConstraint, ForeignKey, String, Text, UniqueConstraint, select
 from sqlalchemy.orm import Mapped, column_property, mapped_column
 
 from shared.db.base import Base, IdMixin, TimestampMixin, enum_type, utcnow
@@ -50,7 +50,9 @@ class Encounter(IdMixin, TimestampMixin, Base):
     """One visit: robot, nurse, physician, patient, start, duration, the bedside
     confirmation of the patient (how, by whom, when; ``bedside_method`` null: not opened
     by a robot), physician's comments (the newest version of its :class:`EncounterComment`
-    history, read-only here)."""
+    history, read-only here), and for store and forward: the units per stream the robot
+    says it captured (``frames_expected``) and when the server first held all of them
+    (``stored_at``)."""
 
     __tablename__ = "encounter"
     __table_args__ = (
@@ -77,6 +79,12 @@ class Encounter(IdMixin, TimestampMixin, Base):
         ForeignKey("user_account.id"), comment="the booking's nurse who confirmed"
     )
     bedside_confirmed_at: Mapped[datetime | None] = mapped_column(comment="UTC")
+    frames_expected: Mapped[dict[str, int] | None] = mapped_column(
+        JSON, comment="units per stream the robot captured (its end_visit)"
+    )
+    stored_at: Mapped[datetime | None] = mapped_column(
+        index=True, comment="UTC: every captured unit held by the server"
+    )
     if TYPE_CHECKING:
         #: The newest version of the comments (``None``: none yet); loaded with the visit.
         comments: str | None

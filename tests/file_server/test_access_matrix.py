@@ -66,6 +66,8 @@ CASES = [
     ),  # fmt: skip
     # a patient's wound progress: the care team; another physician's or nurse's patient 403
     Case("GET", "/patients/{p1}/wound-progress", {**READ, "doc2": 403, "nurse2": 403}),
+    # store and forward: each clinician sees the visits they may see (doc2: none of p1's)
+    Case("GET", "/stored-visits", {**READ, "doc2": 200, "nurse2": 200}, query="?wait=0"),
     # uploads are robots' only, for a visit they opened on the control channel
     Case(
         "POST",

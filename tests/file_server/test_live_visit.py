@@ -104,6 +104,21 @@ async def _browser_frames(bridge: LiveBridge, visit: str, want: int) -> list[Any
         await browser.close()
 
 
+async def _stored_notice(client: PhysicianClient, visit: str) -> dict[str, Any]:
+    """Store and forward: asked while the visit is live (not there yet), then long-polled
+    with the cursor until the server says the visit is stored completely."""
+    first = await client.stored_visits()
+    assert visit not in [v["visit"] for v in first["visits"]], first
+    cursor = first["cursor"]
+    for _ in range(30):
+        page = await client.stored_visits(cursor, wait=20)
+        for notice in page["visits"]:
+            if notice["visit"] == visit:
+                return dict(notice)
+        cursor = page["cursor"]
+    raise AssertionError("no notice that the visit was stored")
+
+
 async def _scenario(h: Hospital) -> dict[str, Any]:
     ca = h.ca.read_text()
     tls = ssl.create_default_context(cadata=ca)
@@ -127,6 +142,7 @@ async def _scenario(h: Hospital) -> dict[str, Any]:
     await refused.close()
     client = PhysicianClient(doctor)
     bridge = LiveBridge(client)
+    noticed = asyncio.create_task(_stored_notice(client, visit))
     try:
         try:
             pictures = await _browser_frames(bridge, visit, want=10)
@@ -135,6 +151,9 @@ async def _scenario(h: Hospital) -> dict[str, Any]:
         finally:
             await bridge.aclose()
         result = await asyncio.to_thread(h.robot_result, 0)
+        notice = await asyncio.wait_for(noticed, 120)
+        async with PhysicianClient(other) as outsider:
+            others = (await outsider.stored_visits())["visits"]
         units, texts, code = await asyncio.wait_for(watching, 60)
         stalled.transport.abort()
         await asyncio.wait_for(stalled.wait_closed(), 10)
@@ -142,6 +161,7 @@ async def _scenario(h: Hospital) -> dict[str, Any]:
     finally:
         await client.aclose()
     return {"visit": visit, "result": result, "units": units, "texts": texts, "code": code,
+            "notice": notice, "others": others,
             "refusal": refusal, "pictures": pictures, "view": view,
             "stored_y": _y4m_luma(stored.data)}  # fmt: skip
 
@@ -163,6 +183,10 @@ def test_live_views_of_a_running_visit(tmp_path: Path, db_url: str) -> None:
         server, robot = h.manifests(visit)
         fs = frames(server)
         assert fs == frames(robot)  # every unit stored once, whatever the viewers did
+        # the notice came once every captured unit was held, and says how many
+        assert out["notice"]["frames"] == {s: len(units) for s, units in fs.items()}
+        assert out["notice"]["patient_id"] == h.ids["patient"]
+        assert visit not in [v["visit"] for v in out["others"]]  # not the other's patient
         stored = dict(fs["camera-1"])
         units = out["units"]
         assert units, out["texts"]
