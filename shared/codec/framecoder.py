@@ -160,6 +160,11 @@ def _half(t: int, k: int, gy0: int, gx0: int) -> tuple[int, int, int, int, int]:
 #: :func:`shared.codec.rangecoder.min_bytes_read` it gives the least payload an I picture
 #: of a given size can have.
 I_MB_MIN_DECISIONS = 1 + 2 + 1 + 4 + 1
+#: Bytes the picture decoder may read past the end of a payload and still accept it. A
+#: decode that has read more stops at once (:func:`code_picture`): the picture is refused
+#: whatever follows, so a payload far shorter than its claimed picture costs work in
+#: proportion to the bytes it has, not to the picture's size.
+OVERRUN_SLACK = 2
 
 
 @numba.njit(cache=True)
@@ -1241,6 +1246,8 @@ def code_picture(  # pragma: no cover - compiled
                     if yy >= hl or xx >= wl:  # the low band is coded at the fine step
                         plane[yy, xx] *= dcstep
             dcplane.wavelet(plane, geo, True)
+        if decode and st[3] > OVERRUN_SLACK:
+            return  # ran off the payload (or a value out of range): refused, stop here
     lam_mv = int(16.0 * np.sqrt(lam))
     info = np.zeros(4, np.int32)
     modes = np.zeros(16, np.int32)
@@ -1568,6 +1575,8 @@ def code_picture(  # pragma: no cover - compiled
                 mv,
                 lv,
             )
+            if decode and st[3] > OVERRUN_SLACK:
+                return  # ran off the payload (or a value out of range): refused, stop here
             reconstruct_mb(
                 kind,
                 dcp,

@@ -5,7 +5,8 @@ carries everything needed to parse it (size, type, QP, which pictures it referen
 ROI macroblocks) and a CRC-32, so a damaged or truncated unit is refused with a specific
 :class:`CodecError` and the decoder goes on with the next (an I unit whose payload is shorter
 than the least its picture size can code to is refused before anything is allocated for
-the picture); a unit whose reference is
+the picture, and a payload that runs out stops the decode there: the work a unit costs is
+bounded by its length, not by the picture size it claims); a unit whose reference is
 missing raises :class:`MissingReference` (the receiver asks for a key frame), and decoding
 recovers at the next I picture.
 
@@ -48,8 +49,9 @@ KIND_NAMES = {KIND_I: "I", KIND_P: "P", KIND_B: "B"}
 FLAG_ROI = 1
 MAX_SIDE = 8192
 _HEAD = struct.Struct(">2sBBIIIBBHHI")
-#: Bytes the picture decoder may read past the end of a payload and still accept it.
-OVERRUN_SLACK = 2
+#: Bytes the picture decoder may read past the end of a payload and still accept it (a
+#: decode stops as soon as it has read more: its work is bounded by the payload it has).
+OVERRUN_SLACK = framecoder.OVERRUN_SLACK
 #: Scene cut: the picture's motion-compensated cost over its intra cost above this (the
 #: dev clips: 0.1-2.1 within shots, 2.8-3.9 at cuts).
 SCENE_CUT = 2.5
@@ -223,6 +225,8 @@ class _Picture:
             dc_unit(qp), dc_unit(qpc), grids.mbt, grids.cbp, grids.cbpc, grids.imode,
             grids.nzl, grids.nzc, grids.mvg, grids.hasg, st, buf, model, stats,
         )  # fmt: skip
+        if decode and st[3] > OVERRUN_SLACK:
+            return b"", stats, int(st[3])  # stopped early, refused: nothing to deblock
         if deblocking:
             deblock.deblock(
                 rec[0], rec[1], rec[2], grids.mbt, grids.nzl, grids.mvg, grids.hasg, qp, qpc
@@ -435,6 +439,9 @@ class SeedDecoder:
 
     def __init__(self, max_pixels: int = 1 << 25) -> None:
         self.max_pixels = max_pixels
+        #: Macroblocks the last :meth:`decode` got through (its work: a damaged payload
+        #: stops the decode where it runs out, so this is bounded by the payload's length).
+        self.macroblocks = 0
         self._refs: dict[int, _Ref] = {}
         self._pictures: dict[tuple[int, int], _Picture] = {}
 
@@ -448,6 +455,7 @@ class SeedDecoder:
         MissingReference
             The unit predicts from a picture this decoder does not have.
         """
+        self.macroblocks = 0
         u = parse_unit(data)
         if u.width * u.height > self.max_pixels:
             raise CodecError(f"picture {u.width}x{u.height} exceeds the decoder's limit")
@@ -472,9 +480,10 @@ class SeedDecoder:
         dc = pic.empty_dc() if u.dc_planes else None
         payload = np.frombuffer(u.payload, np.uint8).copy()
         model = _inherit(ref1.model if u.kind == KIND_B else ref0.model)
-        _, _, overrun = pic.run(
+        _, stats, overrun = pic.run(
             u.kind, u.qp, True, rec, rec, u.roi, ref0, ref1, dc, model, u.deblocked, payload
         )
+        self.macroblocks = int(stats.sum())
         if overrun >= 1 << 20:
             raise CodecError("corrupt access unit: a coded value is out of range")
         if overrun > OVERRUN_SLACK:

@@ -15,12 +15,24 @@ import tracemalloc
 import zlib
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from shared.codec import framecoder
 from shared.codec.composite import CompositeDecoder, CompositeEncoder
 from shared.codec.lossless import CodecError
-from shared.codec.lossy import SeedDecoder, SeedEncoder
+from shared.codec.lossy import (
+    _HEAD,
+    FLAG_DEBLOCK,
+    KIND_I,
+    MAGIC,
+    OVERRUN_SLACK,
+    VERSION,
+    SeedDecoder,
+    SeedEncoder,
+)
+from shared.codec.rangecoder import min_bytes_read
 from tests.shared.codec.lossy_clips import clip
 
 FRAMES = clip(4, h=48, w=64)
@@ -140,3 +152,33 @@ def test_random_and_truncated_bytes(junk: bytes, cut: int) -> None:
         _check(dec, junk)
         _check(dec, units[1][:cut])
         _check(dec, units[1][:2] + junk)
+
+
+def _claim(w: int, h: int, payload: bytes) -> bytes:
+    """An I unit whose header claims ``w`` x ``h`` around ``payload`` (checksum right)."""
+    head = _HEAD.pack(MAGIC, VERSION, KIND_I, 0, 0, 0, 30, FLAG_DEBLOCK, w, h, len(payload))
+    return _reseal(bytearray(head + payload + b"\0\0\0\0"))
+
+
+def test_a_short_payload_claiming_a_large_picture_stops_where_it_runs_out() -> None:
+    """A ~1 KB I unit claiming 8192x4096 (131,072 macroblocks) passes the length floor (its
+    adapted decisions may be that cheap) but is refused having decoded only the macroblocks
+    its bytes hold (0-14,000 here), not the whole picture (each took ~1.2 s CPU before, now
+    milliseconds). Work counted in macroblocks; the count is shown able to fail."""
+    w, h = 8192, 4096
+    total = (w // 16) * (h // 16)
+    decisions = total * framecoder.I_MB_MIN_DECISIONS
+    n = max(1, min_bytes_read(decisions, framecoder.N_CONTEXTS) - OVERRUN_SLACK)
+    assert n < 2000  # small input, large claim
+    rng = np.random.default_rng(7)
+    dec = SeedDecoder()
+    for payload in (b"\0" * n, b"\xff" * n, b"\x80" * n, rng.bytes(n), rng.bytes(3 * n)):
+        t0 = time.process_time()
+        with pytest.raises(CodecError):
+            dec.decode(_claim(w, h, payload))
+        assert dec.macroblocks < total // 4, dec.macroblocks
+        assert time.process_time() - t0 < CPU_BACKSTOP_S
+    # the count sees a whole picture: a valid 512x384 unit decodes all its 768 macroblocks
+    frame = [np.tile(p, (8, 8)) for p in FRAMES[0]]
+    dec.decode(SeedEncoder(512, 384, qp=30).encode(frame)[0].data)
+    assert dec.macroblocks == 32 * 24
