@@ -7,6 +7,7 @@ sockets, TLS) rather than an in-process transport.
 from __future__ import annotations
 
 import os
+import random
 import socket
 import ssl
 import subprocess
@@ -19,12 +20,47 @@ from pathlib import Path
 
 import httpx
 
+#: Where :func:`free_port` looks (its top lowered to the ephemeral range's start).
+_SEARCH = (20_000, 32_768)
+#: Starts :func:`admin_server` makes when the port it chose was taken before the child bound it.
+BIND_ATTEMPTS = 5
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port on ``host`` that was free a moment ago, for a child process to listen on.
+
+    Racy by nature (the port is released before the child binds it), so it is drawn at
+    random below the system's ephemeral range: no process's outgoing connection or port-0
+    socket is handed it meanwhile, only another such pick could take it, and callers that
+    start a server retry on a port found taken (:func:`address_in_use`). In-process servers
+    bind port 0 and pass the socket on instead.
+    """
+    from shared.net.udp import ephemeral_ports
+
+    rng = random.SystemRandom()
+    low, high = _SEARCH[0], min(_SEARCH[1], ephemeral_ports()[0])
+    if high <= low:
+        low, high = 1024, ephemeral_ports()[0]
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    for _ in range(200):
+        port = rng.randrange(low, high)
+        with socket.socket(family) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError(f"no free TCP port on {host} in {low}-{high}")
+
+
+def address_in_use(output: str) -> bool:
+    """Whether a server's output says its port was taken (uvicorn's bind error, the file
+    server's and the health endpoint's one-line errors)."""
+    text = output.lower()
+    return any(
+        s in text
+        for s in ("address already in use", "errno 98", "could not listen", "cannot serve health")
+    )
 
 
 @dataclass(frozen=True)
@@ -43,8 +79,27 @@ def admin_server(
     workers: int = 1,
     timeout_s: float = 60.0,
 ) -> Iterator[RunningServer]:
-    """Serve ``workdir`` (already initialised) until the block ends."""
-    port = free_port()
+    """Serve ``workdir`` (already initialised) until the block ends (on a port of
+    :func:`free_port`; another, up to :data:`BIND_ATTEMPTS` starts, when it was taken)."""
+    for attempt in range(BIND_ATTEMPTS):
+        try:
+            with _admin_server(workdir, free_port(), tls, env, workers, timeout_s) as server:
+                yield server
+            return
+        except _PortTaken:
+            if attempt == BIND_ATTEMPTS - 1:
+                raise RuntimeError(f"admin server: no free port in {BIND_ATTEMPTS} tries") from None
+
+
+class _PortTaken(Exception):
+    """The child could not listen: its port was taken after :func:`free_port` chose it."""
+
+
+@contextmanager
+def _admin_server(
+    workdir: Path, port: int, tls: bool, env: dict[str, str] | None, workers: int,
+    timeout_s: float,
+) -> Iterator[RunningServer]:  # fmt: skip
     args = [
         sys.executable,
         "-m",
@@ -73,6 +128,8 @@ def admin_server(
         while True:
             if proc.poll() is not None:
                 err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+                if address_in_use(err):
+                    raise _PortTaken(port)
                 raise RuntimeError(f"admin server exited with {proc.returncode}: {err[-2000:]}")
             try:
                 verify: ssl.SSLContext | bool = (

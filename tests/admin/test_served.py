@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import os
 import shutil
+import socket
 import ssl
 import subprocess
 import sys
@@ -76,6 +77,25 @@ def test_https_with_the_local_ca(tmp_path: Path, db_url: str) -> None:
         )
         assert me.json()["role"] == "admin"
         assert httpx.get(server.base_url + "/patients", verify=ca).status_code == 401
+
+
+def test_a_port_taken_before_the_server_binds_it_is_retried(
+    tmp_path: Path, db_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The race of a probed port (issue 21): another process listens on the port chosen
+    for the server before the server binds it; the launcher starts it again on another."""
+    from admin import launcher
+
+    workdir, env = _prepare(tmp_path, db_url)
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        busy = int(taken.getsockname()[1])
+        picks = iter([busy, launcher.free_port()])
+        monkeypatch.setattr(launcher, "free_port", lambda: next(picks))
+        with admin_server(workdir, env=env) as server:
+            assert not server.base_url.endswith(f":{busy}")
+            assert httpx.get(server.base_url + "/health").json()["status"] == "ok"
 
 
 def test_schema_fuzzing_finds_nothing(tmp_path: Path, db_url: str) -> None:

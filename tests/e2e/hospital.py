@@ -12,15 +12,17 @@ import datetime as dt
 import json
 import os
 import signal
-import socket
 import ssl
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import httpx
+
+from admin import launcher
 
 CHEAP_ARGON = {
     "TELEMED_ADMIN_ARGON2_TIME_COST": "1",
@@ -34,9 +36,9 @@ FMT = "%Y-%m-%dT%H:%M:%S+0000"
 
 
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A TCP port for a service to listen on: below the ephemeral range, so only another
+    pick can take it before the service binds it (the starts below retry then)."""
+    return launcher.free_port()
 
 
 def free_udp_range(count: int) -> int:
@@ -157,10 +159,34 @@ class Hospital:
             time.sleep(0.3)
         raise AssertionError(f"{name} not healthy after {limit} s: {self.log(name)[-1500:]}")
 
+    def _serve(
+        self, name: str, args: Callable[[int], list[str]], port: int,
+        env: dict[str, str] | None = None,
+    ) -> int:  # fmt: skip
+        """Spawn a service on ``port`` (``args(port)``) and wait until it is healthy; when
+        it could not listen because the port was taken meanwhile, again on another port (up
+        to ``launcher.BIND_ATTEMPTS`` starts). Returns the port it serves on."""
+        for attempt in range(launcher.BIND_ATTEMPTS):
+            path = self.root / f"{name}.log"
+            start = path.stat().st_size if path.exists() else 0
+            self._spawn(name, args(port), env)
+            try:
+                self.wait_healthy(f"https://127.0.0.1:{port}", name)
+                return port
+            except AssertionError:
+                new = path.read_bytes()[start:].decode(errors="replace")
+                taken = self.procs[name].poll() is not None and launcher.address_in_use(new)
+                if not taken or attempt == launcher.BIND_ATTEMPTS - 1:
+                    raise
+                port = free_port()
+        raise AssertionError("unreachable")
+
     def start_admin(self) -> None:
-        self._spawn("admin", ["admin", "serve", "--workdir", str(self.workdir),
-                              "--port", str(self.admin_port)])  # fmt: skip
-        self.wait_healthy(self.admin_url, "admin")
+        self.admin_port = self._serve(
+            "admin",
+            lambda port: ["admin", "serve", "--workdir", str(self.workdir), "--port", str(port)],
+            self.admin_port,
+        )
 
     def start_server(
         self, *extra: str, name: str = "server", port: int | None = None,
@@ -168,12 +194,16 @@ class Hospital:
     ) -> str:  # fmt: skip
         """Start a file server process (another than the first: its own ``name``, ``port``
         and ``env``, e.g. its media port range); returns its URL."""
-        port = port or self.server_port
-        args = ["server", "serve", "--workdir", str(self.workdir), "--port", str(port)]
-        self._spawn(name, [*args, "--admin-url", self.admin_url, *extra], env)
-        url = f"https://127.0.0.1:{port}"
-        self.wait_healthy(url, name)
-        return url
+        first = port is None
+
+        def args(p: int) -> list[str]:
+            w = ("--workdir", str(self.workdir))
+            return ["server", "serve", *w, "--port", str(p), "--admin-url", self.admin_url, *extra]
+
+        port = self._serve(name, args, port or self.server_port, env)
+        if first:
+            self.server_port = port
+        return f"https://127.0.0.1:{port}"
 
     def kill(self, name: str) -> None:
         proc = self.procs.pop(name)

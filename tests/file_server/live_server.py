@@ -65,10 +65,14 @@ def code_pictures(n: int, gop: int = 10, seed: int = 3) -> Coded:
     return Coded(pictures, [u.data for u in units], [u.key for u in units])
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+def listening_socket() -> socket.socket:
+    """A TCP socket bound to a port of the system's choosing on 127.0.0.1, for uvicorn to
+    serve on (held from the start: no other process can take the port meanwhile)."""
+    sock = socket.socket()
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind(("127.0.0.1", 0))
+    sock.listen(128)
+    return sock
 
 
 @dataclass
@@ -135,11 +139,12 @@ async def live_server(
             assert visit is not None
             visit.status = EncounterStatus.in_progress
             await db.commit()
-        port = free_port()
+        sock = listening_socket()
+        port = int(sock.getsockname()[1])
         config = uvicorn.Config(app, host="127.0.0.1", port=port, lifespan="off",
                                 log_level="warning", ws_max_size=1 << 20)  # fmt: skip
         server = uvicorn.Server(config)
-        task = asyncio.create_task(server.serve())
+        task = asyncio.create_task(server.serve(sockets=[sock]))
         for _ in range(500):
             if server.started or task.done():
                 break
@@ -150,3 +155,4 @@ async def live_server(
         finally:
             server.should_exit = True
             await asyncio.wait_for(task, 20)
+            sock.close()

@@ -7,6 +7,7 @@ import os
 import socket
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -48,10 +49,13 @@ def one_line_error(r: subprocess.CompletedProcess[str]) -> str:
     return lines[0]
 
 
-def _closed_port() -> int:
+@pytest.fixture
+def closed_port() -> Iterator[int]:
+    """A TCP port on 127.0.0.1 that refuses connections for the whole test: bound by a
+    socket that never listens (so no other process can start listening there meanwhile)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+        yield int(s.getsockname()[1])
 
 
 def test_not_signed_in(tmp_path: Path) -> None:
@@ -86,8 +90,8 @@ def test_bad_visit_id(tmp_path: Path) -> None:
     assert "VISIT_ID must be a visit id" in one_line_error(physician(tmp_path, "show", "v1"))
 
 
-def test_login_errors(tmp_path: Path) -> None:
-    url = f"https://127.0.0.1:{_closed_port()}"
+def test_login_errors(tmp_path: Path, closed_port: int) -> None:
+    url = f"https://127.0.0.1:{closed_port}"
     line = one_line_error(physician(tmp_path, "login", "--url", url, "--user", "dr"))
     assert "TELEMED_PASSWORD" in line  # no password and no terminal to ask on
     pw = {"TELEMED_PASSWORD": "not-on-the-command-line"}

@@ -6,12 +6,17 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import queue
+import re
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -152,10 +157,42 @@ def _credentials(tmp_path: Path, admin_port: int) -> Path:
     return path
 
 
-def _free_port() -> int:
+@contextmanager
+def _refusing_port() -> Iterator[int]:
+    """A TCP port on 127.0.0.1 that refuses connections while the block runs: bound by this
+    socket, which never listens (so no other process can start listening there)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+        yield int(s.getsockname()[1])
+
+
+def _health_port(
+    proc: subprocess.Popen[bytes], lines: list[bytes], timeout: float
+) -> tuple[int, threading.Thread]:
+    """The port the daemon's health endpoint bound (``--health 127.0.0.1:0``), read from its
+    log line, and the thread that collects its stderr into ``lines`` until it ends."""
+    seen: queue.Queue[bytes | None] = queue.Queue()
+
+    def pump() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            lines.append(line)
+            seen.put(line)
+        seen.put(None)
+
+    reader = threading.Thread(target=pump, daemon=True)
+    reader.start()
+    end = time.monotonic() + timeout
+    while True:
+        try:
+            line = seen.get(timeout=max(0.0, end - time.monotonic()))
+        except queue.Empty:
+            raise AssertionError(f"no health endpoint within {timeout} s") from None
+        if line is None:
+            raise AssertionError(f"the daemon exited first: {b''.join(lines).decode()[-1500:]}")
+        found = re.search(rb"health: http://127\.0\.0\.1:(\d+)/health", line)
+        if found:
+            return int(found.group(1)), reader
 
 
 def _telemed(*args: str) -> subprocess.Popen[bytes]:
@@ -167,11 +204,17 @@ def _telemed(*args: str) -> subprocess.Popen[bytes]:
 
 
 def test_daemon_serves_health_without_its_admin_and_stops_on_sigterm(tmp_path: Path) -> None:
-    port = _free_port()
-    creds = _credentials(tmp_path, _free_port())  # nobody listens there
+    with _refusing_port() as nobody:
+        creds = _credentials(tmp_path, nobody)  # nobody listens there
+        _daemon_without_its_admin(tmp_path, creds)
+
+
+def _daemon_without_its_admin(tmp_path: Path, creds: Path) -> None:
     proc = _telemed("robot", "run", "--workdir", str(tmp_path / "robot"), "--credentials",
-                    str(creds), "--health", f"127.0.0.1:{port}")  # fmt: skip
+                    str(creds), "--health", "127.0.0.1:0")  # fmt: skip
+    lines: list[bytes] = []
     try:
+        port, reader = _health_port(proc, lines, 60)
         body: dict[str, Any] = {}
         end = time.monotonic() + 60
         while time.monotonic() < end and proc.poll() is None:
@@ -185,7 +228,9 @@ def test_daemon_serves_health_without_its_admin_and_stops_on_sigterm(tmp_path: P
         assert body.get("state") == "idle", (body, proc.poll())
         assert body["last_error"]["code"] == "admin-unreachable" and body["visit"] is None
         os.killpg(proc.pid, signal.SIGTERM)
-        out, err = proc.communicate(timeout=20)
+        proc.wait(timeout=20)
+        reader.join(20)  # the rest of stderr
+        err = b"".join(lines)
         assert proc.returncode == 0, err.decode()[-1500:]
         assert b"Traceback" not in err
         with pytest.raises(httpx.HTTPError):  # the endpoint went with the daemon
@@ -197,7 +242,8 @@ def test_daemon_serves_health_without_its_admin_and_stops_on_sigterm(tmp_path: P
 
 
 def test_bad_health_address_is_one_line(tmp_path: Path) -> None:
-    creds = _credentials(tmp_path, _free_port())
+    with _refusing_port() as nobody:
+        creds = _credentials(tmp_path, nobody)
     proc = _telemed("robot", "run", "--workdir", str(tmp_path / "robot"), "--credentials",
                     str(creds), "--health", "nowhere")  # fmt: skip
     _, err = proc.communicate(timeout=60)
