@@ -239,6 +239,27 @@ def server(
     )
 
 
+@app.command("relay")
+def relay(
+    robots: Annotated[int, typer.Option(help="robots ingesting at once")] = 4,
+    viewers: Annotated[
+        list[int] | None,
+        typer.Option(help="viewers per visit, one run each in order while the must holds"),
+    ] = None,
+    seconds: Annotated[float, typer.Option(help="seconds of capture per run")] = 20.0,
+    quiet_wait: Annotated[
+        float, typer.Option(help="seconds to wait for other processes to leave the cores")
+    ] = 0.0,
+    out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "relay.json",
+) -> None:
+    """Live relay fan-out: V viewers per visit (each the four cameras over TLS WebSockets)
+    while N robots ingest; frames at the viewers within 200 ms of capture, the recording."""
+    from benchmarks.relay import run
+
+    run(robots=robots, viewers=viewers or [2, 4, 8], seconds=seconds, quiet_wait_s=quiet_wait,
+        out=out)  # fmt: skip
+
+
 @app.command("viewer")
 def viewer(
     receiver: Annotated[

@@ -84,7 +84,7 @@ from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import httpx
 
@@ -515,7 +515,7 @@ class Hospital:
 class _Probe:
     """Counts what one :class:`VisitRun` does, through its own methods (wrapped)."""
 
-    def __init__(self, run: Any) -> None:
+    def __init__(self, run: Any, visits_file: Path | None = None) -> None:
         from shared.protocol import control as msg
 
         self.run = run
@@ -552,6 +552,9 @@ class _Probe:
         async def _open_stream(*args: Any) -> None:
             self.stream_opens += 1
             await open_stream(*args)
+            if visits_file is not None and self.stream_opens == 1:  # the visit is live
+                with visits_file.open("a") as f:
+                    f.write(f"{run.visit_id}\n")
 
         run._emit = _emit
         run._on_message = _on_message
@@ -627,7 +630,7 @@ async def _loadgen(cfg: dict[str, Any]) -> dict[str, Any]:
         run = VisitRun(settings, creds, admin, spool, source, r["appointment"], cfg["server_url"],
                        SyntheticVoiceSource())  # fmt: skip
         source.gate = run.connected
-        probes.append(_Probe(run))
+        probes.append(_Probe(run, Path(cfg["visits_file"]) if cfg.get("visits_file") else None))
         admins.append(admin)
         spools.append(spool)
     # the daemon's first set runs the wound network for the default ROI: load it now
@@ -757,10 +760,28 @@ def wait_quiet(limit_s: float, cores: float = 0.3, window_s: float = 2.0) -> dic
             return {"waited_s": round(time.monotonic() - t0, 1), "machine_cores": round(load, 2)}
 
 
+class Watchers(Protocol):
+    """Viewers of the live visits during an ingest point (:mod:`benchmarks.relay`)."""
+
+    visits_file: Path
+
+    def start(self, h: Hospital, robots: int, seconds: float) -> None: ...
+
+    def finish(self) -> dict[str, Any]: ...
+
+
 def ingest_point(
-    h: Hospital, n: int, seconds: float, slot: int, spool_root: Path, profile: Path | None = None
+    h: Hospital,
+    n: int,
+    seconds: float,
+    slot: int,
+    spool_root: Path,
+    profile: Path | None = None,
+    watchers: Watchers | None = None,
 ) -> dict[str, Any]:
-    """N robots' visits at once: the load generator's figures, the server's, the checks."""
+    """N robots' visits at once: the load generator's figures, the server's, the checks;
+    with ``watchers``, viewers of every live visit beside them (under ``viewers``: the
+    watchers' own figures, their CPU inside the window)."""
     h.sign_out()  # a fresh admin token for the bookings (tokens live 5 minutes)
     robots: list[dict[str, Any]] = []
     for i in range(n):
@@ -780,6 +801,8 @@ def ingest_point(
         "admin_url": h.admin_url,
         "server_url": h.server_url,
     }
+    if watchers is not None:
+        cfg["visits_file"] = str(watchers.visits_file)
     env = {**h.env, "TELEMED_BENCH_CONFIG": json.dumps(cfg)}
     env["PYTHONPATH"] = str(Path(__file__).resolve().parent.parent)
     before = h.metrics()
@@ -796,6 +819,8 @@ def ingest_point(
     if line != "READY":
         _, err = gen.communicate(timeout=30)
         raise RuntimeError(f"load generator failed: {line} {err.strip()[-1500:]}")
+    if watchers is not None:
+        watchers.start(h, n, seconds)
     t0, s0, drops0 = time.monotonic(), _proc_cpu(h.server_pid), _udp_rcvbuf_errors()
     (busy0, stall0), me0, admin0 = _machine_busy(), _self_cpu(), _proc_cpu(h.procs["admin"].pid)
     backlog = _Backlog(h.media_first, h.media_last)
@@ -840,7 +865,7 @@ def ingest_point(
         if r["visit"]
     ]
     check = asyncio.run(_stored(h.database_url, visits))
-    return _summarise(
+    fig = _summarise(
         n,
         seconds,
         wall,
@@ -853,6 +878,9 @@ def ingest_point(
         _udp_rcvbuf_errors() - drops0,
         load,
     )
+    if watchers is not None:
+        fig["viewers"] = watchers.finish()
+    return fig
 
 
 def _summarise(
