@@ -108,3 +108,98 @@ class CrossRig:
         noise = noise_px * rng.standard_normal((trials, 4, 2))
         measured = truth[None] + np.asarray(self.bias_px)[None] + noise
         return np.asarray(measured, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class CalibrationOffset:
+    """How far the true cameras are from the rig's calibration: per-axis standard deviations.
+
+    Attributes
+    ----------
+    focal_rel : float
+        Common scale of fx, fy (fraction).
+    principal_point_px : float
+        cx and cy each, px.
+    rotation_rad : float
+        Orientation about each camera axis, rad.
+    position_mm : float
+        Each coordinate of the camera centre, mm.
+    """
+
+    focal_rel: float = 0.0
+    principal_point_px: float = 0.0
+    rotation_rad: float = 0.0
+    position_mm: float = 0.0
+
+
+def project(
+    points: NDArray[np.float64],
+    k: NDArray[np.float64],
+    rotation: NDArray[np.float64],
+    centre: NDArray[np.float64],
+    dist: NDArray[np.float64] | None = None,
+) -> NDArray[np.float64]:
+    """OpenCV's pinhole + distortion projection, batched.
+
+    Parameters
+    ----------
+    points : (N, 3) ndarray
+        World points, mm.
+    k : (N, 3, 3) or (3, 3) ndarray
+        Camera matrices, px.
+    rotation : (N, 3, 3) or (3, 3) ndarray
+        World-to-camera rotations.
+    centre : (N, 3) or (3,) ndarray
+        Camera centres, mm.
+    dist : (5,) ndarray, optional
+        k1, k2, p1, p2, k3 (default :data:`DEFAULT_DIST`).
+
+    Returns
+    -------
+    (N, 2) ndarray
+        Pixels.
+    """
+    k1, k2, p1, p2, k3 = np.asarray(DEFAULT_DIST if dist is None else dist, np.float64)
+    r = np.broadcast_to(rotation, (len(points), 3, 3))
+    kk = np.broadcast_to(k, (len(points), 3, 3))
+    cam = np.einsum("nij,nj->ni", r, points - centre)
+    x, y = cam[:, 0] / cam[:, 2], cam[:, 1] / cam[:, 2]
+    r2 = x * x + y * y
+    radial = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2**3
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    u = kk[:, 0, 0] * xd + kk[:, 0, 1] * yd + kk[:, 0, 2]
+    v = kk[:, 1, 1] * yd + kk[:, 1, 2]
+    return np.stack([u, v], axis=1)
+
+
+def true_spot_pixels(
+    sim: CrossRig,
+    distances_mm: NDArray[np.float64],
+    error: CalibrationOffset,
+    rng: np.random.Generator,
+) -> NDArray[np.float64]:
+    """Where the spot at each distance appears in cameras whose calibration is off.
+
+    Each of the N measurements draws its own true cameras (N rigs, each as far from the
+    calibration as ``error`` says); the rig's RIG.json (:meth:`CrossRig.rig_json`) keeps the
+    nominal values. Returns (N, 4, 2) px, without spot noise or :attr:`CrossRig.bias_px`.
+    """
+    from scipy.spatial.transform import Rotation
+
+    d = np.asarray(distances_mm, np.float64).ravel()
+    n = d.size
+    points = d[:, None] * sim.beam[None]
+    out = np.empty((n, 4, 2))
+    for i, cam in enumerate(sim.cameras()):
+        r0, t0 = np.asarray(cam["R"]), np.asarray(cam["t"])
+        k = np.broadcast_to(np.asarray(DEFAULT_K), (n, 3, 3)).copy()
+        scale = 1.0 + error.focal_rel * rng.standard_normal(n)
+        k[:, 0, 0] *= scale
+        k[:, 1, 1] *= scale
+        k[:, :2, 2] += error.principal_point_px * rng.standard_normal((n, 2))
+        turn = Rotation.from_rotvec(error.rotation_rad * rng.standard_normal((n, 3))).as_matrix()
+        r = turn @ r0
+        centre = -r0.T @ t0 + error.position_mm * rng.standard_normal((n, 3))
+        out[:, i] = project(points, k, r, centre)
+    return out

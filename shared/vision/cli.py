@@ -118,18 +118,32 @@ def measure(
     ] = None,
     confidence: Annotated[float, typer.Option(help="interval probability, a fraction")] = 0.99,
     method: Annotated[
-        str | None, typer.Option(help="calibrated, seed-gamma, seed-gamma-shortest, student-t")
+        str | None,
+        typer.Option(
+            help="calibrated, propagated, seed-gamma, seed-gamma-shortest, student-t "
+            "(default: calibrated with the rig's error model, else propagated)"
+        ),
     ] = None,
+    estimator: Annotated[
+        str,
+        typer.Option(help="closest-approach, law-of-sines (seed eqs. 16/17), least-squares"),
+    ] = "closest-approach",
 ) -> None:
-    """Distance to the laser spot and its tolerance interval; JSON on standard output."""
+    """Distance to the laser spot and its tolerance interval; JSON on standard output.
+
+    The JSON's ``consistency`` compares the estimators and the cameras; ``remeasure`` is
+    true when they disagree beyond the measurement's uncertainty (a bad spot or a moved
+    camera).
+    """
     import math
 
     import cv2
     import numpy as np
 
-    from shared.vision.rig import Rig, RigError, measure_angles
+    from shared.vision.rig import Rig, RigError, check_estimator, measure_angles
     from shared.vision.rig import measure as measure_distance
 
+    check_estimator(estimator)
     loaded = Rig.load(rig)
     if angles_deg is not None:
         if images:
@@ -141,6 +155,8 @@ def measure(
         if any(len(p) != 2 or not all(math.isfinite(x) for x in p) for p in pairs):
             raise RigError("--angles-deg needs one finite THETA,PHI pair per camera")
         rad = [(math.radians(p[0]), math.radians(p[1])) for p in pairs]
+        if estimator != "closest-approach":
+            raise RigError("--angles-deg measures with closest-approach only")
         _emit(measure_angles(loaded, rad, confidence, method).to_json(), None)
         return
     if not images:
@@ -152,7 +168,7 @@ def measure(
         if image is None:
             raise RigError(f"cannot read image {path}")
         views.append(np.asarray(image, dtype=np.uint8))
-    _emit(measure_distance(loaded, views, confidence, method).to_json(), None)
+    _emit(measure_distance(loaded, views, confidence, method, estimator=estimator).to_json(), None)
 
 
 @app.command()

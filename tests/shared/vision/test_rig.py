@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from shared.sim.cross import CrossRig
-from shared.vision.rig import Rig, RigError, measure, measure_angles
+from shared.vision.rig import CONSISTENCY_P, ESTIMATORS, Rig, RigError, measure, measure_angles
 from tests.conftest import run_telemed
 from tests.shared.vision.test_laser import add_spot, skin
 
@@ -40,8 +40,44 @@ def test_measure_recovers_the_distance(distance: float) -> None:
     rig = rig_json()
     m = measure(Rig.from_json(rig), render(rig, distance, int(distance)))
     assert abs(m.distance_mm - distance) < 0.01 * distance / 10  # < 1 mm per metre
-    assert m.method == "student-t" and len(m.per_camera_mm) == 4
+    assert m.method == "propagated" and len(m.per_camera_mm) == 4  # no error model
     assert m.interval_mm[0] < m.distance_mm < m.interval_mm[1]
+    assert m.interval_mm[0] < distance < m.interval_mm[1]
+    assert m.estimator == "closest-approach" and not m.consistency["remeasure"]
+
+
+@pytest.mark.parametrize("distance", [600.0, 1000.0, 1400.0])
+def test_estimators_agree_on_clean_renders(distance: float) -> None:
+    rig = rig_json()
+    views = render(rig, distance, int(distance))
+    got = {e: measure(Rig.from_json(rig), views, estimator=e) for e in ESTIMATORS}
+    for e, m in got.items():
+        assert abs(m.distance_mm - distance) < 2.0, e
+        assert m.estimator == e and not m.consistency["remeasure"], m.consistency
+    check = got["closest-approach"].consistency
+    assert set(check["estimators_mm"]) == set(ESTIMATORS)
+    assert check["estimator_spread_mm"] < 0.05  # they agree to well under a tenth of a mm
+    assert check["rejected_cameras"] == [] and check["camera_chi2_p"] > CONSISTENCY_P
+
+
+def test_consistency_check_fires_on_a_moved_camera() -> None:
+    """Camera c1 turned 2 mrad after calibration (its RIG.json entry is stale): the cameras
+    disagree, c1 is rejected, the others still give the distance; the estimators themselves
+    barely separate (they see the same rays)."""
+    truth = rig_json()
+    stale = rig_json()
+    r = np.asarray(stale["cameras"][0]["R"])
+    stale["cameras"][0]["R"] = (cv2.Rodrigues(np.array([2e-3, 0.0, 0.0]))[0] @ r).tolist()
+    views = render(truth, 1000.0, 3)
+    clean = measure(Rig.from_json(truth), views)
+    moved = measure(Rig.from_json(stale), views)
+    plain_mean = float(np.mean(moved.per_camera_mm))
+    assert not clean.consistency["remeasure"]
+    assert moved.consistency["remeasure"] and moved.consistency["rejected_cameras"] == ["c1"]
+    assert abs(moved.distance_mm - 1000.0) < abs(plain_mean - 1000.0)
+    assert moved.consistency["camera_spread_mm"] > 3 * clean.consistency["camera_spread_mm"]
+    spread = moved.consistency["estimator_spread_mm"]
+    assert spread > 10 * clean.consistency["estimator_spread_mm"]
 
 
 def run(*args: str) -> subprocess.CompletedProcess[str]:
@@ -71,6 +107,17 @@ def test_cli_contract_and_errors(tmp_path: Path) -> None:
         bad = run("--rig", str(tmp_path / "rig.json"), *args)
         assert bad.returncode == 1 and message in bad.stderr, bad.stderr
         assert len(bad.stderr.strip().splitlines()) == 1
+    ok = run("--rig", str(tmp_path / "rig.json"), *map(str, paths), "--estimator", "law-of-sines")
+    assert ok.returncode == 0, ok.stderr
+    out = json.loads(ok.stdout)
+    assert out["estimator"] == "law-of-sines" and abs(out["distance_mm"] - 1000.0) < 1.0
+    assert out["method"] == "propagated" and out["consistency"]["remeasure"] is False
+    bad = run("--rig", str(tmp_path / "rig.json"), *map(str, paths), "--estimator", "median")
+    assert bad.returncode != 0 and "unknown estimator 'median'" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
+    bad = run("--rig", str(tmp_path / "rig.json"), *map(str, paths), "--method", "bayes")
+    assert bad.returncode != 0 and "unknown interval method 'bayes'" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
     (tmp_path / "bad.json").write_text('{"units": "mm", "laser": {"origin": [0, 0]}}')
     bad = run("--rig", str(tmp_path / "bad.json"), *map(str, paths))
     assert bad.returncode == 1 and "laser.origin" in bad.stderr
@@ -85,6 +132,12 @@ def test_rig_validation() -> None:
         Rig.from_json({**rig_json(), "units": "inch"})
     with pytest.raises(RigError, match="at least 2 cameras"):
         Rig.from_json({**rig_json(), "cameras": rig_json()["cameras"][:1]})
+    with pytest.raises(RigError, match="unknown keys"):
+        Rig.from_json({**rig_json(), "calibration_uncertainty": {"focal": 0.1}})
+    with pytest.raises(RigError, match="principal_point_px must be >= 0"):
+        Rig.from_json({**rig_json(), "calibration_uncertainty": {"principal_point_px": -1}})
+    stated = Rig.from_json({**rig_json(), "calibration_uncertainty": {"rotation_rad": 2e-4}})
+    assert stated.uncertainty is not None and stated.uncertainty.rotation_rad == 2e-4
 
 
 def true_angles_deg(rig: Rig, distance: float) -> list[tuple[float, float]]:
