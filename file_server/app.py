@@ -12,11 +12,13 @@ from fastapi import FastAPI, Request, Response
 from file_server import metrics
 from file_server.api import (
     compare,
+    dicom_export,
     downloads,
     ehr,
     exports,
     live,
     progress,
+    radiology,
     records,
     segments,
     stored,
@@ -92,6 +94,7 @@ def create_app(settings: FileServerSettings | None = None, keys: Keyring | None 
     install_problem_handlers(app)
     app.include_router(control_router)
     app.include_router(uploads.router)
+    app.include_router(dicom_export.router)  # before records: frames/{k}.dcm
     app.include_router(records.router)
     app.include_router(downloads.router)
     app.include_router(compare.router)
@@ -99,6 +102,7 @@ def create_app(settings: FileServerSettings | None = None, keys: Keyring | None 
     app.include_router(segments.router)
     app.include_router(ehr.router)
     app.include_router(exports.router)
+    app.include_router(radiology.router)
     app.include_router(live.router)
     app.include_router(stored.router)
 

@@ -29,9 +29,11 @@ row before it acknowledges the units to the robot; objects are never rewritten. 
 backup (1) copies the head log, (2) takes one consistent snapshot of the database (SQLite's
 online backup API; PostgreSQL: a ``REPEATABLE READ`` transaction whose exported snapshot
 ``pg_dump --snapshot`` reads, the rows queried in the same snapshot), and (3) copies exactly
-the objects the snapshot's rows name. Every unit acknowledged before the snapshot is in it;
-units acknowledged later are still in the robot's spool, which resends what a restored
-server does not hold. The head log, copied first, is never ahead of the chain it anchors.
+the objects the snapshot's rows name (``media_segment``'s and ``radiology_instance``'s, the
+latter written the same way: object first, then the row). Every unit acknowledged before
+the snapshot is in it; units acknowledged later are still in the robot's spool, which
+resends what a restored server does not hold. The head log, copied first, is never ahead of
+the chain it anchors.
 
 ``telemed server restore BACKUP --workdir NEW`` checks the whole backup (the passphrase,
 every file's size, SHA-256 and tag) before it writes anything, into an empty workdir and an
@@ -174,7 +176,12 @@ def _libpq(url: str) -> tuple[str, dict[str, str]]:
     return uri.render_as_string(hide_password=False), env
 
 
-_RECORDS_SQL = "SELECT id, encounter_id, storage_key, sha256, size_bytes FROM media_segment"
+#: Every stored object with the ids it is sealed under: the visits' segments and the
+#: patients' radiology files (sealed with the patient's id in the visit's place).
+_RECORDS_SQL = (
+    "SELECT id, encounter_id, storage_key, sha256, size_bytes FROM media_segment "
+    "UNION ALL SELECT id, patient_id, storage_key, sha256, size_bytes FROM radiology_instance"
+)
 
 
 def _records(rows: Any) -> list[ObjectRecord]:

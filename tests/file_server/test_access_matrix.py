@@ -39,8 +39,9 @@ class Case:
 
     def path(self, s: Server) -> str:
         path = self.route.format(
-            v1=s.world["v1"], p1=s.world["p1"], stream=STREAM, k=FIRST_INDEX, seq=1
-        )
+            v1=s.world["v1"], p1=s.world["p1"], stream=STREAM, k=FIRST_INDEX, seq=1,
+            uid="1.2.3.4",
+        )  # fmt: skip
         return path + self.query
 
 
@@ -74,6 +75,22 @@ CASES = [
         "/ingest/visits/{v1}/streams/{stream}/units",
         {**dict.fromkeys(CALLERS, 403), "robot1": 404},
         body=b"",
+    ),  # fmt: skip
+    # a frame as DICOM: a records read
+    Case("GET", "/visits/{v1}/streams/{stream}/frames/{k}.dcm", READ),
+    # a patient's radiology: the care team (an empty body is not DICOM: 415; no stored
+    # instance 1.2.3.4: 404); another physician's or nurse's patient 403
+    Case(
+        "POST",
+        "/patients/{p1}/radiology",
+        {**READ, "doc1": 415, "nurse1": 415, "doc2": 403, "nurse2": 403},
+        body=b"",
+    ),  # fmt: skip
+    Case("GET", "/patients/{p1}/radiology", {**READ, "doc2": 403, "nurse2": 403}),
+    Case(
+        "GET",
+        "/patients/{p1}/radiology/{uid}",
+        {**READ, "doc1": 404, "nurse1": 404, "doc2": 403, "nurse2": 403},
     ),  # fmt: skip
 ]
 
