@@ -2,7 +2,7 @@
 Photographic Image, read back by pydicom with the patient and study of the records and the
 pixels of the frame endpoint's RGB, valid by ``dciodvfy`` (Debian's dicom3tools) with no
 error, audited, refused as every records route; and importable into the patient's
-radiology."""
+radiology. On both databases."""
 
 from __future__ import annotations
 
@@ -29,8 +29,6 @@ from tests.file_server.test_records_api import (
 )
 
 __all__ = ["coded", "server"]  # the stored visit's fixtures
-
-pytestmark = pytest.mark.parametrize("backend", ["sqlite"])
 
 
 def _url(s: Server, index: int, tail: str = ".dcm") -> str:

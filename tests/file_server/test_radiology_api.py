@@ -1,8 +1,9 @@
-"""A patient's radiology files through the file server: ``POST /patients/{id}/radiology``
-stores a DICOM file bound to the patient by MRN (sealed in the blob store), listed and
-retrieved byte for byte; malformed, truncated, non-DICOM and other patients' files refused
-with a problem JSON and nothing stored (a few hundred mutations of a valid file); only the
-patient's care team, every access audited with the patient."""
+"""A patient's radiology files through the file server, on both databases: ``POST
+/patients/{id}/radiology`` stores a DICOM file bound to the patient by MRN (sealed in the
+blob store, copied by backups), listed and retrieved byte for byte; malformed, truncated,
+non-DICOM and other patients' files refused with a problem JSON and nothing stored (a few
+hundred mutations of a valid file); only the patient's care team, every access audited
+with the patient."""
 
 from __future__ import annotations
 
@@ -30,7 +31,8 @@ from tests.file_server.test_records_api import Server, coded, server
 
 __all__ = ["coded", "server"]  # the stored visit's fixtures
 
-pytestmark = pytest.mark.parametrize("backend", ["sqlite"])
+#: The fuzzing runs on SQLite only (the checks are the parser's; both backends store alike).
+SQLITE = pytest.mark.parametrize("backend", ["sqlite"])
 
 CT_IMAGE = "1.2.840.10008.5.1.4.1.1.2"
 PROBLEM = "application/problem+json"
@@ -206,6 +208,7 @@ def _parses_as_p1(data: bytes) -> bool:
         return False
 
 
+@SQLITE
 async def test_mutated_files_are_refused_or_whole(server: Server) -> None:
     s = server
     rng = np.random.default_rng(15)
