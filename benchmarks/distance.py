@@ -25,6 +25,10 @@ trials are checked against :func:`shared.vision.tolerance.tolerance_interval` an
     errors correlated between cameras (a common component, correlation 0.5, along each
     camera's direction of increasing distance); the cameras' biases drifting after
     calibration (0.1 px per axis); one camera's spot off by 1.5 px (a bad spot).
+``imperfect_with_error_model``
+    The imperfect rigs again, each RIG.json now with its own error model fitted from 50 spot
+    captures per depth (500-1500 mm) on that true rig, as ``rig-calibrate`` does: the
+    ``calibrated`` interval.
 
 Seeds: the reported run uses ``--seed`` (2026); the method's few settings (the outlier
 threshold, a Bonferroni 0.1 %; the spot-noise floor, 0.03 px; the assumed calibration
@@ -44,7 +48,13 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import stats
 
-from shared.sim.cross import CalibrationOffset, CrossRig, true_spot_pixels
+from shared.sim.cross import (
+    CalibrationOffset,
+    CrossRig,
+    draw_cameras,
+    project_spots,
+    true_spot_pixels,
+)
 from shared.vision.calibration import pixel_rays
 from shared.vision.rig import Rig, measure_spots
 from shared.vision.tolerance import ErrorModel, tolerance_interval
@@ -121,6 +131,29 @@ def _interval(method: str, est: Array, level: float, model: ErrorModel | None) -
         half = stats.norm.ppf((1 + level) / 2) / np.sqrt(np.sum(w, axis=1))
         return np.stack([centre, centre - half, centre + half])
     raise ValueError(method)
+
+
+def _per_rig_calibrated(
+    est: Array, level: float, depths: Array, bias: Array, sigma: Array
+) -> Array:
+    """(3, N) ``calibrated`` intervals, each trial with its own error model.
+
+    ``est`` (N, n) mm; ``bias``, ``sigma`` (N, D, n) mm at ``depths`` (D,) mm; as
+    :func:`shared.vision.tolerance.calibrated` (linear in depth, nearest outside).
+    """
+    rows = np.arange(len(est))
+
+    def at(table: Array, x: Array) -> Array:
+        j = np.clip(np.searchsorted(depths, x) - 1, 0, len(depths) - 2)
+        f = np.clip((x - depths[j]) / (depths[j + 1] - depths[j]), 0.0, 1.0)[:, None]
+        return np.asarray(table[rows, j] * (1 - f) + table[rows, j + 1] * f, np.float64)
+
+    centre = est.mean(axis=1)
+    for _ in range(2):
+        w = 1 / at(sigma, centre) ** 2
+        centre = np.sum(w * (est - at(bias, centre)), axis=1) / np.sum(w, axis=1)
+    half = stats.norm.ppf((1 + level) / 2) / np.sqrt(np.sum(w, axis=1))
+    return np.stack([centre, centre - half, centre + half])
 
 
 def _errors(err: Array) -> dict[str, float]:
@@ -259,6 +292,40 @@ def run(*, trials: int, distances: list[float], noises: list[float], seed: int, 
         row = _evaluate(rig, truth_px + err, d, model)
         misspecified.append({"case": case, "noise_px": noise, **row})
 
+    # The same imperfect rigs, but each RIG.json carries its own error model, fitted from
+    # spot captures at known depths on that (true) rig as `telemed vision rig-calibrate`
+    # does: the calibration's systematic error is then measured, not assumed.
+    with_model: list[dict[str, Any]] = []
+    captures = 50
+    for offset_name, offset in (("stated", STATED), ("per-axis", PER_AXIS)):
+        for noise in (0.1, 0.25):
+            cams = draw_cameras(sim, trials, offset, rng)
+            bias = np.empty((trials, len(depths), 4))
+            sigma = np.empty((trials, len(depths), 4))
+            for j, depth in enumerate(depths):
+                truth_px = project_spots(sim, cams, np.full(trials, depth))
+                px = truth_px[:, None] + noise * rng.standard_normal((trials, captures, 4, 2))
+                err = _estimates(rig, px.reshape(-1, 4, 2)).reshape(trials, captures, 4) - depth
+                bias[:, j], sigma[:, j] = err.mean(axis=1), err.std(axis=1, ddof=1)
+            d = rng.uniform(600.0, 1400.0, trials)
+            pixels = project_spots(sim, cams, d) + noise * rng.standard_normal((trials, 4, 2))
+            est = _estimates(rig, pixels)
+            cell: dict[str, Any] = {
+                "calibration_error": offset_name,
+                "noise_px": noise,
+                "captures_per_depth": captures,
+                "trials": trials,
+                "abs_error_mean_mm": _errors(est.mean(axis=1) - d),
+            }
+            for level in LEVELS:
+                centre, low, high = _per_rig_calibrated(est, level, np.asarray(depths), bias, sigma)
+                cell[f"calibrated@{level:g}"] = {
+                    "coverage": float(np.mean((low <= d) & (d <= high))),
+                    "median_width_mm": float(np.median(high - low)),
+                }
+            cell["abs_error_calibrated_mm"] = _errors(centre - d)
+            with_model.append(cell)
+
     report = {
         "benchmark": "distance",
         "when": datetime.now(UTC).isoformat(timespec="seconds"),
@@ -275,10 +342,18 @@ def run(*, trials: int, distances: list[float], noises: list[float], seed: int, 
         "results": nominal,
         "imperfect": imperfect,
         "misspecified": misspecified,
+        "imperfect_with_error_model": with_model,
     }
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2, default=float) + "\n")
     _print(nominal, imperfect, misspecified)
+    for r in with_model:
+        print(
+            f"with error model {r['calibration_error']:>9} {r['noise_px']:5.2f} "
+            f"{r['abs_error_mean_mm']['median']:6.3f} "
+            f"{r['abs_error_calibrated_mm']['median']:6.3f} "
+            f"{_cells(r, ('calibrated',))}"
+        )
     print(f"wrote {out}")
 
 

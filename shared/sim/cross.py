@@ -173,6 +173,46 @@ def project(
     return np.stack([u, v], axis=1)
 
 
+TrueCamera = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]
+
+
+def draw_cameras(
+    sim: CrossRig, n: int, error: CalibrationOffset, rng: np.random.Generator
+) -> list[TrueCamera]:
+    """N true rigs, each as far from the calibration as ``error`` says.
+
+    Returns
+    -------
+    list of 4 (k, r, centre)
+        Per camera: (N, 3, 3) camera matrices, (N, 3, 3) world-to-camera rotations and
+        (N, 3) centres (mm).
+    """
+    from scipy.spatial.transform import Rotation
+
+    out = []
+    for cam in sim.cameras():
+        r0, t0 = np.asarray(cam["R"]), np.asarray(cam["t"])
+        k = np.broadcast_to(np.asarray(DEFAULT_K), (n, 3, 3)).copy()
+        scale = 1.0 + error.focal_rel * rng.standard_normal(n)
+        k[:, 0, 0] *= scale
+        k[:, 1, 1] *= scale
+        k[:, :2, 2] += error.principal_point_px * rng.standard_normal((n, 2))
+        turn = Rotation.from_rotvec(error.rotation_rad * rng.standard_normal((n, 3))).as_matrix()
+        centre = -r0.T @ t0 + error.position_mm * rng.standard_normal((n, 3))
+        out.append((k, turn @ r0, centre))
+    return out
+
+
+def project_spots(
+    sim: CrossRig, cameras: list[TrueCamera], distances_mm: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """(N, 4, 2) px: the spot at each of the N distances in the N true rigs of
+    :func:`draw_cameras`, without noise or bias."""
+    d = np.asarray(distances_mm, np.float64).ravel()
+    points = d[:, None] * sim.beam[None]
+    return np.stack([project(points, k, r, c) for k, r, c in cameras], axis=1)
+
+
 def true_spot_pixels(
     sim: CrossRig,
     distances_mm: NDArray[np.float64],
@@ -182,24 +222,9 @@ def true_spot_pixels(
     """Where the spot at each distance appears in cameras whose calibration is off.
 
     Each of the N measurements draws its own true cameras (N rigs, each as far from the
-    calibration as ``error`` says); the rig's RIG.json (:meth:`CrossRig.rig_json`) keeps the
-    nominal values. Returns (N, 4, 2) px, without spot noise or :attr:`CrossRig.bias_px`.
+    calibration as ``error`` says, :func:`draw_cameras`); the rig's RIG.json
+    (:meth:`CrossRig.rig_json`) keeps the nominal values. Returns (N, 4, 2) px, without spot
+    noise or :attr:`CrossRig.bias_px`.
     """
-    from scipy.spatial.transform import Rotation
-
     d = np.asarray(distances_mm, np.float64).ravel()
-    n = d.size
-    points = d[:, None] * sim.beam[None]
-    out = np.empty((n, 4, 2))
-    for i, cam in enumerate(sim.cameras()):
-        r0, t0 = np.asarray(cam["R"]), np.asarray(cam["t"])
-        k = np.broadcast_to(np.asarray(DEFAULT_K), (n, 3, 3)).copy()
-        scale = 1.0 + error.focal_rel * rng.standard_normal(n)
-        k[:, 0, 0] *= scale
-        k[:, 1, 1] *= scale
-        k[:, :2, 2] += error.principal_point_px * rng.standard_normal((n, 2))
-        turn = Rotation.from_rotvec(error.rotation_rad * rng.standard_normal((n, 3))).as_matrix()
-        r = turn @ r0
-        centre = -r0.T @ t0 + error.position_mm * rng.standard_normal((n, 3))
-        out[:, i] = project(points, k, r, centre)
-    return out
+    return project_spots(sim, draw_cameras(sim, d.size, error, rng), d)
