@@ -7,7 +7,9 @@ from __future__ import annotations
 import asyncio
 import base64
 import os
+import queue
 import shutil
+import socket
 import subprocess
 import threading
 import time
@@ -30,6 +32,76 @@ needs_tshark = pytest.mark.skipif(
     TSHARK is None and not os.environ.get("CI"),
     reason="tshark not installed (apt-get install tshark)",
 )
+
+
+#: Seconds tshark may take to start capturing (it says so on stderr), and to write the
+#: session's last packets to its file: limits on a wait that ends at the signal, not sleeps.
+CAPTURE_START_S = 60.0
+CAPTURE_DRAIN_S = 20.0
+
+
+def _wait_capturing(
+    capture: subprocess.Popen[str], pcap: Path, probe_port: int, timeout: float
+) -> None:
+    """Return once tshark captures: it has said ``Capturing on ...`` and a probe datagram to
+    ``probe_port`` (in its filter) is in its file. The line alone comes a moment too early
+    (the session's first few dozen packets were missing from the file). Fail clearly at
+    ``timeout`` or when tshark exits first; its stderr is drained by a thread from then on."""
+    lines: queue.Queue[str | None] = queue.Queue()
+    said: list[str] = []
+
+    def pump() -> None:
+        assert capture.stderr is not None
+        for line in capture.stderr:
+            lines.put(line)
+        lines.put(None)
+
+    threading.Thread(target=pump, daemon=True).start()
+    end = time.monotonic() + timeout
+    while not any(line.startswith("Capturing on") for line in said):
+        try:
+            line = lines.get(timeout=max(0.0, end - time.monotonic()))
+        except queue.Empty:
+            raise AssertionError(
+                f"tshark did not start capturing within {timeout} s: {''.join(said)[-1000:]}"
+            ) from None
+        if line is None:
+            capture.wait(timeout=10)
+            raise AssertionError(
+                f"tshark exited ({capture.returncode}) before capturing: {''.join(said)[-1000:]}"
+            )
+        said.append(line)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        while _count(pcap, probe_port) == 0:
+            if capture.poll() is not None:
+                raise AssertionError(f"tshark exited ({capture.returncode}): {''.join(said)}")
+            if time.monotonic() > end:
+                raise AssertionError(f"tshark captured no probe to {probe_port} in {timeout} s")
+            probe.sendto(b"probe", ("127.0.0.1", probe_port))
+            time.sleep(0.1)
+
+
+def _count(pcap: Path, port: int) -> int:
+    """UDP packets to ``port`` in the capture file so far (a file being written may end
+    mid-packet: those before it count)."""
+    assert TSHARK is not None
+    if not pcap.exists():
+        return 0
+    out = subprocess.run(  # noqa: S603 (tshark, our arguments)
+        [TSHARK, "-r", str(pcap), "-Y", f"udp.dstport=={port}", "-T", "fields", "-e",
+         "frame.number"],
+        capture_output=True, text=True, check=False, timeout=60,
+    )  # fmt: skip
+    return len(out.stdout.split())
+
+
+def _wait_captured(pcap: Path, port: int, packets: int, timeout: float) -> None:
+    """Wait until the capture file holds ``packets`` packets to ``port`` (dumpcap writes
+    them a moment after they pass), at most ``timeout`` s; what is missing then, the test's
+    count shows."""
+    end = time.monotonic() + timeout
+    while _count(pcap, port) < packets and time.monotonic() < end:
+        time.sleep(0.2)
 
 
 async def _session(port: int, srtp: bool) -> tuple[dict, dict]:
@@ -57,17 +129,18 @@ def test_tshark_dissects_the_session_cleanly(tmp_path: Path, srtp: bool) -> None
             "-i",
             "lo",
             "-f",
-            f"udp port {port} or udp port {port + 1}",
+            f"udp port {port} or udp port {port + 1} or udp port {port + 2}",  # + 2: probes
             "-w",
             str(pcap),
         ],
         stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     try:
-        time.sleep(2.0)  # dumpcap needs a moment before it captures
+        _wait_capturing(capture, pcap, port + 2, CAPTURE_START_S)
         sent, got = asyncio.run(_session(port, srtp))
-        time.sleep(1.0)
+        _wait_captured(pcap, port, sent["packets_sent"], CAPTURE_DRAIN_S)
     finally:
         capture.terminate()
         capture.wait(timeout=10)
@@ -135,7 +208,6 @@ def test_ffmpeg_receives_and_decodes_our_srtp_h264(tmp_path: Path) -> None:
 
     threading.Thread(target=receive, daemon=True).start()
     wait_bound(port)  # FFmpeg's RTP socket: it receives from here on
-    import socket
 
     cfg = SenderConfig(
         payload_type=102, payload_format="h264", fec="off", nack=False, profile=profile
