@@ -410,6 +410,12 @@ class PhysicianClient:
         """``GET /visits/{id}/manifest``."""
         return (await self.request("GET", f"/visits/{visit_id}/manifest")).json()
 
+    async def wound_progress(self, patient_id: str) -> Any:
+        """``GET /patients/{id}/wound-progress``: the patient's wound per visit from the
+        stored records (area, infected area and volume, grade, changes, PAR) and the healing
+        prediction as of each visit, ``current`` the latest."""
+        return (await self.request("GET", f"/patients/{patient_id}/wound-progress")).json()
+
     async def stored_visits(self, after: str | None = None, wait: float = 0.0) -> Any:
         """``GET /stored-visits``: the visits stored completely after the cursor ``after``
         (store and forward), ``{"visits": [...], "cursor"}``; waits up to ``wait`` seconds

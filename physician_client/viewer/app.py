@@ -390,6 +390,13 @@ def create_api(state: ViewerState) -> FastAPI:
         views = await asyncio.gather(*(one(str(v["id"])) for v in found if "id" in v))
         return {"patient": str(patient_id), **area_history([v for v in views if v])}
 
+    @app.get("/api/patients/{patient_id}/progress")
+    async def progress(patient_id: PatientId, hospital: HospitalQ = None) -> Any:
+        """The file server's wound progress of the patient (from its stored records): per
+        visit PAR, infected area and volume, grade, and the healing prediction as of then."""
+        name = state.hospital(hospital, patient_id)
+        return await state.call(name, lambda c: c.wound_progress(str(patient_id)))
+
     # --- one visit ------------------------------------------------------------------------
 
     @app.get("/api/visits/{visit_id}")

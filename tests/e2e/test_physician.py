@@ -350,6 +350,15 @@ def test_viewer_compares_two_visits(recorded: Recorded, tmp_path: Path, browser:
         assert points.count() == len(with_wound)
         plotted = {points.nth(i).get_attribute("data-visit") for i in range(points.count())}
         assert plotted == set(with_wound)
+        # the progress plots, from the server's records: one point per measured visit, the
+        # first visit's PAR 0, the later ones' the area's reduction since the first
+        page.wait_for_selector(f'[data-testid="par-plot"][data-points="{len(with_wound)}"]')
+        page.wait_for_selector(f'[data-testid="infection-plot"][data-points="{len(with_wound)}"]')
+        par = page.locator('[data-testid="par-plot"] circle.point')
+        assert float(par.nth(0).get_attribute("data-value") or "nan") == 0.0
+        note = page.locator('[data-testid="progress-note"]').inner_text()
+        assert note.startswith(("as of the latest visit", "a healing prediction needs")), note
+        _shot(page.locator('[data-testid="progress"]'), "viewer-progress.png")
 
         # play, then seek by time
         page.click('[data-testid="play"]')

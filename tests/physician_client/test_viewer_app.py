@@ -153,6 +153,9 @@ async def test_records_through_the_viewer(
         assert view["previous_visit"] == server.earlier["with_media"]
         areas = (await http.get(f"/api/patients/{p1}/areas")).json()
         assert [p["visit"] for p in areas["points"]] == [v1] and areas["fit"] is None
+        progress = (await http.get(f"/api/patients/{p1}/progress")).json()  # the server's
+        assert [e["visit"] for e in progress["series"]] == [v1] and progress["current"] is None
+        assert progress["series"][0]["area_mm2"] == 412.0
 
         man = (await http.get(f"/api/visits/{v1}/manifest")).json()
         st = man["streams"][STREAM]

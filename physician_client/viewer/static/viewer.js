@@ -187,6 +187,7 @@
     renderSensors();
     loadComments();
     loadAreas();
+    loadProgress();
     updateSlider();
     S.time = 0;
     $("slider").value = "0";
@@ -576,6 +577,7 @@
         area.textContent = `${fmt(w.area_mm2, 1)} mm² (measured ${new Date(w.measured_at).toLocaleTimeString()})`;
         area.dataset.mm2 = String(w.area_mm2);
         loadAreas();
+        loadProgress();
       }
       const waited = (performance.now() - S.roi.started) / 1000;
       if ((S.roi.arrived && S.roi.woundSeen) || waited > 180) stopRoiPoll();
@@ -859,6 +861,83 @@
       box.textContent = `PAR ${fmt(fit.par_pct, 1)} % since the first visit; change ${fmt(fit.change_pct, 1)} % since the previous; healing ${healing}`;
     } else {
       box.textContent = data.fit_error ? `no healing fit: ${data.fit_error}` : "";
+    }
+  }
+
+  // --- progress from the server's records --------------------------------------------------
+
+  async function loadProgress() {
+    const note = $("progress-note");
+    try {
+      const data = await getJSON(`/api/patients/${S.patient.id}/progress`);
+      const rows = data.series || [];
+      const current = S.visit ? S.visit.visit.id : null;
+      const pts = (f) => rows.map((r) => ({ visit: r.visit, day: r.day, ...f(r) }))
+        .filter((p) => typeof p.value === "number" && isFinite(p.value));
+      drawSeries($("par-plot"), pts((r) => ({ value: r.change ? r.change.par_pct : 0 })),
+                 { label: "PAR, % since the first visit", current });
+      drawSeries($("infection-plot"), pts((r) => ({ value: r.infected_area_mm2 || 0,
+                                                    tag: r.infection_grade })),
+                 { label: "infected area, mm² (grade above)", current });
+      drawSeries($("prediction-plot"), pts((r) => {
+        const p = r.prediction;
+        if (!p || p.healing_day === null || p.healing_day === undefined) return { value: NaN };
+        const iv = p.healing_interval_days || null;
+        return { value: p.healing_day, low: iv ? iv[0] : null, high: iv ? iv[1] : null };
+      }), { label: "predicted healing day, as of each visit", current, whiskers: true });
+      const now = data.current;
+      note.textContent = !rows.length ? "no wound measurements yet"
+        : !now ? "a healing prediction needs two visits with a shrinking wound"
+        : `as of the latest visit: healing day ${fmt(now.healing_day, 0)}` +
+          (now.healing_interval_days ? ` [${fmt(now.healing_interval_days[0], 0)}, ` +
+            `${now.healing_interval_days[1] === null ? "∞" : fmt(now.healing_interval_days[1], 0)}]` : "");
+    } catch (err) {
+      note.textContent = err.message;
+    }
+  }
+
+  // One value per visit against days since the first visit; optional interval whiskers
+  // (an open upper end drawn to the top) and a tag printed above each point.
+  function drawSeries(plot, pts, opts) {
+    plot.textContent = "";
+    const W = 420, H = 150, L = 52, R = 12, T = 22, B = 26;
+    plot.dataset.points = String(pts.length);
+    plot.append(svg("text", { x: L, y: 12 }, opts.label));
+    if (!pts.length) {
+      plot.append(svg("text", { x: L, y: H / 2 }, "no values yet"));
+      return;
+    }
+    const xmax = Math.max(1, ...pts.map((p) => p.day));
+    const ends = pts.flatMap((p) => [p.value, p.low, p.high]).filter((v) => typeof v === "number" && isFinite(v));
+    let ymin = Math.min(0, ...ends), ymax = Math.max(...ends);
+    if (!(ymax > ymin)) ymax = ymin + 1;
+    ymax += (ymax - ymin) * 0.1;
+    const x = (d) => L + ((W - L - R) * d) / xmax;
+    const y = (v) => H - B - ((H - T - B) * (v - ymin)) / (ymax - ymin);
+    plot.append(svg("line", { class: "axis", x1: L, y1: H - B, x2: W - R, y2: H - B }));
+    plot.append(svg("line", { class: "axis", x1: L, y1: T, x2: L, y2: H - B }));
+    for (let i = 0; i <= 2; i++) {
+      const v = ymin + ((ymax - ymin) * i) / 2;
+      plot.append(svg("text", { x: 4, y: y(v) + 3 }, v.toFixed(Math.abs(ymax) < 10 ? 1 : 0)));
+    }
+    plot.append(svg("text", { x: W - R, y: H - 4, "text-anchor": "end" }, "days since the first visit"));
+    if (pts.length > 1) {
+      const d = pts.map((p, i) => `${i ? "L" : "M"}${x(p.day).toFixed(1)},${y(p.value).toFixed(1)}`).join(" ");
+      plot.append(svg("path", { class: "trend", d }));
+    }
+    for (const p of pts) {
+      if (opts.whiskers && typeof p.low === "number") {
+        const top = typeof p.high === "number" && isFinite(p.high) ? y(p.high) : T;
+        plot.append(svg("line", { class: "whisker", x1: x(p.day), x2: x(p.day), y1: y(p.low), y2: top }));
+      }
+      const c = svg("circle", { class: p.visit === opts.current ? "point current" : "point",
+                                cx: x(p.day), cy: y(p.value), r: 4, "data-visit": p.visit,
+                                "data-value": p.value });
+      c.append(svg("title", {}, `day ${p.day.toFixed(1)}: ${p.value.toFixed(1)}`));
+      plot.append(c);
+      if (p.tag !== undefined && p.tag !== null) {
+        plot.append(svg("text", { x: x(p.day) - 3, y: y(p.value) - 7 }, String(p.tag)));
+      }
     }
   }
 
