@@ -13,6 +13,7 @@ from file_server import metrics
 from file_server.api import (
     compare,
     dicom_export,
+    dicomweb,
     downloads,
     ehr,
     exports,
@@ -103,6 +104,7 @@ def create_app(settings: FileServerSettings | None = None, keys: Keyring | None 
     app.include_router(ehr.router)
     app.include_router(exports.router)
     app.include_router(radiology.router)
+    app.include_router(dicomweb.router)
     app.include_router(live.router)
     app.include_router(stored.router)
 

@@ -12,6 +12,9 @@ route                                               answer
                                                     (WADO-RS-like, ``application/dicom``)
 ==================================================  ==========================================
 
+STOW-RS (``POST /studies``, :mod:`file_server.api.dicomweb`) stores through
+:func:`store_instance` as well.
+
 A file is taken only if :func:`file_server.dicom.parse_instance` finds it whole and readable
 and its ``PatientID`` equals the patient's MRN; every refusal is an RFC 9457 problem
 (``not-dicom`` 415, ``dicom-invalid`` 422, ``wrong-patient`` 422, ``too-large`` 413,
@@ -42,7 +45,8 @@ from sqlalchemy import select
 
 from file_server.api.records import MediaIntegrityError, _ctx
 from file_server.api.uploads import PayloadTooLarge
-from file_server.dicom import DICOM_MEDIA_TYPE, WrongPatient, parse_instance
+from file_server.context import ServerContext
+from file_server.dicom import DICOM_MEDIA_TYPE, ParsedInstance, WrongPatient, parse_instance
 from file_server.storage.base import BlobMissing, IntegrityError
 from file_server.storage.sealing import open_object, seal_object
 from shared.api.access import PatientGrant, check_patient
@@ -162,6 +166,55 @@ async def import_instance(
     patient, grant = await _patient(db, audit, principal, patient_id, AuditAction.create)
     data = await _body(request)
     parsed = await asyncio.to_thread(parse_instance, data)
+    view, created = await store_instance(_ctx(request), audit, principal, patient, grant,
+                                         parsed, data)  # fmt: skip
+    if not created:
+        response.status_code = 200
+    return view
+
+
+async def store_instance(
+    ctx: ServerContext,
+    audit: AuditRecorder,
+    principal: Principal,
+    patient: Patient,
+    grant: PatientGrant,
+    parsed: ParsedInstance,
+    data: bytes,
+) -> tuple[InstanceView, bool]:
+    """Seal and index one checked file of ``patient`` (the caller's access established);
+    audited and committed.
+
+    Parameters
+    ----------
+    ctx : ServerContext
+        The blob store and the KEK.
+    audit : AuditRecorder
+        The request's recorder (its session is the request's).
+    principal : Principal
+        Who imports it.
+    patient : Patient
+        The patient it is filed under.
+    grant : PatientGrant
+        Why the caller may (break-glass is flagged in the audit entry).
+    parsed : ParsedInstance
+        What :func:`~file_server.dicom.parse_instance` read from ``data``.
+    data : bytes
+        The file.
+
+    Returns
+    -------
+    tuple of (InstanceView, bool)
+        The index entry, and whether it is new (False: the same file was stored already).
+
+    Raises
+    ------
+    WrongPatient
+        The file's ``PatientID`` is not the patient's MRN.
+    ConflictError
+        The SOP instance is stored already with other content.
+    """
+    db = audit.db
     if parsed.patient_id != patient.identifier:
         raise WrongPatient("the file's PatientID is not this patient's MRN: refused, not stored")
     digest = hashlib.sha256(data).hexdigest()
@@ -176,9 +229,7 @@ async def import_instance(
                            break_glass=grant.break_glass, reason=grant.reason,
                            detail={"view": "radiology-import", "duplicate": True})  # fmt: skip
         await audit.commit()
-        response.status_code = 200
-        return view
-    ctx = _ctx(request)
+        return view, False
     row_id = uuid.uuid4()
     key = f"radiology/{patient.id}/{row_id.hex}.dcm.tso"
     sealed = await asyncio.to_thread(seal_object, ctx.keys.kek, str(row_id), str(patient.id), data)
@@ -213,7 +264,7 @@ async def import_instance(
     except BaseException:
         await ctx.store.delete(key)
         raise
-    return view
+    return view, True
 
 
 @router.get("/patients/{patient_id}/radiology", response_model=InstanceList)

@@ -92,6 +92,11 @@ CASES = [
         "/patients/{p1}/radiology/{uid}",
         {**READ, "doc1": 404, "nurse1": 404, "doc2": 403, "nurse2": 403},
     ),  # fmt: skip
+    # STOW-RS: any clinician may post; each file reaches only the caller's patients (the
+    # matrix's body is not multipart/related: 415)
+    Case(
+        "POST", "/studies", {**dict.fromkeys(CALLERS, 415), "admin": 403, "robot1": 403}, body=b""
+    ),  # fmt: skip
 ]
 
 

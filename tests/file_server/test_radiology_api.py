@@ -305,3 +305,58 @@ async def test_backup_copies_radiology_objects(
             )
         )
     assert key is not None and (tmp_path / "backup" / "objects" / key).is_file()
+
+
+def _related(*parts: bytes, boundary: str = "dicom-boundary-15") -> tuple[bytes, str]:
+    body = b"".join(
+        b"--" + boundary.encode() + b"\r\nContent-Type: application/dicom\r\n\r\n" + p + b"\r\n"
+        for p in parts
+    )
+    body += b"--" + boundary.encode() + b"--\r\n"
+    return body, f'multipart/related; type="application/dicom"; boundary={boundary}'
+
+
+async def test_stow_rs_files_each_part_under_its_patient(server: Server) -> None:
+    s = server
+    mine, also_mine = make_dicom(), make_dicom()
+    foreign, unknown, broken = make_dicom("MRN-p2"), make_dicom("MRN-nobody"), mine[:300]
+    body, ctype = _related(mine, foreign, also_mine, unknown, broken)
+    r = await s.http.post("/studies", headers={**s.h("doc1"), "Content-Type": ctype},
+                          content=body)  # fmt: skip
+    assert r.status_code == 202, r.text
+    assert r.headers["content-type"] == "application/dicom+json"
+    answer = r.json()
+    stored = answer["00081199"]["Value"]
+    assert [i["00081155"]["Value"][0] for i in stored] == [
+        str(dcmread(io.BytesIO(f)).SOPInstanceUID) for f in (mine, also_mine)
+    ]
+    failed = answer["00081198"]["Value"]
+    assert [i["00081197"]["Value"][0] for i in failed] == [0xC000] * 3
+    got = await s.http.get(stored[0]["00081190"]["Value"][0], headers=s.h("doc1"))
+    assert got.status_code == 200 and got.content == mine
+    assert (await _stored(s))[0] == 2
+    async with s.ctx.sessions() as db:  # the other physician's patient: a denial, audited
+        denied = (
+            await db.scalars(
+                select(AuditEvent).where(
+                    AuditEvent.entity_type == "RadiologyInstance", AuditEvent.outcome == "denied"
+                )
+            )
+        ).all()
+    assert [str(e.patient_id) for e in denied] == [s.world["p2"]]
+
+    body, ctype = _related(mine)  # the same file again: stored already, nothing new
+    r = await s.http.post("/studies", headers={**s.h("doc1"), "Content-Type": ctype},
+                          content=body)  # fmt: skip
+    assert r.status_code == 200 and "00081198" not in r.json()
+    body, ctype = _related(foreign)
+    r = await s.http.post("/studies", headers={**s.h("doc1"), "Content-Type": ctype},
+                          content=body)  # fmt: skip
+    assert r.status_code == 409 and r.json()["00081198"]["Value"][0]["00081197"]["Value"] == [
+        0xC000
+    ]
+    for ctype in ("application/dicom", "multipart/related", "multipart/related; boundary=x"):
+        r = await s.http.post("/studies", headers={**s.h("doc1"), "Content-Type": ctype},
+                              content=mine)  # fmt: skip
+        assert r.status_code == 415 and r.headers["content-type"] == PROBLEM, ctype
+    assert (await _stored(s))[0] == 2
