@@ -145,7 +145,10 @@ def lossy(
 def wound(
     out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "wound.json",
     only: Annotated[
-        str | None, typer.Option(help="run one section only (volume), keeping the file's rest")
+        str | None,
+        typer.Option(
+            help="run these sections only (volume, colour; comma-separated), keeping the rest"
+        ),
     ] = None,
 ) -> None:
     """Wound segmentation: Dice/IoU/precision/recall on held-out FUSeg and on Medetec."""

@@ -238,6 +238,98 @@ def infected_volume(seed: int) -> dict[str, Any]:
     return out
 
 
+#: The lightings of :func:`colour_steadiness`: colour temperatures (K) x exposure gains.
+LIGHT_KELVIN = (4000.0, 5000.0, 6500.0, 8000.0)
+LIGHT_GAINS = (0.5, 0.65, 0.85)
+#: Periwound erythema strengths of :func:`colour_steadiness` (grades ~1 to ~3).
+LIGHT_ERYTHEMA = (0.4, 0.9, 1.4)
+
+
+def colour_steadiness(seed: int) -> dict[str, Any]:
+    """The visit's colour reference (:func:`shared.wound.colour.normalise_visit`): one
+    patient (plane, 350 mm, a grey card beside the wound) at each periwound erythema of
+    :data:`LIGHT_ERYTHEMA` photographed under every colour temperature x exposure of
+    :data:`LIGHT_KELVIN` x :data:`LIGHT_GAINS` (reference view, sensor noise 1.5 levels);
+    the redness (excess a*) and its grade raw, normalised on the far skin and on the card.
+    Per erythema and method: the excess a*'s spread (max - min, and standard deviation)
+    across the lightings and how many lightings give the grade under the reference light
+    (white, gain 0.85); pooled: the mean spread and the share of such grades."""
+    from dataclasses import replace
+
+    from shared.sim.scene import PHOTO, Card, Patient, Wound, capture, illuminant
+    from shared.wound.colour import infection_grade, normalise_visit
+
+    methods = ("raw", "far-skin", "card")
+    px_per_mm = 900.0 / 350.0
+    rows: dict[str, Any] = {}
+    pooled: dict[str, dict[str, list[float]]] = {m: {"spread": [], "same": []} for m in methods}
+    start = time.perf_counter()
+    for e, strength in enumerate(LIGHT_ERYTHEMA):
+        patient = Patient(distance_mm=350.0, wound=Wound(erythema=strength), card=Card())
+        reference: dict[str, int] = {}
+        got: dict[str, list[tuple[float, int]]] = {m: [] for m in methods}
+        lights = [(k, g) for k in LIGHT_KELVIN for g in LIGHT_GAINS]
+        lights.sort(key=lambda kg: (kg != (6500.0, 0.85), kg))  # the reference light first
+        for n, (kelvin, gain) in enumerate(lights):
+            exposure = replace(PHOTO, gain=gain, illuminant_bgr=illuminant(kelvin))
+            view = capture(patient, exposure=exposure, seed=seed + 100 * e + n, cameras=(0,))
+            photo, mask = view.views[0].image, view.views[0].wound_mask
+            images = {
+                "raw": photo,
+                "far-skin": normalise_visit(photo, mask, px_per_mm)[0],
+                "card": normalise_visit(photo, mask, px_per_mm, view.views[0].card_mask)[0],
+            }
+            for m, image in images.items():
+                r = infection_grade(image, mask, px_per_mm)
+                got[m].append((r.delta_a, r.grade))
+                if n == 0:
+                    reference[m] = r.grade
+        rows[str(strength)] = {}
+        for m in methods:
+            deltas = np.array([d for d, _ in got[m]])
+            same = float(np.mean([g == reference["raw"] for _, g in got[m]]))
+            rows[str(strength)][m] = {
+                "delta_a_min": round(float(deltas.min()), 2),
+                "delta_a_max": round(float(deltas.max()), 2),
+                "delta_a_spread": round(float(np.ptp(deltas)), 2),
+                "delta_a_std": round(float(deltas.std()), 3),
+                "grades": sorted({int(g) for _, g in got[m]}),
+                "grade_as_reference_light": round(same, 3),
+            }
+            pooled[m]["spread"].append(float(np.ptp(deltas)))
+            pooled[m]["same"].append(same)
+    return {
+        "lightings": {"kelvin": list(LIGHT_KELVIN), "gains": list(LIGHT_GAINS)},
+        "per_erythema": rows,
+        "pooled": {
+            m: {
+                "mean_delta_a_spread": round(float(np.mean(pooled[m]["spread"])), 2),
+                "grade_as_reference_light": round(float(np.mean(pooled[m]["same"])), 3),
+            }
+            for m in methods
+        },
+        "seconds": round(time.perf_counter() - start, 1),
+    }
+
+
+def colour_table(result: dict[str, Any]) -> str:
+    """The colour-reference rows: the redness's spread across lightings per method."""
+    lines = [
+        "| erythema | method | excess a* min - max (spread) | grades seen | grade as under "
+        "the reference light |",
+        "|---:|---|---:|---:|---:|",
+    ]
+    for strength, per in result["per_erythema"].items():
+        for m, r in per.items():
+            grades = ", ".join(str(g) for g in r["grades"])
+            lines.append(
+                f"| {strength} | {m} | {r['delta_a_min']:.2f} - {r['delta_a_max']:.2f} "
+                f"({r['delta_a_spread']:.2f}) | {grades} | "
+                f"{100 * r['grade_as_reference_light']:.0f} % |"
+            )
+    return "\n".join(lines)
+
+
 DFU_CLASSES = {1: "fibrin", 2: "granulation", 3: "callus"}
 #: Our colour classes for DFUTissue's labels: fibrin is the yellow slough, callus is neither.
 DFU_TO_OURS = {1: "slough", 2: "granulation", 3: "other"}
@@ -283,18 +375,24 @@ def tissue_agreement(root: Path) -> dict[str, Any]:
 
 def run(data: Path, out: Path, area_count: int = 12, only: str | None = None) -> None:
     cv2.setNumThreads(1)
-    if only == "volume":  # this section alone, the rest of the results file kept
+    sections = {"volume": (infected_volume, volume_table), "colour": (colour_steadiness,
+                                                                       colour_table)}  # fmt: skip
+    if only is not None:  # these sections alone (comma-separated), the rest of the file kept
+        names = only.split(",")
+        unknown = [n for n in names if n not in sections]
+        if unknown:
+            raise ValueError(f"unknown section {unknown[0]!r} (volume, colour)")
         result: dict[str, Any] = (
             json.loads(out.read_text()) if out.exists() else {"benchmark": "wound"}
         )
-        result["volume"] = infected_volume(seed=2026)
-        result["volume"]["date"] = datetime.now(UTC).isoformat(timespec="seconds")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result, indent=2) + "\n")
-        print(volume_table(result["volume"]))
+        for name in names:
+            compute, show = sections[name]
+            result[name] = compute(seed=2026)
+            result[name]["date"] = datetime.now(UTC).isoformat(timespec="seconds")
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(result, indent=2) + "\n")
+            print(show(result[name]))
         return
-    if only is not None:
-        raise ValueError(f"unknown section {only!r} (volume)")
     split = json.loads((MODEL.parent / "split.json").read_text())
     fuseg = data / "fuseg-train"
     held = [
@@ -318,6 +416,7 @@ def run(data: Path, out: Path, area_count: int = 12, only: str | None = None) ->
         "healing": healing_series(2000, seed=2026),
         "tissue_dfutissue": tissue_agreement(data / "dfutissue"),
         "volume": infected_volume(seed=2026),
+        "colour": colour_steadiness(seed=2026),
     }
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
@@ -380,6 +479,8 @@ def table(result: dict[str, Any]) -> str:
         lines.append(f"| {visits} | {err} | {cov} |")
     if result.get("volume"):
         lines += ["", volume_table(result["volume"])]
+    if result.get("colour"):
+        lines += ["", colour_table(result["colour"])]
     tissue = result.get("tissue_dfutissue")
     if tissue:
         head = (

@@ -17,6 +17,12 @@ raised (swelling) or sunken (crater) patch, the skin displaced along its normal 
 ``h(r) = height (1 - r^2 / R^2)^2`` inside the circle of radius R on the surface (smooth, zero
 with zero slope at the rim); its area (on the skin around it) is ``pi R^2`` and its volume
 ``pi R^2 |height| / 3`` exactly; :attr:`Capture.regions` reports them.
+
+Lighting (:attr:`Exposure.illuminant_bgr`, :func:`illuminant`): the light's colour as BGR
+gains on the reflectance (a blackbody of some colour temperature relative to D65-like 6500 K),
+and a printed grey card (:class:`Card`, :attr:`Patient.card`, off by default) lying on the
+skin, of known neutral reflectance, whose pixels :attr:`View.card_mask` gives: the colour
+reference of a visit. With the defaults (white light, no card) every render is as before.
 """
 
 from __future__ import annotations
@@ -128,6 +134,36 @@ class Swelling:
                 "height_mm": self.height_mm, "kind": kind}  # fmt: skip
 
 
+@dataclass(frozen=True)
+class Card:
+    """A printed neutral grey patch lying on the skin: a square of side ``size_mm`` about
+    ``centre`` (surface mm) of linear reflectance ``reflectance`` in every channel."""
+
+    centre: tuple[float, float] = (-40.0, 30.0)
+    size_mm: float = 16.0
+    reflectance: float = 0.45
+
+    def inside(self, u: F64, v: F64) -> NDArray[np.bool_]:
+        half = self.size_mm / 2
+        return np.asarray((np.abs(u - self.centre[0]) < half) & (np.abs(v - self.centre[1]) < half))
+
+
+def illuminant(kelvin: float) -> tuple[float, float, float]:
+    """BGR gains of a blackbody light of ``kelvin`` relative to 6500 K (Planck's law at 450,
+    540 and 610 nm, normalised to green 1): ~(0.39, 1, 1.71) at 3000 K, (0.60, 1, 1.33) at
+    4000 K, (1, 1, 1) at 6500 K."""
+    if not kelvin > 0:
+        raise ValueError(f"a colour temperature must be positive, not {kelvin}")
+    c2 = 1.4388e-2  # m K
+
+    def planck(nm: float, t: float) -> float:
+        lam = nm * 1e-9
+        return float(lam**-5 / np.expm1(c2 / (lam * t)))
+
+    rel = [planck(nm, kelvin) / planck(nm, 6500.0) for nm in (450.0, 540.0, 610.0)]
+    return (rel[0] / rel[1], 1.0, rel[2] / rel[1])
+
+
 def beside(
     wound: Wound, angle_rad: float, area_mm2: float, height_mm: float,
     gap_mm: float = 2.0, redness: float = 0.8,
@@ -175,6 +211,10 @@ class Patient:
         Amplitude of the skin's motion along z (breathing), mm; period ``breathing_s``.
     spot_sigma_mm : float
         The laser spot's Gaussian radius on the skin.
+    regions : tuple of Swelling
+        Infected regions (raised, sunken or flat red patches).
+    card : Card or None
+        A printed grey card on the skin (the visit's colour reference); none by default.
     """
 
     shape: Literal["plane", "cylinder"] = "plane"
@@ -187,6 +227,7 @@ class Patient:
     spot_sigma_mm: float = 2.0
     seed: int = 0
     regions: tuple[Swelling, ...] = ()
+    card: Card | None = None
 
     def surface(self, time_s: float = 0.0) -> Surface:
         """The skin surface at ``time_s`` (breathing moves it along z), displaced by the
@@ -232,7 +273,10 @@ class Patient:
             base = base * (1.0 - red[:, None] * np.asarray(ERYTHEMA_BGR))
         skin_tone = 1 + 0.08 * _waves(u, v, self.seed, count=10, shortest_mm=3.0, longest_mm=60.0)
         pores = 1 + 0.04 * _waves(u, v, self.seed + 7, count=6, shortest_mm=0.6, longest_mm=1.5)
-        return np.asarray(base * (skin_tone * pores)[:, None], np.float64)
+        out = base * (skin_tone * pores)[:, None]
+        if self.card is not None:
+            out[self.card.inside(u, v)] = self.card.reflectance
+        return np.asarray(out, np.float64)
 
     def laser(self, u: F64, v: F64, spot_uv: tuple[float, float]) -> F64:
         """The laser's irradiance (N, 3), BGR, peak 1 in red, at surface points."""
@@ -277,6 +321,8 @@ class View:
         Tissue labels at the pixel centres (-1 where the ray misses the skin).
     region_labels : (H, W) int16 or None
         k + 1 where the pixel centre sees the patient's infected region k, else 0.
+    card_mask : (H, W) bool or None
+        Where the pixel centre sees the patient's grey card (None without a card).
     """
 
     image: NDArray[np.uint8]
@@ -284,6 +330,7 @@ class View:
     wound_mask: NDArray[np.bool_]
     tissue: NDArray[np.int8]
     region_labels: NDArray[np.int16] | None = None
+    card_mask: NDArray[np.bool_] | None = None
 
 
 @dataclass
@@ -312,9 +359,11 @@ def rig_cameras(rig: CrossRig) -> list[Camera]:
 
 @dataclass(frozen=True)
 class Exposure:
-    """Illumination and sensor: ``gain`` x reflectance + ``laser`` x the spot's irradiance
-    + ``ambient``, sRGB-like gamma, Gaussian noise of ``noise_levels`` (8-bit levels),
-    clipping at 255.
+    """Illumination and sensor: ``gain`` x ``illuminant_bgr`` x reflectance + ``laser`` x the
+    spot's irradiance + ``ambient``, sRGB-like gamma, Gaussian noise of ``noise_levels``
+    (8-bit levels), clipping at 255. ``gain`` is the exposure (light level x shutter);
+    ``illuminant_bgr`` the light's colour as per-channel gains (white (1, 1, 1) by default;
+    :func:`illuminant` for a colour temperature).
 
     The laser outshines room light by orders of magnitude, so the rig measures on short
     exposures (:data:`MEASUREMENT`: the skin dim, the spot bright and unclipped) and
@@ -326,6 +375,7 @@ class Exposure:
     ambient: float = 0.02
     noise_levels: float = 1.5
     gamma: float = 1 / 2.2
+    illuminant_bgr: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
 
 PHOTO = Exposure()
@@ -349,9 +399,11 @@ def capture(
     exposure: Exposure | None = None,
     supersample: int = 2,
     seed: int = 0,
+    cameras: tuple[int, ...] | None = None,
 ) -> Capture:
     """Render what each camera of ``rig`` sees at ``time_s`` (default exposure:
-    :data:`MEASUREMENT`).
+    :data:`MEASUREMENT`); ``cameras`` (indices) renders only those views, in that order
+    (default all).
 
     With ``interlaced`` the even rows are exposed at ``time_s`` and the odd rows one field
     interval later (top field first), the skin having moved in between; the truth is the
@@ -363,7 +415,8 @@ def capture(
     times = (time_s, time_s + field_interval_s) if interlaced else (time_s,)
     distance, spot_uv = _spot(rig, patient.surface(time_s))
     views = []
-    for cam in rig_cameras(rig):
+    every = rig_cameras(rig)
+    for cam in every if cameras is None else [every[i] for i in cameras]:
         fields = []
         for t in times:
             surface = patient.surface(t)
@@ -371,6 +424,8 @@ def capture(
 
             def light(u: F64, v: F64, uv: tuple[float, float] = uv) -> F64:
                 out = exposure.gain * patient.colour(u, v)
+                if exposure.illuminant_bgr != (1.0, 1.0, 1.0):
+                    out = out * np.asarray(exposure.illuminant_bgr, np.float64)
                 if exposure.laser > 0:
                     out = out + exposure.laser * patient.laser(u, v, uv)
                 return out
@@ -396,6 +451,10 @@ def capture(
         regions = np.zeros(u.shape, np.int16)
         for k, region in enumerate(patient.regions):
             regions[hit] = np.where(region.inside(u[hit], v[hit]), k + 1, regions[hit])
-        views.append(View(image, spot_px, tissue > SKIN, tissue, regions))
+        card = None
+        if patient.card is not None:
+            card = np.zeros(u.shape, bool)
+            card[hit] = patient.card.inside(u[hit], v[hit])
+        views.append(View(image, spot_px, tissue > SKIN, tissue, regions, card))
     truth = [r.truth() for r in patient.regions]
     return Capture(views, distance, patient.wound.area_mm2, truth)

@@ -24,6 +24,19 @@ peak excess, how far it reaches from the wound edge, and its bounding box in pix
 area on the skin surface, volume and the grade from colour and volume:
 :mod:`shared.wound.volume`.
 
+**A colour reference per visit** (:func:`normalise_visit`): visits are compared by colour, so
+each photograph's white balance and exposure are normalised before grading: the image is
+taken to linear light (8-bit levels are ``255 x^(1 / GAMMA)``, the sensor's and roughly
+sRGB's encoding), each channel scaled so a reference comes out at its known colour, and
+re-encoded. The reference is a printed grey card in the scene when one is seen (its colour
+under the reference light, :data:`CARD_BGR`), else the far skin 12-24 mm from the wound (to
+:data:`SKIN_BGR`, or the patient's own far skin at the first visit: pass it as ``target``).
+A light's colour and an exposure change are per-channel gains on the skin's reflectance, so
+in linear light one gain per channel undoes them (up to clipping, the ambient floor and noise);
+the far skin works when it does not itself change between visits (it is outside the
+erythema), the card also when it does. ``telemed bench wound`` measures how much either
+steadies the redness grade across simulated colour temperatures and exposures.
+
 Tissue classes by these colour rules are the fallback and the simulator's reference; the
 visit report uses the trained classifier of :mod:`shared.wound.tissue`.
 """
@@ -40,6 +53,16 @@ from shared.errors import InputError
 
 OTHER, GRANULATION, SLOUGH, NECROSIS = 0, 1, 2, 3
 GRADE_STEPS = (3.0, 8.0, 15.0)
+#: The camera's encoding: 8-bit level = 255 x linear^(1 / GAMMA).
+GAMMA = 2.2
+#: The printed grey card's 8-bit BGR under the reference light (white, the photograph's
+#: exposure): the simulator's card (linear reflectance 0.45) at its photograph exposure.
+CARD_BGR = (169.0, 169.0, 169.0)
+#: The far skin's 8-bit BGR under the reference light, when the patient's own is not known:
+#: the simulator's skin at its photograph exposure (a light skin tone).
+SKIN_BGR = (164.0, 180.0, 214.0)
+#: Where the far skin is, mm from the wound's edge.
+FAR_MM = (12.0, 24.0)
 
 
 class ColourError(InputError):
@@ -63,6 +86,87 @@ def white_balance(image: NDArray[np.uint8], patch: NDArray[np.bool_]) -> NDArray
         raise ColourError("the reference patch is black: cannot balance")
     gains = means.mean() / means
     return np.asarray(np.clip(np.rint(image * gains), 0, 255), np.uint8)
+
+
+def to_linear(image: NDArray[np.uint8]) -> NDArray[np.float64]:
+    """(H, W, 3) linear light 0..1 of an 8-bit image (the inverse of :data:`GAMMA`)."""
+    return np.asarray((image.astype(np.float64) / 255.0) ** GAMMA, np.float64)
+
+
+def from_linear(linear: NDArray[np.float64]) -> NDArray[np.uint8]:
+    """8-bit levels of (..., 3) linear light (clipped to 0..1)."""
+    out = 255.0 * np.clip(linear, 0.0, 1.0) ** (1.0 / GAMMA)
+    return np.asarray(np.clip(np.rint(out), 0, 255), np.uint8)
+
+
+def normalise(
+    image: NDArray[np.uint8],
+    reference: NDArray[np.bool_],
+    target_bgr: tuple[float, float, float],
+) -> tuple[NDArray[np.uint8], NDArray[np.float64]]:
+    """White balance and exposure in one: scale each channel of ``image`` (8-bit BGR, (H, W,
+    3)) in linear light so the mean of the ``reference`` pixels ((H, W) bool) comes out at
+    ``target_bgr`` (8-bit levels). Returns the normalised image and the (3,) linear gains."""
+    if reference.shape != image.shape[:2] or not reference.any():
+        raise ColourError("the colour reference mask must be non-empty and the image's size")
+    lin = to_linear(image)
+    means = lin[reference].mean(axis=0)
+    if np.any(means < 1e-4):
+        raise ColourError("the colour reference is black: cannot normalise")
+    want = (np.asarray(target_bgr, np.float64) / 255.0) ** GAMMA
+    gains = want / means
+    return from_linear(lin * gains), np.asarray(gains, np.float64)
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """How a visit's photograph was normalised: the reference used (``card`` or
+    ``far-skin``), its 8-bit target colour (BGR) and the linear per-channel gains (BGR)."""
+
+    reference: str
+    target_bgr: tuple[float, float, float]
+    gains: tuple[float, float, float]
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "reference": self.reference,
+            "target_bgr": [round(v, 1) for v in self.target_bgr],
+            "gains": [round(v, 4) for v in self.gains],
+        }
+
+
+def normalise_visit(
+    image: NDArray[np.uint8],
+    wound_mask: NDArray[np.bool_],
+    px_per_mm: float,
+    card_mask: NDArray[np.bool_] | None = None,
+    target: tuple[float, float, float] | None = None,
+) -> tuple[NDArray[np.uint8], Normalisation]:
+    """The visit's photograph (8-bit BGR, (H, W, 3)) normalised on its colour reference (see
+    the module docstring): the grey card where ``card_mask`` ((H, W) bool) has pixels (to
+    ``target`` or :data:`CARD_BGR`), else the skin :data:`FAR_MM` from ``wound_mask``'s edge
+    (to ``target`` or :data:`SKIN_BGR`). ``px_per_mm``: the photograph's scale at the skin."""
+    _check(image, wound_mask)
+    if card_mask is not None and card_mask.any():
+        # the card's rim mixes with the skin: its core only
+        core = cv2.erode(card_mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        reference, kind = (core if core.sum() >= 10 else card_mask), "card"
+        want = target or CARD_BGR
+    else:
+        if not px_per_mm > 0:
+            raise ColourError("px_per_mm must be positive")
+        dist_px = cv2.distanceTransform((~wound_mask).astype(np.uint8), cv2.DIST_L2, 5)
+        dist_mm = np.asarray(dist_px, np.float64) / px_per_mm
+        reference = (dist_mm > FAR_MM[0]) & (dist_mm <= FAR_MM[1])
+        if card_mask is not None:
+            reference &= ~card_mask
+        if reference.sum() < 10:
+            raise ColourError("too little far skin in view to normalise the colour on")
+        kind, want = "far-skin", target or SKIN_BGR
+    out, gains = normalise(image, reference, want)
+    g = (float(gains[0]), float(gains[1]), float(gains[2]))
+    w = (float(want[0]), float(want[1]), float(want[2]))
+    return out, Normalisation(kind, w, g)
 
 
 def tissue_classes(image: NDArray[np.uint8], mask: NDArray[np.bool_]) -> NDArray[np.int8]:

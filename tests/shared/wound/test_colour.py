@@ -3,14 +3,19 @@ with the truth, normal skin grades 0, added periwound erythema raises the grade.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
 
-from shared.sim.scene import PHOTO, Patient, capture
+from shared.sim.scene import PHOTO, Card, Patient, Wound, capture, illuminant
 from shared.wound.colour import (
+    CARD_BGR,
     ColourError,
     infection_grade,
+    normalise,
+    normalise_visit,
     tissue_classes,
     white_balance,
 )
@@ -93,3 +98,36 @@ def test_infected_regions_are_found_and_graded_apart(view) -> None:  # type: ign
     for r in regions:
         assert 5.0 < r.reach_mm <= 12.5 and r.area_mm2 > 20
         assert r.peak_delta_a >= r.mean_delta_a
+
+
+def test_normalisation_steadies_the_grade_across_lighting() -> None:
+    """The same red periwound under warm dim light and cool bright light (simulator): its
+    redness (a* excess) is closer between the two after normalising on the grey card, and
+    on the far skin, than raw; the card comes out at its reference colour."""
+    patient = Patient(distance_mm=300.0, wound=Wound(erythema=0.5), card=Card())
+    warm = replace(PHOTO, gain=0.5, illuminant_bgr=illuminant(4000.0))
+    cool = replace(PHOTO, gain=0.85, illuminant_bgr=illuminant(8000.0))
+    px_per_mm = 900.0 / 300.0
+    deltas: dict[str, list[float]] = {"raw": [], "far-skin": [], "card": []}
+    for exposure in (warm, cool):
+        view = capture(patient, exposure=exposure, seed=4, cameras=(0,)).views[0]
+        assert view.card_mask is not None and view.card_mask.sum() > 500
+        mask = view.wound_mask
+        deltas["raw"].append(infection_grade(view.image, mask, px_per_mm).delta_a)
+        skin, how = normalise_visit(view.image, mask, px_per_mm)
+        assert how.reference == "far-skin"
+        deltas["far-skin"].append(infection_grade(skin, mask, px_per_mm).delta_a)
+        card, how = normalise_visit(view.image, mask, px_per_mm, view.card_mask)
+        assert how.reference == "card"
+        assert np.abs(card[view.card_mask].mean(axis=0) - CARD_BGR).max() < 3
+        deltas["card"].append(infection_grade(card, mask, px_per_mm).delta_a)
+    gap = {k: abs(v[0] - v[1]) for k, v in deltas.items()}
+    assert gap["raw"] > 0.3
+    assert gap["card"] < gap["raw"] / 3 and gap["far-skin"] < gap["raw"] / 3
+    with pytest.raises(ColourError, match="non-empty"):
+        normalise(view.image, np.zeros(mask.shape, bool), CARD_BGR)
+
+
+def test_default_scene_has_no_card() -> None:
+    view = capture(Patient(distance_mm=300.0), exposure=PHOTO, seed=4, cameras=(0,)).views[0]
+    assert view.card_mask is None
