@@ -79,6 +79,16 @@ def test_https_with_the_local_ca(tmp_path: Path, db_url: str) -> None:
         assert httpx.get(server.base_url + "/patients", verify=ca).status_code == 401
 
 
+def test_free_ports_are_below_the_ephemeral_range() -> None:
+    """No outgoing connection or port-0 socket is handed a port the launcher picked."""
+    from admin import launcher
+    from shared.net.udp import ephemeral_ports
+
+    assert all(1024 <= launcher.free_port() < ephemeral_ports()[0] for _ in range(50))
+    assert launcher.address_in_use("[Errno 98] error while attempting to bind on address")
+    assert not launcher.address_in_use("Application startup complete.")
+
+
 def test_a_port_taken_before_the_server_binds_it_is_retried(
     tmp_path: Path, db_url: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:

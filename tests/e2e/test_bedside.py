@@ -9,6 +9,7 @@ confirmed), whose ``--health`` endpoint is polled from its agenda to its upload.
 from __future__ import annotations
 
 import json
+import re
 import sqlite3
 import time
 import uuid
@@ -18,10 +19,21 @@ from typing import Any
 import httpx
 import pytest
 
-from tests.e2e.hospital import DOCTOR_PW, Hospital, free_port
+from tests.e2e.hospital import DOCTOR_PW, Hospital
 
 pytestmark = pytest.mark.slow
 STATES = ["idle", "travelling", "positioning", "in-visit", "uploading"]
+
+
+def _health_url(h: Hospital, name: str, proc: Any, limit: float = 120) -> str:
+    """The health endpoint a robot bound (``--health 127.0.0.1:0``), from its log line."""
+    end = time.monotonic() + limit
+    while proc.poll() is None and time.monotonic() < end:
+        found = re.search(r"health: (http://127\.0\.0\.1:\d+/health)", h.log(name))
+        if found:
+            return found.group(1)
+        time.sleep(0.05)
+    raise AssertionError(f"{name} logged no health endpoint: {h.log(name)[-1500:]}")
 
 
 def _poll(url: str, proc: Any, limit: float = 180) -> list[dict[str, Any]]:
@@ -76,12 +88,11 @@ def test_wristband_confirmed_refused_unattended_and_health(tmp_path: Path, db_ur
                                               "reason": "wrong-patient"}) in refused  # fmt: skip
 
         # the patient's MRN in view (robot 0) and nobody at the bedside (robot 2, polled)
-        port = free_port()
         h.book(0)
         h.book(2, start_in_s=12)  # travelling (after its start-up) until the booking starts
         h.start_robot(0, seconds=3, env={"TELEMED_ROBOT_SIM_WRISTBAND": "MRN-E2E-1"})
-        unattended = h.start_robot(2, seconds=3, extra=("--health", f"127.0.0.1:{port}"))
-        seen = _poll(f"http://127.0.0.1:{port}/health", unattended)
+        unattended = h.start_robot(2, seconds=3, extra=("--health", "127.0.0.1:0"))
+        seen = _poll(_health_url(h, "robot-2", unattended), unattended)
         confirmed, alone = h.robot_result(0), h.robot_result(2)
         assert confirmed["complete"] and confirmed["bedside"] == "qr", confirmed
         assert alone["complete"] and alone["bedside"] == "none", alone
