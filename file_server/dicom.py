@@ -19,6 +19,11 @@ Export (:func:`vl_photographic`)
     acquisition and content times from the frame's capture time. The frame is the composite
     decoder's picture (lossless inside the exact ROI, lossy elsewhere): marked lossy
     (``LossyImageCompression`` ``01``) unless the whole picture is exact.
+
+Video (:func:`video_header`, :func:`video_fragment`, :data:`VIDEO_TRAILER`)
+    A camera stream as a Video Photographic Image (1.2.840.10008.5.1.4.1.1.77.1.4.1) in the
+    MPEG-4 AVC/H.264 High Profile / Level 4.1 transfer syntax: the same records, an Annex B
+    stream in encapsulated pixel data of undefined length, written front to back.
 """
 
 from __future__ import annotations
@@ -418,3 +423,107 @@ def vl_photographic(src: StillSource) -> bytes:
     out = io.BytesIO()
     ds.save_as(out, enforce_file_format=True)
     return out.getvalue()
+
+
+# --- video -------------------------------------------------------------------------------
+
+#: Video Photographic Image Storage.
+VIDEO_PHOTOGRAPHIC = "1.2.840.10008.5.1.4.1.1.77.1.4.1"
+#: MPEG-4 AVC/H.264 High Profile / Level 4.1.
+MPEG4_HP41 = "1.2.840.10008.1.2.4.102"
+_ITEM = b"\xfe\xff\x00\xe0"
+_SEQUENCE_END = b"\xfe\xff\xdd\xe0\x00\x00\x00\x00"
+#: ``(7FE0,0010) OB`` of undefined length, then an empty Basic Offset Table item.
+_PIXEL_HEAD = b"\xe0\x7f\x10\x00OB\x00\x00\xff\xff\xff\xff" + _ITEM + b"\x00\x00\x00\x00"
+
+
+@dataclass(frozen=True)
+class VideoSource:
+    """What a Video Photographic object of a camera stream carries beside its H.264.
+
+    Attributes
+    ----------
+    still : StillSource
+        The patient, visit and stream (its ``rgb`` only gives the size; ``index`` is the
+        first frame's; ``captured_at`` its capture time).
+    frames : int
+        How many frames the H.264 stream holds.
+    frame_time_ms : float
+        Milliseconds between frames.
+    """
+
+    still: StillSource
+    frames: int
+    frame_time_ms: float
+
+
+def video_header(src: VideoSource) -> bytes:
+    """The start of a Video Photographic Image file, up to its first pixel data fragment.
+
+    The H.264 Annex B stream follows as fragments (:func:`video_fragment`) and the file ends
+    with :data:`VIDEO_TRAILER`, so the file is written front to back (encapsulated pixel
+    data of undefined length, PS3.5 A.4).
+
+    Parameters
+    ----------
+    src : VideoSource
+        The records and the stream's shape.
+
+    Returns
+    -------
+    bytes
+        The preamble, file meta, data set and the pixel data's opening.
+    """
+    still = src.still
+    data = vl_photographic(StillSource(
+        rgb=np.zeros((1, 1, 3), np.uint8), exact_everywhere=False, compression_ratio=1.0,
+        patient_name=still.patient_name, mrn=still.mrn, birth_date=still.birth_date,
+        sex=still.sex, visit_id=still.visit_id, visit_start=still.visit_start,
+        practitioner=still.practitioner, stream=still.stream, index=still.index,
+        captured_at=still.captured_at,
+    ))  # fmt: skip
+    ds = dcmread(io.BytesIO(data))
+    del ds.PixelData
+    rows, cols = still.rgb.shape[:2]
+    sop_uid = uid_from("video", still.visit_id, still.stream, still.index, src.frames)
+    ds.SOPClassUID = VIDEO_PHOTOGRAPHIC
+    ds.SOPInstanceUID = sop_uid
+    ds.file_meta.MediaStorageSOPClassUID = UID(VIDEO_PHOTOGRAPHIC)
+    ds.file_meta.MediaStorageSOPInstanceUID = UID(sop_uid)
+    ds.file_meta.TransferSyntaxUID = UID(MPEG4_HP41)
+    ds.ImageType = ["DERIVED", "PRIMARY"]
+    ds.SeriesDescription = f"{ds.SeriesDescription.removesuffix(' still')} video"
+    ds.InstanceNumber = 1
+    ds.Rows, ds.Columns = rows, cols
+    ds.PhotometricInterpretation = "YBR_PARTIAL_420"
+    ds.NumberOfFrames = src.frames
+    ds.FrameIncrementPointer = 0x00181063
+    ds.FrameTime = f"{src.frame_time_ms:.6g}"
+    ds.CineRate = max(1, round(1000 / src.frame_time_ms))
+    ds.RecommendedDisplayFrameRate = ds.CineRate
+    ds.StartTrim = 1
+    ds.StopTrim = src.frames
+    ds.LossyImageCompression = "01"
+    ds.LossyImageCompressionRatio = f"{min(still.compression_ratio, 9.9e9):.4g}"
+    ds.LossyImageCompressionMethod = "ISO_14496_10"
+    region = Dataset()  # type 1C for video; the wound's site is not recorded: the skin
+    region.CodeValue, region.CodingSchemeDesignator = "39937001", "SCT"
+    region.CodeMeaning = "Skin structure"
+    ds.AnatomicRegionSequence = Sequence([region])
+    out = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds.save_as(out, enforce_file_format=True)
+    return out.getvalue() + _PIXEL_HEAD
+
+
+def video_fragment(chunk: bytes) -> bytes:
+    """One pixel data fragment holding ``chunk`` of the H.264 stream (padded to even
+    length with a zero byte, which Annex B allows after a NAL unit)."""
+    if len(chunk) % 2:
+        chunk += b"\0"
+    return _ITEM + len(chunk).to_bytes(4, "little") + chunk
+
+
+#: The end of a Video Photographic file (the pixel data's sequence delimiter).
+VIDEO_TRAILER = _SEQUENCE_END

@@ -56,6 +56,8 @@ router = APIRouter(tags=["records"], responses=problem_responses(401, 403, 404, 
 UNITS_MEDIA_TYPE = "application/x-telemed-units"
 #: The largest index the framing carries (u32).
 MAX_INDEX = 2**32 - 1
+#: The largest value of ``media_frame.frame_index`` (a 32-bit signed integer column).
+_MAX_COLUMN = 2**31 - 1
 
 # (index, key, captured_at, offset, size, sha256, segment id, storage key, segment size,
 #  segment sha256)
@@ -111,6 +113,8 @@ async def unit_rows(
 ) -> list[_Row]:
     """The index rows of a stream's units ``first`` .. ``last``, in index order, with
     their segments' (what :func:`_body` reads)."""
+    last = min(last, _MAX_COLUMN)  # the column's range (PostgreSQL refuses a larger bound)
+    first = min(first, _MAX_COLUMN)
     found = await db.execute(
         select(
             MediaFrame.frame_index,

@@ -78,6 +78,7 @@ CASES = [
     ),  # fmt: skip
     # a frame as DICOM: a records read
     Case("GET", "/visits/{v1}/streams/{stream}/frames/{k}.dcm", READ),
+    Case("GET", "/visits/{v1}/streams/{stream}/export.dcm", READ),
     # a patient's radiology: the care team (an empty body is not DICOM: 415; no stored
     # instance 1.2.3.4: 404); another physician's or nurse's patient 403
     Case(

@@ -11,19 +11,24 @@ import io
 import shutil
 from pathlib import Path
 
+import av
 import cv2
 import numpy as np
 import pytest
 from pydicom import dcmread
+from pydicom.encaps import generate_fragments
 from sqlalchemy import select
 
-from file_server.dicom import VL_PHOTOGRAPHIC, uid_from
+from file_server.dicom import MPEG4_HP41, VIDEO_PHOTOGRAPHIC, VL_PHOTOGRAPHIC, uid_from
+from shared.codec.x264 import frame_to_planes
 from shared.db import AuditEvent
+from tests.file_server.test_export_api import _psnr
 from tests.file_server.test_records_api import (
     FIRST_INDEX,
     N_FRAMES,
     STREAM,
     Server,
+    _y4m,
     coded,
     server,
 )
@@ -127,3 +132,44 @@ async def test_an_export_imports_into_the_patients_radiology(server: Server) -> 
     r = await s.http.post(other, headers={**s.h("doc2"), "Content-Type": "application/dicom"},
                           content=still)  # fmt: skip
     assert r.status_code == 422 and r.json()["type"] == "urn:telemed:problem:wrong-patient"
+
+
+async def test_stream_exports_as_video_photographic(server: Server, tmp_path: Path) -> None:
+    s = server
+    v1 = s.world["v1"]
+    r = await s.http.get(f"/visits/{v1}/streams/{STREAM}/export.dcm", headers=s.h("doc1"))
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "application/dicom"
+    ds = dcmread(io.BytesIO(r.content))
+    assert ds.SOPClassUID == VIDEO_PHOTOGRAPHIC and ds.file_meta.TransferSyntaxUID == MPEG4_HP41
+    assert ds.PatientID == "MRN-p1" and str(ds.PatientName) == "Family-p1^Given-p1"
+    assert ds.StudyInstanceUID == uid_from("study", v1)
+    assert ds.NumberOfFrames == N_FRAMES and (ds.Rows, ds.Columns) == (48, 64)
+    assert float(ds.FrameTime) == pytest.approx(1000 / 30, rel=1e-4)
+    stream = b"".join(generate_fragments(ds.PixelData))
+    with av.open(io.BytesIO(stream), "r", format="h264") as container:
+        video = container.streams.video[0]
+        assert video.codec_context.name == "h264" and video.codec_context.profile == "High"
+        got = [frame_to_planes(f) for f in container.decode(video=0)]
+    assert len(got) == N_FRAMES and got[0][0].shape == (48, 64)
+    for i, planes in enumerate(got):  # close to the frame endpoint's decoded planes
+        y4m = await s.http.get(
+            f"/visits/{v1}/streams/{STREAM}/frames/{FIRST_INDEX + i}",
+            headers={**s.h("doc1"), "Accept": "video/x-yuv4mpeg"},
+        )
+        _, want = _y4m(y4m.content)
+        assert _psnr(planes[0], want[0]) > 35, i
+
+    path = tmp_path / "video.dcm"
+    path.write_bytes(r.content)
+    if shutil.which("dciodvfy") is None:
+        pytest.skip("dciodvfy (Debian's dicom3tools) is not installed")
+    lines = await _dciodvfy(path)
+    assert "VideoPhotographicImage" in [line.strip() for line in lines], lines
+    assert not [line for line in lines if line.startswith("Error")], "\n".join(lines)
+    async with s.ctx.sessions() as db:
+        events = (
+            await db.scalars(select(AuditEvent).where(AuditEvent.entity_type == "Media"))
+        ).all()
+    (entry,) = [e for e in events if (e.detail or {}).get("format") == "dicom-video"]
+    assert str(entry.patient_id) == s.world["p1"] and (entry.detail or {})["units"] == N_FRAMES
