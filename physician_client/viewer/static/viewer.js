@@ -797,6 +797,12 @@
     }
   }
 
+  // Visits minutes or hours apart read better in those units than in days.
+  function timeUnit(days) {
+    return days >= 2 ? { per: 1, name: "days" } : days * 24 >= 2 ? { per: 24, name: "hours" }
+      : days * 1440 >= 2 ? { per: 1440, name: "minutes" } : { per: 86400, name: "seconds" };
+  }
+
   async function loadAreas() {
     const plot = $("area-plot");
     try {
@@ -824,9 +830,7 @@
     if (!(xmax > 0)) xmax = 1;
     let ymax = Math.max(...pts.map((p) => p.area_mm2), ...curve.map((c) => c[1])) * 1.1;
     if (!(ymax > 0)) ymax = 1;
-    // visits minutes or hours apart read better in those units than in days
-    const unit = xmax >= 2 ? { per: 1, name: "days" } : xmax * 24 >= 2 ? { per: 24, name: "hours" }
-      : xmax * 1440 >= 2 ? { per: 1440, name: "minutes" } : { per: 86400, name: "seconds" };
+    const unit = timeUnit(xmax);
     const x = (d) => L + ((W - L - R) * d) / xmax;
     const y = (a) => H - B - ((H - T - B) * a) / ymax;
     plot.append(svg("line", { class: "axis", x1: L, y1: H - B, x2: W - R, y2: H - B }));
@@ -888,6 +892,8 @@
       const now = data.current;
       note.textContent = !rows.length ? "no wound measurements yet"
         : !now ? "a healing prediction needs two visits with a shrinking wound"
+        : now.healing_day === null || now.healing_day === undefined
+          ? "as of the latest visit: no healing day predicted (the wound is not shrinking)"
         : `as of the latest visit: healing day ${fmt(now.healing_day, 0)}` +
           (now.healing_interval_days ? ` [${fmt(now.healing_interval_days[0], 0)}, ` +
             `${now.healing_interval_days[1] === null ? "∞" : fmt(now.healing_interval_days[1], 0)}]` : "");
@@ -907,7 +913,9 @@
       plot.append(svg("text", { x: L, y: H / 2 }, "no values yet"));
       return;
     }
-    const xmax = Math.max(1, ...pts.map((p) => p.day));
+    let xmax = Math.max(...pts.map((p) => p.day));
+    if (!(xmax > 0)) xmax = 1;
+    const unit = timeUnit(xmax);
     const ends = pts.flatMap((p) => [p.value, p.low, p.high]).filter((v) => typeof v === "number" && isFinite(v));
     let ymin = Math.min(0, ...ends), ymax = Math.max(...ends);
     if (!(ymax > ymin)) ymax = ymin + 1;
@@ -920,7 +928,11 @@
       const v = ymin + ((ymax - ymin) * i) / 2;
       plot.append(svg("text", { x: 4, y: y(v) + 3 }, v.toFixed(Math.abs(ymax) < 10 ? 1 : 0)));
     }
-    plot.append(svg("text", { x: W - R, y: H - 4, "text-anchor": "end" }, "days since the first visit"));
+    plot.append(svg("text", { x: W - R, y: H - 4, "text-anchor": "end" }, `${unit.name} since the first visit`));
+    for (let i = 0; i <= 4; i++) {
+      const d = (xmax * i) / 4, shown = d * unit.per;
+      plot.append(svg("text", { x: x(d) - 8, y: H - B + 12 }, shown < 10 ? shown.toFixed(1) : shown.toFixed(0)));
+    }
     if (pts.length > 1) {
       const d = pts.map((p, i) => `${i ? "L" : "M"}${x(p.day).toFixed(1)},${y(p.value).toFixed(1)}`).join(" ");
       plot.append(svg("path", { class: "trend", d }));
@@ -933,10 +945,10 @@
       const c = svg("circle", { class: p.visit === opts.current ? "point current" : "point",
                                 cx: x(p.day), cy: y(p.value), r: 4, "data-visit": p.visit,
                                 "data-value": p.value });
-      c.append(svg("title", {}, `day ${p.day.toFixed(1)}: ${p.value.toFixed(1)}`));
+      c.append(svg("title", {}, `${(p.day * unit.per).toFixed(1)} ${unit.name}: ${p.value.toFixed(1)}`));
       plot.append(c);
       if (p.tag !== undefined && p.tag !== null) {
-        plot.append(svg("text", { x: x(p.day) - 3, y: y(p.value) - 7 }, String(p.tag)));
+        plot.append(svg("text", { class: "tag", x: x(p.day) + 6, y: y(p.value) - 6 }, `grade ${p.tag}`));
       }
     }
   }
