@@ -882,7 +882,7 @@
                  { label: "PAR, % since the first visit", current });
       drawSeries($("infection-plot"), pts((r) => ({ value: r.infected_area_mm2 || 0,
                                                     tag: r.infection_grade })),
-                 { label: "infected area, mm² (grade above)", current });
+                 { label: "infected area, mm², and infection grade", current });
       drawSeries($("prediction-plot"), pts((r) => {
         const p = r.prediction;
         if (!p || p.healing_day === null || p.healing_day === undefined) return { value: NaN };
@@ -948,7 +948,9 @@
       c.append(svg("title", {}, `${(p.day * unit.per).toFixed(1)} ${unit.name}: ${p.value.toFixed(1)}`));
       plot.append(c);
       if (p.tag !== undefined && p.tag !== null) {
-        plot.append(svg("text", { class: "tag", x: x(p.day) + 6, y: y(p.value) - 6 }, `grade ${p.tag}`));
+        const right = x(p.day) > W - R - 50;  // near the right edge: the tag on the left
+        plot.append(svg("text", { class: "tag", x: x(p.day) + (right ? -6 : 6), y: y(p.value) - 6,
+                                  "text-anchor": right ? "end" : "start" }, `grade ${p.tag}`));
       }
     }
   }
