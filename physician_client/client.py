@@ -416,6 +416,17 @@ class PhysicianClient:
         prediction as of each visit, ``current`` the latest."""
         return (await self.request("GET", f"/patients/{patient_id}/wound-progress")).json()
 
+    async def radiology(self, patient_id: str) -> Any:
+        """``GET /patients/{id}/radiology``: the patient's imported radiology instances
+        (identifiers, modality, study date and description, size, SHA-256)."""
+        return (await self.request("GET", f"/patients/{patient_id}/radiology")).json()
+
+    async def radiology_file(self, patient_id: str, sop_uid: str) -> bytes:
+        """``GET /patients/{id}/radiology/{sop_uid}``: one instance's DICOM file, as
+        imported (the server checked its SHA-256)."""
+        path = f"/patients/{patient_id}/radiology/{sop_uid}"
+        return (await self.request("GET", path, headers={"Accept": "application/dicom"})).content
+
     async def stored_visits(self, after: str | None = None, wait: float = 0.0) -> Any:
         """``GET /stored-visits``: the visits stored completely after the cursor ``after``
         (store and forward), ``{"visits": [...], "cursor"}``; waits up to ``wait`` seconds

@@ -53,7 +53,7 @@ from physician_client.client import ApiError, PhysicianClient, Unreachable
 from physician_client.comparison import area_history, distance_summary
 from physician_client.hospitals import Hospitals, with_hospital
 from physician_client.session import NotSignedIn
-from physician_client.viewer import registration
+from physician_client.viewer import radiology, registration
 from physician_client.viewer.guard import LocalGuard
 from physician_client.viewer.media import CachedFrame, FrameCache, compact_manifest
 from shared.api.problems import install_problem_handlers, problem_response
@@ -74,6 +74,9 @@ HOSPITAL_LIMIT_S = 15.0
 
 VisitId = Annotated[uuid.UUID, Path(description="the visit (encounter) id")]
 PatientId = Annotated[uuid.UUID, Path(description="the patient id")]
+SopUid = Annotated[
+    str, Path(max_length=64, pattern=r"^[0-9]+(\.[0-9]+)*$", description="SOPInstanceUID")
+]
 CameraNo = Annotated[int, Path(ge=1, le=4, description="camera 1..4")]
 FrameIndex = Annotated[int, Path(ge=0, le=2**62, description="the manifest's frame index")]
 HospitalQ = Annotated[str | None, Query(max_length=200, description="the sign-in's name")]
@@ -396,6 +399,23 @@ def create_api(state: ViewerState) -> FastAPI:
         visit PAR, infected area and volume, grade, and the healing prediction as of then."""
         name = state.hospital(hospital, patient_id)
         return await state.call(name, lambda c: c.wound_progress(str(patient_id)))
+
+    @app.get("/api/patients/{patient_id}/radiology")
+    async def radiology_list(patient_id: PatientId, hospital: HospitalQ = None) -> Any:
+        """The patient's radiology instances at the hospital (the file server's store)."""
+        name = state.hospital(hospital, patient_id)
+        return await state.call(name, lambda c: c.radiology(str(patient_id)))
+
+    @app.get("/api/patients/{patient_id}/radiology/{sop_uid}/image.png")
+    async def radiology_image(
+        patient_id: PatientId, sop_uid: SopUid, hospital: HospitalQ = None,
+        frame: Annotated[int, Query(ge=0, le=10_000)] = 0,
+    ) -> Response:  # fmt: skip
+        """One radiology instance drawn for the screen (PNG; windowed as the file says)."""
+        name = state.hospital(hospital, patient_id)
+        data = await state.call(name, lambda c: c.radiology_file(str(patient_id), sop_uid))
+        png = await asyncio.to_thread(radiology.render_png, data, frame)
+        return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
     # --- one visit ------------------------------------------------------------------------
 

@@ -20,7 +20,9 @@ from physician_client.hospitals import Hospitals
 from physician_client.session import Session, SessionStore
 from physician_client.viewer.app import create_app
 from physician_client.viewer.guard import COOKIE_NAME, LocalGuard
+from physician_client.viewer.radiology import render_png
 from tests.conftest import TEST_PASSWORD
+from tests.file_server.test_radiology_api import make_dicom
 from tests.file_server.test_records_api import FIRST_INDEX, STREAM, Server
 
 pytestmark = pytest.mark.parametrize("backend", ["sqlite"])
@@ -153,6 +155,18 @@ async def test_records_through_the_viewer(
         assert view["previous_visit"] == server.earlier["with_media"]
         areas = (await http.get(f"/api/patients/{p1}/areas")).json()
         assert [p["visit"] for p in areas["points"]] == [v1] and areas["fit"] is None
+        # radiology: a CT image imported at the hospital, listed and drawn by the viewer
+        ct = make_dicom()
+        stored = await server.http.post(f"/patients/{p1}/radiology", content=ct, headers={
+            **server.h("doc1"), "Content-Type": "application/dicom"})  # fmt: skip
+        assert stored.status_code == 201, stored.text
+        listed_ct = (await http.get(f"/api/patients/{p1}/radiology")).json()["instances"]
+        assert [i["sop_uid"] for i in listed_ct] == [stored.json()["sop_uid"]]
+        shown = await http.get(f"/api/patients/{p1}/radiology/{listed_ct[0]['sop_uid']}/image.png")
+        assert shown.status_code == 200 and shown.headers["content-type"] == "image/png"
+        assert shown.content == render_png(ct)
+        bad = await http.get(f"/api/patients/{p1}/radiology/1.2.3/image.png")
+        assert bad.status_code == 404 and bad.headers["content-type"] == "application/problem+json"
         progress = (await http.get(f"/api/patients/{p1}/progress")).json()  # the server's
         assert [e["visit"] for e in progress["series"]] == [v1] and progress["current"] is None
         assert progress["series"][0]["area_mm2"] == 412.0

@@ -188,6 +188,7 @@
     loadComments();
     loadAreas();
     loadProgress();
+    loadRadiology();
     updateSlider();
     S.time = 0;
     $("slider").value = "0";
@@ -865,6 +866,50 @@
       box.textContent = `PAR ${fmt(fit.par_pct, 1)} % since the first visit; change ${fmt(fit.change_pct, 1)} % since the previous; healing ${healing}`;
     } else {
       box.textContent = data.fit_error ? `no healing fit: ${data.fit_error}` : "";
+    }
+  }
+
+  // --- radiology: the patient's images in the hospital's store --------------------------
+
+  async function loadRadiology() {
+    const list = $("radiology-list"), status = $("radiology-status");
+    list.textContent = "";
+    $("radiology-image").hidden = true;
+    try {
+      const data = await getJSON(`/api/patients/${S.patient.id}/radiology`);
+      const items = data.instances || [];
+      list.dataset.count = String(items.length);
+      status.textContent = items.length ? "" : "no radiology images";
+      for (const it of items) {
+        const li = document.createElement("li");
+        const b = document.createElement("button");
+        b.type = "button";
+        b.dataset.testid = "radiology-item";
+        b.dataset.sop = it.sop_uid;
+        const date = it.study_date ? `${it.study_date.slice(0, 4)}-${it.study_date.slice(4, 6)}-${it.study_date.slice(6, 8)}` : "no date";
+        b.textContent = `${it.modality || "?"} · ${date} · ${it.study_description || "study"} · #${it.instance_number ?? "–"}`;
+        b.addEventListener("click", () => showRadiology(it.sop_uid));
+        li.append(b);
+        list.append(li);
+      }
+    } catch (err) {
+      list.dataset.count = "0";
+      status.textContent = err.message;
+    }
+  }
+
+  async function showRadiology(sop) {
+    const img = $("radiology-image"), status = $("radiology-status");
+    try {
+      const r = await api(`/api/patients/${S.patient.id}/radiology/${sop}/image.png`);
+      const url = URL.createObjectURL(await r.blob());
+      img.onload = () => { URL.revokeObjectURL(url); img.dataset.sop = sop; img.dataset.ready = "1"; };
+      img.alt = `radiology image ${sop}`;
+      img.src = url;
+      img.hidden = false;
+      status.textContent = "";
+    } catch (err) {
+      status.textContent = err.message;
     }
   }
 
