@@ -90,7 +90,7 @@ def _patches(gray: NDArray[np.float32], pixels: F64, patch: int = PATCH) -> NDAr
 
 def surface_points(
     rig: Rig,
-    grays: Sequence[NDArray[np.uint8]],
+    grays: Sequence[NDArray[np.uint8] | NDArray[np.float32]],
     seeds_px: F64,
     depth_mm: float | F64,
     span_mm: float = 60.0,

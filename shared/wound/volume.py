@@ -17,13 +17,20 @@ relative to the surrounding skin fitted as a smooth surface, in mm^3, reported p
    region), to which a quadratic height field is fitted robustly (Huber IRLS,
    :func:`shared.wound.area.fit_surface`): the skin as it would be without the region.
 3. **Elevation**: points on a 2-px grid over the region dilated by the patch's half width
-   (a patch straddling the rim sees part of the bump, so the measured relief spreads by up
-   to half a patch; integrating over the dilated region keeps its volume) are swept in a
-   narrow band about the fitted skin; each point's height is its distance from the skin
-   surface (towards the cameras positive). **Volume** = the sum over grid cells of height x
-   the cell's area on the fitted skin (cells whose match failed take the mean of the rest);
-   its magnitude is reported as ``volume_mm3``, its sign as ``kind`` (raised: a swelling;
-   sunken: a crater; ``flat`` when the mean elevation is under :data:`FLAT_MM`).
+   are swept in a narrow band about the fitted skin, then refined by surface-guided matching
+   (:func:`_refine`: each patch laid on the current relief, its height offset scored by the NCC
+   of *every pair* of views, not only of the reference against the others: the reference
+   view's sensor noise, common to all three reference pairs, was most of the points' ~0.2 mm
+   height noise); each point's height is its distance from the skin surface (towards the
+   cameras positive), re-levelled on the ring of skin refined alike. **Volume** = the sum of
+   height x the cell's area on the fitted skin over the grid cells inside the region's
+   half-maximum outline (:data:`INTEGRATE_PX`; cells whose match failed take their
+   neighbours' height): summing the rim band too would catch the relief that matching
+   spreads past the rim, but for small regions that band is most of the cells and its noise
+   outweighs it. Its magnitude is reported as ``volume_mm3``, its sign as ``kind`` (raised: a
+   swelling; sunken: a crater; ``flat`` when the mean elevation is under :data:`FLAT_MM`).
+   The parameters (all-pair scoring, :data:`REFINE_PASSES`, :data:`INTEGRATE_PX`) were chosen
+   on simulated scenes of another skin texture and other noise than the benchmark's.
 4. **3-D area**: every region pixel's ray meets the fitted skin surface, and the area is the
    sum of the pixels' Jacobian parallelograms there (as the wound's, in
    :mod:`shared.wound.area`): the area on the skin around the region, not the image plane.
@@ -80,6 +87,8 @@ CORE_PATCH = 9
 CORE_NCC = 0.5
 #: Gaussian blur (pixels) of the matched channel.
 MATCH_BLUR_PX = 0.8
+#: The BGR channels averaged into the matched image (:func:`match_image`).
+MATCH_CHANNELS: tuple[int, ...] = (2,)
 #: The least width of the ring of skin fitted around a region, pixels.
 RING_PX = 20
 #: Regions larger than this (mm^2, in the photograph's plane) are diffuse erythema, not
@@ -87,6 +96,13 @@ RING_PX = 20
 MAX_AREA_MM2 = 400.0
 #: Surface-guided matching passes over the region (:func:`_refine`).
 REFINE_PASSES = 2
+#: The volume sums the grid cells at most this far (pixels) outside the region's half-maximum
+#: outline (0: the region itself; the relief that matching spreads past the rim is lost, but
+#: so is the noise of the rim band, which for small regions is most of the cells).
+INTEGRATE_PX = 0.0
+#: Score every pair of views in :func:`_refine`, not only the reference against the others
+#: (the reference view's sensor noise is then not common to every term).
+ALL_PAIRS = True
 
 
 @dataclass(frozen=True)
@@ -171,6 +187,17 @@ def half_max_masks(
     return out
 
 
+def match_image(image: NDArray[np.uint8]) -> NDArray[np.float32]:
+    """The (H, W) float32 image the views are matched on: the mean of the
+    :data:`MATCH_CHANNELS` of a BGR ``image`` ((H, W, 3) uint8; a gray (H, W) one as it is),
+    blurred by :data:`MATCH_BLUR_PX`."""
+    if image.ndim == 2:
+        chan = image.astype(np.float32)
+    else:
+        chan = image[..., list(MATCH_CHANNELS)].astype(np.float32).mean(axis=2)
+    return np.asarray(cv2.GaussianBlur(chan, (0, 0), MATCH_BLUR_PX), np.float32)
+
+
 def _disc(radius: int) -> NDArray[np.uint8]:
     return np.asarray(cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1,) * 2))
 
@@ -202,7 +229,7 @@ def _pixel_areas(surface: HeightField, centre: F64, cam: Any, pixels: F64, half:
 
 def _refine(
     rig: Rig,
-    grays: Sequence[NDArray[np.uint8]],
+    grays: Sequence[NDArray[np.uint8] | NDArray[np.float32]],
     reference: int,
     skin: HeightField,
     grid_px: F64,
@@ -242,8 +269,12 @@ def _refine(
     score = np.zeros((len(deltas), n), np.float32)
     for k, d in enumerate(deltas):
         pts = base - dirs * ((h + d) * per_mm)[:, None]
-        for i in others:
-            score[k] += np.sum(sample(imgs[i], _project(rig.cameras[i], pts)) * ref, axis=1)
+        seen = [sample(imgs[i], _project(rig.cameras[i], pts)) for i in others]
+        for a, va in enumerate(seen):
+            score[k] += np.sum(va * ref, axis=1)
+            if ALL_PAIRS:
+                for vb in seen[a + 1 :]:
+                    score[k] += np.sum(va * vb, axis=1)
     best = np.argmax(score, axis=0)
     cols = np.arange(n)
     b = np.clip(best, 1, len(deltas) - 2)
@@ -257,7 +288,7 @@ def _refine(
 
 def region_geometry(
     rig: Rig,
-    grays: Sequence[NDArray[np.uint8]],
+    grays: Sequence[NDArray[np.uint8] | NDArray[np.float32]],
     region: NDArray[np.bool_],
     excluded: NDArray[np.bool_],
     depth_mm: float,
@@ -320,7 +351,9 @@ def region_geometry(
     all_h = h_all[: len(core_px)] - level
     heights = all_h[ok]
     cells = _pixel_areas(skin, centre, cam, core_px, 1.0)
-    volume = float(np.sum(all_h * cells))
+    gap = cv2.distanceTransform((~region).astype(np.uint8), cv2.DIST_L2, 5)
+    counted = gap[core_px[:, 1].astype(int), core_px[:, 0].astype(int)] <= INTEGRATE_PX
+    volume = float(np.sum((all_h * cells)[counted]))
     ys, xs = np.nonzero(region)
     pixels = np.stack([xs, ys], axis=1).astype(np.float64)
     area = float(_pixel_areas(skin, centre, cam, pixels, 0.5).sum())
@@ -358,11 +391,7 @@ def measure_regions(
     # Blurred a little: the skin's finest texture (pores, ~0.6-1.5 mm) is near the pixel
     # pitch at these distances, aliased differently in each view, and biased the matches
     # towards the fitted skin (a swelling's volume came out ~20 % low without it).
-    grays = [
-        np.asarray(cv2.GaussianBlur(np.ascontiguousarray(g if g.ndim == 2 else g[..., 2]),
-                                    (0, 0), MATCH_BLUR_PX), np.uint8)
-        for g in images
-    ]  # fmt: skip
+    grays = [match_image(g) for g in images]
     laser_point = rig.laser_origin + distance_mm * rig.laser_direction
     depth = float(np.linalg.norm(laser_point - _camera_centre(cam)))
     cores = [cv2.dilate(m.astype(np.uint8), _disc(PATCH // 2)) > 0 for m in masks]
