@@ -42,7 +42,7 @@ from fastapi.responses import StreamingResponse
 from numpy.typing import NDArray
 from sqlalchemy import select
 
-from file_server.api.downloads import MAX_INDEX, _Row, _segment, unit_rows
+from file_server.api.downloads import MAX_INDEX, _Row, _segment, decodable_rows
 from file_server.api.records import (
     Camera,
     Index,
@@ -50,7 +50,6 @@ from file_server.api.records import (
     _ctx,
     _decoded,
     _record,
-    _stream_rate,
     _visible,
 )
 from file_server.dicom import (
@@ -303,13 +302,7 @@ async def export_video_dicom(
     audited."""
     ctx = _ctx(request)
     visit, flagged, reason = await _visible(db, principal, audit, visit_id)
-    rows = await unit_rows(db, visit.id, stream, first, last)
-    keys = [i for i, r in enumerate(rows) if r[1]]
-    if not keys:
-        raise FrameNotDecodable(f"no key unit of {stream} in frames {first}..{last}: nothing "
-                                "to export")  # fmt: skip
-    rows = rows[keys[0] :]
-    rate = Fraction(await _stream_rate(db, visit.id, stream)).limit_denominator(1001)
+    rows, rate = await decodable_rows(db, visit.id, stream, first, last)
     frames = rows[-1][0] - rows[0][0] + 1
     unit_bytes = sum(r[4] for r in rows) / len(rows)
     template = await _source(db, visit, stream, rows[0][0], np.zeros((1, 1, 3), np.uint8),

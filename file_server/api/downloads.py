@@ -27,6 +27,7 @@ import logging
 import uuid
 from collections.abc import AsyncIterator
 from datetime import UTC, datetime
+from fractions import Fraction
 from typing import Annotated, cast
 
 from fastapi import APIRouter, Query, Request
@@ -39,12 +40,14 @@ from file_server.api.records import (
     VisitId,
     _ctx,
     _record,
+    _stream_rate,
     _visible,
 )
 from file_server.storage.base import BlobMissing, BlobStore, IntegrityError
 from file_server.storage.sealing import open_object
 from shared.api.deps import AuditDep, ClinicianDep, DbDep
 from shared.api.problems import problem_responses
+from shared.codec.frames import FrameNotDecodable
 from shared.db import MediaFrame, MediaSegment
 from shared.protocol.upload import UNIT_HEAD
 
@@ -138,6 +141,26 @@ async def unit_rows(
         .order_by(MediaFrame.frame_index)
     )
     return [cast(_Row, tuple(r)) for r in found.all()]
+
+
+async def decodable_rows(
+    db: AsyncSession, visit_id: uuid.UUID, stream: str, first: int, last: int
+) -> tuple[list[_Row], Fraction]:
+    """What an export of frames ``first`` .. ``last`` decodes: the units from the first key
+    unit on (what precedes it cannot be decoded) and the stream's frame rate.
+
+    Raises
+    ------
+    FrameNotDecodable
+        No key unit in the range (409: nothing to export).
+    """
+    rows = await unit_rows(db, visit_id, stream, first, last)
+    keys = [i for i, r in enumerate(rows) if r[1]]
+    if not keys:
+        raise FrameNotDecodable(f"no key unit of {stream} in frames {first}..{last}: nothing "
+                                "to export")  # fmt: skip
+    rate = Fraction(await _stream_rate(db, visit_id, stream)).limit_denominator(1001)
+    return rows[keys[0] :], rate
 
 
 @router.get(

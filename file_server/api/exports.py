@@ -29,12 +29,11 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
 
-from file_server.api.downloads import MAX_INDEX, _Row, _segment, unit_rows
-from file_server.api.records import Camera, VisitId, _ctx, _record, _stream_rate, _visible
+from file_server.api.downloads import MAX_INDEX, _Row, _segment, decodable_rows
+from file_server.api.records import Camera, VisitId, _ctx, _record, _visible
 from file_server.storage.base import BlobStore, IntegrityError
 from shared.api.deps import AuditDep, ClinicianDep, DbDep
 from shared.api.problems import problem_responses
-from shared.codec.frames import FrameNotDecodable
 from shared.codec.mp4 import MP4_MEDIA_TYPE, Mp4Stream
 
 log = logging.getLogger(__name__)
@@ -98,13 +97,7 @@ async def export_mp4(
     a plaintext export, audited."""
     ctx = _ctx(request)
     visit, flagged, reason = await _visible(db, principal, audit, visit_id)
-    rows = await unit_rows(db, visit.id, stream, first, last)
-    keys = [i for i, r in enumerate(rows) if r[1]]
-    if not keys:
-        raise FrameNotDecodable(f"no key unit of {stream} in frames {first}..{last}: nothing "
-                                "to export")  # fmt: skip
-    rows = rows[keys[0] :]  # what precedes the first key unit cannot be decoded
-    rate = Fraction(await _stream_rate(db, visit.id, stream)).limit_denominator(1001)
+    rows, rate = await decodable_rows(db, visit.id, stream, first, last)
     await _record(audit, visit, flagged, reason, view="export", format="mp4", stream=stream,
                   units=len(rows), first=rows[0][0], last=rows[-1][0])  # fmt: skip
     camera = stream.rsplit("-", 1)[1]

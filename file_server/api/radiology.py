@@ -44,7 +44,7 @@ from pydantic import BaseModel, Field
 from sqlalchemy import select
 
 from file_server.api.records import MediaIntegrityError, _ctx
-from file_server.api.uploads import PayloadTooLarge
+from file_server.api.uploads import read_body
 from file_server.context import ServerContext
 from file_server.dicom import DICOM_MEDIA_TYPE, ParsedInstance, WrongPatient, parse_instance
 from file_server.storage.base import BlobMissing, IntegrityError
@@ -129,16 +129,7 @@ async def _patient(
 
 
 async def _body(request: Request) -> bytes:
-    length = request.headers.get("content-length")
-    if length is not None and length.isdigit() and int(length) > MAX_IMPORT:
-        raise PayloadTooLarge(f"a DICOM file imported holds at most {MAX_IMPORT} bytes")
-    chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > MAX_IMPORT:
-            raise PayloadTooLarge(f"a DICOM file imported holds at most {MAX_IMPORT} bytes")
-        chunks.append(chunk)
-    return b"".join(chunks)
+    return await read_body(request, MAX_IMPORT, "a DICOM file imported")
 
 
 @router.post(

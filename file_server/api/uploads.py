@@ -34,15 +34,17 @@ class PayloadTooLarge(RecordError):
     slug = "too-large"
 
 
-async def _body(request: Request) -> bytes:
+async def read_body(request: Request, limit: int, what: str) -> bytes:
+    """The request's body, refused with 413 (``"{what} holds at most {limit} bytes"``) as
+    soon as its declared or its read length passes ``limit`` bytes."""
     length = request.headers.get("content-length")
-    if length is not None and length.isdigit() and int(length) > MAX_UPLOAD:
-        raise PayloadTooLarge(f"an upload holds at most {MAX_UPLOAD} bytes")
+    if length is not None and length.isdigit() and int(length) > limit:
+        raise PayloadTooLarge(f"{what} holds at most {limit} bytes")
     chunks, size = [], 0
     async for chunk in request.stream():
         size += len(chunk)
-        if size > MAX_UPLOAD:
-            raise PayloadTooLarge(f"an upload holds at most {MAX_UPLOAD} bytes")
+        if size > limit:
+            raise PayloadTooLarge(f"{what} holds at most {limit} bytes")
         chunks.append(chunk)
     return b"".join(chunks)
 
@@ -66,7 +68,7 @@ async def upload_units(visit_id: uuid.UUID, stream: Stream, request: Request) ->
     if state is None or state.robot_id != claims.subject_id:
         raise NotFoundError("no visit open on the control channel with this id")
     try:
-        units = parse_units(await _body(request))
+        units = parse_units(await read_body(request, MAX_UPLOAD, "an upload"))
     except MalformedPacket as exc:
         raise RecordError(f"upload refused: {exc}") from None
     try:

@@ -360,7 +360,7 @@ def test_viewer_compares_two_visits(recorded: Recorded, tmp_path: Path, browser:
         assert note.startswith(("as of the latest visit", "a healing prediction needs")), note
         _shot(page.locator('[data-testid="progress"]'), "viewer-progress.png")
         # the radiology list loaded from the hospital (none imported for this patient)
-        page.wait_for_selector('[data-testid="radiology-list"][data-count="0"]')
+        page.wait_for_selector('[data-testid="radiology-list"][data-count="0"]', state="attached")
         assert (
             page.locator('[data-testid="radiology-status"]').inner_text() == "no radiology images"
         )

@@ -1,8 +1,10 @@
 """The live relay during a real visit: admin service, file server and a simulated robot as
-processes (``tests/e2e/hospital.py``), TLS on loopback. A physician of the care team watches
-camera-1 as it is captured (the units byte for byte what the manifest lists afterwards) and
-through the physician client's WebRTC bridge (decoded pictures); a second viewer stops
-reading; a physician outside the care team is refused and audited; the recording is whole.
+processes (``tests/e2e/hospital.py``), TLS on loopback, the robot's media through `telemed
+netem` on the Wi-Fi profile. A physician of the care team watches camera-1 as it is captured
+(the units byte for byte what the manifest lists afterwards, arriving within 200 ms of
+capture) and through the physician client's WebRTC bridge (decoded pictures); a second
+viewer stops reading; a physician outside the care team is refused and audited; the
+recording is whole; the physician is told when the visit is stored completely.
 """
 
 from __future__ import annotations
@@ -12,7 +14,10 @@ import hashlib
 import re
 import socket
 import ssl
+import subprocess
+import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -29,11 +34,12 @@ from physician_client.live import LiveBridge
 from shared.db import AuditEvent
 from shared.db.engine import make_engine, make_sessionmaker
 from shared.protocol import live
-from tests.e2e.hospital import DOCTOR_PW, Hospital, frames
+from tests.e2e.hospital import DOCTOR_PW, Hospital, frames, free_udp_range
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"])]
 
 OTHER_PW = "e2e-other-physician-passphrase-1"
+PORTS_PER_VISIT = 10  # five RTP/RTCP pairs: four cameras and the audio
 VISIT_RE = re.compile(r"visit opened ([0-9a-f-]{36})")
 
 
@@ -72,12 +78,13 @@ async def _subscribe(
 
 
 async def _watch(ws: ClientConnection) -> tuple[list[live.LiveUnit], list[dict[str, Any]], int]:
-    """Every unit and text message until the server closes; the close code."""
+    """Every unit and text message until the server closes; the close code. Each unit's
+    ``relayed_at`` is replaced by when it arrived here (same machine, same clock)."""
     units, texts = [], []
     try:
         async for message in ws:
             if isinstance(message, bytes):
-                units.append(live.parse_unit(message))
+                units.append(replace(live.parse_unit(message), relayed_at=time.time()))
             else:
                 texts.append(live.parse_text(message))
     except ConnectionClosed:
@@ -168,13 +175,22 @@ async def _scenario(h: Hospital) -> dict[str, Any]:
 
 def test_live_views_of_a_running_visit(tmp_path: Path, db_url: str) -> None:
     h = Hospital(tmp_path, database_url=db_url)
+    announce = free_udp_range(40)  # the robot's media reach the server through the Wi-Fi link
+    link: subprocess.Popen[bytes] | None = None
     try:
         h.setup(robots=1)
         other_id = h.js("admin", "user", "add", "dr.other", "--role", "physician", "--name",
                         "Dr Other", "--workdir", str(h.workdir),
                         env={"TELEMED_NEW_PASSWORD": OTHER_PW})["id"]  # fmt: skip
         h.start_admin()
-        h.start_server()
+        h.start_server("--media-announce", f"127.0.0.1:{announce}-{announce + 39}")
+        link = subprocess.Popen(  # noqa: S603
+            [sys.executable, "-m", "shared.cli_entry", "netem", "--listen",
+             f"127.0.0.1:{announce}-{announce + PORTS_PER_VISIT - 1}", "--to",
+             f"127.0.0.1:{h.media_first}-{h.media_first + PORTS_PER_VISIT - 1}",
+             "--profile", "wifi", "--duration", "300", "--seed", "3"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
         h.book(0)
         h.start_robot(0, seconds=10)
         out = asyncio.run(_scenario(h))
@@ -192,6 +208,11 @@ def test_live_views_of_a_running_visit(tmp_path: Path, db_url: str) -> None:
         assert units, out["texts"]
         for u in units:  # what the viewer got is what the manifest lists, byte for byte
             assert stored[u.index] == hashlib.sha256(u.data).hexdigest(), u.index
+        # the fast viewer beside a stalled one: its units arrive within 200 ms of capture
+        # (the bench's must is 99.9 % with 4 robots; here a floor a loaded CI machine meets)
+        prompt = sum(u.relayed_at - u.captured_at <= 0.200 for u in units) / len(units)
+        print(f"fast viewer: {100 * prompt:.1f} % of {len(units)} units within 200 ms")
+        assert prompt >= 0.9, prompt
         assert units[0].key
         indices = [u.index for u in units]
         assert indices == sorted(set(indices))
@@ -216,6 +237,9 @@ def test_live_views_of_a_running_visit(tmp_path: Path, db_url: str) -> None:
         assert all(str(e.patient_id) == h.ids["patient"] for e in entries)
         assert "MRN-E2E-1" not in h.log("server") and "Doe" not in h.log("server")
     finally:
+        if link is not None and link.poll() is None:
+            link.kill()
+            link.wait(10)
         h.stop()
 
 
