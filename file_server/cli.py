@@ -102,6 +102,9 @@ def serve(
         ssl_certfile=certfile,
         ssl_keyfile=keyfile,
         ws_max_size=1 << 20,
+        # no permessage-deflate: the live relay's messages are coded video, which does not
+        # compress; deflating them cost 40 % of the server's loop at 32 viewers (py-spy)
+        ws_per_message_deflate=False,
         timeout_graceful_shutdown=10,
     )
     server = uvicorn.Server(config)
