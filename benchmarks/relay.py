@@ -55,7 +55,10 @@ MUST_ROBOTS, MUST_VIEWERS = 4, 2
 
 
 async def _watch(url: str, token: str, tls: ssl.SSLContext, until: float) -> dict[str, Any]:
-    """One subscription: ``[index, latency s, key]`` per unit received, skips, close."""
+    """One subscription: ``[index, latency s, key, capture to relay queue s]`` per unit
+    received (the last: the header's ``relayed_at``, when the server queued the unit for
+    this viewer, so the latency splits into robot + ingest and send + viewer), skips,
+    close."""
     from websockets.asyncio.client import connect
     from websockets.exceptions import ConnectionClosed
 
@@ -75,7 +78,9 @@ async def _watch(url: str, token: str, tls: ssl.SSLContext, until: float) -> dic
                 now = time.time()
                 if isinstance(message, bytes):
                     u = live.parse_unit(message)
-                    units.append([u.index, now - u.captured_at, u.key])
+                    units.append(
+                        [u.index, now - u.captured_at, u.key, u.relayed_at - u.captured_at]
+                    )
                 else:
                     text = live.parse_text(message)
                     skipped += int(text.get("dropped", 0)) if text["type"] == "skipped" else 0
@@ -221,7 +226,7 @@ def viewer_figures(
         v = per_viewer.setdefault(key, {"visit": sub["visit"], "viewer": sub["viewer"],
                                         "counted": 0, "received": 0, "on_time": 0,
                                         "skipped": 0, "latencies": [], "errors": []})  # fmt: skip
-        got = {int(i): float(lat) for i, lat, _ in sub["units"]}
+        got = {int(u[0]): float(u[1]) for u in sub["units"]}
         if sub.get("error"):
             v["errors"].append(sub["error"])
         indices = captured.get(sub["visit"], {}).get(sub["stream"], [])
@@ -252,7 +257,20 @@ def viewer_figures(
         "worst_viewer_share": min((v["on_time_share"] for v in viewers), default=0.0),
         "latency_ms": _quantiles(
             sorted(float(u[1]) for s in watched["subscriptions"] for u in s["units"])
-        ),  # fmt: skip
+        ),
+        # capture -> the server queues it for the viewer (robot, link, ingest, relay offer)
+        "to_relay_ms": _quantiles(
+            sorted(float(u[3]) for s in watched["subscriptions"] for u in s["units"] if len(u) > 3)
+        ),
+        # relay queue -> arrival at the viewer (the pump, the WebSocket, TLS, the viewer's loop)
+        "relay_to_viewer_ms": _quantiles(
+            sorted(
+                float(u[1]) - float(u[3])
+                for s in watched["subscriptions"]
+                for u in s["units"]
+                if len(u) > 3
+            )
+        ),
         "viewer_process_cpu_cores": round(watched["cpu_s"] / watched["wall_s"], 3)
         if watched["wall_s"]
         else None,
@@ -323,7 +341,9 @@ def _print(p: dict[str, Any]) -> None:
         f"{p['robots']} robots x {p['viewers_per_visit']} viewers ({r['subscriptions']} "
         f"subscriptions): on time {100 * r['on_time_share']:.3f} % (worst viewer "
         f"{100 * r['worst_viewer_share']:.3f} %), latency p50/p99/max {lat['p50']}/{lat['p99']}/"
-        f"{lat['max']} ms; recording live {100 * i['live']:.3f} % stored {100 * i['stored']:.3f}"
+        f"{lat['max']} ms (capture to relay p99 {r['to_relay_ms']['p99']}, relay to viewer "
+        f"p99 {r['relay_to_viewer_ms']['p99']}); recording live {100 * i['live']:.3f} % stored "
+        f"{100 * i['stored']:.3f}"
         f" %; server {i['server_cpu_cores']:.2f} cores, viewers "
         f"{r['viewer_process_cpu_cores']} cores, others {i['other_processes_cores']:.2f}; "
         f"{'holds' if p['holds'] else 'fails'}"

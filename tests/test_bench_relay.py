@@ -11,7 +11,7 @@ def _sub(
     viewer: int, stream: str, units: list[tuple[int, float]], skipped: int = 0
 ) -> dict[str, Any]:
     return {"visit": "v", "viewer": viewer, "stream": stream, "skipped": skipped,
-            "units": [[i, lat, i % 10 == 0] for i, lat in units], "close": 1000}  # fmt: skip
+            "units": [[i, lat, i % 10 == 0, lat / 2] for i, lat in units], "close": 1000}  # fmt: skip
 
 
 def test_units_are_counted_from_the_join_and_missing_ones_are_late() -> None:
@@ -43,3 +43,4 @@ def test_units_are_counted_from_the_join_and_missing_ones_are_late() -> None:
     assert fig["units_counted"] == 370 and fig["units_on_time"] == 267
     assert fig["viewer_process_cpu_cores"] == 0.1
     assert fig["latency_ms"]["max"] == 250.0
+    assert fig["to_relay_ms"]["max"] == fig["relay_to_viewer_ms"]["max"] == 125.0
