@@ -15,12 +15,19 @@ import httpx
 import pytest
 
 from physician_client.session import Session, SessionStore
-from tests.physician_client.test_cli import VISIT, _closed_port, _env, one_line_error, physician
+from tests.physician_client.test_cli import (
+    VISIT,
+    _env,
+    closed_port,
+    one_line_error,
+    physician,
+)
+
+__all__ = ["closed_port"]  # the fixture
 
 
-def _down_hospital(home: Path) -> None:
-    """A saved sign-in to a hospital nobody answers for."""
-    port = _closed_port()
+def _down_hospital(home: Path, port: int) -> None:
+    """A saved sign-in to a hospital nobody answers for (``port`` refuses connections)."""
     store = SessionStore(home, use_keyring=False)
     store.save(Session("north", f"https://127.0.0.1:{port}", f"https://127.0.0.1:{port}", "dr",
                        None, "a", time.time() + 600, "r", time.time() + 900))  # fmt: skip
@@ -46,15 +53,15 @@ def test_bad_input(tmp_path: Path, args: list[str], message: str) -> None:
     assert message in one_line_error(physician(tmp_path, *args))
 
 
-def test_a_hospital_that_does_not_answer(tmp_path: Path) -> None:
-    _down_hospital(tmp_path)
+def test_a_hospital_that_does_not_answer(tmp_path: Path, closed_port: int) -> None:
+    _down_hospital(tmp_path, closed_port)
     assert "cannot reach" in one_line_error(physician(tmp_path, "patients"))
     assert "no hospital answered" in one_line_error(physician(tmp_path, "patients", "--all"))
     assert "cannot reach" in one_line_error(physician(tmp_path, "comment", VISIT, "a note"))
 
 
-def test_view_serves_on_loopback(tmp_path: Path) -> None:
-    _down_hospital(tmp_path)
+def test_view_serves_on_loopback(tmp_path: Path, closed_port: int) -> None:
+    _down_hospital(tmp_path, closed_port)
     proc = subprocess.Popen(  # noqa: S603
         [sys.executable, "-m", "physician_client", "view", "--no-browser"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
