@@ -10,8 +10,9 @@ from benchmarks.relay import viewer_figures
 def _sub(
     viewer: int, stream: str, units: list[tuple[int, float]], skipped: int = 0
 ) -> dict[str, Any]:
+    rows = [[i, lat, i % 10 == 0, lat / 2] for i, lat in units]  # index, latency, key, to relay
     return {"visit": "v", "viewer": viewer, "stream": stream, "skipped": skipped,
-            "units": [[i, lat, i % 10 == 0, lat / 2] for i, lat in units], "close": 1000}  # fmt: skip
+            "units": rows, "close": 1000}  # fmt: skip
 
 
 def test_units_are_counted_from_the_join_and_missing_ones_are_late() -> None:
