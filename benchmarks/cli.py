@@ -147,7 +147,7 @@ def wound(
     only: Annotated[
         str | None,
         typer.Option(
-            help="run these sections only (volume, colour; comma-separated), keeping the rest"
+            help="run these sections only (area, volume, colour; comma-separated), keeping the rest"
         ),
     ] = None,
 ) -> None:

@@ -375,13 +375,20 @@ def tissue_agreement(root: Path) -> dict[str, Any]:
 
 def run(data: Path, out: Path, area_count: int = 12, only: str | None = None) -> None:
     cv2.setNumThreads(1)
-    sections = {"volume": (infected_volume, volume_table), "colour": (colour_steadiness,
-                                                                       colour_table)}  # fmt: skip
+
+    def area(seed: int) -> dict[str, Any]:
+        return area_poses(area_count, seed)
+
+    sections = {
+        "area": (area, area_table),
+        "volume": (infected_volume, volume_table),
+        "colour": (colour_steadiness, colour_table),
+    }
     if only is not None:  # these sections alone (comma-separated), the rest of the file kept
         names = only.split(",")
         unknown = [n for n in names if n not in sections]
         if unknown:
-            raise ValueError(f"unknown section {unknown[0]!r} (volume, colour)")
+            raise ValueError(f"unknown section {unknown[0]!r} ({', '.join(sections)})")
         result: dict[str, Any] = (
             json.loads(out.read_text()) if out.exists() else {"benchmark": "wound"}
         )
@@ -443,6 +450,21 @@ def volume_table(volume: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def area_table(area: dict[str, Any]) -> str:
+    """The 3-D area rows: our area and the projected one against the simulator's truth."""
+    lines = [
+        "| surface | poses | 3-D area median / p95 error | projected area median / p95 |",
+        "|---|---:|---:|---:|",
+    ]
+    for shape, r in area.items():
+        if not isinstance(r, dict):
+            continue  # the section's date
+        ours = f"{r['ours_median_pct']:.2f} % / {r['ours_p95_pct']:.2f} %"
+        naive = f"{r['projected_median_pct']:.2f} % / {r['projected_p95_pct']:.2f} %"
+        lines.append(f"| {shape} | {r['poses']} | {ours} | {naive} |")
+    return "\n".join(lines)
+
+
 def table(result: dict[str, Any]) -> str:
     lines = [
         "| data set | images | method | pooled Dice | mean Dice | mean IoU | mean precision "
@@ -457,15 +479,7 @@ def table(result: dict[str, Any]) -> str:
             cells = " | ".join(f"{m[k]:.3f}" for k in ("dice", "iou", "precision", "recall"))
             pooled = f"{r['pooled_dice'][method]:.3f}"
             lines.append(f"| {name} | {r['images']} | {method} | {pooled} | {cells} | {ms} |")
-    lines += [
-        "",
-        "| surface | poses | 3-D area median / p95 error | projected area median / p95 |",
-        "|---|---:|---:|---:|",
-    ]
-    for shape, r in result["area"].items():
-        ours = f"{r['ours_median_pct']:.2f} % / {r['ours_p95_pct']:.2f} %"
-        naive = f"{r['projected_median_pct']:.2f} % / {r['projected_p95_pct']:.2f} %"
-        lines.append(f"| {shape} | {r['poses']} | {ours} | {naive} |")
+    lines += ["", area_table(result["area"])]
     lines += [
         "",
         "| visits | healing day median / p90 abs error | 90 % interval coverage |",
