@@ -56,13 +56,12 @@ from shared.sim.cross import (
     true_spot_pixels,
 )
 from shared.vision.calibration import pixel_rays
-from shared.vision.rig import Rig, measure_spots
+from shared.vision.rig import Rig, measure_spots, rig_terms
 from shared.vision.tolerance import ErrorModel, tolerance_interval
 from shared.vision.uncertainty import (
     DEFAULT_UNCERTAINTY,
     Propagated,
     beam_terms,
-    camera_terms,
     propagate,
 )
 
@@ -91,19 +90,7 @@ def _estimates(rig: Rig, pixels: Array) -> Array:
 
 
 def _propagated(rig: Rig, pixels: Array, level: float) -> Propagated:
-    terms = [
-        camera_terms(
-            c.camera_matrix,
-            c.dist_coeffs,
-            c.rotation,
-            c.translation,
-            rig.laser_direction,
-            rig.laser_origin,
-            pixels[:, i],
-        )
-        for i, c in enumerate(rig.cameras)
-    ]
-    return propagate(terms, level)
+    return propagate(rig_terms(rig, pixels), level)
 
 
 def _interval(method: str, est: Array, level: float, model: ErrorModel | None) -> Array:

@@ -43,6 +43,7 @@ from shared.vision.tolerance import ErrorModel, ToleranceError, tolerance_interv
 from shared.vision.uncertainty import (
     DEFAULT_UNCERTAINTY,
     CalibrationUncertainty,
+    CameraTerms,
     UncertaintyError,
     camera_terms,
     propagate,
@@ -121,6 +122,35 @@ class Rig:
             raise RigError(f"cannot read rig file {path}: no such file") from exc
         except json.JSONDecodeError as exc:
             raise RigError(f"rig file {path} is not JSON: {exc}") from exc
+
+
+def rig_terms(
+    rig: Rig, pixels: NDArray[np.float64], uncertainty: CalibrationUncertainty = DEFAULT_UNCERTAINTY
+) -> list[CameraTerms]:
+    """:func:`~shared.vision.uncertainty.camera_terms` of every camera of ``rig`` at N spots.
+
+    Parameters
+    ----------
+    rig : Rig
+    pixels : ndarray, shape (N, cameras, 2)
+        Each camera's spot pixel in each of N measurements, px.
+    uncertainty : CalibrationUncertainty, optional
+        The calibration's uncertainty (default: the typical figures).
+    """
+    px = np.asarray(pixels, np.float64)
+    return [
+        camera_terms(
+            c.camera_matrix,
+            c.dist_coeffs,
+            c.rotation,
+            c.translation,
+            rig.laser_direction,
+            rig.laser_origin,
+            px[:, i],
+            uncertainty,
+        )  # fmt: skip
+        for i, c in enumerate(rig.cameras)
+    ]
 
 
 def _array(value: Any, shape: tuple[int, ...], name: str) -> NDArray[np.float64]:
@@ -288,19 +318,7 @@ def measure_spots(
     chi2_p: float | None = None
     if chosen == "propagated":
         unc = rig.uncertainty or DEFAULT_UNCERTAINTY
-        terms = [
-            camera_terms(
-                cam.camera_matrix,
-                cam.dist_coeffs,
-                cam.rotation,
-                cam.translation,
-                rig.laser_direction,
-                rig.laser_origin,
-                np.asarray([spot], np.float64),
-                unc,
-            )
-            for cam, spot in zip(rig.cameras, spots_px, strict=True)
-        ]
+        terms = rig_terms(rig, np.asarray([spots_px], np.float64), unc)
         try:
             p = propagate(terms, confidence, unc.spot_floor_px)
         except UncertaintyError as exc:

@@ -8,13 +8,12 @@ import pytest
 from scipy import stats
 
 from shared.sim.cross import DEFAULT_DIST, DEFAULT_K, CalibrationOffset, CrossRig, true_spot_pixels
-from shared.vision.rig import Rig
+from shared.vision.rig import Rig, rig_terms
 from shared.vision.uncertainty import (
     DEFAULT_UNCERTAINTY,
     CalibrationUncertainty,
     CameraTerms,
     UncertaintyError,
-    camera_terms,
     propagate,
 )
 
@@ -35,18 +34,7 @@ def simulate(n: int, noise: float, seed: int) -> tuple[Rig, np.ndarray, np.ndarr
 
 
 def terms(rig: Rig, px: np.ndarray) -> list[CameraTerms]:
-    return [
-        camera_terms(
-            c.camera_matrix,
-            c.dist_coeffs,
-            c.rotation,
-            c.translation,
-            rig.laser_direction,
-            rig.laser_origin,
-            px[:, i],
-        )
-        for i, c in enumerate(rig.cameras)
-    ]
+    return rig_terms(rig, px)
 
 
 def test_the_simulated_cameras_project_as_opencv_does() -> None:
