@@ -969,9 +969,11 @@
     const y = (v) => H - B - ((H - T - B) * (v - ymin)) / (ymax - ymin);
     plot.append(svg("line", { class: "axis", x1: L, y1: H - B, x2: W - R, y2: H - B }));
     plot.append(svg("line", { class: "axis", x1: L, y1: T, x2: L, y2: H - B }));
+    // enough decimals that the three ticks differ (a span of 0.001 needs three)
+    const digits = Math.max(0, Math.min(4, Math.ceil(-Math.log10((ymax - ymin) / 2)) + 1));
     for (let i = 0; i <= 2; i++) {
       const v = ymin + ((ymax - ymin) * i) / 2;
-      plot.append(svg("text", { x: 4, y: y(v) + 3 }, v.toFixed(Math.abs(ymax) < 10 ? 1 : 0)));
+      plot.append(svg("text", { x: 4, y: y(v) + 3 }, v.toFixed(digits)));
     }
     plot.append(svg("text", { x: W - R, y: H - 4, "text-anchor": "end" }, `${unit.name} since the first visit`));
     for (let i = 0; i <= 4; i++) {
