@@ -71,3 +71,30 @@ def test_cli_and_bad_input(tmp_path: Path, photo: tuple[np.ndarray, np.ndarray])
         segment(np.zeros((8, 8, 3), np.uint8))
     with pytest.raises(SegmentationError, match="3 vertices"):
         refine(photo[0], [(1, 1), (5, 5)])
+
+
+FUSEG = Path(__file__).resolve().parents[4] / "shared" / "data" / "wound" / "fuseg-train"
+
+
+def test_real_photographs_held_out_from_training() -> None:
+    """FUSeg photographs the network was not trained on (every 13th of ``split.json``'s held-out
+    list: 13 images): pooled Dice >= 0.7 (0.787 with the shipped model), far above the redness
+    threshold the bench keeps as its classical anchor."""
+    if not FUSEG.is_dir():
+        pytest.skip("FUSeg (../shared/data/wound/fuseg-train) not present")
+    split = json.loads((MODEL.parent / "split.json").read_text())
+    names = split["held_out"][::13]
+    assert len(names) == 13 and not set(names) & set(split["train"])
+    ours, anchor = np.zeros(3), np.zeros(3)  # tp, fp, fn over every pixel of the set
+    for name in names:
+        image = cv2.imread(str(FUSEG / "images" / f"{name}.jpg"), cv2.IMREAD_COLOR)
+        truth = cv2.imread(str(FUSEG / "labels" / f"{name}.png"), cv2.IMREAD_GRAYSCALE) > 0
+        a = cv2.cvtColor(image, cv2.COLOR_BGR2LAB)[..., 1]
+        redness = cv2.threshold(a, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)[1] > 0
+        for total, mask in ((ours, segment(image)), (anchor, redness)):
+            total += ((mask & truth).sum(), (mask & ~truth).sum(), (~mask & truth).sum())
+    pooled = {
+        k: 2 * t[0] / (2 * t[0] + t[1] + t[2]) for k, t in (("ours", ours), ("redness", anchor))
+    }
+    assert pooled["ours"] >= 0.7, pooled
+    assert pooled["ours"] > pooled["redness"] + 0.3, pooled
