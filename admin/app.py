@@ -15,7 +15,17 @@ from fastapi.responses import FileResponse, HTMLResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from admin.api.deps import AppContext
-from admin.api.routes import appointments, audit, auth, health, patients, robots, users, visits
+from admin.api.routes import (
+    appointments,
+    audit,
+    auth,
+    health,
+    oncall,
+    patients,
+    robots,
+    users,
+    visits,
+)
 from admin.config import AdminSettings
 from admin.signin import AddressThrottle
 from shared.api.authn import BearerAuthMiddleware
@@ -144,8 +154,9 @@ def create_app(settings: AdminSettings | None = None, keys: Keyring | None = Non
         settings.sign_in_max_failures, settings.sign_in_backoff_s, settings.sign_in_backoff_max_s
     )
     install_problem_handlers(app)
-    for module in (health, auth, users, robots, patients, appointments, visits, audit):
+    for module in (health, auth, users, robots, patients, appointments, visits, audit, oncall):
         app.include_router(module.router)
+    app.include_router(oncall.encounters)
     app.add_middleware(BearerAuthMiddleware, verify_key=keys.verify_key, public_paths=PUBLIC_PATHS)
     # Outermost: a body over the cap is refused before anything else, the door included.
     app.add_middleware(

@@ -34,6 +34,9 @@ robot_app = typer.Typer(help="Robots.", no_args_is_help=True)
 patient_app = typer.Typer(help="Patients.", no_args_is_help=True)
 schedule_app = typer.Typer(help="Robot bookings.", no_args_is_help=True)
 visit_app = typer.Typer(help="Visits and their measurements.", no_args_is_help=True)
+oncall_app = typer.Typer(
+    help="The on-call roster (who answers unscheduled encounters).", no_args_is_help=True
+)
 for sub, name in (
     (audit_app, "audit"),
     (user_app, "user"),
@@ -41,6 +44,7 @@ for sub, name in (
     (patient_app, "patient"),
     (schedule_app, "schedule"),
     (visit_app, "visit"),
+    (oncall_app, "oncall"),
 ):
     app.add_typer(sub, name=name)
 
@@ -576,6 +580,78 @@ def patient_assign(
             "POST", f"/patients/{patient_id}/care-team", json={"practitioner_id": practitioner_id}
         ),
     )
+
+
+@patient_app.command("merge")
+def patient_merge(
+    unknown_id: str,
+    target_id: str,
+    workdir: Workdir = DEFAULT_WORKDIR,
+    url: Url = None,
+    user: User = "admin",
+) -> None:
+    """Merge a patient registered as unknown into the identified patient's record (the
+    unknown one stays as a tombstone naming it)."""
+    _run(
+        workdir,
+        url,
+        user,
+        lambda c: c.call("POST", f"/patients/{unknown_id}/merge", json={"target_id": target_id}),
+    )
+
+
+#: Times as the booking commands take them.
+TIME_FORMATS = ["%Y-%m-%dT%H:%M:%S%z"]
+
+
+@oncall_app.command("set")
+def oncall_set(
+    user_id: Annotated[str, typer.Argument(help="a physician's or nurse's user id")],
+    until: Annotated[
+        datetime, typer.Option("--until", help="end, with offset (RFC 3339)", formats=TIME_FORMATS)
+    ],
+    since: Annotated[
+        datetime | None,
+        typer.Option("--from", help="start, with offset (default: now)", formats=TIME_FORMATS),
+    ] = None,
+    workdir: Workdir = DEFAULT_WORKDIR,
+    url: Url = None,
+    user: User = "admin",
+) -> None:
+    """Put a physician or nurse on call from --from (default now) until --until."""
+    from datetime import UTC
+
+    start = since if since is not None else datetime.now(UTC)
+    body = {"user_id": user_id, "starts_at": start.isoformat(), "ends_at": until.isoformat()}
+    _run(workdir, url, user, lambda c: c.call("POST", "/on-call", json=body))
+
+
+@oncall_app.command("list")
+def oncall_list(
+    at: Annotated[
+        datetime | None,
+        typer.Option(help="only the shifts covering this instant", formats=TIME_FORMATS),
+    ] = None,
+    workdir: Workdir = DEFAULT_WORKDIR,
+    url: Url = None,
+    user: User = "admin",
+) -> None:
+    """The roster in time order."""
+    params = {"at": at.isoformat()} if at else {}
+    _run(workdir, url, user, lambda c: c.call("GET", "/on-call", params=params))
+
+
+@oncall_app.command("remove")
+def oncall_remove(
+    shift_id: str, workdir: Workdir = DEFAULT_WORKDIR, url: Url = None, user: User = "admin"
+) -> None:
+    """Take a shift off the roster."""
+
+    async def act(c: AdminClient) -> Any:
+        await c.call("DELETE", f"/on-call/{shift_id}")
+        return {"removed": shift_id}
+
+    _run(workdir, url, user, act)
 
 
 @schedule_app.command("add")

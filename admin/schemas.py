@@ -195,8 +195,25 @@ class PatientPublic(Public):
     gender: AdministrativeGender
     ward: str | None
     active: bool
+    unknown: bool = Field(description="registered unidentified at an unscheduled encounter")
+    merged_into_id: uuid.UUID | None = Field(
+        description="a tombstone: the record this unknown patient was merged into"
+    )
+    merged_at: datetime | None
     created_at: datetime
     updated_at: datetime
+
+
+class PatientMerge(Strict):
+    target_id: uuid.UUID = Field(description="the identified patient's record")
+
+
+class PatientMerged(BaseModel):
+    """What a merge moved from the unknown record (now a tombstone) to the target."""
+
+    patient: PatientPublic = Field(description="the target record")
+    merged_from: uuid.UUID
+    moved: dict[str, int] = Field(description="rows moved, by table")
 
 
 class CareTeamAssign(Strict):
@@ -281,6 +298,42 @@ class BookingWarning(BaseModel):
 
 class AppointmentBooked(AppointmentPublic):
     warnings: list[BookingWarning] = []
+
+
+# --- the on-call roster and unscheduled encounters -------------------------------------------
+
+
+class OnCallCreate(_Period):
+    user_id: uuid.UUID = Field(description="a physician or a nurse")
+    starts_at: Instant
+    ends_at: Instant
+
+
+class OnCallPublic(Public):
+    id: uuid.UUID
+    user_id: uuid.UUID
+    role: Role | None = Field(default=None, description="the user's role")
+    starts_at: datetime
+    ends_at: datetime
+    created_by_id: uuid.UUID | None
+    created_at: datetime
+
+
+class UnscheduledCreate(Strict):
+    patient_identifier: Identifier | None = Field(
+        default=None,
+        description="the patient's MRN, if identified on the spot (absent: registered unknown)",
+    )
+    minutes: Annotated[int, Field(ge=5, le=480)] = Field(
+        default=60, description="how long the booking holds the robot"
+    )
+
+
+class UnscheduledOpened(AppointmentPublic):
+    """The booking opened for the on-call physician, in the agenda's shape."""
+
+    patient_identifier: str = Field(description="the MRN given, or the unknown-... one made")
+    patient_unknown: bool
 
 
 # --- visits ----------------------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""The robot's side of the admin service: sign-in (client credentials) and its agenda."""
+"""The robot's side of the admin service: sign-in (client credentials), its agenda, and the
+unscheduled encounters a mobile unit opens for the physician on call."""
 
 from __future__ import annotations
 
@@ -9,7 +10,20 @@ from typing import Any
 import httpx
 
 from robot_client.credentials import Credentials
-from shared.errors import AuthenticationError
+from shared.errors import (
+    AccessDenied,
+    AuthenticationError,
+    ConflictError,
+    RuleViolation,
+    TelemedError,
+)
+
+#: The admin service's refusals of an unscheduled encounter, as this project's errors.
+_REFUSALS: dict[int, type[TelemedError]] = {
+    403: AccessDenied,
+    409: ConflictError,
+    422: RuleViolation,
+}
 
 #: Renew the access token this long before it expires (seconds).
 RENEW_BEFORE_S = 60.0
@@ -64,6 +78,46 @@ class AdminLink:
         resp.raise_for_status()
         items = resp.json()["items"]
         return [a for a in items if a["status"] in ("booked", "arrived")]
+
+    async def open_unscheduled(
+        self, patient_mrn: str | None = None, minutes: int | None = None
+    ) -> dict[str, Any]:
+        """Open an unscheduled encounter now (a mobile unit's patient with no booking): the
+        admin service books this robot for the physician on call, the patient named by
+        ``patient_mrn`` or, without it, a new record registered as unknown.
+
+        Returns
+        -------
+        dict
+            The booking, in the agenda's shape (``id``, ``starts_at``, ``ends_at``,
+            ``patient_id`` ...), plus ``patient_identifier`` and ``patient_unknown``.
+
+        Raises
+        ------
+        ConflictError
+            Nobody is on call, or the robot is booked now (409).
+        RuleViolation
+            The MRN names no active patient (422).
+        AccessDenied
+            Not a robot's sign-in (403).
+        """
+        body: dict[str, Any] = {}
+        if patient_mrn is not None:
+            body["patient_identifier"] = patient_mrn
+        if minutes is not None:
+            body["minutes"] = minutes
+        headers = {"Authorization": f"Bearer {await self.token()}"}
+        resp = await self.client.post("/unscheduled-encounters", json=body, headers=headers)
+        refusal = _REFUSALS.get(resp.status_code)
+        if refusal is not None:
+            try:
+                detail = str(resp.json().get("detail") or resp.reason_phrase)
+            except ValueError:
+                detail = resp.reason_phrase
+            raise refusal(f"the admin service refused the unscheduled encounter: {detail}")
+        resp.raise_for_status()
+        opened: dict[str, Any] = resp.json()
+        return opened
 
     async def aclose(self) -> None:
         await self.client.aclose()

@@ -8,6 +8,7 @@ import logging
 import signal
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -58,6 +59,21 @@ def run(
         str | None,
         typer.Option(help="serve GET /health on HOST:PORT (state, visit, spool, link; no PHI)"),
     ] = None,
+    unscheduled: Annotated[
+        bool,
+        typer.Option(
+            "--unscheduled",
+            help="with --once: open an unscheduled encounter now (no booking) for the "
+            "physician on call, then run it as a booked visit",
+        ),
+    ] = False,
+    patient_mrn: Annotated[
+        str | None,
+        typer.Option(
+            help="with --unscheduled: the patient's MRN if identified on the spot "
+            "(absent: registered unknown, merged later)"
+        ),
+    ] = None,
 ) -> None:
     """Follow the robot's agenda: capture, measure, stream and upload each booked visit."""
     from robot_client.credentials import load_credentials
@@ -66,6 +82,10 @@ def run(
 
     if health is not None:
         parse_listen(health)  # a bad address is one line before anything starts
+    if unscheduled and not once:
+        raise InputError("--unscheduled opens one encounter: use it with --once")
+    if patient_mrn is not None and not unscheduled:
+        raise InputError("--patient-mrn names the patient of an --unscheduled encounter")
     logging.basicConfig(
         level=logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s %(message)s",
@@ -82,7 +102,8 @@ def run(
     apply_threads(settings)
     creds = load_credentials(credentials)
     prepare_workdir(workdir, "")  # umask 077: the spool and logs are the robot's alone
-    result = asyncio.run(_serve(settings, creds, cameras, once))
+    walk_in = Unscheduled(patient_mrn) if unscheduled else None
+    result = asyncio.run(_serve(settings, creds, cameras, once, walk_in))
     if once:
         _print(result)
         if not result.get("complete"):
@@ -97,7 +118,21 @@ def apply_threads(settings: RobotSettings) -> None:
     cv2.setNumThreads(settings.opencv_threads or -1)
 
 
-async def _serve(settings: RobotSettings, creds: Any, cameras: str, once: bool) -> dict[str, Any]:
+@dataclass(frozen=True)
+class Unscheduled:
+    """Open an unscheduled encounter first (``--unscheduled``), for this patient's MRN
+    (``None``: registered unknown)."""
+
+    patient_mrn: str | None = None
+
+
+async def _serve(
+    settings: RobotSettings,
+    creds: Any,
+    cameras: str,
+    once: bool,
+    unscheduled: Unscheduled | None = None,
+) -> dict[str, Any]:
     import httpx
 
     from robot_client.agenda import AdminLink, parse_time
@@ -128,11 +163,16 @@ async def _serve(settings: RobotSettings, creds: Any, cameras: str, once: bool) 
     try:
         if health is not None:
             await health.start()
+        opened = None
+        if unscheduled is not None:  # the encounter is booked now, then run as any booking
+            opened = await admin.open_unscheduled(unscheduled.patient_mrn)
+            log.info("unscheduled encounter booked: %s", opened["id"])
         while True:
             try:
-                booking = await next_booking(
+                booking = opened or await next_booking(
                     admin, settings.agenda_wait_s if once else 3600.0, skip
                 )
+                opened = None
             except (httpx.HTTPError, OSError) as exc:
                 if once:
                     raise
@@ -160,6 +200,11 @@ async def _serve(settings: RobotSettings, creds: Any, cameras: str, once: bool) 
                                settings.server_url or creds.server_url, audio)  # fmt: skip
                 status.run = run
                 result = await run.run()
+                if "patient_unknown" in booking:  # opened by --unscheduled
+                    result["unscheduled"] = {
+                        "appointment": str(booking["id"]),
+                        "patient_unknown": bool(booking["patient_unknown"]),
+                    }
                 truth = _sim_truth(source)
                 if truth is not None:
                     result["sim_truth"] = truth

@@ -16,6 +16,7 @@ from shared.db.media import (
     SensorReading,
     WoundMeasurement,
 )
+from shared.db.oncall import OnCallShift
 from shared.db.people import AdministrativeGender, CareTeamMember, Patient, Role, User
 from shared.db.radiology import RadiologyInstance
 from shared.db.scheduling import RELEASED_STATUSES, Appointment, AppointmentStatus
@@ -37,6 +38,7 @@ __all__ = [
     "MediaFrame",
     "MediaKind",
     "MediaSegment",
+    "OnCallShift",
     "Patient",
     "RadiologyInstance",
     "RefreshToken",

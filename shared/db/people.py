@@ -10,7 +10,7 @@ import enum
 import uuid
 from datetime import date, datetime
 
-from sqlalchemy import ForeignKey, String, UniqueConstraint
+from sqlalchemy import ForeignKey, String, UniqueConstraint, false
 from sqlalchemy.orm import Mapped, mapped_column
 
 from shared.db.base import Base, IdMixin, TimestampMixin, enum_type, utcnow
@@ -34,7 +34,13 @@ class AdministrativeGender(enum.StrEnum):
 
 
 class Patient(IdMixin, TimestampMixin, Base):
-    """A patient (FHIR Patient). Every read or change is audited."""
+    """A patient (FHIR Patient). Every read or change is audited.
+
+    ``unknown``: registered unidentified when a mobile unit opened an unscheduled encounter
+    (no name or birth date invented: the identifier is ``unknown-<hex>``). Merged later into
+    the real record, it stays as an inactive tombstone naming it (``merged_into_id``): the
+    audit trail keeps referring to it, so it is never deleted.
+    """
 
     __tablename__ = "patient"
 
@@ -48,6 +54,15 @@ class Patient(IdMixin, TimestampMixin, Base):
     )
     ward: Mapped[str | None] = mapped_column(String(100), comment="location, e.g. ward and bed")
     active: Mapped[bool] = mapped_column(default=True)
+    unknown: Mapped[bool] = mapped_column(
+        default=False,
+        server_default=false(),
+        comment="registered unidentified at an unscheduled encounter (identifier unknown-...)",
+    )
+    merged_into_id: Mapped[uuid.UUID | None] = mapped_column(
+        ForeignKey("patient.id"), comment="tombstone: the record this one was merged into"
+    )
+    merged_at: Mapped[datetime | None] = mapped_column(comment="UTC")
 
 
 class User(IdMixin, TimestampMixin, Base):

@@ -142,6 +142,22 @@ def cases(w: World) -> list[Case]:
         Case("GET", "/visits/{v1}/comments", {"doc1": 200}),
         Case("POST", "/visits/{v1}/comments", {"doc1": 201}, body={"body": "noted"}),
         Case("GET", "/audit", only_admin()),
+        Case(
+            "POST",
+            "/on-call",
+            only_admin(201),
+            body={
+                "user_id": w.ids["doc3"],
+                "starts_at": T0.isoformat(),
+                "ends_at": (T0 + timedelta(hours=8)).isoformat(),
+            },
+        ),
+        Case("GET", "/on-call", {"admin": 200, "doc1": 200, "doc2": 200, "nurse1": 200}),
+        Case("DELETE", "/on-call/{a1}", {"admin": 404}),  # not a shift's id
+        # nobody is on call now: the robot may ask, and is told so
+        Case("POST", "/unscheduled-encounters", {"robot1": 409}, body={}),
+        # p3 is no unknown patient: the admin may merge, and is refused
+        Case("POST", "/patients/{p3}/merge", {"admin": 422}, body={"target_id": w.ids["p1"]}),
     ]
 
 

@@ -12,6 +12,7 @@ from fastapi import APIRouter, Query
 from sqlalchemy import delete, func, or_, select
 from sqlalchemy.exc import IntegrityError
 
+from admin import unscheduled
 from admin.api.deps import CtxDep
 from admin.api.paging import PageDep, fetch_page
 from admin.schemas import (
@@ -21,6 +22,8 @@ from admin.schemas import (
     CareTeamPublic,
     Page,
     PatientCreate,
+    PatientMerge,
+    PatientMerged,
     PatientPublic,
     PatientUpdate,
     VisitPublic,
@@ -161,6 +164,39 @@ async def update_patient(
     )
     await audit.commit()
     return patient
+
+
+@router.post(
+    "/{patient_id}/merge", response_model=PatientMerged, responses=problem_responses(404, 409)
+)
+async def merge_patient(
+    patient_id: uuid.UUID, body: PatientMerge, db: DbDep, _: AdminDep, audit: AuditDep
+) -> PatientMerged:
+    """Merge a patient registered as unknown (at an unscheduled encounter) into the real
+    record ``target_id``: bookings, visits (their measurements and media with them) and
+    sensor readings move; the unknown record stays as an inactive tombstone naming the
+    target (never deleted: the audit trail refers to it). Refused (422) into itself, from an
+    identified patient, into an unknown, merged or inactive one; 409 once merged, or while
+    one of its visits is in progress."""
+    source, target, moved = await unscheduled.merge_unknown(db, patient_id, body.target_id)
+    await audit.record(
+        AuditAction.update,
+        "Patient",
+        source.id,
+        patient_id=source.id,
+        detail={"merged_into": str(target.id), "moved": moved},
+    )
+    await audit.record(
+        AuditAction.update,
+        "Patient",
+        target.id,
+        patient_id=target.id,
+        detail={"merged_from": str(source.id), "moved": moved},
+    )
+    await audit.commit()
+    return PatientMerged(
+        patient=PatientPublic.model_validate(target), merged_from=source.id, moved=moved
+    )
 
 
 @router.get(

@@ -10,7 +10,7 @@ from datetime import UTC, datetime
 
 import sqlalchemy as sa
 
-from shared.db import Patient, Robot, Role, User
+from shared.db import Robot, Role, User
 from shared.db.base import UTCDateTime
 from shared.db.engine import make_engine, make_sessionmaker
 from shared.db.migrate import downgrade, upgrade
@@ -25,6 +25,18 @@ ENCOUNTER = sa.table(
     sa.column("status", sa.String()),
     sa.column("period_start", UTCDateTime()),
     sa.column("comments", sa.Text()),
+    sa.column("created_at", UTCDateTime()),
+    sa.column("updated_at", UTCDateTime()),
+)
+#: The patient table as 0004 left it (the model has grown columns since: 0011).
+PATIENT = sa.table(
+    "patient",
+    sa.column("id", sa.Uuid()),
+    sa.column("identifier", sa.String()),
+    sa.column("family_name", sa.String()),
+    sa.column("given_name", sa.String()),
+    sa.column("gender", sa.String()),
+    sa.column("active", sa.Boolean()),
     sa.column("created_at", UTCDateTime()),
     sa.column("updated_at", UTCDateTime()),
 )
@@ -46,7 +58,6 @@ async def test_0005_keeps_existing_comments_as_their_first_version(db_url: str) 
                         secret_hash="x",
                         device_key_sealed=b"x",
                     ),
-                    Patient(id=ids["patient"], identifier="M", family_name="F", given_name="G"),
                     User(
                         id=ids["doc"],
                         username="d",
@@ -64,6 +75,18 @@ async def test_0005_keeps_existing_comments_as_their_first_version(db_url: str) 
                 ]
             )
             await db.flush()
+            await db.execute(
+                PATIENT.insert().values(
+                    id=ids["patient"],
+                    identifier="M",
+                    family_name="F",
+                    given_name="G",
+                    gender="unknown",
+                    active=True,
+                    created_at=WHEN,
+                    updated_at=WHEN,
+                )
+            )
             for visit, note in (("v1", "wound edges closing"), ("v2", None)):
                 await db.execute(
                     ENCOUNTER.insert().values(

@@ -37,7 +37,7 @@ async def test_round_trip(db_url: str) -> None:
     engine = make_engine(db_url)
     try:
         async with engine.connect() as conn:
-            assert await current_revision(conn) == "0010"
+            assert await current_revision(conn) == "0011"
     finally:
         await engine.dispose()
 
