@@ -33,6 +33,7 @@ import uuid
 import warnings
 from dataclasses import dataclass
 from datetime import UTC, date, datetime
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -53,6 +54,7 @@ __all__ = [
     "ParsedInstance",
     "StillSource",
     "WrongPatient",
+    "dicom_json",
     "parse_instance",
     "uid_from",
     "vl_photographic",
@@ -269,6 +271,52 @@ def parse_instance(data: bytes) -> ParsedInstance:
         raise DicomInvalid("the file's structure nests too deeply") from None
     except Exception as exc:  # pydicom's errors on malformed input are of many kinds
         raise DicomInvalid(f"the file is not readable DICOM ({type(exc).__name__})") from None
+
+
+#: Binary values longer than this (bytes, base64) are bulk data: left out of metadata.
+BULK_THRESHOLD = 1024
+_BULK = "urn:telemed:bulk-data-left-out"
+#: (Float, Double Float) Pixel Data.
+_PIXEL_TAGS = ("7FE00008", "7FE00009", "7FE00010")
+
+
+def _drop_bulk(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _drop_bulk(v) for k, v in value.items()
+                if not (isinstance(v, dict) and v.get("BulkDataURI") == _BULK)}  # fmt: skip
+    if isinstance(value, list):
+        return [_drop_bulk(v) for v in value]
+    return value
+
+
+def dicom_json(data: bytes) -> dict[str, Any]:
+    """A stored file's data set in the DICOM JSON model (PS3.18 F.2), for WADO-RS metadata.
+
+    The file meta group is not part of it (as PS3.18 has it); binary values longer than
+    :data:`BULK_THRESHOLD` once base64-coded and the pixel data are bulk data, left out
+    (no bulk data is served); shorter ones are ``InlineBinary``. An element pydicom cannot
+    convert is left out.
+
+    Parameters
+    ----------
+    data : bytes
+        A Part-10 file that :func:`parse_instance` accepted.
+
+    Returns
+    -------
+    dict
+        Tags as 8 upper-case hex digits, each ``{"vr": ..., "Value": [...]}``.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = dcmread(io.BytesIO(data))
+        out = ds.to_json_dict(bulk_data_threshold=BULK_THRESHOLD,
+                              bulk_data_element_handler=lambda _elem: _BULK,
+                              suppress_invalid_tags=True)  # fmt: skip
+    kept: dict[str, Any] = _drop_bulk(out)
+    for tag in _PIXEL_TAGS:  # pixel data are bulk data whatever their length
+        kept.pop(tag, None)
+    return kept
 
 
 # --- export ------------------------------------------------------------------------------

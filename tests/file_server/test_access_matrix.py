@@ -98,6 +98,28 @@ CASES = [
     Case(
         "POST", "/studies", {**dict.fromkeys(CALLERS, 415), "admin": 403, "robot1": 403}, body=b""
     ),  # fmt: skip
+    # QIDO-RS: a search over the caller's patients (nothing stored: 204, no match, to every
+    # clinician); WADO-RS of UIDs no stored instance has: 404
+    *(
+        Case("GET", route, {**dict.fromkeys(CALLERS, 204), "admin": 403, "robot1": 403})
+        for route in (
+            "/studies",
+            "/studies/{uid}/series",
+            "/studies/{uid}/instances",
+            "/studies/{uid}/series/{uid}/instances",
+        )
+    ),  # fmt: skip
+    *(
+        Case("GET", route, {**dict.fromkeys(CALLERS, 404), "admin": 403, "robot1": 403})
+        for route in (
+            "/studies/{uid}",
+            "/studies/{uid}/series/{uid}",
+            "/studies/{uid}/series/{uid}/instances/{uid}",
+            "/studies/{uid}/metadata",
+            "/studies/{uid}/series/{uid}/metadata",
+            "/studies/{uid}/series/{uid}/instances/{uid}/metadata",
+        )
+    ),  # fmt: skip
 ]
 
 
