@@ -342,8 +342,11 @@ async def test_merge_unknown_into_the_real_record(
         (unknown, {"merged_into": w["p1"], "moved": merged["moved"]}),
         (w["p1"], {"merged_from": unknown, "moved": merged["moved"]}),
     ]
-    # merged once: again is a conflict; an unknown record's merge is not undone by a PATCH
+    # merged once: again is a conflict; the tombstone is not revived by a PATCH
     _refused(await merge(unknown, w["p2"]), 409, "merged into")
+    revive = await client.patch(f"/patients/{unknown}", headers=admin, json={"active": True})
+    _refused(revive, 409, "merged into")
+    assert (await ok(await client.get(f"/patients/{unknown}", headers=admin)))["active"] is False
     # the target, identified, is never merged itself
     _refused(await merge(w["p1"], w["p2"]), 422, "registered as unknown")
 

@@ -146,8 +146,13 @@ async def read_patient(
 async def update_patient(
     patient_id: uuid.UUID, body: PatientUpdate, db: DbDep, _: AdminDep, audit: AuditDep
 ) -> Patient:
-    """Change demographics; ``active: false`` deactivates the record (nothing is deleted)."""
+    """Change demographics; ``active: false`` deactivates the record (nothing is deleted).
+    A merged record (a tombstone) is not changed: 409."""
     patient = await _get(db, patient_id)
+    if patient.merged_into_id is not None:
+        raise ConflictError(
+            f"this record was merged into {patient.merged_into_id}: change that one"
+        )
     changes = {
         k: v
         for k, v in body.model_dump(exclude_unset=True).items()
