@@ -41,7 +41,8 @@ MRN, birth date and sex from the records, date, description, modalities, counts;
 modality, number, count; instance: class, number, transfer syntax; each with its
 ``RetrieveURL``). A DICOM attribute that is not a key of the level, and ``fuzzymatching=true``,
 are ignored with a ``Warning: 299`` header; a key that names no attribute, or a malformed
-value, is 400 problem JSON; a malformed UID in the path 422. No match is **204** with an
+value, is 400 problem JSON; a malformed UID in the path 422; an ``Accept`` without
+``application/dicom+json`` (or ``application/json``) 406. No match is **204** with an
 empty body, as PS3.18 8.3.4.4.1 says (CP-2473 would make it 200 with ``[]``; clients such as
 ``dicomweb-client`` take either). Each answer is audited, one entry per patient shown
 (break-glass flagged), or one with no patient when nothing matched.
@@ -581,6 +582,8 @@ async def _search(
     study: str | None = None, series: str | None = None,
 ) -> Response:  # fmt: skip
     q = _query(request, level)
+    if not _accepts_json(request):
+        raise NotAcceptable("search results are served as application/dicom+json only")
     for keyword, uid in (("StudyInstanceUID", study), ("SeriesInstanceUID", series)):
         if uid is not None:  # the path's UID narrows the search as the key would
             wanted = q.match.get(keyword)
@@ -629,7 +632,7 @@ _SEARCH: dict[int | str, dict[str, Any]] = {
     200: {"content": {DICOM_JSON: {"schema": {"type": "array", "items": {"type": "object"}}}},
           "description": "the matches (PS3.18 F.2 DICOM JSON)"},
     204: {"description": "no match"},
-    **problem_responses(400, 422),
+    **problem_responses(400, 406, 422),
 }  # fmt: skip
 
 

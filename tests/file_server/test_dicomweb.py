@@ -33,6 +33,7 @@ from admin.config import AdminSettings
 from file_server.app import create_app
 from file_server.config import FileServerSettings
 from file_server.context import ServerContext
+from file_server.storage.local import LocalVolume
 from shared.db import AuditEvent
 from shared.security.keys import Keyring
 from tests.admin.world import World, build_world
@@ -258,6 +259,12 @@ async def test_malformed_queries_are_problems(web: Web) -> None:
         r = await _qido(w, path, **params)
         assert r.status_code == status, (path, params, r.text)
         assert r.headers["content-type"] == PROBLEM, (path, params)
+    for accept in ("application/dicom+xml", "multipart/related; type=application/dicom+xml"):
+        r = await w.http.get("/studies", headers=w.h("doc1", Accept=accept))
+        assert r.status_code == 406 and r.headers["content-type"] == PROBLEM, accept
+    for accept in ("application/dicom+json", "application/json", "application/*", "*/*"):
+        r = await w.http.get("/studies", headers=w.h("doc1", Accept=accept))
+        assert r.status_code == 200, accept
     for raw in ("?%ff=%fe", "?limit=%00", "?=&&=x", "?PatientID=%C3%28", "?StudyDate=%ZZ"):
         r = await w.http.get("/studies" + raw, headers=w.h("doc1"))
         assert r.status_code in (200, 204, 400), (raw, r.status_code, r.text)
@@ -472,3 +479,24 @@ async def test_dicomweb_client_round_trip(web: Web) -> None:
     part = raw.content.split(b"\r\n\r\n", 1)[1]
     served = part[: part.rindex(b"\r\n--")]
     assert dcmread(io.BytesIO(served)).SOPInstanceUID == datasets[0].SOPInstanceUID
+
+
+async def test_a_damaged_file_is_never_served(web: Web) -> None:
+    w = web
+    data = make_dicom()
+    answer = await _stow(w, "doc1", data)
+    ds = dcmread(io.BytesIO(data))
+    store = w.ctx.store
+    assert isinstance(store, LocalVolume)
+    (path,) = [p for p in (store.objects / "radiology").rglob("*") if p.is_file()]
+    damaged = bytearray(path.read_bytes())
+    damaged[len(damaged) // 2] ^= 1
+    path.write_bytes(bytes(damaged))
+    url = answer["00081199"]["Value"][0]["00081190"]["Value"][0]
+    assert url.endswith(f"/radiology/{ds.SOPInstanceUID}")  # STOW's answer: the patient route
+    base = f"/studies/{ds.StudyInstanceUID}/series/{ds.SeriesInstanceUID}"
+    for path_ in (f"{base}/instances/{ds.SOPInstanceUID}", base, f"{base}/metadata"):
+        r = await w.http.get(path_, headers=w.h("doc1"))
+        assert r.status_code == 500 and r.headers["content-type"] == PROBLEM, path_
+        assert r.json()["type"] == "urn:telemed:problem:integrity"
+        assert b"DICM" not in r.content
