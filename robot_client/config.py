@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Self
 
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import SettingsConfigDict
 
 from shared.config import ServiceSettings
@@ -87,6 +87,17 @@ class RobotSettings(ServiceSettings):
         core). 1 by default: the daemon runs its stages in threads of its own (encoders,
         measurement, analysis), and OpenCV's pool beside them cost ~15 % more CPU per set
         on this 2-core machine (``telemed bench robot``).
+    rate_adaptation : bool
+        The cameras' lossy layers (libx264) follow the receiver's RTCP reports (loss, round
+        trip, throughput: :mod:`shared.protocol.ratecontrol`), each capped at a target bit
+        rate in ``[rate_min_bps, rate_max_bps]`` (below the cap about the bits of QP 27:
+        :mod:`shared.codec.x264`), so a narrow link keeps the live frames on time at a lower
+        quality; the exact ROI is
+        never touched (what the live link loses goes up from the spool). Off: constant QP
+        27 whatever the link. On by default; the seed's coder does not adapt.
+    rate_min_bps, rate_max_bps : float
+        Bounds of each camera's lossy-layer target, bit/s (it starts at the maximum: the
+        rate factor, not the cap, sets what cheap pictures cost).
     tap_dir : Path or None
         An acceptance and diagnostic setting (``TELEMED_ROBOT_TAP_DIR``), **off in
         production**: it writes pictures of the patient (PHI) unencrypted. When set, the
@@ -130,4 +141,15 @@ class RobotSettings(ServiceSettings):
     bedside_verdict_s: float = Field(default=60.0, gt=0, le=3600)
     sim_wristband: str | None = Field(default=None, min_length=1, max_length=256)
     health: str | None = Field(default=None, pattern=r"^\S+:\d{1,5}$")
+    rate_adaptation: bool = True
+    rate_min_bps: float = Field(default=150e3, ge=10e3, le=1e9)
+    rate_max_bps: float = Field(default=4e6, ge=10e3, le=1e9)
     tap_dir: Path | None = None
+
+    @model_validator(mode="after")
+    def _rate_bounds(self) -> Self:
+        if self.rate_min_bps > self.rate_max_bps:
+            raise ValueError(
+                f"rate_min_bps {self.rate_min_bps:g} is above rate_max_bps {self.rate_max_bps:g}"
+            )
+        return self

@@ -3,7 +3,11 @@
 One :class:`VisitRun` per visit, three tasks on one event loop:
 
 - *capture*: source -> (ROI, distance) -> per-camera encoding in threads -> spool -> live
-  sessions (:class:`shared.net.media.MediaSender`, one per camera); beside it the audio
+  sessions (:class:`shared.net.media.MediaSender`, one per camera), each camera's lossy
+  layer capped at the target its session's receiver reports give (rate adaptation:
+  :mod:`shared.protocol.ratecontrol`, ``TELEMED_ROBOT_RATE_ADAPTATION``, on by default;
+  the exact ROI is never reduced: a unit the live link loses or delivers too late is not
+  acknowledged live and goes up from the spool after :data:`LIVE_GRACE_S`); beside it the audio
   (:mod:`robot_client.audio`: microphone or synthetic voice -> Opus -> spool -> its own RTP
   session, RFC 7587), unless deselected;
 - *link*: the control channel (:class:`shared.net.control.ControlClient`): opens or resumes
@@ -27,7 +31,7 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Container
+from collections.abc import Container, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -66,6 +70,7 @@ from shared.errors import InputError
 from shared.net.control import ControlClient, ControlRefused
 from shared.net.media import MediaSender
 from shared.protocol import control as msg
+from shared.protocol.ratecontrol import RateConfig, RateController
 from shared.protocol.session import SenderConfig
 from shared.protocol.upload import frame_units
 
@@ -76,6 +81,9 @@ LIVE_GRACE_S = 3.0
 UPLOAD_PATH = "/ingest/visits/{visit}/streams/{stream}/units"
 #: Audio chunks (20 ms each) spooled per transaction: one disk sync per 80 ms, not per 20.
 AUDIO_BATCH = 4
+#: A camera's lossy layer takes a new target when it differs from the current by more than
+#: this fraction (each new target reopens x264 at the next key picture).
+RATE_STEP = 0.05
 
 
 class VisitFailed(Exception):
@@ -128,6 +136,9 @@ class VisitRun:
         self.next_index: dict[str, int] = dict.fromkeys((*CAMERAS, AUDIO), 0)
         self.put_at: dict[tuple[str, int], float] = {}
         self.encoders: dict[str, CameraEncoder] = {}
+        #: Rate adaptation (TELEMED_ROBOT_RATE_ADAPTATION): one controller per camera whose
+        #: lossy layer can follow it, kept across the camera's sessions (reconnects).
+        self.rates: dict[str, RateController] = {}
         self.rois: dict[str, NDArray[np.bool_] | None] = dict.fromkeys(CAMERAS)
         self.connected = asyncio.Event()
         self.video_started = asyncio.Event()
@@ -247,6 +258,12 @@ class VisitRun:
                 self.encoders[stream] = CameraEncoder(
                     i + 1, src.width, src.height, src.fps, **self._encoder_options(i, src.cameras)
                 )
+            s = self.settings
+            enc = self.encoders[stream]
+            if s.rate_adaptation and getattr(enc, "lossy_bitrate", None) is not None:
+                self.rates[stream] = RateController(
+                    RateConfig(min_bps=s.rate_min_bps, max_bps=s.rate_max_bps)
+                )
         if self.audio is not None:
             first = self.spool.next_index(self.capture_id, AUDIO)
             self.audio_encoder = OpusEncoder(first_index=first)
@@ -257,11 +274,26 @@ class VisitRun:
         its preset, the exact-ROI schedule (at least ``exact_fps`` exact pictures per second,
         the cameras' schedules shifted apart so that one set carries few of them)."""
         s = self.settings
+        options: dict[str, Any] = {"codec": s.lossy_codec, "preset": s.x264_preset}
+        if s.rate_adaptation and s.lossy_codec == "x264":  # capped from the start
+            options["adaptive_bitrate"] = s.rate_max_bps
         if s.exact_fps <= 0:  # the key pictures only
-            return {"codec": s.lossy_codec, "preset": s.x264_preset}
+            return options
         every = max(1, math.floor(self.source.fps / s.exact_fps + 1e-9))
-        return {"codec": s.lossy_codec, "preset": s.x264_preset, "exact_every": every,
+        return {**options, "exact_every": every,
                 "exact_offset": camera * every // max(1, cameras)}  # fmt: skip
+
+    def _adapt_rates(self) -> None:
+        """Give each camera's lossy layer its controller's target (:func:`apply_targets`),
+        logged. Between two sets: no encoder is running."""
+        for stream, current, target in apply_targets(self.encoders, self.rates):
+            ctl = self.rates[stream]
+            session = getattr(self.senders.get(stream), "session", None)
+            rtt = getattr(session, "rtt", None)
+            log.info("%s: lossy layer %.2f -> %.2f Mbit/s (%s; loss estimate %.1f %%, rtt %s)",
+                     stream, current / 1e6, target / 1e6, ctl.state,
+                     100 * getattr(session, "loss_estimate", 0.0),
+                     "?" if rtt is None else f"{rtt * 1000:.0f} ms")  # fmt: skip
 
     async def _capture(self) -> None:
         loop = asyncio.get_running_loop()
@@ -295,6 +327,7 @@ class VisitRun:
             if self.roi_method is None:  # the first set: frame 0 carries the exact ROI
                 await self._default_rois(pictures)
             self._maybe_report_wound(pictures)
+            self._adapt_rates()
             jobs = [loop.run_in_executor(self.pool, self._encode, p) for p in pictures]
             units = [u for units in await asyncio.gather(*jobs) for u in units]
             self._tap_write()
@@ -305,7 +338,13 @@ class VisitRun:
             await emitting
         for stream, enc in self.encoders.items():
             await self._emit(await loop.run_in_executor(self.pool, enc.flush))
-            log.info("%s: %d units", stream, self.next_index[stream])
+            ctl = self.rates.get(stream)
+            if ctl is None:
+                log.info("%s: %d units", stream, self.next_index[stream])
+            else:
+                log.info("%s: %d units; lossy layer at %.2f Mbit/s, %d decreases, %d increases",
+                         stream, self.next_index[stream], ctl.target_bps / 1e6, ctl.decreases,
+                         ctl.increases)  # fmt: skip
 
     async def _capture_audio(self, source: AudioSource, encoder: OpusEncoder) -> None:
         """Microphone -> Opus -> spool -> live, in batches of :data:`AUDIO_BATCH` chunks
@@ -649,6 +688,7 @@ class VisitRun:
             (ready.host, ready.port), self.creds.device_key, config,
             salt=bytes.fromhex(ready.salt), on_key_request=enc.request_key,
         )  # fmt: skip
+        sender.session.rate = self.rates.get(stream)  # the reports drive the camera's rate
         await sender.start()
         log.info("%s -> %s:%d (from index %d)", stream, ready.host, ready.port, first)
         enc.request_key()  # a fresh session starts with a key unit
@@ -772,6 +812,27 @@ class VisitRun:
         resp.raise_for_status()
         stored = msg.expand([tuple(r) for r in resp.json()["stored"]])
         return self.spool.acknowledge(self.capture_id, stream, stored)
+
+
+def apply_targets(
+    encoders: Mapping[str, CameraEncoder], rates: Mapping[str, RateController]
+) -> list[tuple[str, float, float]]:
+    """Hand each controller's target to its camera's lossy layer where it moved by more
+    than :data:`RATE_STEP` of the layer's current cap (the encoder takes it at its next
+    key picture); returns ``(stream, old bit/s, new bit/s)`` of each change. Each
+    controller learns first what its layer actually produced of late (cheap pictures
+    spend less than the cap: :meth:`~shared.protocol.ratecontrol.RateController.
+    note_sending`)."""
+    changes = []
+    for stream, ctl in rates.items():
+        enc = encoders[stream]
+        ctl.note_sending(enc.lossy_rate_bps)
+        current, target = enc.lossy_bitrate, ctl.target_bps
+        if current is None or abs(target - current) <= RATE_STEP * current:
+            continue
+        if enc.set_bitrate(target):
+            changes.append((stream, current, target))
+    return changes
 
 
 def _tap_written(future: Any) -> None:

@@ -16,6 +16,13 @@ Encoding
     pictures per second per camera, the cameras' schedules shifted apart by
     ``exact_offset``) and the preset from ``TELEMED_ROBOT_X264_PRESET`` (``superfast``).
 
+    Rate adaptation (the daemon's, on by default): with ``adaptive_bitrate`` the x264 layer
+    is capped at a target bit rate (constant rate factor ``qp + 1`` below the cap: cheap
+    pictures cost about what QP 27 gave, costly ones the cap), and
+    :meth:`CameraEncoder.set_bitrate` moves the cap from the next key picture on
+    (:mod:`shared.codec.x264`: the encoder reopens there). The exact ROI is never reduced.
+    The seed's coder does not adapt.
+
     libx264 releases the GIL, and so do the lossless layer's numba kernels (``nogil``):
     the daemon encodes a set's four pictures in two worker threads. ``telemed bench robot``
     measures the whole pipeline (four cameras from files, per stage CPU) on this machine.
@@ -35,6 +42,7 @@ ROI
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -129,6 +137,12 @@ class CameraEncoder:
         Target bit/s of the lossy layer.
     bframes : int
         B pictures of the seed coder (0: units in display order); x264 uses none.
+    adaptive_bitrate : float, optional
+        x264 only: start the lossy layer capped at this bit rate, at the constant rate factor
+        ``qp + 1`` below the cap (about the bits of QP ``qp``; :meth:`set_bitrate` moves the
+        cap at run time: the rate adaptation), instead of constant QP ``qp``.
+    vbv_s : float
+        With ``adaptive_bitrate``: x264's VBV buffer, seconds of the cap.
     """
 
     def __init__(
@@ -146,6 +160,8 @@ class CameraEncoder:
         qp: int = 27,
         bitrate: float | None = None,
         bframes: int = 0,
+        adaptive_bitrate: float | None = None,
+        vbv_s: float = 0.5,
     ) -> None:
         if not 1 <= camera <= 99:
             raise InputError(f"camera number {camera} is outside 1..99")
@@ -166,11 +182,45 @@ class CameraEncoder:
             width, height, codec=codec, qp=qp, gop=self.gop, bitrate=bitrate, fps=fps,
             preset=preset, bframes=bframes,
         )  # fmt: skip
+        self._x264 = self._enc._x264  # the lossy layer's encoder (x264), for its bit rate
+        if adaptive_bitrate is not None:
+            if self._x264 is None:
+                raise InputError("an adaptive bit rate needs the x264 layer")
+            self._x264.vbv_s = vbv_s
+            self._x264.set_bitrate(adaptive_bitrate)  # from picture 0, a key picture
+        self._fps = fps
+        self._recent: deque[int] = deque(maxlen=self.gop)  # lossy bytes of the last units
         self._waiting: dict[int, tuple[int, float]] = {}  # encoder frame -> (index, time)
         self._key_pending = False
         self._last_index: int | None = None
         self._phase = 0
         self.stats = EncoderStats()
+
+    @property
+    def lossy_bitrate(self) -> float | None:
+        """The lossy layer's bit rate cap, bit/s: the one waiting for the next key picture
+        if any, else the one in force; None: constant QP (or the seed coder)."""
+        x = self._x264
+        if x is None:
+            return None
+        return x.pending_bitrate if x.pending_bitrate is not None else x.bitrate
+
+    @property
+    def lossy_rate_bps(self) -> float | None:
+        """What the lossy layer produced over its last GOP's worth of units, bit/s (None
+        before the first unit)."""
+        if not self._recent:
+            return None
+        return sum(self._recent) * 8 * self._fps / len(self._recent)
+
+    def set_bitrate(self, bitrate: float) -> bool:
+        """Cap the lossy layer at ``bitrate`` bit/s from its next key picture on (the rate
+        adaptation; the exact ROI is untouched). False where the layer cannot (the seed
+        coder: nothing changes)."""
+        if self._x264 is None:
+            return False
+        self._x264.set_bitrate(bitrate)
+        return True
 
     def request_key(self) -> None:
         """Make the next picture a key unit carrying the exact ROI (a receiver lost one)."""
@@ -217,6 +267,7 @@ class CameraEncoder:
         index, captured_at = self._waiting.pop(unit.frame)
         self.stats.lossless_bytes += unit.lossless_bytes
         self.stats.lossy_bytes += unit.lossy_bytes
+        self._recent.append(unit.lossy_bytes)
         self.stats.key_units += int(unit.key)
         return EncodedUnit(self.stream, index, unit.data, unit.key, captured_at)
 

@@ -6,7 +6,10 @@ receiver reports), keeps a history for retransmission (:mod:`~shared.protocol.rt
 protects everything with SRTP (:mod:`~shared.protocol.srtp`). The receiver authenticates,
 repairs with FEC first and NACKs what FEC cannot rebuild, assembles frames within their
 deadline (:mod:`~shared.protocol.jitter`), asks for a key frame (PLI) when one is lost, and
-reports reception (RR) so the sender can adapt.
+reports reception (RR) so the sender can adapt: its FEC redundancy, and, where the caller
+gives the sender a :class:`~shared.protocol.ratecontrol.RateController` (:attr:`SenderSession.
+rate`), the encoder's target bit rate (each report's fraction lost, its round trip, and the
+throughput since the previous report).
 
 Every method takes the current time (seconds, the Unix clock) and returns the datagrams to
 send; the asyncio shells in :mod:`shared.net` own the sockets and the timers. Completed
@@ -38,6 +41,7 @@ from shared.protocol.payload import (
     parse_fragment,
     split_annexb,
 )
+from shared.protocol.ratecontrol import RateController
 from shared.protocol.rtp import (
     AUDIO_CLOCK_HZ,
     VIDEO_CLOCK_HZ,
@@ -220,6 +224,11 @@ class SenderSession:
         self.loss_estimate = config.min_loss
         self._reported_highest = -1
         self.rtt: float | None = None
+        #: The rate controller the receiver reports drive (:mod:`~shared.protocol.
+        #: ratecontrol`), set by the caller (the robot keeps one per camera across its
+        #: sessions); None: no rate adaptation.
+        self.rate: RateController | None = None
+        self._report_at: tuple[float, int] | None = None  # (time, wire octets) of the last RR
         self.key_frame_requested = False
         self.counts: Counter[str] = Counter()
         self.dropped: Counter[str] = Counter()
@@ -241,7 +250,9 @@ class SenderSession:
 
     def _wire(self, packet: RtpPacket) -> bytes:
         self.counts["packets_sent"] += 1
-        return _protect(self.srtp, self.salt, self.epoch, packet)
+        data = _protect(self.srtp, self.salt, self.epoch, packet)
+        self.counts["wire_octets"] += len(data)
+        return data
 
     def _parity(self, k: int) -> int:
         mode = self.config.fec
@@ -422,13 +433,29 @@ class SenderSession:
         return out
 
     def _report(self, block: rtcp.ReportBlock, now: float) -> None:
+        rtt = round_trip_s(block, now)
+        if rtt is not None:
+            self.rtt = rtt if self.rtt is None else self.rtt + (rtt - self.rtt) / 4.0
         if block.highest_sequence != self._reported_highest:  # an interval with packets
             self._reported_highest = block.highest_sequence
             loss = block.fraction_lost / 256.0
             self.loss_estimate += (loss - self.loss_estimate) * 0.3
-        rtt = round_trip_s(block, now)
-        if rtt is not None:
-            self.rtt = rtt if self.rtt is None else self.rtt + (rtt - self.rtt) / 4.0
+            self._adapt(loss, rtt, now)
+
+    def _adapt(self, loss: float, rtt: float | None, now: float) -> None:
+        """Hand a report with packets to the rate controller, with the throughput since the
+        previous one: the datagrams sent meanwhile (media, FEC, RTX, bytes on the wire)
+        less the fraction lost, per second (the report's interval lags the sending by
+        about a one-way delay: an estimate)."""
+        octets = self.counts["wire_octets"]
+        throughput = None
+        if self._report_at is not None and now - self._report_at[0] > 0.05:
+            sent_bps = (octets - self._report_at[1]) * 8 / (now - self._report_at[0])
+            throughput = sent_bps * (1.0 - loss)
+        if self._report_at is None or throughput is not None:
+            self._report_at = (now, octets)
+        if self.rate is not None:
+            self.rate.update(loss, now, rtt, throughput)
 
     def _retransmit(self, lost: list[int], now: float) -> list[bytes]:
         if not self.config.nack:
@@ -488,6 +515,7 @@ class SenderSession:
             "new_session_needed": self.new_session_needed,
             "loss_estimate": round(self.loss_estimate, 4),
             "rtt_ms": None if self.rtt is None else round(self.rtt * 1000, 2),
+            "rate": None if self.rate is None else self.rate.stats(),
             "dropped": dict(self.dropped + (self.srtp.dropped if self.srtp else Counter())),
         }
 
