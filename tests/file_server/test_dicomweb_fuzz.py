@@ -1,12 +1,14 @@
 """schemathesis against the file server's radiology and DICOMweb routes (the patient routes,
 STOW-RS, QIDO-RS, WADO-RS), served by uvicorn on loopback, signed in as the patient's
-physician with files stored: no 5xx, and only what each route's schema says, to generated
-and malformed requests alike. (The e2e fuzzing of the visit routes needs a whole hospital;
-this one needs the file server alone.)"""
+physician with files stored (half the valid path UIDs replaced by a stored file's,
+:mod:`tests.file_server.dicomweb_fuzz_hooks`): no 5xx, and only what each route's schema
+says, to generated and malformed requests alike. (The e2e fuzzing of the visit routes needs
+a whole hospital; this one needs the file server alone.)"""
 
 from __future__ import annotations
 
 import asyncio
+import io
 import os
 import re
 import shutil
@@ -15,8 +17,10 @@ from pathlib import Path
 
 import pytest
 import uvicorn
+from pydicom import dcmread
 from pydicom.uid import generate_uid
 
+from tests.file_server.dicomweb_fuzz_hooks import STORED_UIDS_ENV
 from tests.file_server.live_server import listening_socket
 from tests.file_server.test_dicomweb import Web, _stow, web
 from tests.file_server.test_radiology_api import make_dicom
@@ -36,7 +40,10 @@ async def test_schema_fuzzing_of_the_dicomweb_routes(web: Web, tmp_path: Path) -
     assert st, "schemathesis (the [dev] extra) is required"
     w = web
     study = generate_uid()
-    await _stow(w, "doc1", make_dicom(study=study), make_dicom(study=study, InstanceNumber=2))
+    first = make_dicom(study=study)
+    await _stow(w, "doc1", first, make_dicom(study=study, InstanceNumber=2))
+    ds = dcmread(io.BytesIO(first))
+    stored = f"{ds.StudyInstanceUID} {ds.SeriesInstanceUID} {ds.SOPInstanceUID}"
     sock = listening_socket()
     port = int(sock.getsockname()[1])
     server = uvicorn.Server(uvicorn.Config(w.app, host="127.0.0.1", port=port,
@@ -56,7 +63,7 @@ async def test_schema_fuzzing_of_the_dicomweb_routes(web: Web, tmp_path: Path) -
             "--max-examples", str(FUZZ_EXAMPLES), "--workers", "1", "--seed", "20261224",
             "--no-color", "--generation-database", "none",
             stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, cwd=tmp_path,
-            env={**os.environ, "SCHEMATHESIS_HOOKS": str(FUZZ_HOOKS)},
+            env={**os.environ, "SCHEMATHESIS_HOOKS": str(FUZZ_HOOKS), STORED_UIDS_ENV: stored},
         )  # fmt: skip
         out, _ = await asyncio.wait_for(proc.communicate(), 600)
     finally:
