@@ -55,6 +55,7 @@ __all__ = [
     "StillSource",
     "WrongPatient",
     "dicom_json",
+    "native_frames",
     "parse_instance",
     "uid_from",
     "vl_photographic",
@@ -317,6 +318,63 @@ def dicom_json(data: bytes) -> dict[str, Any]:
     for tag in _PIXEL_TAGS:  # pixel data are bulk data whatever their length
         kept.pop(tag, None)
     return kept
+
+
+#: Native little-endian transfer syntaxes: their pixel data are the frames' bytes as
+#: ``application/octet-stream`` in Explicit VR Little Endian (WADO-RS frames, PS3.18 8.7.3.3).
+FRAME_SYNTAXES = frozenset({"1.2.840.10008.1.2", "1.2.840.10008.1.2.1", "1.2.840.10008.1.2.1.99"})
+
+
+class NoSuchFrame(RecordError):
+    """A frame number beyond the instance's frames."""
+
+    status = 404
+    title = "No such frame"
+    slug = "not-found"
+
+
+def native_frames(data: bytes, numbers: list[int]) -> list[bytes]:
+    """Frames of a stored file's native pixel data, for WADO-RS ``frames/{numbers}``.
+
+    Parameters
+    ----------
+    data : bytes
+        A Part-10 file that :func:`parse_instance` accepted, of a syntax in
+        :data:`FRAME_SYNTAXES`.
+    numbers : list of int
+        1-based frame numbers, in the order asked.
+
+    Returns
+    -------
+    list of bytes
+        Each frame's bytes (rows x columns x samples x bits allocated, rounded up to a byte).
+
+    Raises
+    ------
+    NoSuchFrame
+        The file has no pixel data, or a number is past its last frame.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = dcmread(io.BytesIO(data))
+        if "PixelData" not in ds:
+            raise NoSuchFrame("the instance has no pixel data")
+        rows, cols = int(ds.Rows), int(ds.Columns)
+        samples, bits = int(ds.SamplesPerPixel), int(ds.BitsAllocated)
+        count = int(ds.get("NumberOfFrames") or 1)
+        pixels = bytes(ds.PixelData)
+    size = rows * cols * samples * bits
+    frames = []
+    for n in numbers:
+        if not 1 <= n <= count:
+            raise NoSuchFrame(f"frame {n} is past the instance's {count} frames")
+        if size % 8 == 0:
+            frames.append(pixels[(n - 1) * size // 8 : n * size // 8])
+        else:  # 1-bit frames need not start on a byte
+            bits_of = np.unpackbits(np.frombuffer(pixels, np.uint8), bitorder="little")
+            part = bits_of[(n - 1) * size : n * size]
+            frames.append(np.packbits(part, bitorder="little").tobytes())
+    return frames
 
 
 # --- export ------------------------------------------------------------------------------

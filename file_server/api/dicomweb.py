@@ -11,6 +11,7 @@ route                                                  answer
 ``GET /studies/{study}[/series/{series}                WADO-RS (10.4): the stored files,
 [/instances/{instance}]]``                             ``multipart/related``, byte for byte
 ``GET ...[/instances/{instance}]/metadata``            WADO-RS metadata (DICOM JSON)
+``GET .../instances/{instance}/frames/{frames}``       WADO-RS frames (native pixel data)
 =====================================================  =====================================
 
 **STOW-RS.** The body is ``multipart/related; type="application/dicom"``, one DICOM Part-10
@@ -56,8 +57,12 @@ stored one (or ``*/*``, or none); anything else is 406 problem JSON. Each part i
 first file is a 500 problem (audited), a later one of a series or study ends the body
 without its closing delimiter (the status is sent by then). Metadata is the PS3.18 F.2 JSON
 of each data set as pydicom reads it (:func:`file_server.dicom.dicom_json`), bulk data
-(pixel data, binary values over 1 KiB) left out; ``application/dicom+json`` only. Every
-retrieve is audited under the patient with the instances' ids.
+(pixel data, binary values over 1 KiB) left out; ``application/dicom+json`` only. Frames
+(1-based, comma-separated) of an instance of native little-endian pixel data are parts of
+``multipart/related; type="application/octet-stream"`` (Explicit VR Little Endian, as
+OHIF's WADO-RS image loader asks); compressed pixel data are 406 (never transcoded), a
+frame past the last 404. Every retrieve is audited under the patient with the instances'
+ids.
 """
 
 from __future__ import annotations
@@ -80,7 +85,14 @@ from sqlalchemy import ColumnElement, exists, false, or_, select
 from file_server.api import radiology
 from file_server.api.records import MediaIntegrityError, _ctx
 from file_server.context import ServerContext
-from file_server.dicom import DICOM_MEDIA_TYPE, ParsedInstance, dicom_json, parse_instance
+from file_server.dicom import (
+    DICOM_MEDIA_TYPE,
+    FRAME_SYNTAXES,
+    ParsedInstance,
+    dicom_json,
+    native_frames,
+    parse_instance,
+)
 from file_server.storage.base import BlobMissing, IntegrityError
 from file_server.storage.sealing import open_object
 from shared.api.access import PatientGrant, check_patient, escorted_by, in_care_team
@@ -707,7 +719,8 @@ def _accepts_dicom(request: Request, syntaxes: set[str]) -> bool:
             return True
         if media != "multipart/related":
             continue
-        if params.get("type", DICOM_MEDIA_TYPE).lower() not in (DICOM_MEDIA_TYPE, "application/*"):
+        kind = params.get("type", DICOM_MEDIA_TYPE).lower()
+        if kind not in (DICOM_MEDIA_TYPE, "application/*", "*/*"):
             continue
         syntax = params.get("transfer-syntax", "*")
         if syntax == "*" or {syntax} == syntaxes:
@@ -913,3 +926,64 @@ async def instance_metadata(
 ) -> Response:  # fmt: skip
     """WADO-RS: the instance's metadata (DICOM JSON, a one-item array)."""
     return await _metadata(request, db, principal, audit, study, series, instance)
+
+
+#: Frame numbers of ``frames/{frames}``: 1-based, comma-separated, at most 256.
+FRAMES_PATTERN = r"^[1-9][0-9]{0,8}(,[1-9][0-9]{0,8}){0,255}$"
+Frames = Annotated[str, Path(pattern=FRAMES_PATTERN, max_length=2600,
+                             description="1-based frame numbers, comma-separated")]  # fmt: skip
+OCTET_STREAM = "application/octet-stream"
+
+
+def _accepts_frames(request: Request) -> bool:
+    """Whether the ``Accept`` takes ``multipart/related; type="application/octet-stream"``
+    (uncompressed, Explicit VR Little Endian: no ``transfer-syntax``, ``*`` or that one)."""
+    accept = request.headers.get("accept", "").strip()
+    if not accept:
+        return True
+    for media, params in _media_ranges(accept):
+        if media in ("*/*", "multipart/*"):
+            return True
+        if media != "multipart/related":
+            continue
+        kind = params.get("type", OCTET_STREAM).lower()
+        if kind not in (OCTET_STREAM, "application/*", "*/*"):
+            continue
+        if params.get("transfer-syntax", "*") in ("*", "1.2.840.10008.1.2.1"):
+            return True
+    return False
+
+
+@router.get("/studies/{study}/series/{series}/instances/{instance}/frames/{frames}",
+            response_class=Response, responses={
+                200: {"content": {"multipart/related": {"schema": {"type": "string",
+                                                                   "format": "binary"}}},
+                      "description": 'multipart/related; type="application/octet-stream": '
+                                     "each frame's pixel data, uncompressed"},
+                **problem_responses(404, 406, 422, 500)})  # fmt: skip
+async def retrieve_frames(
+    request: Request, study: StudyUid, series: SeriesUid, instance: InstanceUid,
+    frames: Frames, db: DbDep, principal: ClinicianDep, audit: AuditDep,
+) -> Response:  # fmt: skip
+    """WADO-RS: frames of an instance of native (uncompressed) pixel data, each a part of
+    ``multipart/related; type="application/octet-stream"`` in the order asked; an instance
+    of compressed pixel data is 406 (the server never transcodes)."""
+    rows, grants = await _resolve(db, audit, principal, study, series, instance)
+    (item,) = _stored(rows)
+    if item.syntax not in FRAME_SYNTAXES or not _accepts_frames(request):
+        raise NotAcceptable(f'frames are served as multipart/related; type="{OCTET_STREAM}" '
+                            "of native pixel data only")  # fmt: skip
+    data = await _first_read(_ctx(request), audit, item)
+    numbers = [int(n) for n in frames.split(",")]
+    pieces = await asyncio.to_thread(native_frames, data, numbers)
+    await _audit_reads(audit, rows, grants, "wado-frames")
+    boundary = uuid.uuid4().hex
+    body = b"".join(
+        f"--{boundary}\r\nContent-Type: {OCTET_STREAM}; transfer-syntax=1.2.840.10008.1.2.1"
+        f"\r\nContent-Length: {len(piece)}\r\n\r\n".encode("ascii")
+        + piece
+        + b"\r\n"
+        for piece in pieces
+    ) + f"--{boundary}--\r\n".encode("ascii")
+    media = f'multipart/related; type="{OCTET_STREAM}"; boundary="{boundary}"'
+    return Response(body, media_type=media, headers={"Cache-Control": "no-store"})

@@ -118,6 +118,7 @@ CASES = [
             "/studies/{uid}/metadata",
             "/studies/{uid}/series/{uid}/metadata",
             "/studies/{uid}/series/{uid}/instances/{uid}/metadata",
+            "/studies/{uid}/series/{uid}/instances/{uid}/frames/{k}",
         )
     ),  # fmt: skip
 ]

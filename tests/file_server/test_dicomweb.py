@@ -295,15 +295,17 @@ async def test_wado_retrieves_byte_for_byte(web: Web) -> None:
         assert ctype == "application/dicom" and data == s.files[sop]
     sop = mine[0]
     url = _instance_url(s, sop)
-    for accept in (
+    served = (
         'multipart/related; type="application/dicom"',
         f'multipart/related; type="application/dicom"; transfer-syntax={EXPLICIT_LE}',
         'multipart/related; type="application/dicom"; transfer-syntax=*',
         f'multipart/related; type="application/dicom"; transfer-syntax={IMPLICIT_LE}, '
         f'multipart/related; type="application/dicom"; transfer-syntax={EXPLICIT_LE}',
         "multipart/related; type=application/dicom; q=0.5",
+        'multipart/related; type="*/*"',
         "*/*",
-    ):
+    )
+    for accept in served:
         r = await w.http.get(url, headers=w.h("doc1", Accept=accept))
         assert r.status_code == 200, (accept, r.text)
         assert [d for _, d in _parts(r)] == [s.files[sop]], accept
@@ -349,7 +351,7 @@ async def test_wado_retrieves_byte_for_byte(web: Web) -> None:
     reads = [e for e in events if (e.detail or {}).get("view") == "wado-retrieve"]
     assert {str(e.patient_id) for e in reads} == {w.world["p1"]}
     shown = sum((e.detail or {})["count"] for e in reads if str(e.actor_id) == w.world["doc1"])
-    assert shown == len(mine) + 6 + 3  # each instance, one six times more, the study's three
+    assert shown == len(mine) + len(served) + 3  # each, one again per Accept, the study
 
 
 def _drop_bulk(ds: Dataset) -> dict[str, Any]:
@@ -450,13 +452,16 @@ async def test_dicomweb_client_round_trip(web: Web) -> None:
         got = dw.retrieve_instance(study, series, str(datasets[1].SOPInstanceUID))
         meta = dw.retrieve_instance_metadata(study, series, str(datasets[0].SOPInstanceUID))
         whole = list(dw.retrieve_series(study, series))
+        frames = dw.retrieve_instance_frames(study, series, str(datasets[1].SOPInstanceUID),
+                                             frame_numbers=[1])  # fmt: skip
         raw = dw._session.get(
             f"http://127.0.0.1:{port}/studies/{study}/series/{series}/instances/"
             f"{datasets[0].SOPInstanceUID}",
             headers={"Accept": 'multipart/related; type="application/dicom"'},
         )
         return {"stored": stored, "found": found, "none": none, "in_series": in_series,
-                "got": got, "meta": meta, "whole": whole, "raw": raw}  # fmt: skip
+                "got": got, "meta": meta, "whole": whole, "raw": raw,
+                "frames": frames}  # fmt: skip
 
     try:
         out = await asyncio.to_thread(talk)
@@ -474,6 +479,7 @@ async def test_dicomweb_client_round_trip(web: Web) -> None:
     assert got.PixelData == datasets[1].PixelData and got.PatientID == "MRN-p1"
     assert Dataset.from_json(out["meta"]).SOPInstanceUID == datasets[0].SOPInstanceUID
     assert sorted(int(d.InstanceNumber) for d in out["whole"]) == [1, 2]
+    assert out["frames"] == [datasets[1].PixelData]
     raw = out["raw"]  # what the client stored comes back byte for byte
     assert raw.status_code == 200
     part = raw.content.split(b"\r\n\r\n", 1)[1]
@@ -500,3 +506,46 @@ async def test_a_damaged_file_is_never_served(web: Web) -> None:
         assert r.status_code == 500 and r.headers["content-type"] == PROBLEM, path_
         assert r.json()["type"] == "urn:telemed:problem:integrity"
         assert b"DICM" not in r.content
+
+
+def _octets(response: httpx.Response) -> list[bytes]:
+    ctype = response.headers["content-type"]
+    assert ctype.startswith('multipart/related; type="application/octet-stream"'), ctype
+    head = f"Content-Type: {ctype}\r\nMIME-Version: 1.0\r\n\r\n".encode()
+    message = email.parser.BytesParser(policy=email.policy.HTTP).parsebytes(head + response.content)
+    assert message.is_multipart() and not message.defects, message.defects
+    out = []
+    for part in message.iter_parts():
+        assert part.get_content_type() == "application/octet-stream"
+        payload = part.get_payload(decode=True)
+        assert isinstance(payload, bytes)
+        out.append(payload)
+    return out
+
+
+async def test_frames_of_native_pixel_data(web: Web) -> None:
+    w = web
+    frames = [bytes([k]) * (12 * 16 * 2) for k in (7, 8, 9)]  # 16-bit, 12 x 16, three frames
+    data = make_dicom(NumberOfFrames=3, PixelData=b"".join(frames))
+    await _stow(w, "doc1", data)
+    ds = dcmread(io.BytesIO(data))
+    url = (f"/studies/{ds.StudyInstanceUID}/series/{ds.SeriesInstanceUID}/instances/"
+           f"{ds.SOPInstanceUID}/frames")  # fmt: skip
+    r = await w.http.get(f"{url}/2", headers=w.h("doc1"))
+    assert r.status_code == 200, r.text
+    assert _octets(r) == [frames[1]]
+    r = await w.http.get(f"{url}/3,1", headers=w.h("nurse1", Accept=(
+        'multipart/related; type="application/octet-stream"; transfer-syntax=1.2.840.10008.1.2.1'
+    )))  # fmt: skip
+    assert _octets(r) == [frames[2], frames[0]]
+    for path, status in ((f"{url}/4", 404), (f"{url}/1,4", 404), (f"{url}/0", 422),
+                         (f"{url}/x", 422), (f"{url}/1,", 422)):  # fmt: skip
+        r = await w.http.get(path, headers=w.h("doc1"))
+        assert r.status_code == status and r.headers["content-type"] == PROBLEM, path
+    for accept in ('multipart/related; type="application/dicom"', "image/jpeg",
+                   'multipart/related; type="application/octet-stream"; '
+                   "transfer-syntax=1.2.840.10008.1.2.4.50"):  # fmt: skip
+        r = await w.http.get(f"{url}/1", headers=w.h("doc1", Accept=accept))
+        assert r.status_code == 406 and r.headers["content-type"] == PROBLEM, accept
+    r = await w.http.get(f"{url}/1", headers=w.h("doc2"))
+    assert r.status_code == 403 and r.headers["content-type"] == PROBLEM

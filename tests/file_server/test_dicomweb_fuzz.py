@@ -30,8 +30,8 @@ __all__ = ["web"]
 FUZZ_EXAMPLES = int(os.environ.get("TELEMED_FUZZ_EXAMPLES", "12"))
 FUZZ_HOOKS = Path(__file__).with_name("dicomweb_fuzz_hooks.py")
 ROUTES = r"^/(studies.*|patients/\{patient_id\}/radiology.*)$"
-#: The operations ROUTES selects: 3 patient routes, STOW-RS, 4 QIDO-RS, 6 WADO-RS.
-OPERATIONS = 14
+#: The operations ROUTES selects: 3 patient routes, STOW-RS, 4 QIDO-RS, 7 WADO-RS.
+OPERATIONS = 15
 
 
 @pytest.mark.parametrize("backend", ["sqlite"])
