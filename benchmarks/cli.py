@@ -175,6 +175,22 @@ def transport(
     run(seconds, modes, names, out)
 
 
+@app.command("adapt")
+def adapt(
+    seconds: Annotated[float, typer.Option(help="seconds of video per case")] = 20.0,
+    size: Annotated[str, typer.Option(help="picture size WxH")] = "1280x720",
+    link: Annotated[
+        list[str] | None, typer.Option(help="netem profile, or NAME@RATE (repeatable)")
+    ] = None,
+    out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "adaptation.json",
+) -> None:
+    """The robot's rate adaptation on and off: four cameras of a real clip over a link."""
+    from benchmarks.adaptation import run
+
+    ((w, h),) = _pairs([size], "--size")
+    run(seconds, (w, h), link or ["wimax", "wimax@8e6"], out, DATA / "video" / "Megamind.avi")
+
+
 def _pairs(values: list[str], what: str) -> list[tuple[int, int]]:
     out = []
     for v in values:

@@ -31,8 +31,9 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Container, Mapping
+from collections.abc import Callable, Container, Mapping
 from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 from typing import Any
 
 import httpx
@@ -81,6 +82,11 @@ LIVE_GRACE_S = 3.0
 UPLOAD_PATH = "/ingest/visits/{visit}/streams/{stream}/units"
 #: Audio chunks (20 ms each) spooled per transaction: one disk sync per 80 ms, not per 20.
 AUDIO_BATCH = 4
+#: A receiver's key-picture request (PLI/FIR: it lost a frame) forces a key picture, which
+#: carries the exact ROI, at most this often per camera (seconds); one arriving sooner waits
+#: until then. On a congested link every lost frame asks: unlimited, the forced pictures
+#: were the load (``telemed bench adapt``, WiMAX at 8 Mbit/s: ~5 a second per camera).
+KEY_REQUEST_GAP_S = 0.5
 #: A camera's lossy layer takes a new target when it differs from the current by more than
 #: this fraction (each new target reopens x264 at the next key picture).
 RATE_STEP = 0.05
@@ -139,6 +145,8 @@ class VisitRun:
         #: Rate adaptation (TELEMED_ROBOT_RATE_ADAPTATION): one controller per camera whose
         #: lossy layer can follow it, kept across the camera's sessions (reconnects).
         self.rates: dict[str, RateController] = {}
+        #: The receivers' key-picture requests, limited per camera (KEY_REQUEST_GAP_S).
+        self.key_requests = KeyRequests(self.encoders)
         self.rois: dict[str, NDArray[np.bool_] | None] = dict.fromkeys(CAMERAS)
         self.connected = asyncio.Event()
         self.video_started = asyncio.Event()
@@ -328,6 +336,7 @@ class VisitRun:
                 await self._default_rois(pictures)
             self._maybe_report_wound(pictures)
             self._adapt_rates()
+            self.key_requests.due()
             jobs = [loop.run_in_executor(self.pool, self._encode, p) for p in pictures]
             units = [u for units in await asyncio.gather(*jobs) for u in units]
             self._tap_write()
@@ -684,9 +693,10 @@ class VisitRun:
             msg.OpenStream, visit_id=self.visit_id, stream=stream, first_index=first,
             codec=enc.codec, width=width, height=height, fps=fps,
         )  # fmt: skip
+        on_key = enc.request_key if stream == AUDIO else partial(self.key_requests.request, stream)
         sender = MediaSender(
             (ready.host, ready.port), self.creds.device_key, config,
-            salt=bytes.fromhex(ready.salt), on_key_request=enc.request_key,
+            salt=bytes.fromhex(ready.salt), on_key_request=on_key,
         )  # fmt: skip
         sender.session.rate = self.rates.get(stream)  # the reports drive the camera's rate
         await sender.start()
@@ -812,6 +822,63 @@ class VisitRun:
         resp.raise_for_status()
         stored = msg.expand([tuple(r) for r in resp.json()["stored"]])
         return self.spool.acknowledge(self.capture_id, stream, stored)
+
+
+class KeyRequests:
+    """The receivers' key-picture requests (PLI/FIR), at most one forced key picture per
+    ``gap_s`` per camera; a request within the gap is kept and served by :meth:`due` once
+    the gap has passed (the daemon calls it before each set). The server's own requests (a
+    physician's key frame, an ROI redraw) do not come through here.
+
+    Parameters
+    ----------
+    encoders : mapping
+        Stream name -> encoder (``request_key()``).
+    gap_s : float
+        Seconds between forced key pictures of one camera.
+    clock : callable
+        Seconds (monotonic).
+
+    Attributes
+    ----------
+    forced, deferred : int
+        Requests served at once, and those that waited.
+    """
+
+    def __init__(
+        self,
+        encoders: Mapping[str, Any],
+        gap_s: float = KEY_REQUEST_GAP_S,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.encoders, self.gap_s, self.clock = encoders, gap_s, clock
+        self._last: dict[str, float] = {}
+        self._waiting: set[str] = set()
+        self.forced = self.deferred = 0
+
+    def request(self, stream: str) -> None:
+        """A receiver of ``stream`` asked for a key picture."""
+        now = self.clock()
+        last = self._last.get(stream)
+        if last is not None and now - last < self.gap_s:
+            if stream not in self._waiting:
+                self.deferred += 1
+                self._waiting.add(stream)
+            return
+        self._force(stream, now)
+
+    def due(self) -> None:
+        """Serve the requests whose gap has passed."""
+        now = self.clock()
+        for stream in sorted(self._waiting):
+            if now - self._last[stream] >= self.gap_s:
+                self._waiting.discard(stream)
+                self._force(stream, now)
+
+    def _force(self, stream: str, now: float) -> None:
+        self._last[stream] = now
+        self.forced += 1
+        self.encoders[stream].request_key()
 
 
 def apply_targets(

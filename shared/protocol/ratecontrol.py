@@ -12,25 +12,26 @@ RTCP receiver reports carry:
 report                                 target
 =====================================  ===================================================
 loss > ``high_loss`` (10 %)            ``target * (1 - 0.5 * loss)`` (a decrease)
-round trip > min + ``rtt_overuse_s``   ``target * delay_decrease`` (0.85: a decrease)
-round trip > min + ``rtt_hold_s``      held (the queue grows: no increase)
+round trip > min + 50 ms              ``target * delay_decrease`` (0.85: a decrease)
+round trip > min + 25 ms              held (the queue grows: no increase)
 loss in [``low_loss``, ``high_loss``]  held (random loss the repair covers)
 loss < ``low_loss`` (2 %)              ``target * increase_per_s ** dt`` (8 % a second)
 =====================================  ===================================================
 
-``dt`` is the time since the previous report (at most ``max_step_s``), so the increase does
-not depend on how often reports come. An encoder may spend less than its target (cheap
+(50 and 25 ms: ``rtt_overuse_s``, ``rtt_hold_s``.) ``dt`` is the time since the previous
+report (at most ``max_step_s``), so the increase does not depend on how often reports come.
+A decrease starts a ``hold_s`` pause (the reports still in flight describe the same
+congestion, and the encoder needs time to follow): no further decrease and no increase
+before it ends. An increase never takes the target above ``throughput_headroom`` (1.5)
+times the throughput the receiver saw, when it is known (GCC's bound: the sender must not
+run far ahead of what the path delivers). An encoder may spend less than its target (cheap
 pictures): where the caller says what it actually sends (:meth:`RateController.
 note_sending`), a decrease starts from that rate when it is the lower (GCC decreases from
 the rate measured, not from a target nobody uses), and an increase stops at
-``sending_headroom`` (1.5) times it (no target far above what the encoder can fill, which
-a later decrease would have to walk down first). A decrease starts a ``hold_s`` pause (the reports
-still in flight describe the same congestion, and the encoder needs time to follow): no
-further decrease and no increase before it ends. An increase never takes the target above
-``throughput_headroom`` (1.5) times the throughput the receiver saw, when it is known (GCC's
-bound: the sender must not run far ahead of what the path delivers). The minimum round trip
-seen is the baseline of the delay rules (a path without queueing); the rules are off until
-a round trip is known.
+``sending_headroom`` (1.5) times it. The minimum round trip seen is the baseline of the
+delay rules (a path without queueing); they are off until a round trip is known. The
+thresholds were set on ``telemed bench adapt`` (WiMAX, 720p: 100 / 50 ms held the rate
+where the link's bursts made 2 % of the frames late).
 
 Every time is in seconds on the caller's clock; rates in bit/s; loss a fraction (0-1).
 """
@@ -78,8 +79,8 @@ class RateConfig:
     high_loss: float = 0.10
     low_loss: float = 0.02
     increase_per_s: float = 1.08
-    rtt_overuse_s: float = 0.1
-    rtt_hold_s: float = 0.05
+    rtt_overuse_s: float = 0.05
+    rtt_hold_s: float = 0.025
     delay_decrease: float = 0.85
     hold_s: float = 0.5
     throughput_headroom: float = 1.5

@@ -177,3 +177,33 @@ async def _drive(run: VisitRun, enc: CameraEncoder, tx: Any, ctl: Any) -> None:
     # the exact ROI is untouched: the same pixels, the same lossless bytes, before and after
     repeated = [sizes for sizes in exact.values() if len(sizes) > 1]
     assert repeated and all(len(set(sizes)) == 1 for sizes in repeated)
+
+
+def test_key_requests_limited_per_camera() -> None:
+    from robot_client.daemon import KeyRequests
+
+    forced: list[str] = []
+
+    class _Enc:
+        def __init__(self, name: str) -> None:
+            self.name = name
+
+        def request_key(self) -> None:
+            forced.append(self.name)
+
+    clock = [100.0]
+    keys = KeyRequests({s: _Enc(s) for s in ("camera-1", "camera-2")}, 0.5, lambda: clock[0])
+    keys.request("camera-1")  # the first: at once
+    clock[0] = 100.1
+    keys.request("camera-1")  # within 0.5 s: waits
+    keys.request("camera-1")  # still the one waiting
+    keys.request("camera-2")  # another camera: at once
+    assert forced == ["camera-1", "camera-2"]
+    clock[0] = 100.4
+    keys.due()
+    assert forced == ["camera-1", "camera-2"]  # 0.4 s after camera 1's: not yet
+    clock[0] = 100.5
+    keys.due()
+    assert forced == ["camera-1", "camera-2", "camera-1"]
+    keys.due()  # served once
+    assert len(forced) == 3 and keys.forced == 3 and keys.deferred == 1

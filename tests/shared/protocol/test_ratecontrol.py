@@ -58,11 +58,11 @@ def test_round_trip_growth_holds_then_decreases() -> None:
     ctl = RateController(RateConfig(start_bps=2e6))
     assert ctl.update(0.0, now=0.0, rtt_s=0.050) == 2e6  # the baseline
     assert ctl.min_rtt_s == 0.050
-    # 70 ms more than the smallest: above rtt_hold_s (50 ms), below rtt_overuse_s: hold
-    assert ctl.update(0.0, now=0.5, rtt_s=0.120) == 2e6
+    # 40 ms more than the smallest: above rtt_hold_s (25 ms), below rtt_overuse_s: hold
+    assert ctl.update(0.0, now=0.5, rtt_s=0.090) == 2e6
     assert ctl.state == "hold"
-    # 150 ms more: overuse, 2 * 0.85 = 1.7 Mbit/s
-    assert ctl.update(0.0, now=1.0, rtt_s=0.200) == pytest.approx(1.7e6)
+    # 60 ms more: overuse, 2 * 0.85 = 1.7 Mbit/s
+    assert ctl.update(0.0, now=1.0, rtt_s=0.110) == pytest.approx(1.7e6)
     assert ctl.state == "decrease-delay"
     # the queue drained, the pause over: increase again from 1.7
     assert ctl.update(0.0, now=2.0, rtt_s=0.055) == pytest.approx(1.7e6 * 1.08)
