@@ -6,11 +6,9 @@ import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
-from typing import Any
 
 from fastapi import FastAPI
 from fastapi.openapi.docs import get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
-from fastapi.openapi.utils import get_openapi
 from fastapi.responses import FileResponse, HTMLResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -30,7 +28,7 @@ from admin.config import AdminSettings
 from admin.signin import AddressThrottle
 from shared.api.authn import BearerAuthMiddleware
 from shared.api.limits import BodyLimitMiddleware
-from shared.api.problems import Problem, install_problem_handlers
+from shared.api.problems import install_openapi, install_problem_handlers
 from shared.db.audit import AuditWriter
 from shared.db.engine import make_engine, make_sessionmaker
 from shared.security.keys import Keyring
@@ -166,31 +164,5 @@ def create_app(settings: AdminSettings | None = None, keys: Keyring | None = Non
     )
     app.add_middleware(HSTSMiddleware, max_age_s=settings.hsts_max_age_s)
 
-    def openapi() -> dict[str, Any]:
-        if app.openapi_schema:
-            return app.openapi_schema
-        schema = get_openapi(
-            title=app.title, version=app.version, summary=app.summary, routes=app.routes
-        )
-        components = schema.setdefault("components", {})
-        components.setdefault("schemas", {})["Problem"] = Problem.model_json_schema(
-            ref_template="#/components/schemas/{model}"
-        )
-        defs = components["schemas"]["Problem"].pop("$defs", {})
-        components["schemas"].update(defs)
-        components["securitySchemes"] = {
-            "OAuth2": {
-                "type": "oauth2",
-                "flows": {"password": {"tokenUrl": "/auth/token", "scopes": {}}},
-            }
-        }
-        public = {"/health", "/auth/token", "/auth/refresh"}
-        for path, ops in schema.get("paths", {}).items():
-            if path not in public:
-                for op in ops.values():
-                    op["security"] = [{"OAuth2": []}]
-        app.openapi_schema = schema
-        return schema
-
-    app.openapi = openapi  # type: ignore[method-assign]
+    install_openapi(app, frozenset({"/health", "/auth/token", "/auth/refresh"}), "/auth/token")
     return app

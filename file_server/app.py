@@ -34,7 +34,7 @@ from file_server.recorder import Recorder
 from file_server.relay import Relay
 from file_server.storage import open_store
 from shared.api.authn import BearerAuthMiddleware
-from shared.api.problems import install_problem_handlers
+from shared.api.problems import install_openapi, install_problem_handlers
 from shared.db.audit import AuditWriter
 from shared.db.engine import make_engine, make_sessionmaker
 from shared.security.keys import Keyring
@@ -130,4 +130,6 @@ def create_app(settings: FileServerSettings | None = None, keys: Keyring | None 
         return Response(body, media_type=metrics.CONTENT_TYPE)
 
     app.add_middleware(BearerAuthMiddleware, verify_key=keys.verify_key, public_paths=PUBLIC_PATHS)
+    # the tokens come from the admin service (its /auth/token), as /auth/config says
+    install_openapi(app, PUBLIC_PATHS, f"{(settings.admin_url or '').rstrip('/')}/auth/token")
     return app

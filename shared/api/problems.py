@@ -265,3 +265,38 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
         }
         for status in statuses
     }
+
+
+def install_openapi(app: FastAPI, public: frozenset[str], token_url: str) -> None:
+    """Give ``app`` an OpenAPI document that names what its routes promise: the
+    :class:`Problem` schema their :func:`problem_responses` refer to, and OAuth2 (password
+    flow at ``token_url``) on every path but those in ``public``. Built once, on first ask.
+    """
+    from fastapi.openapi.utils import get_openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema:
+            return app.openapi_schema
+        schema = get_openapi(
+            title=app.title, version=app.version, summary=app.summary, routes=app.routes
+        )
+        components = schema.setdefault("components", {})
+        components.setdefault("schemas", {})["Problem"] = Problem.model_json_schema(
+            ref_template="#/components/schemas/{model}"
+        )
+        defs = components["schemas"]["Problem"].pop("$defs", {})
+        components["schemas"].update(defs)
+        components["securitySchemes"] = {
+            "OAuth2": {
+                "type": "oauth2",
+                "flows": {"password": {"tokenUrl": token_url, "scopes": {}}},
+            }
+        }
+        for path, ops in schema.get("paths", {}).items():
+            if path not in public:
+                for op in ops.values():
+                    op["security"] = [{"OAuth2": []}]
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
