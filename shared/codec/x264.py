@@ -17,8 +17,10 @@ read-only, while a new ``bit_rate`` under the old cap is mostly spent from the a
 credit (Megamind 720x528: a target lowered from 3 to 0.3 Mbit/s left the rate at 0.45). So a
 new target reopens the encoder at the next key picture, regular or forced (a fresh
 encoder's first picture is an IDR with its SPS/PPS: no extra key picture, and a decoder
-goes on across it); the rate follows within one GOP. Opening x264 costs about a
-millisecond.
+goes on across it); the rate follows within one GOP. Reopening costs ~8 ms at 720p
+(``superfast``, Megamind on this loaded 2-core machine: that key picture 16-20 ms against a
+regular key picture's 8-12 ms), at most once a GOP (``telemed bench adapt`` over WiMAX: 44
+reopenings in 80 camera-seconds).
 """
 
 from __future__ import annotations
