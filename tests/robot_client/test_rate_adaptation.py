@@ -5,6 +5,7 @@ and the exact ROI's bytes stay what they were."""
 from __future__ import annotations
 
 import asyncio
+import logging
 import os
 import socket
 import uuid
@@ -111,7 +112,11 @@ def test_rate_bounds_checked() -> None:
         RobotSettings(rate_min_bps=2e6, rate_max_bps=1e6)
 
 
-def test_twenty_percent_loss_lowers_the_lossy_rate(tmp_path: Path) -> None:
+def test_twenty_percent_loss_lowers_the_lossy_rate(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.INFO, logger="robot_client.daemon")
+
     async def main() -> None:
         run, spool, admin = await _visit(tmp_path, rate_max_bps=2e6, rate_min_bps=100e3)
         sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -132,6 +137,9 @@ def test_twenty_percent_loss_lowers_the_lossy_rate(tmp_path: Path) -> None:
             await _close(run, spool, admin)
 
     asyncio.run(main())
+    changes = [r.getMessage() for r in caplog.records if "lossy layer" in r.getMessage()]
+    assert changes and all(m.startswith("camera-1: lossy layer ") for m in changes)
+    assert "decrease-loss" in changes[0] and " -> " in changes[0]
 
 
 async def _drive(run: VisitRun, enc: CameraEncoder, tx: Any, ctl: Any) -> None:
