@@ -9,7 +9,7 @@ from typing import Any
 
 from fastapi import FastAPI, Request, Response
 
-from file_server import metrics
+from file_server import duplex, metrics
 from file_server.api import (
     compare,
     dicom_export,
@@ -106,6 +106,7 @@ def create_app(settings: FileServerSettings | None = None, keys: Keyring | None 
     app.include_router(radiology.router)
     app.include_router(dicomweb.router)
     app.include_router(live.router)
+    app.include_router(duplex.router)  # the physician's camera and microphone to the robot
     app.include_router(stored.router)
 
     @app.get("/health", tags=["health"])

@@ -53,6 +53,7 @@ from robot_client.bedside import (
 )
 from robot_client.config import RobotSettings
 from robot_client.credentials import Credentials
+from robot_client.duplex import DuplexSink
 from robot_client.pipeline import (
     CameraEncoder,
     EncodedUnit,
@@ -162,6 +163,10 @@ class VisitRun:
             base_url=self.server_url, verify=creds.ssl_context(), timeout=httpx.Timeout(60.0)
         )
         self._records_in_flight: set[int] = set()
+        #: The physician's calls (robot_client.duplex): recorded in WORKDIR/duplex.
+        self.duplex = DuplexSink(settings.workdir / "duplex", self.server_url,
+                                 creds.ssl_context() if self.server_url.startswith("https")
+                                 else None, admin.token)  # fmt: skip
         self.sensors: SensorSet = open_sensors(settings.sensors)
         self.positioner = positioner_for(source, settings_config(settings), self._distance)
         self.positioning: PositioningReport | None = None
@@ -222,6 +227,7 @@ class VisitRun:
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await task
             await self._close_senders(drain=0.0)
+            await self.duplex.aclose()
             if self.link is not None:
                 await self.link.aclose()
             await self.http.aclose()
@@ -735,6 +741,8 @@ class VisitRun:
                 task.add_done_callback(self._background.discard)
             elif m.what == "end_visit":
                 self.source_stop()
+            elif m.what == "duplex":
+                self.duplex.start(m.visit_id)
         elif isinstance(m, msg.Error):
             log.warning("server: %s", m.code)
 

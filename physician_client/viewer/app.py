@@ -22,6 +22,10 @@ route                                                       answer
                                                             onto this one (registration.py)
 ``GET|POST /api/visits/{id}/comments``                      comments (admin service)
 ``POST /api/visits/{id}/requests``                          to the robot: roi, sensors, key
+``POST /api/visits/{id}/duplex/offer``                      the physician's camera and
+                                                            microphone to the bedside: WebRTC
+                                                            offer -> answer (duplex.py)
+``DELETE /api/visits/{id}/duplex``                          hang up
 ``POST /api/visits/{id}/live/{camera}/offer``               WebRTC offer -> answer (live.py)
 ==========================================================  ==================================
 
@@ -66,6 +70,7 @@ STATIC_FILES = {
     "index.html": "text/html; charset=utf-8",
     "viewer.js": "text/javascript; charset=utf-8",
     "viewer.css": "text/css; charset=utf-8",
+    "duplex.js": "text/javascript; charset=utf-8",
 }
 #: How long a visit's JSON is reused for registration scales, seconds.
 VISIT_TTL_S = 5.0
@@ -318,12 +323,15 @@ def _install_errors(app: FastAPI) -> None:
 
 def create_api(state: ViewerState) -> FastAPI:
     """The viewer's FastAPI app (unguarded: :func:`create_app` puts the guard in front)."""
+    calls: dict[str, Any] = {}  # hospital -> physician_client.duplex.DuplexBridge
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         try:
             yield
         finally:
+            for bridge in calls.values():
+                await bridge.aclose()
             await state.aclose()
 
     app = FastAPI(title="telemed viewer", lifespan=lifespan, docs_url=None, redoc_url=None,
@@ -510,6 +518,32 @@ def create_api(state: ViewerState) -> FastAPI:
         log.info("robot request %s for visit %s", body.what, visit_id)
         return await state.call(name, lambda c: c.robot_request(
             str(visit_id), body.what, stream=body.stream, polygon=polygon))  # fmt: skip
+
+    async def duplex_bridge(hospital: str | None) -> Any:
+        from physician_client.duplex import DuplexBridge
+
+        client = await state.hospitals.client(hospital)
+        name = client.session.hospital
+        if name not in calls:
+            calls[name] = DuplexBridge(client)
+        return calls[name]
+
+    @app.post("/api/visits/{visit_id}/duplex/offer")
+    async def duplex_offer(
+        visit_id: VisitId, body: OfferBody, hospital: HospitalQ = None
+    ) -> dict[str, str]:
+        """The answer to the browser's offer of its camera and microphone, for the bedside of
+        a live visit (403 / 409: the file server refused or the robot is not there)."""
+        bridge = await duplex_bridge(state.hospital(hospital, visit_id))
+        sdp, kind = await bridge.answer(str(visit_id), body.sdp, body.type)
+        return {"sdp": sdp, "type": kind}
+
+    @app.delete("/api/visits/{visit_id}/duplex", status_code=204)
+    async def duplex_hangup(visit_id: VisitId, hospital: HospitalQ = None) -> Response:
+        """Hang up the call to the visit's bedside (none open: 204 all the same)."""
+        bridge = await duplex_bridge(state.hospital(hospital, visit_id))
+        await bridge.hangup(str(visit_id))
+        return Response(status_code=204)
 
     @app.post("/api/visits/{visit_id}/live/{camera}/offer")
     async def live_offer(

@@ -178,11 +178,13 @@ class ClockProbe(_Message):
 
 
 class Request(_Message):
-    """The server asks the robot for something (a physician's action, or its own need)."""
+    """The server asks the robot for something (a physician's action, or its own need).
+    ``duplex``: a physician is calling; the robot opens ``/ingest/visits/{id}/duplex``
+    (:mod:`shared.protocol.duplex`)."""
 
     type: Literal["request"] = "request"
     visit_id: str
-    what: Literal["key_frame", "roi", "sensors", "end_visit"]
+    what: Literal["key_frame", "roi", "sensors", "end_visit", "duplex"]
     stream: str | None = None
     polygon: list[tuple[float, float]] | None = None
     by: str | None = Field(default=None, description="user id of the physician who asked")
