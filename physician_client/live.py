@@ -7,7 +7,29 @@ composite ROI frame (an exact lossless ROI over a lossy layer), so this client d
 (:class:`shared.codec.stream.StreamDecoder`, in a worker thread) and hands the pictures,
 stamped with their capture time, to an aiortc :class:`~aiortc.RTCPeerConnection` that
 answers the browser's offer: :class:`LiveBridge` is what the local viewer's
-``POST /api/visits/{visit_id}/live/{camera}/offer`` calls.
+``POST /api/visits/{visit_id}/live/offer`` calls (:meth:`LiveBridge.answer_visit`: the four
+cameras and the audio) and ``POST /api/visits/{visit_id}/live/{camera}/offer``
+(:meth:`LiveBridge.answer`: one camera, as ``telemed bench viewer`` measures it).
+
+One peer connection per visit, not one per camera: the browser offers four ``recvonly``
+video sections and one ``recvonly`` audio section, and the bridge answers each with a track
+(``camera-1`` .. ``camera-4`` in the offer's order, then ``audio``; the answer says which
+``mid`` carries which stream). One connection is one ICE and DTLS handshake instead of four,
+the browser's bandwidth estimate (REMB) covers the whole downlink, and the visit's sound and
+pictures open and close together. Each stream still has its own relay subscription
+(:class:`RelayFeed`), its own decoder thread and its own VP8 encoder. (No lip sync is
+attempted: the pictures are stamped at hand-over, the sound at its capture cadence.)
+
+Audio: the relay forwards the robot's ``audio`` stream (Opus packets of 20 ms, RFC 7587, as
+the robot's :class:`~robot_client.audio.OpusEncoder` coded them) like the cameras' units;
+the bridge passes them to the browser **unchanged** (:class:`RelayAudioTrack` hands aiortc
+:class:`av.Packet` objects, which its sender packetises without re-encoding): Opus is the
+mandatory WebRTC audio codec (RFC 7874), a mono packet is valid in the ``opus/48000/2``
+payload the browser negotiates (RFC 7587: the ``2`` is no promise of stereo), and passing
+them through saves a decode and an encode per 20 ms and keeps the robot's coding. The RTP
+timestamps follow the units' indices (unit ``k`` is the sound captured ``k * 20`` ms after
+the first), so the browser's jitter buffer plays them at the capture cadence and conceals
+the units the relay dropped.
 
 Codec: the browser gets **VP8** (aiortc's libvpx encoder, realtime deadline, ``cpu-used``
 -6; the bit rate follows the browser's REMB between 0.5 and 1.5 Mbit/s by default). VP8
@@ -49,7 +71,12 @@ from typing import Any, Literal
 
 import av
 import numpy as np
-from aiortc import RTCPeerConnection, RTCRtpSender, RTCSessionDescription
+from aiortc import (
+    RTCPeerConnection,
+    RTCRtpSender,
+    RTCRtpTransceiver,
+    RTCSessionDescription,
+)
 from aiortc.mediastreams import MediaStreamError, MediaStreamTrack
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus, WebSocketException
@@ -72,6 +99,15 @@ KEY_REQUEST_INTERVAL_S = 0.5
 RECONNECT_FOR_S = 60.0
 #: Timing samples kept per feed.
 SAMPLES = 20_000
+#: The cameras of a visit's live view, and its sound.
+CAMERAS = ("camera-1", "camera-2", "camera-3", "camera-4")
+AUDIO = "audio"
+#: Opus: the RTP clock (Hz) and samples per relayed unit (20 ms).
+AUDIO_CLOCK = 48_000
+AUDIO_TIME_BASE = Fraction(1, AUDIO_CLOCK)
+AUDIO_UNIT_SAMPLES = 960
+#: Audio units queued for the sender at most (1 s); older ones are dropped.
+AUDIO_QUEUE = 50
 
 Codec = Literal["VP8", "H264"]
 #: What the pictures' RTP timestamps follow: their capture, or their hand-over here.
@@ -296,7 +332,6 @@ class RelayFeed:
             self._changed.set()
 
     async def _receive(self, ws: ClientConnection) -> None:
-        loop = asyncio.get_running_loop()
         async for message in ws:
             received = time.time()
             if isinstance(message, str):
@@ -312,19 +347,23 @@ class RelayFeed:
             except live.LiveFormatError:
                 continue
             self.counts["units"] += 1
-            picture, lost = await loop.run_in_executor(self._pool, self._decode, unit)
-            if lost:
-                await self._ask_key(ws)
-            if picture is None:
-                continue
-            decoded = time.time()
-            self.samples.append(
-                Sample(unit.index, unit.captured_at, unit.relayed_at, received, decoded)
-            )
-            self._seq += 1
-            self._latest = LivePicture(self._seq, unit.index, unit.captured_at, picture,
-                                       bool(unit.key))  # fmt: skip
-            self._changed.set()
+            await self._on_unit(ws, unit, received)
+
+    async def _on_unit(self, ws: ClientConnection, unit: live.LiveUnit, received: float) -> None:
+        """One relayed unit: decoded (the worker thread), the newest picture kept."""
+        loop = asyncio.get_running_loop()
+        picture, lost = await loop.run_in_executor(self._pool, self._decode, unit)
+        if lost:
+            await self._ask_key(ws)
+        if picture is None:
+            return
+        decoded = time.time()
+        self.samples.append(
+            Sample(unit.index, unit.captured_at, unit.relayed_at, received, decoded)
+        )
+        self._seq += 1
+        self._latest = LivePicture(self._seq, unit.index, unit.captured_at, picture, bool(unit.key))
+        self._changed.set()
 
     def _decode(self, unit: live.LiveUnit) -> tuple[av.VideoFrame | None, bool]:
         """Decode one unit (the worker thread): the frame, and whether sync was lost."""
@@ -428,8 +467,120 @@ class RelayVideoTrack(MediaStreamTrack):
         return frame
 
 
+class AudioFeed(RelayFeed):
+    """The relay's ``audio`` stream of a visit: its Opus units as they come, not decoded.
+
+    Units queue (at most :data:`AUDIO_QUEUE`, the oldest dropped first) until the track
+    takes them; every Opus packet is a decoder entry point, so no key unit is ever asked for.
+    """
+
+    def __init__(self, client: PhysicianClient, visit_id: str) -> None:
+        super().__init__(client, visit_id, AUDIO)
+        self._units: deque[live.LiveUnit] = deque(maxlen=AUDIO_QUEUE)
+        self.counts["audio_dropped"] = 0
+
+    async def _on_unit(self, ws: ClientConnection, unit: live.LiveUnit, received: float) -> None:
+        if not unit.data:
+            return
+        if len(self._units) == self._units.maxlen:
+            self.counts["audio_dropped"] += 1
+        self._units.append(unit)
+        self.samples.append(Sample(unit.index, unit.captured_at, unit.relayed_at, received,
+                                   received))  # fmt: skip
+        self._changed.set()
+
+    async def unit_next(self) -> live.LiveUnit:
+        """The oldest unit not yet taken (waits for one).
+
+        Raises
+        ------
+        MediaStreamError
+            The feed has ended.
+        """
+        while True:
+            if self._units:
+                return self._units.popleft()
+            if self.ended is not None or (self._task is not None and self._task.done()):
+                raise MediaStreamError
+            self._changed.clear()
+            await self._changed.wait()
+
+    def stats(self) -> dict[str, Any]:
+        return {**self.counts, "ended": self.ended}
+
+
+class RelayAudioTrack(MediaStreamTrack):
+    """An audio track of an :class:`AudioFeed`'s Opus units, passed through unchanged.
+
+    :meth:`recv` returns :class:`av.Packet` objects (aiortc's sender packetises those
+    without coding them again), stamped at 48 kHz from the units' indices: unit ``k`` after
+    the first one the track saw is ``k * 960`` samples later.
+    """
+
+    kind = "audio"
+
+    def __init__(self, feed: AudioFeed) -> None:
+        super().__init__()
+        self.feed = feed
+        self.sent = 0
+        self._first: int | None = None
+        self._pts = -1
+
+    async def recv(self) -> av.Packet[Any]:
+        """The next Opus packet.
+
+        Raises
+        ------
+        MediaStreamError
+            The track or its feed has ended.
+        """
+        if self.readyState != "live":
+            raise MediaStreamError
+        unit = await self.feed.unit_next()
+        if self._first is None:
+            self._first = unit.index
+        pts = (unit.index - self._first) * AUDIO_UNIT_SAMPLES
+        self._pts = pts if pts > self._pts else self._pts + AUDIO_UNIT_SAMPLES
+        packet = av.Packet(unit.data)
+        packet.pts = self._pts
+        packet.time_base = AUDIO_TIME_BASE
+        self.sent += 1
+        return packet
+
+
+@dataclass
+class VisitView:
+    """One peer connection carrying a visit's four cameras and its audio.
+
+    Attributes
+    ----------
+    visit_id : str
+    feeds : dict of str to RelayFeed
+        Per stream (``camera-1`` .. ``camera-4``, ``audio``) its relay subscription.
+    tracks : dict of str to MediaStreamTrack
+        Per stream the track sent to the browser.
+    mids : dict of str to str
+        The answer's ``mid`` of each stream sent.
+    """
+
+    visit_id: str
+    feeds: dict[str, RelayFeed]
+    tracks: dict[str, MediaStreamTrack]
+    mids: dict[str, str]
+
+
+@dataclass(frozen=True)
+class LiveAnswer:
+    """The answer to a visit's offer: the SDP, its type and which ``mid`` is which stream."""
+
+    sdp: str
+    type: str
+    streams: dict[str, str]
+
+
 class LiveBridge:
-    """WebRTC answers for the local viewer: one peer connection per live camera view.
+    """WebRTC answers for the local viewer: one peer connection per visit view (its four
+    cameras and its audio, :meth:`answer_visit`), or per camera (:meth:`answer`).
 
     Parameters
     ----------
@@ -440,10 +591,19 @@ class LiveBridge:
     clock : {"capture", "handover"}, optional
         What the RTP timestamps follow (:class:`RelayVideoTrack`).
 
+    Attributes
+    ----------
+    views : dict
+        The one-camera connections: their feed and track.
+    visits : dict
+        The visit connections (:class:`VisitView`).
+
     Examples
     --------
     >>> bridge = LiveBridge(client)  # doctest: +SKIP
-    >>> sdp, kind = await bridge.answer(visit_id, 1, offer_sdp, "offer")  # doctest: +SKIP
+    >>> got = await bridge.answer_visit(visit_id, offer_sdp, "offer")  # doctest: +SKIP
+    >>> got.streams  # doctest: +SKIP
+    {'0': 'camera-1', '1': 'camera-2', '2': 'camera-3', '3': 'camera-4', '4': 'audio'}
     >>> await bridge.aclose()  # doctest: +SKIP
     """
 
@@ -458,7 +618,37 @@ class LiveBridge:
         self.codec = codec
         self.clock = clock
         self.views: dict[RTCPeerConnection, tuple[RelayFeed, RelayVideoTrack]] = {}
+        self.visits: dict[RTCPeerConnection, VisitView] = {}
         self._closed = False
+
+    def _check(self, visit_id: str, sdp: str, type: str) -> str:
+        """The visit id, normalised, once the offer passes (:class:`InputError` if not)."""
+        if self._closed:
+            raise LiveUnavailable("the live bridge is closed")
+        try:
+            visit = str(uuid.UUID(visit_id))
+        except (ValueError, TypeError) as exc:
+            raise InputError(f"not a visit id: {visit_id!r}") from exc
+        if type != "offer":
+            raise InputError(f"the browser's description must be an offer, not {type!r}")
+        if not isinstance(sdp, str) or not sdp.startswith("v=0") or len(sdp) > 100_000:
+            raise InputError("the offer is not an SDP session description")
+        return visit
+
+    def _video(self, pc: RTCPeerConnection, track: MediaStreamTrack) -> RTCRtpTransceiver:
+        transceiver = pc.addTransceiver(track, direction="sendonly")
+        wanted = f"video/{self.codec}"
+        codecs = RTCRtpSender.getCapabilities("video").codecs
+        preferred = [c for c in codecs if c.mimeType == wanted]
+        preferred += [c for c in codecs if c.mimeType == "video/rtx"]
+        transceiver.setCodecPreferences(preferred)
+        return transceiver
+
+    def _watch(self, pc: RTCPeerConnection) -> None:
+        @pc.on("connectionstatechange")
+        async def _state() -> None:
+            if pc.connectionState in ("failed", "closed"):
+                await self._drop(pc)
 
     async def answer(self, visit_id: str, camera: int, sdp: str, type: str) -> tuple[str, str]:
         """Answer the browser's offer for the live view of ``camera`` of ``visit_id``.
@@ -488,36 +678,17 @@ class LiveBridge:
         LiveUnavailable
             The relay is unreachable or the visit is not in progress.
         """
-        if self._closed:
-            raise LiveUnavailable("the live bridge is closed")
-        try:
-            visit = str(uuid.UUID(visit_id))
-        except (ValueError, TypeError) as exc:
-            raise InputError(f"not a visit id: {visit_id!r}") from exc
+        visit = self._check(visit_id, sdp, type)
         if not isinstance(camera, int) or not 1 <= camera <= 4:
             raise InputError(f"camera must be 1..4, not {camera!r}")
-        if type != "offer":
-            raise InputError(f"the browser's description must be an offer, not {type!r}")
-        if not isinstance(sdp, str) or not sdp.startswith("v=0") or len(sdp) > 100_000:
-            raise InputError("the offer is not an SDP session description")
         feed = RelayFeed(self.client, visit, f"camera-{camera}")
         await feed.open()
         track = RelayVideoTrack(feed, self.clock)
         pc = RTCPeerConnection()
         self.views[pc] = (feed, track)
-
-        @pc.on("connectionstatechange")
-        async def _state() -> None:
-            if pc.connectionState in ("failed", "closed"):
-                await self._drop(pc)
-
+        self._watch(pc)
         try:
-            transceiver = pc.addTransceiver(track, direction="sendonly")
-            wanted = f"video/{self.codec}"
-            codecs = RTCRtpSender.getCapabilities("video").codecs
-            preferred = [c for c in codecs if c.mimeType == wanted]
-            preferred += [c for c in codecs if c.mimeType == "video/rtx"]
-            transceiver.setCodecPreferences(preferred)
+            transceiver = self._video(pc, track)
             await pc.setRemoteDescription(RTCSessionDescription(sdp=sdp, type="offer"))
             if transceiver.mid is None or transceiver.stopped:
                 raise InputError(f"the offer has no video section that takes {self.codec}")
@@ -532,24 +703,110 @@ class LiveBridge:
         log.info("live view of visit %s camera-%d answered (%s)", visit, camera, self.codec)
         return local.sdp, local.type
 
+    async def answer_visit(self, visit_id: str, sdp: str, type: str) -> LiveAnswer:
+        """Answer the browser's offer for the whole live view of ``visit_id``: its video
+        sections get ``camera-1`` .. ``camera-4`` in order, its audio section the visit's
+        sound (Opus, passed through).
+
+        Parameters
+        ----------
+        visit_id : str
+            The visit (encounter id), in progress.
+        sdp : str
+            The browser's offer: up to four ``recvonly`` video sections and at most one
+            ``recvonly`` audio section (at least one video section).
+        type : str
+            ``"offer"``.
+
+        Returns
+        -------
+        LiveAnswer
+            The answer (ICE candidates included, no trickle) and per ``mid`` its stream; a
+            camera beyond the offer's video sections is not subscribed.
+
+        Raises
+        ------
+        InputError
+            A bad visit id, type or SDP, or an offer without a video section for the codec.
+        LiveRefused
+            The file server refused the view (not on the care team ...).
+        LiveUnavailable
+            The relay is unreachable or the visit is not in progress.
+        """
+        visit = self._check(visit_id, sdp, type)
+        wanted = [*CAMERAS, AUDIO]
+        feeds: dict[str, RelayFeed] = {
+            s: AudioFeed(self.client, visit) if s == AUDIO else RelayFeed(self.client, visit, s)
+            for s in wanted
+        }
+        opened = await asyncio.gather(*(f.open() for f in feeds.values()), return_exceptions=True)
+        failed = [e for e in opened if isinstance(e, BaseException)]
+        if failed:
+            for f in feeds.values():
+                await f.aclose()
+            raise failed[0]
+        tracks: dict[str, MediaStreamTrack] = {}
+        for stream, feed in feeds.items():
+            if isinstance(feed, AudioFeed):
+                tracks[stream] = RelayAudioTrack(feed)
+            else:
+                tracks[stream] = RelayVideoTrack(feed, self.clock)
+        pc = RTCPeerConnection()
+        view = self.visits[pc] = VisitView(visit, feeds, tracks, {})
+        self._watch(pc)
+        try:
+            transceivers: dict[str, RTCRtpTransceiver] = {}
+            for stream, track in tracks.items():
+                if stream == AUDIO:
+                    t = pc.addTransceiver(track, direction="sendonly")
+                    opus = [c for c in RTCRtpSender.getCapabilities("audio").codecs
+                            if c.mimeType == "audio/opus"]  # fmt: skip
+                    t.setCodecPreferences(opus)
+                else:
+                    t = self._video(pc, track)
+                transceivers[stream] = t
+            await pc.setRemoteDescription(RTCSessionDescription(sdp=sdp, type="offer"))
+            for stream, t in transceivers.items():
+                if t.mid is not None and not t.stopped:
+                    view.mids[t.mid] = stream
+            if "camera-1" not in view.mids.values():
+                raise InputError(f"the offer has no video section that takes {self.codec}")
+            for stream in [s for s in wanted if s not in view.mids.values()]:
+                await transceivers[stream].stop()  # not in the offer: unsubscribed
+                tracks.pop(stream).stop()
+                await feeds.pop(stream).aclose()
+            await pc.setLocalDescription(await pc.createAnswer())
+        except InputError:
+            await self._drop(pc)
+            raise
+        except Exception as exc:
+            await self._drop(pc)
+            raise InputError(f"the offer could not be answered: {exc}") from exc
+        local = pc.localDescription
+        log.info("live view of visit %s answered: %s (%s)", visit,
+                 ", ".join(view.mids.values()), self.codec)  # fmt: skip
+        return LiveAnswer(local.sdp, local.type, dict(view.mids))
+
     async def _drop(self, pc: RTCPeerConnection) -> None:
-        view = self.views.pop(pc, None)
-        if view is not None:
-            feed, track = view
+        one = self.views.pop(pc, None)
+        pairs: list[tuple[RelayFeed, MediaStreamTrack]] = [one] if one is not None else []
+        whole = self.visits.pop(pc, None)
+        if whole is not None:
+            pairs += [(whole.feeds[s], whole.tracks[s]) for s in whole.feeds if s in whole.tracks]
+        for feed, track in pairs:
             track.stop()
             await feed.aclose()
         with contextlib.suppress(Exception):
             await pc.close()
 
     def stats(self) -> list[dict[str, Any]]:
-        """Per open view: its visit, camera and the feed's counts (no PHI)."""
-        return [
-            {"visit_id": feed.visit_id, "stream": feed.stream, **feed.stats()}
-            for feed, _ in self.views.values()
-        ]
+        """Per open stream: its visit, stream and the feed's counts (no PHI)."""
+        feeds = [feed for feed, _ in self.views.values()]
+        feeds += [f for v in self.visits.values() for f in v.feeds.values()]
+        return [{"visit_id": f.visit_id, "stream": f.stream, **f.stats()} for f in feeds]
 
     async def aclose(self) -> None:
         """Close every view (idempotent)."""
         self._closed = True
-        for pc in list(self.views):
+        for pc in [*self.views, *self.visits]:
             await self._drop(pc)

@@ -26,7 +26,9 @@ route                                                       answer
                                                             microphone to the bedside: WebRTC
                                                             offer -> answer (duplex.py)
 ``DELETE /api/visits/{id}/duplex``                          hang up
-``POST /api/visits/{id}/live/{camera}/offer``               WebRTC offer -> answer (live.py)
+``POST /api/visits/{id}/live/offer``                        WebRTC offer -> answer: the four
+                                                            cameras and the audio (live.py)
+``POST /api/visits/{id}/live/{camera}/offer``               WebRTC offer -> answer, one camera
 ==========================================================  ==================================
 
 Every route takes ``?hospital=NAME``; without it the hospital a patient or visit was listed
@@ -94,9 +96,24 @@ class LiveBridge(Protocol):
         """The answer (SDP, type) to the browser's offer for one camera of a live visit."""
         ...
 
+    async def answer_visit(self, visit_id: str, sdp: str, type: str) -> LiveAnswer:
+        """The answer to the browser's offer for a live visit's cameras and audio."""
+        ...
+
     async def aclose(self) -> None:
         """Stop every peer connection."""
         ...
+
+
+class LiveAnswer(Protocol):
+    """What :meth:`LiveBridge.answer_visit` returns (:class:`physician_client.live.LiveAnswer`)."""
+
+    @property
+    def sdp(self) -> str: ...
+    @property
+    def type(self) -> str: ...
+    @property
+    def streams(self) -> dict[str, str]: ...
 
 
 LiveFactory = Callable[[PhysicianClient], LiveBridge]
@@ -518,6 +535,18 @@ def create_api(state: ViewerState) -> FastAPI:
         log.info("robot request %s for visit %s", body.what, visit_id)
         return await state.call(name, lambda c: c.robot_request(
             str(visit_id), body.what, stream=body.stream, polygon=polygon))  # fmt: skip
+
+    @app.post("/api/visits/{visit_id}/live/offer")
+    async def live_visit_offer(
+        visit_id: VisitId, body: OfferBody, hospital: HospitalQ = None
+    ) -> dict[str, Any]:
+        """The answer to the browser's WebRTC offer for a live visit: its video sections get
+        camera-1 .. camera-4 in order, its audio section the visit's sound; ``streams`` says
+        which ``mid`` carries which stream."""
+        name = state.hospital(hospital, visit_id)
+        bridge = await state.bridge(name)
+        got = await bridge.answer_visit(str(visit_id), body.sdp, body.type)
+        return {"sdp": got.sdp, "type": got.type, "streams": dict(got.streams)}
 
     async def duplex_bridge(hospital: str | None) -> Any:
         from physician_client.duplex import DuplexBridge

@@ -391,6 +391,29 @@ def test_viewer_compares_two_visits(recorded: Recorded, tmp_path: Path, browser:
     assert "Doe" not in logged and "MRN" not in logged  # no PHI in the viewer's log
 
 
+def _live_tiles(page: Any) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Each live camera tile's picture (RGB, drawn from its video element) and a small grey
+    thumbnail of it (for telling the cameras apart)."""
+    got = page.evaluate("""() => [1, 2, 3, 4].map((cam) => {
+        const v = document.querySelector(`[data-testid="live-camera-${cam}"] video`);
+        const c = document.createElement("canvas");
+        c.width = v.videoWidth; c.height = v.videoHeight;
+        c.getContext("2d").drawImage(v, 0, 0);
+        return c.toDataURL("image/png");
+    })""")
+    import base64
+
+    out = []
+    for url in got:
+        data = base64.b64decode(url.split(",", 1)[1])
+        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        grey = cv2.resize(
+            cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY), (32, 24), interpolation=cv2.INTER_AREA
+        )
+        out.append((np.asarray(bgr[:, :, ::-1]), grey.astype(np.float64)))
+    return out
+
+
 def _polygon_px(points: list[tuple[float, float]]) -> float:
     xs, ys = np.array([p[0] for p in points]), np.array([p[1] for p in points])
     return float(abs(np.dot(xs, np.roll(ys, 1)) - np.dot(ys, np.roll(xs, 1))) / 2)
@@ -411,18 +434,42 @@ def test_viewer_redraws_roi_on_live_visit(recorded: Recorded, tmp_path: Path, br
         live = page.locator('[data-testid="visit"][data-status="in-progress"]')
         live.wait_for()
         page.wait_for_selector('main[data-visit="' + live.get_attribute("data-visit") + '"]')
-        # the live picture (WebRTC), or the latest stored frames where it does not come
-        page.wait_for_selector('[data-testid="current-view"][data-live="video"],'
-                               '[data-testid="current-view"][data-live="stored"]',
-                               timeout=30_000)  # fmt: skip
+        # the live pictures (WebRTC): the four cameras and the sound in one connection
+        page.wait_for_selector('[data-testid="current-view"][data-live="video"]', timeout=30_000)
+        for cam in (1, 2, 3, 4):
+            page.wait_for_selector(f'[data-testid="live-camera-{cam}"][data-ready="1"]')
         page.wait_for_selector('[data-testid="current-view"][data-ready="1"]')
         page.wait_for_selector('[data-testid="previous-view"][data-ready="1"]')
         _not_blank(_canvas_rgb(page, "current-view"), "live view")
+        tiles = _live_tiles(page)
+        for cam, (rgb, _) in enumerate(tiles, 1):
+            _not_blank(rgb, f"live camera {cam}")
+        for a in range(4):  # four cameras, not one shown four times
+            for b in range(a + 1, 4):
+                diff = float(np.abs(tiles[a][1] - tiles[b][1]).mean())
+                assert diff > 2.0, (a + 1, b + 1, diff)
+        _not_blank(_shot(page.locator('[data-testid="live-view"]'), "viewer-live-cameras.png"),
+                   "live cameras screenshot")  # fmt: skip
         _shot(page.locator(".views"), "viewer-live.png")
         mode = page.locator('[data-testid="current-view"]').get_attribute("data-live")
+        # the sound: muted at first (no autoplay with sound), its packets arriving; a click on
+        # Unmute plays it, and what plays is not silence (the synthetic voice)
+        sound = page.locator('[data-testid="live-audio"]')
+        assert page.locator("#live-audio").evaluate("a => a.muted") is True
+        page.wait_for_function(
+            "() => Number(document.querySelector('[data-testid=\"live-audio\"]')"
+            ".dataset.packets || 0) > 0", timeout=30_000)  # fmt: skip
+        page.click('[data-testid="live-mute"]')
+        assert page.locator("#live-audio").evaluate("a => a.muted") is False
+        page.wait_for_function(
+            "() => Number(document.querySelector('[data-testid=\"live-audio\"]')"
+            ".dataset.rms || 0) > 0.01", timeout=30_000)  # fmt: skip
+        print(f"live sound: {sound.get_attribute('data-packets')} packets, "
+              f"peak rms {sound.get_attribute('data-rms')}")  # fmt: skip
 
         # README step 4: click the outline on the current view, double-click to send
         editor = page.locator('[data-testid="roi-editor"]')
+        editor.scroll_into_view_if_needed()  # below the live cameras
         box = editor.bounding_box()
         size = editor.evaluate("c => [c.width, c.height]")
         corners = [(0.36, 0.34), (0.66, 0.31), (0.70, 0.63), (0.40, 0.68)]

@@ -16,8 +16,9 @@ from aiortc.mediastreams import MediaStreamTrack
 from physician_client.client import PhysicianClient
 from physician_client.live import LiveBridge, LiveRefused
 from physician_client.session import Session
+from shared.codec.composite import CompositeEncoder
 from shared.errors import InputError
-from tests.file_server.live_server import LiveServer, code_pictures, live_server
+from tests.file_server.live_server import Coded, H, LiveServer, W, code_pictures, live_server
 
 __all__ = ["live_server"]
 
@@ -43,6 +44,24 @@ def _client(s: LiveServer, who: str) -> PhysicianClient:
 def _psnr(a: np.ndarray, b: np.ndarray) -> float:
     mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
     return 99.0 if mse == 0 else 10 * np.log10(255.0**2 / mse)
+
+
+def _camera_pictures(cam: int, n: int) -> Coded:
+    """Camera ``cam``'s own moving pictures (a dark band where no other camera has one),
+    coded as :func:`code_pictures` codes them: one key unit first."""
+    yy, xx = np.mgrid[0:H, 0:W]
+    enc = CompositeEncoder(W, H, codec="x264", qp=30, gop=n, bframes=0)
+    mask = ((yy - H / 2) ** 2 / (H / 4) ** 2 + (xx - W / 2) ** 2 / (W / 5) ** 2) <= 1.0
+    pictures, units = [], []
+    for k in range(n):
+        y = ((xx * 2 + yy * 3 + 5 * k) % 200 + 30).astype(np.uint8)
+        y[:, cam * 22 : cam * 22 + 14] = 16
+        u = np.full((H // 2, W // 2), 90 + 20 * cam, np.uint8)
+        v = np.full((H // 2, W // 2), 150, np.uint8)
+        pictures.append([y, u, v])
+        units += enc.encode([y, u, v], mask if k == 0 else None)
+    units += enc.flush()
+    return Coded(pictures, [u.data for u in units], [u.key for u in units])
 
 
 async def _offer(pc: RTCPeerConnection) -> str:
@@ -127,3 +146,123 @@ async def test_refused_views_and_bad_offers(live_server: LiveServer) -> None:
             await b.aclose()
         await other.aclose()
         await doctor.aclose()
+
+
+async def test_one_connection_carries_four_cameras_and_the_audio(live_server: LiveServer) -> None:
+    """The visit's offer (four recvonly video sections, one audio): each camera arrives on
+    the mid the answer names, with its own stream's pictures, and the robot's Opus units
+    reach the browser's audio track as sound (passed through, decoded there)."""
+    from robot_client.audio import CHUNK, AudioChunk, OpusEncoder, synthetic_voice
+
+    s = live_server
+    per_camera = 30
+    coded = [_camera_pictures(cam, per_camera) for cam in range(4)]
+    voice = synthetic_voice(3.0)
+    encoder = OpusEncoder()
+    opus = []
+    for k in range(len(voice) // CHUNK):
+        chunk = AudioChunk(voice[k * CHUNK : (k + 1) * CHUNK], k, time.time() + k * 0.02)
+        opus += [u.data for u in encoder.encode(chunk)]
+    client = _client(s, "doc1")
+    bridge = LiveBridge(client)
+    browser = RTCPeerConnection()
+    tracks: dict[str, MediaStreamTrack] = {}
+    arrived = asyncio.Event()
+
+    @browser.on("track")
+    def _track(track: MediaStreamTrack) -> None:
+        for t in browser.getTransceivers():
+            if t.receiver.track is track and t.mid is not None:
+                tracks[t.mid] = track
+        if len(tracks) == 5:
+            arrived.set()
+
+    feeding: asyncio.Task[None] | None = None
+    try:
+        for _ in range(4):
+            browser.addTransceiver("video", direction="recvonly")
+        browser.addTransceiver("audio", direction="recvonly")
+        await browser.setLocalDescription(await browser.createOffer())
+        got = await bridge.answer_visit(str(s.visit_id), browser.localDescription.sdp, "offer")
+        assert got.type == "answer" and "opus" in got.sdp.lower()
+        assert sorted(got.streams.values()) == ["audio", "camera-1", "camera-2", "camera-3",
+                                                "camera-4"]  # fmt: skip
+        assert len(got.streams) == 5
+        await browser.setRemoteDescription(RTCSessionDescription(got.sdp, got.type))
+        await asyncio.wait_for(arrived.wait(), 10)
+        assert s.relay.stats()["live_viewers"] == 5  # one subscription per stream
+
+        async def feed() -> None:
+            for step in range(3 * per_camera + 60):
+                if step < len(opus):
+                    s.offer(step, opus[step], True, stream="audio")
+                if step % 3 == 0 and step // 3 < per_camera:
+                    i = step // 3
+                    for cam in range(4):
+                        s.offer(
+                            i, coded[cam].units[i], coded[cam].keys[i], stream=f"camera-{cam + 1}"
+                        )
+                await asyncio.sleep(0.02)
+
+        feeding = asyncio.create_task(feed())
+        for mid, stream in got.streams.items():
+            track = tracks[mid]
+            if stream == "audio":
+                assert track.kind == "audio"
+                pcm = []
+                while len(pcm) < 40:  # 0.8 s of sound
+                    frame = await asyncio.wait_for(track.recv(), 20)
+                    pcm.append(frame.to_ndarray().reshape(-1).astype(np.float64))
+                sound = np.concatenate(pcm[10:])
+                assert float(np.sqrt(np.mean(sound**2))) > 300, "the voice arrived silent"
+                continue
+            assert track.kind == "video"
+            cam = int(stream.split("-")[1]) - 1
+            for _ in range(4):
+                frame = await asyncio.wait_for(track.recv(), 20)
+            y = frame.to_ndarray(format="yuv420p")[: frame.height]
+            psnr = [max(_psnr(y, p[0]) for p in c.pictures) for c in coded]
+            assert int(np.argmax(psnr)) == cam, (stream, psnr)  # its own camera's pictures
+            assert psnr[cam] > 24, (stream, psnr)
+        streams = {v["stream"] for v in bridge.stats()}
+        assert streams == {"camera-1", "camera-2", "camera-3", "camera-4", "audio"}
+        (audio,) = [v for v in bridge.stats() if v["stream"] == "audio"]
+        assert audio["units"] > 0 and audio["ended"] is None
+    finally:
+        if feeding is not None:
+            feeding.cancel()
+        await browser.close()
+        await bridge.aclose()
+        await client.aclose()
+    assert not bridge.visits
+    await asyncio.sleep(0.1)
+    assert s.relay.stats()["live_viewers"] == 0
+
+
+async def test_visit_offer_with_fewer_sections(live_server: LiveServer) -> None:
+    """An offer of one video section and no audio gets camera-1 only; the other streams are
+    not subscribed. An offer without video is refused."""
+    s = live_server
+    client = _client(s, "doc1")
+    bridge = LiveBridge(client)
+    browser = RTCPeerConnection()
+    audio_only = RTCPeerConnection()
+    try:
+        sdp = await _offer(browser)
+        got = await bridge.answer_visit(str(s.visit_id), sdp, "offer")
+        assert list(got.streams.values()) == ["camera-1"]
+        assert [v["stream"] for v in bridge.stats()] == ["camera-1"]
+        await asyncio.sleep(0.1)
+        assert s.relay.stats()["live_viewers"] == 1
+        audio_only.addTransceiver("audio", direction="recvonly")
+        await audio_only.setLocalDescription(await audio_only.createOffer())
+        with pytest.raises(InputError, match="no video section"):
+            await bridge.answer_visit(str(s.visit_id), audio_only.localDescription.sdp, "offer")
+        with pytest.raises(InputError):
+            await bridge.answer_visit(str(s.visit_id), sdp, "answer")
+        assert len(bridge.visits) == 1
+    finally:
+        await browser.close()
+        await audio_only.close()
+        await bridge.aclose()
+        await client.aclose()

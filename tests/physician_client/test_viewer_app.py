@@ -17,6 +17,7 @@ import pytest
 
 from physician_client.client import sign_in
 from physician_client.hospitals import Hospitals
+from physician_client.live import LiveAnswer
 from physician_client.session import Session, SessionStore
 from physician_client.viewer.app import create_app
 from physician_client.viewer.guard import COOKIE_NAME, LocalGuard
@@ -57,6 +58,10 @@ class FakeBridge:
     async def answer(self, visit_id: str, camera: int, sdp: str, type: str) -> tuple[str, str]:
         self.offers.append((visit_id, camera, type))
         return "v=0 answer", "answer"
+
+    async def answer_visit(self, visit_id: str, sdp: str, type: str) -> LiveAnswer:
+        self.offers.append((visit_id, 0, type))
+        return LiveAnswer("v=0 answer", "answer", {"0": "camera-1", "1": "audio"})
 
     async def aclose(self) -> None:
         self.closed = True
@@ -210,6 +215,14 @@ async def test_records_through_the_viewer(
                             json={"sdp": "v=0 offer", "type": "offer"})  # fmt: skip
         assert r.json() == {"sdp": "v=0 answer", "type": "answer"}
         assert bridge.offers == [(v1, CAMERA, "offer")]
+        r = await http.post(f"/api/visits/{v1}/live/offer", **post,
+                            json={"sdp": "v=0 offer", "type": "offer"})  # fmt: skip
+        assert r.json() == {"sdp": "v=0 answer", "type": "answer",
+                            "streams": {"0": "camera-1", "1": "audio"}}  # fmt: skip
+        assert bridge.offers[-1] == (v1, 0, "offer")
+        r = await http.post(f"/api/visits/{v1}/live/offer", **post,
+                            json={"sdp": "v=0 offer", "type": "answer"})  # fmt: skip
+        assert r.status_code == 422
 
         # the other hospital is down: named, it is a 502 problem, not a crash
         r = await http.get(f"/api/visits/{v1}", params={"hospital": "south"})

@@ -13,7 +13,7 @@
     cur: null, prev: null, wanted: null, loading: false, currentImage: null,
     roi: { points: [], sent: null, mask: null, maskIndex: null, maskPx: 0, poll: null,
            baseIndex: -1, baseWounds: new Set(), arrived: false, woundSeen: false, started: 0 },
-    live: { pc: null, active: false, fallback: null, timer: null },
+    live: { pc: null, active: false, fallback: null, timer: null, stats: null, meter: null, ctx: null },
   };
 
   class Problem extends Error {
@@ -601,16 +601,37 @@
 
   // --- live ------------------------------------------------------------------------------
 
+  // One peer connection per live visit: four recvonly video sections (camera-1..4) and one
+  // audio section; the answer says which mid carries which stream. The selected camera's
+  // picture is also painted into the current view, where the ROI editor draws on it.
+  const tile = (cam) => document.querySelector(`.tile[data-camera="${cam}"]`);
+  const tileVideo = (cam) => tile(cam).querySelector("video");
+
   function stopLive() {
     if (S.live.pc) { try { S.live.pc.close(); } catch (_) { /* closed already */ } }
     S.live.pc = null;
     S.live.active = false;
     if (S.live.fallback !== null) clearInterval(S.live.fallback);
     if (S.live.timer !== null) clearTimeout(S.live.timer);
-    S.live.fallback = null;
-    S.live.timer = null;
-    const video = $("live-video");
-    video.srcObject = null;
+    if (S.live.stats !== null) clearInterval(S.live.stats);
+    if (S.live.meter !== null) clearInterval(S.live.meter);
+    if (S.live.ctx) S.live.ctx.close().catch(() => undefined);
+    S.live.fallback = S.live.timer = S.live.stats = S.live.meter = null;
+    S.live.ctx = null;
+    for (const cam of [1, 2, 3, 4]) {
+      tileVideo(cam).srcObject = null;
+      tile(cam).dataset.ready = "0";
+    }
+    const audio = $("live-audio");
+    audio.srcObject = null;
+    audio.muted = true;
+    $("live-mute").textContent = "Unmute sound";
+    $("live-mute").setAttribute("aria-pressed", "false");
+    $("live-level").value = 0;
+    const st = $("live-audio-status");
+    st.textContent = "no sound yet";
+    for (const k of ["packets", "level", "energy", "rms"]) delete st.dataset[k];
+    $("live").hidden = true;
     $("live-badge").hidden = true;
     $("current").dataset.live = "";
   }
@@ -624,31 +645,100 @@
     });
   }
 
+  function selectTile() {
+    for (const cam of [1, 2, 3, 4]) tile(cam).classList.toggle("selected", cam === S.camera);
+  }
+
+  async function liveStats(pc) {
+    if (S.live.pc !== pc) return;
+    let report;
+    try { report = await pc.getStats(); } catch (_) { return; }
+    for (const r of report.values()) {
+      if (r.type !== "inbound-rtp" || r.kind !== "audio") continue;
+      const st = $("live-audio-status");
+      st.dataset.packets = String(r.packetsReceived || 0);
+      st.dataset.level = String(r.audioLevel || 0);
+      st.dataset.energy = String(r.totalAudioEnergy || 0);
+      if (!S.live.ctx) $("live-level").value = r.audioLevel || 0;
+      const muted = $("live-audio").muted ? " (muted: click Unmute sound)" : "";
+      st.textContent = r.packetsReceived ? `sound: ${r.packetsReceived} packets${muted}` : "no sound yet";
+    }
+  }
+
+  // The level of what plays (WebAudio; an AudioContext runs only after a click).
+  function startMeter() {
+    const audio = $("live-audio");
+    if (S.live.ctx || !audio.srcObject || typeof AudioContext === "undefined") return;
+    const ctx = new AudioContext();
+    const analyser = ctx.createAnalyser();
+    analyser.fftSize = 1024;
+    ctx.createMediaStreamSource(audio.srcObject).connect(analyser);
+    S.live.ctx = ctx;
+    const buf = new Float32Array(analyser.fftSize);
+    S.live.meter = setInterval(() => {
+      analyser.getFloatTimeDomainData(buf);
+      let sum = 0;
+      for (const x of buf) sum += x * x;
+      const rms = Math.sqrt(sum / buf.length);
+      $("live-level").value = Math.min(1, rms * 4);
+      const st = $("live-audio-status");
+      st.dataset.rms = String(Math.max(rms, Number(st.dataset.rms || 0)));  // the loudest yet
+    }, 100);
+  }
+
+  function toggleMute() {
+    const audio = $("live-audio");
+    audio.muted = !audio.muted;
+    $("live-mute").textContent = audio.muted ? "Unmute sound" : "Mute sound";
+    $("live-mute").setAttribute("aria-pressed", audio.muted ? "false" : "true");
+    if (!audio.muted) {
+      audio.play().catch(() => undefined);
+      startMeter();
+    }
+  }
+
   async function startLive() {
     $("live-badge").hidden = false;
     updateSlider();
     const vid = S.visit.visit.id;
-    const cam = S.camera;
     try {
       if (typeof RTCPeerConnection === "undefined") throw new Error("this browser has no WebRTC");
       const pc = new RTCPeerConnection({ iceServers: [] });
       S.live.pc = pc;
-      pc.addTransceiver("video", { direction: "recvonly" });
+      for (let i = 0; i < 4; i++) pc.addTransceiver("video", { direction: "recvonly" });
+      pc.addTransceiver("audio", { direction: "recvonly" });
+      let streams = {};
       pc.addEventListener("track", (ev) => {
-        const video = $("live-video");
-        video.srcObject = ev.streams && ev.streams[0] ? ev.streams[0] : new MediaStream([ev.track]);
-        video.play().catch(() => undefined);
+        const which = streams[ev.transceiver.mid];
+        const media = new MediaStream([ev.track]);
+        if (which === "audio") {
+          $("live-audio").srcObject = media;
+          $("live-audio").play().catch(() => undefined);
+          if (!$("live-audio").muted) startMeter();
+        } else if (which && which.startsWith("camera-")) {
+          const video = tileVideo(Number(which.slice(7)));
+          video.srcObject = media;
+          video.play().catch(() => undefined);
+        }
       });
       await pc.setLocalDescription(await pc.createOffer());
       await iceGathered(pc, 3000);
-      const answer = await getJSON(`/api/visits/${vid}/live/${cam}/offer`,
+      const answer = await getJSON(`/api/visits/${vid}/live/offer`,
         { json: { sdp: pc.localDescription.sdp, type: pc.localDescription.type } });
-      if (S.live.pc !== pc) return;  // the visit or camera changed meanwhile
-      await pc.setRemoteDescription(answer);
-      const video = $("live-video");
+      if (S.live.pc !== pc) return;  // the visit changed meanwhile
+      streams = answer.streams || {};
+      $("live").hidden = false;
+      selectTile();
+      await pc.setRemoteDescription({ sdp: answer.sdp, type: answer.type });
+      S.live.stats = setInterval(() => liveStats(pc), 1000);
       const started = performance.now();
       const paintLive = () => {
         if (S.live.pc !== pc) return;
+        for (const cam of [1, 2, 3, 4]) {
+          const v = tileVideo(cam);
+          if (v.readyState >= 2 && v.videoWidth) tile(cam).dataset.ready = "1";
+        }
+        const video = tileVideo(S.camera);
         if (video.readyState >= 2 && video.videoWidth) {
           if (!S.live.active) {
             S.live.active = true;
@@ -659,6 +749,7 @@
           const canvas = $("current");
           canvas.getContext("2d").drawImage(video, 0, 0, canvas.width, canvas.height);
           canvas.dataset.ready = "1";
+          canvas.dataset.camera = String(S.camera);
         } else if (!S.live.active && performance.now() - started > 8000 && S.live.fallback === null) {
           liveFallback("no live picture arrived");
         }
@@ -1009,12 +1100,28 @@
       S.camera = Number($("camera").value);
       S.cur = null;
       S.roi.points = [];
+      drawRoi();
+      selectTile();
+      if (S.live.pc && !S.live.fallback) {  // the live connection carries all four cameras
+        S.live.active = false;  // until the new camera's picture is painted
+        updateSlider();
+        showAt(Math.min(S.time, S.duration));  // its previous visit and its ROI
+        return;
+      }
       const live = S.visit && S.visit.visit.status === "in-progress" && !document.body.dataset.offline;
       stopLive();
       updateSlider();
       showAt(Math.min(S.time, S.duration));
       if (live) startLive();
     });
+    for (const cam of [1, 2, 3, 4]) {
+      tile(cam).addEventListener("click", () => {
+        if (S.camera === cam) return;
+        $("camera").value = String(cam);
+        $("camera").dispatchEvent(new Event("change"));
+      });
+    }
+    $("live-mute").addEventListener("click", toggleMute);
     $("mode").addEventListener("change", () => {
       S.mode = $("mode").value;
       S.prev = null;
