@@ -261,14 +261,21 @@ class DuplexSink:
         self.token = token
         self.calls: list[dict[str, Any]] = []
         self._task: asyncio.Task[None] | None = None
+        self._tasks: set[asyncio.Task[None]] = set()
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="duplex")
 
     def start(self, visit_id: str) -> None:
-        """A physician is calling: open the robot's end (one call at a time)."""
-        if self._task is not None and not self._task.done():
-            log.info("duplex: a call is already open; request ignored")
-            return
-        self._task = asyncio.create_task(self._call(visit_id), name="duplex")
+        """A physician is calling: open the robot's end once the previous call (the server
+        allows one at a time: one still here is ending) has finished its file."""
+        task = asyncio.create_task(self._after(self._task, visit_id), name="duplex")
+        self._task = task
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _after(self, previous: asyncio.Task[None] | None, visit_id: str) -> None:
+        if previous is not None and not previous.done():
+            await asyncio.wait([previous])  # (its outcome is its own; logged there)
+        await self._call(visit_id)
 
     async def _call(self, visit_id: str) -> None:
         url = self.server_url.replace("https://", "wss://").replace("http://", "ws://")
@@ -330,9 +337,11 @@ class DuplexSink:
 
     async def aclose(self) -> None:
         """End the call (its file finished) and the worker thread."""
-        task, self._task = self._task, None
-        if task is not None:
+        self._task = None
+        tasks = list(self._tasks)
+        for task in tasks:
             task.cancel()
+        for task in tasks:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await task
         self._pool.shutdown(wait=True)

@@ -4,6 +4,7 @@ gap or the first one is not a key picture."""
 
 from __future__ import annotations
 
+import asyncio
 import fractions
 from pathlib import Path
 
@@ -11,7 +12,7 @@ import av
 import numpy as np
 
 from physician_client.duplex import fit
-from robot_client.duplex import AUDIO_BEFORE_VIDEO, Recording, call_path
+from robot_client.duplex import AUDIO_BEFORE_VIDEO, DuplexSink, Recording, call_path
 from shared.codec.x264 import X264Encoder
 from shared.protocol import duplex
 
@@ -102,3 +103,31 @@ def test_pictures_fit_in_640x360() -> None:
     assert fit(640, 480) == (480, 360)
     assert fit(1280, 720) == (640, 360)
     assert fit(320, 240) == (320, 240)
+
+
+async def test_a_new_call_waits_for_the_last_to_end(tmp_path: Path) -> None:
+    async def token() -> str:
+        return "t"
+
+    sink = DuplexSink(tmp_path, "http://server.test", None, token)
+    order: list[tuple[str, str]] = []
+    release = asyncio.Event()
+
+    async def call(visit: str) -> None:
+        order.append(("start", visit))
+        if visit == "a":
+            await release.wait()
+        order.append(("end", visit))
+
+    sink._call = call  # type: ignore[method-assign]
+    sink.start("a")
+    sink.start("b")  # the physician called again while the first call was still ending
+    for _ in range(5):
+        await asyncio.sleep(0)
+    assert order == [("start", "a")]
+    release.set()
+    for _ in range(20):
+        await asyncio.sleep(0)
+    assert order == [("start", "a"), ("end", "a"), ("start", "b"), ("end", "b")]
+    sink.start("c")
+    await sink.aclose()  # ends what runs (nothing is left waiting)
