@@ -494,6 +494,12 @@ def test_viewer_redraws_roi_on_live_visit(recorded: Recorded, tmp_path: Path, br
         assert mm2 > 0
         shot = _shot(page.locator(".compare"), "viewer-live-roi.png")
         _not_blank(shot, "live ROI screenshot")
+        # a click on another camera's tile puts that camera in the current view (the same
+        # connection: all four are there already)
+        page.locator('[data-testid="live-camera-2"]').click()
+        page.wait_for_selector('[data-testid="current-view"][data-camera="2"]')
+        assert page.locator('[data-testid="camera-select"]').input_value() == "2"
+        _not_blank(_canvas_rgb(page, "current-view"), "live view of camera 2")
         assert errors == []
     finally:
         viewer.close()

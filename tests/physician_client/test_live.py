@@ -7,17 +7,19 @@ from __future__ import annotations
 import asyncio
 import time
 import uuid
+from fractions import Fraction
 
 import numpy as np
 import pytest
 from aiortc import RTCPeerConnection, RTCSessionDescription
-from aiortc.mediastreams import MediaStreamTrack
+from aiortc.mediastreams import MediaStreamError, MediaStreamTrack
 
 from physician_client.client import PhysicianClient
-from physician_client.live import LiveBridge, LiveRefused
+from physician_client.live import LiveBridge, LiveRefused, RelayAudioTrack
 from physician_client.session import Session
 from shared.codec.composite import CompositeEncoder
 from shared.errors import InputError
+from shared.protocol import live
 from tests.file_server.live_server import Coded, H, LiveServer, W, code_pictures, live_server
 
 __all__ = ["live_server"]
@@ -266,3 +268,26 @@ async def test_visit_offer_with_fewer_sections(live_server: LiveServer) -> None:
         await audio_only.close()
         await bridge.aclose()
         await client.aclose()
+
+
+async def test_audio_track_passes_opus_units_through(backend: str) -> None:
+    """The audio track hands aiortc the units' bytes unchanged, stamped at 48 kHz from their
+    indices (a unit the relay dropped leaves its 20 ms gap); an ended feed ends the track."""
+    units = [live.LiveUnit(i, True, 0.0, 0.0, None, bytes([0xF8, i])) for i in (7, 8, 10)]
+
+    class Feed:
+        async def unit_next(self) -> live.LiveUnit:
+            if not units:
+                raise MediaStreamError
+            return units.pop(0)
+
+    track = RelayAudioTrack(Feed())  # type: ignore[arg-type]
+    got = [await track.recv() for _ in range(3)]
+    assert [bytes(p) for p in got] == [bytes([0xF8, i]) for i in (7, 8, 10)]
+    assert [p.pts for p in got] == [0, 960, 2880]
+    assert all(p.time_base == Fraction(1, 48_000) for p in got)
+    with pytest.raises(MediaStreamError):
+        await track.recv()
+    track.stop()
+    with pytest.raises(MediaStreamError):
+        await track.recv()
