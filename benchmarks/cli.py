@@ -110,6 +110,20 @@ def deinterlace(
     run(clips=clips, speed_frames=speed_frames, out=out)
 
 
+@app.command("denoise")
+def denoise(
+    frames: Annotated[int, typer.Option(help="frames per clip")] = 30,
+    sigma: Annotated[list[float] | None, typer.Option(help="added noise std (repeatable)")] = None,
+    out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "denoise.json",
+) -> None:
+    """The temporal denoise stage vs FFmpeg atadenoise/fftdnoiz and OpenCV NL-means: PSNR (also
+    where the picture moves), 1-core speed, the lossless ROI's and libx264's bits, distance."""
+    from benchmarks.denoise import run
+
+    run(frames=frames, sigmas=sigma or [3.0, 6.0], megamind=DATA / "video" / "Megamind.avi",
+        out=out)  # fmt: skip
+
+
 @app.command("lossless")
 def lossless(
     image: Annotated[list[Path] | None, typer.Option(help="images (repeatable)")] = None,

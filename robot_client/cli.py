@@ -59,6 +59,13 @@ def run(
         str | None,
         typer.Option(help="serve GET /health on HOST:PORT (state, visit, spool, link; no PHI)"),
     ] = None,
+    denoise: Annotated[
+        str | None,
+        typer.Option(
+            help="off or temporal: the temporal denoise stage after de-interlacing "
+            "(TELEMED_ROBOT_DENOISE; the exact ROI is then exact w.r.t. the denoised picture)"
+        ),
+    ] = None,
     unscheduled: Annotated[
         bool,
         typer.Option(
@@ -97,6 +104,7 @@ def run(
         "visit_seconds": visit_seconds,
         "audio": audio,
         "health": health,
+        "denoise": denoise,
     }
     settings = RobotSettings(workdir=workdir, **{k: v for k, v in values.items() if v is not None})
     apply_threads(settings)
@@ -190,7 +198,8 @@ async def _serve(
                 log.info("next visit starts in %.0f s", wait)
                 await asyncio.sleep(wait)
             source = open_source(cameras, visit_seconds=settings.visit_seconds,
-                                 healing_day=settings.sim_healing_day)  # fmt: skip
+                                 healing_day=settings.sim_healing_day,
+                                 deinterlace=settings.deinterlace)  # fmt: skip
             if settings.sim_wristband and hasattr(source, "wristband"):
                 source.wristband = settings.sim_wristband  # the nurse shows camera 1 the code
             simulated = cameras == "sim" or cameras.startswith("synthetic:")

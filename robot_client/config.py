@@ -98,6 +98,18 @@ class RobotSettings(ServiceSettings):
     rate_min_bps, rate_max_bps : float
         Bounds of each camera's lossy-layer target, bit/s (it starts at the maximum: the
         rate factor, not the cap, sets what cheap pictures cost).
+    deinterlace : str
+        How interlaced sources (interlaced y4m files) are de-interlaced: a method of
+        :data:`shared.vision.deinterlace.METHODS`, the vision default ``motion-adaptive``
+        (bwdif's motion test, ``telemed bench deinterlace``) unless set.
+    denoise : "off" or "temporal"
+        The seed's "device noise reduction filters": ``temporal`` runs the motion-adaptive
+        recursive filter of :mod:`shared.vision.denoise` on every camera's pictures right
+        after de-interlacing (:class:`robot_client.sources.PictureDenoiser`), before the
+        distance, the ROI and the encoders. The exact-ROI (lossless) layer codes what it is
+        handed: with ``temporal`` the "exact" ROI is exact with respect to the *denoised*
+        picture, not the sensor's. Off by default (``telemed bench denoise``: its effect
+        on quality, the lossless layer's and libx264's bits, and the distance).
     tap_dir : Path or None
         An acceptance and diagnostic setting (``TELEMED_ROBOT_TAP_DIR``), **off in
         production**: it writes pictures of the patient (PHI) unencrypted. When set, the
@@ -144,6 +156,10 @@ class RobotSettings(ServiceSettings):
     rate_adaptation: bool = True
     rate_min_bps: float = Field(default=150e3, ge=10e3, le=1e9)
     rate_max_bps: float = Field(default=4e6, ge=10e3, le=1e9)
+    deinterlace: Literal[
+        "motion-adaptive", "seed-sinc8", "seed-int", "lanczos4", "linear", "line-double"
+    ] = "motion-adaptive"
+    denoise: Literal["off", "temporal"] = "off"
     tap_dir: Path | None = None
 
     @model_validator(mode="after")

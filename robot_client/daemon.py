@@ -65,7 +65,7 @@ from robot_client.pipeline import (
 )
 from robot_client.positioning import PositioningReport, positioner_for, settings_config
 from robot_client.sensors import SensorSet, open_sensors, sensor_body
-from robot_client.sources import FrameSource, Picture
+from robot_client.sources import FrameSource, Picture, denoise_stage
 from robot_client.spool import Spool
 from robot_client.tap import Tap
 from shared.errors import InputError
@@ -158,6 +158,7 @@ class VisitRun:
         self.frames_captured = 0
         self.roi_method: str | None = None
         self.pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="encode")
+        self.denoiser = denoise_stage(settings.denoise)  # TELEMED_ROBOT_DENOISE; None: off
         self.spool_writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="spool")
         self.http = httpx.AsyncClient(
             base_url=self.server_url, verify=creds.ssl_context(), timeout=httpx.Timeout(60.0)
@@ -336,6 +337,9 @@ class VisitRun:
             self.video_started.set()
             if pictures is None:
                 break
+            if self.denoiser is not None:  # after the source's de-interlacing
+                cleaned = [loop.run_in_executor(self.pool, self.denoiser, p) for p in pictures]
+                pictures = list(await asyncio.gather(*cleaned))
             if pictures[0].laser_on:
                 self._maybe_measure(pictures)
             if self.roi_method is None:  # the first set: frame 0 carries the exact ROI

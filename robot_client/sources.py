@@ -26,10 +26,15 @@ Sources
 ``FOLDER`` (:class:`FolderSource`)
     ``RIG.json`` and ``camera-1.*`` .. ``camera-N.*`` (one per rig camera; y4m read natively,
     anything else through FFmpeg). Progressive 4:2:0 frames go out untouched; interlaced
-    y4m (``It``/``Ib``) is de-interlaced (motion-adaptive bob, twice the rate). Recorded
+    y4m (``It``/``Ib``) is de-interlaced (bob, twice the rate; motion-adaptive unless
+    ``TELEMED_ROBOT_DEINTERLACE`` names another method). Recorded
     rig videos show the laser spot throughout, so every frame is a measurement frame.
 ``"v4l2:/dev/video0,/dev/video2,..."`` (:class:`V4L2Source`)
     One ``cv2.VideoCapture`` per device, BGR converted to 4:2:0, stamped at capture.
+
+Denoise: :class:`PictureDenoiser` (``TELEMED_ROBOT_DENOISE=temporal``; off by default) is
+the optional stage the daemon runs on every set after the source's de-interlacing; with it
+on, the exact ROI is exact with respect to the denoised picture.
 """
 
 from __future__ import annotations
@@ -52,7 +57,7 @@ from numpy.typing import NDArray
 
 from shared.errors import InputError
 from shared.vision import y4m
-from shared.vision.deinterlace import DEFAULT_METHOD, Deinterlacer, FieldOrder
+from shared.vision.deinterlace import DEFAULT_METHOD, Deinterlacer, FieldOrder, check_method
 from shared.vision.rig import Rig
 
 U8 = NDArray[np.uint8]
@@ -671,7 +676,9 @@ def load_rig(path: Path) -> dict[str, Any]:
 class _Track:
     """One camera file: its frames as 4:2:0 planes, de-interlaced when the file is."""
 
-    def __init__(self, path: Path, stack: contextlib.ExitStack) -> None:
+    def __init__(
+        self, path: Path, stack: contextlib.ExitStack, method: str = DEFAULT_METHOD
+    ) -> None:
         from shared.vision.video import open_video
 
         self.path = path
@@ -685,7 +692,7 @@ class _Track:
         self._engines: list[Deinterlacer] = []
         if self.interlaced:
             order: FieldOrder = "bff" if header.interlacing == "b" else "tff"
-            self._engines = [Deinterlacer(DEFAULT_METHOD, order) for _ in range(3)]
+            self._engines = [Deinterlacer(method, order) for _ in range(3)]
         self._ready: list[Planes] = []
         self._ended = False
 
@@ -741,6 +748,9 @@ class FolderSource:
     laser_on : bool
         Mark every frame a measurement frame (the recorded rig videos show the spot
         throughout).
+    deinterlace : str
+        The de-interlacer of interlaced files (:data:`shared.vision.deinterlace.METHODS`;
+        ``TELEMED_ROBOT_DEINTERLACE``), the vision default ``motion-adaptive`` unless set.
 
     Raises
     ------
@@ -756,7 +766,9 @@ class FolderSource:
         fps: float | None = None,
         realtime: bool = True,
         laser_on: bool = True,
+        deinterlace: str = DEFAULT_METHOD,
     ) -> None:
+        check_method(deinterlace)
         if not folder.is_dir():
             raise InputError(f"{folder} is not a folder of camera videos")
         self.rig = load_rig(folder / "RIG.json")
@@ -764,7 +776,7 @@ class FolderSource:
         files = _camera_files(folder, self.cameras)
         self._stack = contextlib.ExitStack()
         try:
-            self._tracks = [_Track(p, self._stack) for p in files]
+            self._tracks = [_Track(p, self._stack, deinterlace) for p in files]
             first = self._tracks[0]
             self.width, self.height = first.header.width, first.header.height
             for track, cam in zip(self._tracks, self.rig["cameras"], strict=True):
@@ -927,6 +939,74 @@ class V4L2Source:
             cap.release()
 
 
+# ---------------------------------------------------------------------------- denoise
+
+
+#: ``TELEMED_ROBOT_DENOISE``: off, or a method of :mod:`shared.vision.denoise`.
+DENOISE_SETTINGS = ("off", "temporal")
+
+
+class PictureDenoiser:
+    """The capture path's optional temporal denoise stage, after the source's
+    de-interlacing (capture -> de-interlace -> denoise -> distance -> ROI -> encode).
+
+    One :class:`shared.vision.denoise.TemporalDenoiser` per camera and exposure: the
+    simulator's measurement frames (short exposure, the laser spot) are filtered against the
+    camera's previous measurement frame, its photographs against the previous photograph.
+    A scene cut resets a filter (the filter's own test); a source that restarts (a
+    camera's picture index going back) resets the camera's filters; :meth:`reset` all.
+
+    The exact-ROI (lossless) layer codes what it is handed: with this stage on, the
+    "exact" ROI is exact with respect to the denoised picture, not the sensor's.
+
+    Parameters
+    ----------
+    method : str
+        A method of :data:`shared.vision.denoise.METHODS`.
+    """
+
+    def __init__(self, method: str = "temporal") -> None:
+        from shared.vision.denoise import TemporalDenoiser
+
+        TemporalDenoiser(method)  # an unknown method refused now
+        self.method = method
+        self._filters: dict[tuple[int, bool], TemporalDenoiser] = {}
+        self._last_index: dict[int, int] = {}
+
+    def reset(self) -> None:
+        """Forget every camera's past (a source restarting)."""
+        self._filters.clear()
+        self._last_index.clear()
+
+    def __call__(self, picture: Picture) -> Picture:
+        """``picture`` with its planes denoised (the other fields as they were). Cameras
+        are independent: one thread per camera may call at once."""
+        from shared.vision.denoise import TemporalDenoiser
+
+        last = self._last_index.get(picture.camera)
+        if last is not None and picture.index <= last:  # the source started again
+            for key in [k for k in self._filters if k[0] == picture.camera]:
+                self._filters[key].reset()
+        self._last_index[picture.camera] = picture.index
+        key = (picture.camera, picture.laser_on)
+        engine = self._filters.get(key)
+        if engine is None:
+            engine = self._filters[key] = TemporalDenoiser(self.method)
+        y, u, v = engine(picture.planes)
+        return dataclasses.replace(picture, planes=(y, u, v))
+
+
+def denoise_stage(setting: str) -> PictureDenoiser | None:
+    """The stage ``TELEMED_ROBOT_DENOISE`` asks for (None: ``off``)."""
+    if setting == "off":
+        return None
+    if setting not in DENOISE_SETTINGS:
+        raise InputError(
+            f"unknown denoise setting {setting!r}; use {' or '.join(DENOISE_SETTINGS)}"
+        )
+    return PictureDenoiser(setting)
+
+
 # ---------------------------------------------------------------------------- factory
 
 
@@ -938,6 +1018,7 @@ def open_source(
     realtime: bool = True,
     rig: Path | None = None,
     healing_day: float | None = None,
+    deinterlace: str = DEFAULT_METHOD,
 ) -> FrameSource:
     """Open the camera source ``spec`` names.
 
@@ -956,6 +1037,8 @@ def open_source(
         RIG.json of live devices (required for ``v4l2:``).
     healing_day : float, optional
         The simulator's wound that many days into its healing (:class:`SimSource`).
+    deinterlace : str
+        How interlaced files are de-interlaced (:class:`FolderSource`).
 
     Raises
     ------
@@ -978,7 +1061,7 @@ def open_source(
         return V4L2Source(devices, load_rig(rig), fps=fps, visit_seconds=visit_seconds)
     path = Path(spec)
     if path.is_dir():
-        return FolderSource(path, fps=fps, realtime=realtime)
+        return FolderSource(path, fps=fps, realtime=realtime, deinterlace=deinterlace)
     raise InputError(
         f"unknown camera source {spec!r}: 'sim', a folder, v4l2:DEV,... or synthetic:BITRATE"
     )
