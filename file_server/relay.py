@@ -300,7 +300,10 @@ class Relay:
     # --- key units -----------------------------------------------------------------------
 
     def request_key(self, visit_id: uuid.UUID, stream: str) -> None:
-        """Ask the robot for a key unit of ``stream`` now, or as soon as the rate allows."""
+        """Ask the robot for a key unit of ``stream`` now, or as soon as the rate allows
+        (never for ``audio``: every Opus packet is a key unit)."""
+        if stream == "audio":
+            return
         key = (visit_id, stream)
         if key in self._deferred:
             return  # one is due already

@@ -81,6 +81,18 @@ async def test_joiner_starts_at_a_key_unit_and_asks_for_one() -> None:
     assert sub.queued == 0
 
 
+async def test_audio_viewers_never_ask_the_robot_for_a_key_unit() -> None:
+    """Every Opus packet is a key unit: joining the sound asks the robot for nothing."""
+    pushes = Pushes()
+    relay = Relay(pushes, max_units=8, key_interval_s=0.0)
+    sub = relay.subscribe(VISIT, "audio")
+    relay.request_key(VISIT, "audio")
+    await asyncio.sleep(0)
+    assert pushes.requests == []
+    relay.offer(VISIT, "audio", _unit(0, key=True))
+    assert sub.queued == 1
+
+
 async def test_slow_viewer_skips_to_the_next_key_unit_alone() -> None:
     pushes = Pushes()
     relay = Relay(pushes, max_units=4, key_interval_s=0.0)
