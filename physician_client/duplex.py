@@ -33,7 +33,6 @@ import json
 import logging
 import ssl
 import time
-import uuid
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -47,6 +46,7 @@ from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus, WebSocketException
 
 from physician_client.client import PhysicianClient, tls_verify
+from physician_client.live import checked_offer
 from shared.codec.x264 import X264Encoder, frame_to_planes
 from shared.errors import InputError, TelemedError
 from shared.protocol import duplex, live
@@ -364,14 +364,7 @@ class DuplexBridge:
         """
         if self._closed:
             raise DuplexUnavailable("the duplex bridge is closed")
-        try:
-            visit = str(uuid.UUID(visit_id))
-        except (ValueError, TypeError) as exc:
-            raise InputError(f"not a visit id: {visit_id!r}") from exc
-        if type != "offer":
-            raise InputError(f"the browser's description must be an offer, not {type!r}")
-        if not isinstance(sdp, str) or not sdp.startswith("v=0") or len(sdp) > 100_000:
-            raise InputError("the offer is not an SDP session description")
+        visit = checked_offer(visit_id, sdp, type)
         await self.hangup(visit)  # a new offer replaces this page's earlier call
         uplink = Uplink(self.client, visit)
         await uplink.open()

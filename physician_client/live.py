@@ -578,6 +578,21 @@ class LiveAnswer:
     streams: dict[str, str]
 
 
+def checked_offer(visit_id: str, sdp: str, type: str) -> str:
+    """The visit id, normalised, of a browser's WebRTC offer for it (the live view's or the
+    duplex's); :class:`InputError` for a bad visit id, a description that is not an offer,
+    or an SDP that is not one (or over 100 kB)."""
+    try:
+        visit = str(uuid.UUID(visit_id))
+    except (ValueError, TypeError) as exc:
+        raise InputError(f"not a visit id: {visit_id!r}") from exc
+    if type != "offer":
+        raise InputError(f"the browser's description must be an offer, not {type!r}")
+    if not isinstance(sdp, str) or not sdp.startswith("v=0") or len(sdp) > 100_000:
+        raise InputError("the offer is not an SDP session description")
+    return visit
+
+
 class LiveBridge:
     """WebRTC answers for the local viewer: one peer connection per visit view (its four
     cameras and its audio, :meth:`answer_visit`), or per camera (:meth:`answer`).
@@ -625,15 +640,7 @@ class LiveBridge:
         """The visit id, normalised, once the offer passes (:class:`InputError` if not)."""
         if self._closed:
             raise LiveUnavailable("the live bridge is closed")
-        try:
-            visit = str(uuid.UUID(visit_id))
-        except (ValueError, TypeError) as exc:
-            raise InputError(f"not a visit id: {visit_id!r}") from exc
-        if type != "offer":
-            raise InputError(f"the browser's description must be an offer, not {type!r}")
-        if not isinstance(sdp, str) or not sdp.startswith("v=0") or len(sdp) > 100_000:
-            raise InputError("the offer is not an SDP session description")
-        return visit
+        return checked_offer(visit_id, sdp, type)
 
     def _video(self, pc: RTCPeerConnection, track: MediaStreamTrack) -> RTCRtpTransceiver:
         transceiver = pc.addTransceiver(track, direction="sendonly")
