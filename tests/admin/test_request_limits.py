@@ -32,7 +32,9 @@ FORM = {"Content-Type": "application/x-www-form-urlencoded"}
 
 @pytest.fixture
 def settings(settings: AdminSettings) -> AdminSettings:
-    return settings.model_copy(update={"body_timeout_s": 0.5})
+    # short enough for the stalled-body test, long enough that the world's own set-up
+    # requests never hit it on a loaded CI machine (0.5 s did once: a POST /visits got 408)
+    return settings.model_copy(update={"body_timeout_s": 3.0})
 
 
 class Body:
@@ -86,11 +88,11 @@ async def test_a_body_that_stalls_times_out(client: httpx.AsyncClient, world: Wo
         client.post(
             "/auth/token", content=body, headers={**FORM, "Content-Length": str(4 * CHUNK)}
         ),
-        timeout=10,
+        timeout=20,
     )
     assert r.status_code == 408, r.text[:200]
     assert r.headers["connection"] == "close"
-    assert time.monotonic() - started < 5
+    assert time.monotonic() - started < 10  # the 3 s timeout, not the 20 s one
 
 
 async def test_bodies_under_the_cap_work(client: httpx.AsyncClient, world: World) -> None:
