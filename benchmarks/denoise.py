@@ -36,13 +36,13 @@ import json
 import time
 from collections.abc import Callable
 from datetime import UTC, datetime
-from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
+from benchmarks.ffmpeg_filter import run_filter
 from shared.vision.denoise import DEFAULT_METHOD, METHODS, TemporalDenoiser
 
 Frames = list[np.ndarray]
@@ -60,37 +60,8 @@ STRONG_LEVELS = 20.0
 
 def ffmpeg_filter(frames: Frames, name: str) -> Frames:
     """``frames`` (gray) through FFmpeg's filter ``name`` (default options) via PyAV."""
-    import av
-    import av.filter
-
     filt, args = FFMPEG[name]
-    graph = av.filter.Graph()
-    graph.threads = 1
-    h, w = frames[0].shape
-    src = graph.add_buffer(width=w, height=h, format="gray", time_base=Fraction(1, 25))
-    node = graph.add(filt, args) if args else graph.add(filt)
-    sink = graph.add("buffersink")
-    src.link_to(node)
-    node.link_to(sink)
-    graph.configure()
-    out: Frames = []
-
-    def drain() -> None:
-        while True:
-            try:
-                frame = sink.pull()
-                out.append(np.asarray(frame.to_ndarray(), dtype=np.uint8))  # type: ignore[attr-defined]
-            except (av.BlockingIOError, av.EOFError):
-                return
-
-    for i, frame in enumerate(frames):
-        vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="gray")
-        vf.pts = i
-        src.push(vf)
-        drain()
-    src.push(None)
-    drain()
-    return out
+    return run_filter(frames, filt, args)
 
 
 def ours(frames: Frames, method: str) -> Frames:

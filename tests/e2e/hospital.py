@@ -21,8 +21,11 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+from sqlalchemy import select
 
 from admin import launcher
+from shared.db import AuditEvent
+from shared.db.engine import make_engine, make_sessionmaker
 
 CHEAP_ARGON = {
     "TELEMED_ADMIN_ARGON2_TIME_COST": "1",
@@ -291,3 +294,18 @@ def frames(manifest: dict[str, Any]) -> dict[str, list[tuple[int, str]]]:
         s["stream"]: sorted((int(f["index"]), f["sha256"]) for f in s["frames"])
         for s in manifest["streams"]
     }
+
+
+async def media_audit(db_url: str, visit: str) -> list[AuditEvent]:
+    """The audit entries of a visit's media (its live views, its duplex calls)."""
+    engine = make_engine(db_url)
+    try:
+        async with make_sessionmaker(engine)() as db:
+            rows = await db.scalars(
+                select(AuditEvent).where(
+                    AuditEvent.entity_type == "Media", AuditEvent.entity_id == visit
+                )
+            )
+            return list(rows.all())
+    finally:
+        await engine.dispose()

@@ -23,13 +23,10 @@ import numpy as np
 import pytest
 from aiortc import RTCPeerConnection, RTCSessionDescription
 from aiortc.mediastreams import AudioStreamTrack, VideoStreamTrack
-from sqlalchemy import select
 
 from physician_client.client import PhysicianClient, sign_in
 from physician_client.duplex import DuplexBridge, DuplexRefused, DuplexUnavailable, Uplink
-from shared.db import AuditEvent
-from shared.db.engine import make_engine, make_sessionmaker
-from tests.e2e.hospital import DOCTOR_PW, Hospital
+from tests.e2e.hospital import DOCTOR_PW, Hospital, media_audit
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"])]
 
@@ -194,24 +191,10 @@ def test_the_physician_is_seen_and_heard_at_the_bedside(tmp_path: Path, db_url: 
     print(f"duplex: {len(pictures)} pictures recorded of {sent['video']} sent, "
           f"{len(pcm) / 48_000:.1f} s of sound (peak {peak:.0f} Hz); bridge {sent}")  # fmt: skip
     assert float(np.sqrt(np.mean(pcm.astype(np.float64) ** 2))) > 1000
-    entries = asyncio.run(_audit(db_url, visit))
+    entries = asyncio.run(media_audit(db_url, visit))
     calls = [(str(e.actor_id), e.outcome) for e in entries
              if (e.detail or {}).get("channel") == "duplex"]  # fmt: skip
     assert calls.count((h.ids["doctor"], "success")) == 1, calls
     assert calls.count((other_id, "denied")) == 1, calls
     for name in ("server", "robot-0"):
         assert "MRN-E2E-1" not in h.log(name) and "Doe" not in h.log(name)
-
-
-async def _audit(db_url: str, visit: str) -> list[AuditEvent]:
-    engine = make_engine(db_url)
-    try:
-        async with make_sessionmaker(engine)() as db:
-            rows = await db.scalars(
-                select(AuditEvent).where(
-                    AuditEvent.entity_type == "Media", AuditEvent.entity_id == visit
-                )
-            )
-            return list(rows.all())
-    finally:
-        await engine.dispose()

@@ -25,16 +25,13 @@ import numpy as np
 import pytest
 from aiortc import RTCPeerConnection, RTCSessionDescription
 from aiortc.mediastreams import MediaStreamTrack
-from sqlalchemy import select
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed
 
 from physician_client.client import PhysicianClient, sign_in
 from physician_client.live import LiveBridge
-from shared.db import AuditEvent
-from shared.db.engine import make_engine, make_sessionmaker
 from shared.protocol import live
-from tests.e2e.hospital import DOCTOR_PW, Hospital, frames, free_udp_range
+from tests.e2e.hospital import DOCTOR_PW, Hospital, frames, free_udp_range, media_audit
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"])]
 
@@ -235,7 +232,7 @@ def test_live_views_of_a_running_visit(tmp_path: Path, db_url: str) -> None:
         psnr = 10 * np.log10(255**2 / max(float(np.mean((y - want) ** 2)), 1e-9))
         assert psnr > 30, psnr  # the browser shows what the server stored (VP8 on top)
         assert out["view"]["decoded"] >= 10 and out["view"]["errors"] == 0
-        entries = asyncio.run(_audit(db_url, visit))
+        entries = asyncio.run(media_audit(db_url, visit))
         live_reads = [(str(e.actor_id), e.outcome) for e in entries
                       if (e.detail or {}).get("view") == "live"]  # fmt: skip
         assert live_reads.count((h.ids["doctor"], "success")) == 3  # fast, stalled, bridge
@@ -247,17 +244,3 @@ def test_live_views_of_a_running_visit(tmp_path: Path, db_url: str) -> None:
             link.kill()
             link.wait(10)
         h.stop()
-
-
-async def _audit(db_url: str, visit: str) -> list[AuditEvent]:
-    engine = make_engine(db_url)
-    try:
-        async with make_sessionmaker(engine)() as db:
-            rows = await db.scalars(
-                select(AuditEvent).where(
-                    AuditEvent.entity_type == "Media", AuditEvent.entity_id == visit
-                )
-            )
-            return list(rows.all())
-    finally:
-        await engine.dispose()
