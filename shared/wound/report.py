@@ -1,5 +1,19 @@
 """One visit's wound report: the measurements as JSON and a rendered picture (the photograph
-with the wound outline and tissue colours, beside the area trend with its fitted decay)."""
+with the wound outline and tissue colours, beside the area trend with its fitted decay).
+
+Colour is graded on the visit's *normalised* photograph (:func:`colour_reference`): the
+redness, the wound bed's a* and the infected regions' masks and grades come from camera 1's
+photograph with its white balance and exposure normalised on the visit's colour reference (a
+grey card where ``card_mask`` has pixels, else the far skin; :func:`shared.wound.colour.
+normalise_visit`), so visits under different light compare. The report's
+``colour_reference`` says how: the reference (``card`` or ``far-skin``), its target colour
+and the per-channel gains; where no reference is found (too little far skin in view, a black
+card) the photograph is graded as taken and ``colour_reference`` says ``"reference":
+"none"`` with the reason. The 3-D area and the regions' volumes are matched on the raw views
+(the normalisation is one gain per channel, which the matching's NCC ignores), and the
+tissue classes come from the raw photograph (the classifier was trained on photographs as
+taken).
+"""
 
 from __future__ import annotations
 
@@ -35,6 +49,7 @@ def analyse(
     history: Sequence[tuple[float, float]] = (),
     day: float = 0.0,
     previous: dict[str, Any] | None = None,
+    card_mask: NDArray[np.bool_] | None = None,
 ) -> dict[str, Any]:
     """Measure the wound (``mask`` in camera 1's photograph) and put it in its history.
 
@@ -46,7 +61,10 @@ def analyse(
 
     ``history`` holds earlier visits as (day, area mm^2); ``day`` is this visit's;
     ``previous`` is the last visit's result (this function's output), for the change of each
-    tissue class (fractions and mm^2) and of the redness.
+    tissue class (fractions and mm^2) and of the redness; its ``colour_reference`` target is
+    this visit's when both used the same kind of reference (so a patient's visits are brought
+    to one colour). ``card_mask`` ((H, W) bool, camera 1's photograph): the grey card's
+    pixels, when one is in the scene. Colour: see the module docstring.
     """
     geometry = measure_wound(rig, photos, mask, distance_mm)
     cam = rig.cameras[0]
@@ -54,18 +72,19 @@ def analyse(
     tissue = classify(photos[0], mask)
     counts = {TISSUE_NAMES[k]: int((tissue == k).sum()) for k in TISSUE_NAMES}
     total = max(sum(counts.values()), 1)
-    redness = colour.infection_grade(photos[0], mask, px_per_mm)
-    regions = colour.infected_regions(photos[0], mask, px_per_mm)
+    photo, reference = colour_reference(photos[0], mask, px_per_mm, card_mask, previous)
+    redness = colour.infection_grade(photo, mask, px_per_mm)
+    regions = colour.infected_regions(photo, mask, px_per_mm)
     region_rows: list[dict[str, Any]] = [r.to_json() for r in regions]
     infection = None
     if regions and all(r.area_mm2 <= volume.MAX_AREA_MM2 for r in regions):
         try:  # each region's 3-D area and volume, graded from colour and volume
-            found = volume.measure_regions(rig, photos, mask, distance_mm)
+            found = volume.measure_regions(rig, photos, mask, distance_mm, photo=photo)
             region_rows = [r.to_json() for r in found]
             infection = volume.summary(found, redness.grade)
         except AreaError:
             pass  # the colour regions stand, without volumes
-    bed_a = float(colour.lab(photos[0])[..., 1][mask].mean())
+    bed_a = float(colour.lab(photo)[..., 1][mask].mean())
     visits = [*history, (day, geometry.area_mm2)]
     trend = (
         progress([v[0] for v in visits], [v[1] for v in visits]).to_json()
@@ -100,12 +119,59 @@ def analyse(
             "erythema_index": redness.erythema_index,
             "wound_bed_a": bed_a,
         },  # fmt: skip
+        "colour_reference": reference,
         "infected_regions": region_rows,
         "infection": infection,
         "progress": trend,
         "changes_since_previous": changes,
         "history": [{"day": d, "area_mm2": a} for d, a in visits],
     }
+
+
+def colour_reference(
+    photo: NDArray[np.uint8],
+    mask: NDArray[np.bool_],
+    px_per_mm: float,
+    card_mask: NDArray[np.bool_] | None = None,
+    previous: dict[str, Any] | None = None,
+) -> tuple[NDArray[np.uint8], dict[str, Any]]:
+    """The photograph the visit's colour is graded on, and how it was normalised.
+
+    Parameters
+    ----------
+    photo : (H, W, 3) uint8
+        Camera 1's photograph, BGR, as taken.
+    mask : (H, W) bool
+        The wound.
+    px_per_mm : float
+        The photograph's scale at the skin, pixels per mm.
+    card_mask : (H, W) bool, optional
+        The grey card's pixels, where one is in the scene.
+    previous : dict, optional
+        The last visit's report: its ``colour_reference`` target (8-bit BGR) is taken when it
+        used the kind of reference this visit uses.
+
+    Returns
+    -------
+    photo : (H, W, 3) uint8
+        Normalised (:func:`shared.wound.colour.normalise_visit`), or ``photo`` itself when no
+        reference is found.
+    reference : dict
+        :meth:`shared.wound.colour.Normalisation.to_json`, or ``{"reference": "none",
+        "reason": ...}`` (graded on the photograph as taken).
+    """
+    use_card = card_mask is not None and bool(card_mask.any())
+    kind = "card" if use_card else "far-skin"
+    before = (previous or {}).get("colour_reference") or {}
+    target = None
+    if before.get("reference") == kind and len(before.get("target_bgr") or ()) == 3:
+        b, g, r = (float(v) for v in before["target_bgr"])
+        target = (b, g, r)
+    try:
+        out, how = colour.normalise_visit(photo, mask, px_per_mm, card_mask, target)
+    except colour.ColourError as exc:
+        return photo, {"reference": "none", "reason": str(exc)}
+    return out, how.to_json()
 
 
 def render(

@@ -96,6 +96,17 @@ RING_PX = 20
 MAX_AREA_MM2 = 400.0
 #: Surface-guided matching passes over the region (:func:`_refine`).
 REFINE_PASSES = 2
+#: Each pass's (sweep span, step), mm, overriding :data:`REFINE_PASSES` passes of (1.2, 0.05)
+#: when set.
+REFINE_STEPS: tuple[tuple[float, float], ...] | None = None
+#: Where a pass's best offset is at the end of its sweep: move the point by that end (True)
+#: or leave it (False).
+REFINE_CLIP = False
+#: Grid points farther than this (pixels) outside the region's half-maximum outline are held
+#: at the ring's level during the surface-guided passes (None: refined like the rest).
+PIN_PX: float | None = None
+#: The order (1 or 2) of the re-levelling of the region's heights on the ring.
+RELEVEL_ORDER = 2
 #: The volume sums the grid cells at most this far (pixels) outside the region's half-maximum
 #: outline (0: the region itself; the relief that matching spreads past the rim is lost, but
 #: so is the noise of the rim band, which for small regions is most of the cells).
@@ -283,6 +294,8 @@ def _refine(
     shift = np.where(np.abs(denom) > 1e-9, 0.5 * (s0 - s2) / np.where(denom == 0, 1, denom), 0.0)
     delta = deltas[b] + np.clip(shift, -1, 1) * step_mm
     inside = (best > 0) & (best < len(deltas) - 1)
+    if REFINE_CLIP:
+        return np.asarray(heights + np.where(inside, delta, deltas[best]), np.float64)
     return np.asarray(heights + np.where(inside, delta, 0.0), np.float64)
 
 
@@ -341,18 +354,28 @@ def region_geometry(
     ring_sub = _grid(ring, 4)
     grid = np.vstack([core_px, ring_sub])
     h_all = np.concatenate([all_h, np.zeros(len(ring_sub))])
-    for _pass in range(REFINE_PASSES):
-        h_all = _refine(rig, grays, reference, skin, grid, h_all)
-    rx, ry = ring_sub[:, 0] - core_px[:, 0].mean(), ring_sub[:, 1] - core_px[:, 1].mean()
-    terms = np.stack([np.ones_like(rx), rx, ry, rx * rx, rx * ry, ry * ry], axis=1)
-    coef = np.linalg.lstsq(terms, h_all[len(core_px) :], rcond=None)[0]
-    cx, cy = core_px[:, 0] - core_px[:, 0].mean(), core_px[:, 1] - core_px[:, 1].mean()
-    level = np.stack([np.ones_like(cx), cx, cy, cx * cx, cx * cy, cy * cy], axis=1) @ coef
-    all_h = h_all[: len(core_px)] - level
+    steps = REFINE_STEPS or ((1.2, 0.05),) * REFINE_PASSES
+    n_core, n_terms = len(core_px), 6 if RELEVEL_ORDER == 2 else 3
+    mid = core_px.mean(axis=0)
+
+    def quad(px: F64) -> F64:
+        x, y = px[:, 0] - mid[0], px[:, 1] - mid[1]
+        return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1)[:, :n_terms]
+
+    ring_terms, core_terms = quad(ring_sub), quad(core_px)
+    gap = cv2.distanceTransform((~region).astype(np.uint8), cv2.DIST_L2, 5)
+    gap_core = gap[core_px[:, 1].astype(int), core_px[:, 0].astype(int)]
+    pinned = gap_core > PIN_PX if PIN_PX is not None else np.zeros(n_core, bool)
+    for span, step in steps:
+        if pinned.any():  # the skin outside the region at the ring's level
+            coef = np.linalg.lstsq(ring_terms, h_all[n_core:], rcond=None)[0]
+            h_all[:n_core][pinned] = (core_terms @ coef)[pinned]
+        h_all = _refine(rig, grays, reference, skin, grid, h_all, span, step)
+    coef = np.linalg.lstsq(ring_terms, h_all[n_core:], rcond=None)[0]
+    all_h = h_all[:n_core] - core_terms @ coef
     heights = all_h[ok]
     cells = _pixel_areas(skin, centre, cam, core_px, 1.0)
-    gap = cv2.distanceTransform((~region).astype(np.uint8), cv2.DIST_L2, 5)
-    counted = gap[core_px[:, 1].astype(int), core_px[:, 0].astype(int)] <= INTEGRATE_PX
+    counted = gap_core <= INTEGRATE_PX
     volume = float(np.sum((all_h * cells)[counted]))
     ys, xs = np.nonzero(region)
     pixels = np.stack([xs, ys], axis=1).astype(np.float64)
@@ -372,16 +395,20 @@ def measure_regions(
     reference: int = 0,
     grade_method: GradeMethod = "colour+volume",
     min_area_mm2: float = 4.0,
+    photo: NDArray[np.uint8] | None = None,
 ) -> list[RegionGeometry]:
     """The infected regions around ``wound_mask`` (reference view) with their 3-D area,
     volume and grade, worst first (see the module docstring). ``distance_mm`` is the laser
-    distance. A region whose skin cannot be matched raises :class:`AreaError`."""
+    distance. ``photo`` ((H, W, 3) uint8 BGR, default ``images[reference]``): the reference
+    view the regions' colour is read from, e.g. normalised on the visit's colour reference
+    (:func:`shared.wound.colour.normalise_visit`); the views are matched as given. A region
+    whose skin cannot be matched raises :class:`AreaError`."""
     if len(images) != len(rig.cameras):
         raise AreaError(f"the rig has {len(rig.cameras)} cameras, got {len(images)} images")
     cam = rig.cameras[reference]
     f = float(np.sqrt(cam.camera_matrix[0, 0] * cam.camera_matrix[1, 1]))
     px_per_mm = f / distance_mm
-    photo = images[reference]
+    photo = images[reference] if photo is None else photo
     found = colour.infected_region_masks(photo, wound_mask, px_per_mm, min_area_mm2)
     if not found:
         return []
