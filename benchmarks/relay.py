@@ -23,6 +23,7 @@ below it: the fan-out this machine holds.
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import os
 import shutil
@@ -106,6 +107,10 @@ async def _viewers(cfg: dict[str, Any]) -> dict[str, Any]:
     visits_file = Path(cfg["visits_file"])
     base = cfg["server_url"].replace("https://", "wss://")
     until = time.monotonic() + cfg["seconds"] + 90
+    # the instrument must not add latency of its own: no full collections over the start-up
+    # heap while units arrive (as the server and the robots, see file_server.cli)
+    gc.collect()
+    gc.freeze()
     print("READY", flush=True)
     t0, c0 = time.monotonic(), time.process_time()
     seen: list[str] = []

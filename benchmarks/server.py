@@ -608,6 +608,7 @@ async def _loadgen(cfg: dict[str, Any]) -> dict[str, Any]:
 
     from robot_client.agenda import AdminLink
     from robot_client.audio import SyntheticVoiceSource
+    from robot_client.cli import settle_heap
     from robot_client.config import RobotSettings
     from robot_client.credentials import load_credentials
     from robot_client.daemon import VisitRun
@@ -637,6 +638,7 @@ async def _loadgen(cfg: dict[str, Any]) -> dict[str, Any]:
     y = np.zeros((HEIGHT, WIDTH), np.uint8)
     c = np.full((HEIGHT // 2, WIDTH // 2), 128, np.uint8)
     default_roi(Picture((y, c, c), time.time(), 1, 0, False))
+    settle_heap()  # as the daemon does at start-up (robot_client.cli)
     print("READY", flush=True)
     t0, c0 = time.monotonic(), _self_cpu()
     results = await asyncio.gather(*(p.run.run() for p in probes), return_exceptions=True)

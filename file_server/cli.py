@@ -4,6 +4,7 @@ back up and restore."""
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import sys
@@ -52,6 +53,20 @@ def recorded_admin_url(workdir: Path) -> str | None:
         return (workdir / ADMIN_URL_FILE).read_text().strip() or None
     except OSError:
         return None
+
+
+def settle_heap() -> None:
+    """Move what start-up allocated (modules, the app, the ORM's mappers: some 200,000
+    objects) out of the garbage collector's reach (:func:`gc.freeze`).
+
+    A full collection walks every tracked object; over the start-up heap it took 80-170 ms
+    on this machine's cores, on the event loop, about as often as the media sessions'
+    per-packet objects push enough survivors into the oldest generation (seconds apart):
+    the UDP queues then fill and live frames arrive late. Frozen, a full collection walks
+    only what was allocated since.
+    """
+    gc.collect()
+    gc.freeze()
 
 
 @app.command()
@@ -115,6 +130,7 @@ def serve(
         while not server.started and not task.done():  # noqa: ASYNC110 (uvicorn has no event)
             await asyncio.sleep(0.05)
         if server.started:
+            settle_heap()
             print(f"file server: {scheme}://{settings.host}:{settings.port}", flush=True)
         await task
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import signal
@@ -118,6 +119,19 @@ def run(
             raise VisitIncomplete("the server has not acknowledged everything of the visit")
 
 
+def settle_heap() -> None:
+    """Move what start-up allocated (the modules: numpy, OpenCV, httpx, the codecs; over
+    100,000 objects) out of the garbage collector's reach (:func:`gc.freeze`).
+
+    A full collection walks every tracked object: over that heap 70-90 ms on this
+    machine's cores, on the event loop that sends the cameras' frames, seconds apart while
+    a visit streams (the sessions allocate per packet). Frozen, it walks only what was
+    allocated since.
+    """
+    gc.collect()
+    gc.freeze()
+
+
 def apply_threads(settings: RobotSettings) -> None:
     """The daemon process's OpenCV pool (``TELEMED_ROBOT_OPENCV_THREADS``; 0: OpenCV's
     default)."""
@@ -151,6 +165,7 @@ async def _serve(
     from robot_client.sources import open_source
     from robot_client.spool import Spool
 
+    settle_heap()
     main = asyncio.current_task()
     loop = asyncio.get_running_loop()
     stopping: list[bool] = []

@@ -720,7 +720,7 @@ class VisitRun:
 
     async def _on_message(self, m: Any) -> None:
         if isinstance(m, msg.Stored):
-            self.spool.acknowledge(self.capture_id, m.stream, msg.expand(m.ranges))
+            await self._acknowledge(m.stream, msg.expand(m.ranges))
         elif isinstance(m, msg.Request):
             log.info("server request: %s (stream %s)", m.what, m.stream or "all")
             if m.what == "key_frame":
@@ -749,6 +749,19 @@ class VisitRun:
                 self.duplex.start(m.visit_id)
         elif isinstance(m, msg.Error):
             log.warning("server: %s", m.code)
+
+    async def _acknowledge(self, stream: str, indices: list[int]) -> None:
+        """Drop the payloads the server holds from the spool, in the spool's writer thread
+        (its transaction syncs to disk, and it waits for the spool's lock while a set is
+        being written: neither may stall the event loop that sends the sessions' frames);
+        in order with the sets spooled before."""
+        loop = asyncio.get_running_loop()
+        try:
+            await loop.run_in_executor(
+                self.spool_writer, self.spool.acknowledge, self.capture_id, stream, indices
+            )
+        except RuntimeError:  # the writer is shut down (the visit is over): here, then
+            self.spool.acknowledge(self.capture_id, stream, indices)
 
     def source_stop(self) -> None:
         stop = getattr(self.source, "stop", None)

@@ -34,6 +34,7 @@ from typing import Any
 
 from shared.net.udp import Address, DatagramSocket, open_pair, open_socket
 from shared.protocol.session import (
+    BUSY_POLL_S,
     FrameCallback,
     ReceivedFrame,
     ReceiverConfig,
@@ -51,6 +52,11 @@ log = logging.getLogger(__name__)
 SR_FAST, SR_FAST_FOR, SR_INTERVAL, SR_DRAIN = 0.05, 0.5, 0.5, 0.25
 #: BYE goes out this many times, this many seconds apart (it may be lost too).
 BYE_REPEATS, BYE_GAP = 3, 0.02
+
+
+def _end_nap(nap: asyncio.Future[None]) -> None:
+    if not nap.done():
+        nap.set_result(None)
 
 
 def _any_host(to: Address) -> str:
@@ -335,6 +341,8 @@ class MediaReceiver:
         self._state = "new"
         self._poll_errors = 0
         self._poll_soon = False
+        self._nap: asyncio.Future[None] | None = None  # the poll timer's sleep
+        self._nap_until = 0.0
 
     # --- life cycle -------------------------------------------------------------------
 
@@ -421,12 +429,20 @@ class MediaReceiver:
         return {**self.session.stats(), **self.session.delivery(), "bye": self.bye}
 
     def _on_rtp(self, data: bytes, addr: Any) -> None:
-        self.session.on_rtp(data, addr, time.time())
+        now = time.time()
+        self.session.on_rtp(data, addr, now)
         if self.session.frame_completed and not self._poll_soon:
             # hand the frame out now, not at the next timer tick; after the datagrams
             # already read in this loop iteration (a sender report among them)
             self._poll_soon = True
             asyncio.get_running_loop().call_soon(self._poll_now)
+        nap = self._nap
+        if nap is not None and self._nap_until > now + BUSY_POLL_S and self.session.busy:
+            # idle, the poll timer sleeps until the next report: this packet opened a frame
+            # (or revealed a gap), so polls every BUSY_POLL_S again from now
+            self._nap = None
+            if not nap.done():
+                nap.set_result(None)
 
     def _poll_now(self) -> None:
         self._poll_soon = False
@@ -449,6 +465,11 @@ class MediaReceiver:
             self.ended.set()
 
     async def _polls(self) -> None:
+        """Poll at the session's next wake-up: every :data:`BUSY_POLL_S` while frames are
+        open, else at its next receiver report; a packet that makes an idle session busy
+        ends the nap (:meth:`_on_rtp`). Idle streams then cost no 200 wake-ups a second
+        (twenty of them took ~4 % of a core, a server ingests that many)."""
+        loop = asyncio.get_running_loop()
         while True:
             now = time.time()
             self._poll(now)
@@ -456,4 +477,12 @@ class MediaReceiver:
                 wait = self.config.report_interval / 5  # nothing yet: packets wake us
             else:
                 wait = self.session.next_wakeup(now) - time.time()
-            await asyncio.sleep(max(wait, 0.001))
+            wait = max(wait, 0.001)
+            nap: asyncio.Future[None] = loop.create_future()
+            self._nap, self._nap_until = nap, now + wait
+            timer = loop.call_later(wait, _end_nap, nap)
+            try:
+                await nap
+            finally:
+                timer.cancel()
+                self._nap = None

@@ -77,13 +77,20 @@ def cauchy(k: int, m: int) -> NDArray[np.uint8]:
     return out
 
 
+#: :data:`MUL` flat: the product ``a * b`` at ``a << 8 | b``.
+_MUL_FLAT = MUL.ravel()
+
+
 def _combine(coeffs: NDArray[np.uint8], symbols: NDArray[np.uint8]) -> NDArray[np.uint8]:
-    """``coeffs @ symbols`` over GF(2^8): ``(r, n) x (n, L) -> (r, L)``."""
+    """``coeffs @ symbols`` over GF(2^8): ``(r, n) x (n, L) -> (r, L)``.
+
+    The products are one gather from the flat table at 16-bit indices ``a << 8 | b``
+    (3-4x faster than indexing the 2-D table with two broadcast arrays: the sender does
+    this for every frame's parity)."""
     if coeffs.shape[1] == 0:
         return np.zeros((coeffs.shape[0], symbols.shape[1]), dtype=np.uint8)
-    out: NDArray[np.uint8] = np.bitwise_xor.reduce(
-        MUL[coeffs[:, :, None], symbols[None, :, :]], axis=1
-    )
+    index = (coeffs.astype(np.uint16)[:, :, None] << 8) | symbols[None, :, :]
+    out: NDArray[np.uint8] = np.bitwise_xor.reduce(_MUL_FLAT.take(index), axis=1)
     return out
 
 

@@ -124,6 +124,12 @@ class JitterBuffer:
         self._late_done: list[Frame] = []
 
     @property
+    def pending(self) -> bool:
+        """Whether frames wait in the buffer (open, or complete behind an open one) or a
+        late completion waits to be handed out: :meth:`pop` may have work."""
+        return bool(self.frames) or bool(self._late_done)
+
+    @property
     def next_number(self) -> int | None:
         """The extended number of the next frame to leave (None before any fragment)."""
         return self._next

@@ -78,7 +78,30 @@ class RtpPacket:
         return b"".join(parts)
 
 
+#: Serialized extension blocks and parsed ones, by their elements and bytes: a session's
+#: packets all carry the same block (its key id) until it rekeys, so each is built or
+#: parsed once, not per packet. Bounded (cleared when full: a flood of distinct blocks
+#: costs what it cost without the cache).
+_EXT_CACHE_SIZE = 256
+_serialized: dict[tuple[tuple[int, bytes], ...], bytes] = {}
+_parsed: dict[bytes, dict[int, bytes]] = {}
+
+
 def _serialize_extensions(elements: dict[int, bytes]) -> bytes:
+    key = tuple(elements.items())
+    try:
+        block = _serialized.get(key)
+    except TypeError:  # unhashable element data (a bytearray): built each time
+        return _build_extensions(elements)
+    if block is None:
+        block = _build_extensions(elements)
+        if len(_serialized) >= _EXT_CACHE_SIZE:
+            _serialized.clear()
+        _serialized[key] = block
+    return block
+
+
+def _build_extensions(elements: dict[int, bytes]) -> bytes:
     body = bytearray()
     for ident, data in sorted(elements.items()):
         if not 1 <= ident <= 14 or not 1 <= len(data) <= 16:
@@ -92,6 +115,18 @@ def _serialize_extensions(elements: dict[int, bytes]) -> bytes:
 def _parse_extensions(profile: int, body: bytes) -> dict[int, bytes]:
     if profile != ONE_BYTE_PROFILE:
         return {}  # a profile we do not speak: skipped, as RFC 3550 allows
+    if type(body) is not bytes:
+        body = bytes(body)
+    known = _parsed.get(body)
+    if known is None:
+        known = _read_extensions(body)  # raises for a malformed block: never cached
+        if len(_parsed) >= _EXT_CACHE_SIZE:
+            _parsed.clear()
+        _parsed[body] = known
+    return dict(known)  # the caller's own (packets' extensions are changed in place)
+
+
+def _read_extensions(body: bytes) -> dict[int, bytes]:
     out: dict[int, bytes] = {}
     i = 0
     while i < len(body):

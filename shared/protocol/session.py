@@ -71,6 +71,8 @@ log = logging.getLogger(__name__)
 #: Bytes an RTP packet spends besides its payload: header 12, key-id extension 16, SRTP tag
 #: 16 (GCM), and the larger of RTX's OSN (2) and FEC's header + symbol header (12 + 7).
 PACKET_OVERHEAD = 12 + 16 + 16 + 19
+#: Seconds between the receiver's polls while it is busy (:attr:`ReceiverSession.busy`).
+BUSY_POLL_S = 0.005
 
 
 @dataclass(slots=True)
@@ -1030,9 +1032,21 @@ class ReceiverSession:
             out.extend(seqs[:need])
         return sorted(out)
 
+    @property
+    def busy(self) -> bool:
+        """Whether :meth:`poll` has work within :data:`BUSY_POLL_S`: frames open in the
+        jitter buffer (or a late one to hand out) or missing packets to NACK. An idle
+        session needs a poll only for its next receiver report; a packet that makes it
+        busy again should bring the next poll forward (the asyncio shell does)."""
+        st = self.stream
+        return st is not None and (st.jitter.pending or bool(st.nack.missing))
+
     def next_wakeup(self, now: float) -> float:
-        """When :meth:`poll` should run next (at most every 5 ms while frames are open)."""
-        times = [self._next_report, now + 0.005]
+        """When :meth:`poll` should run next: every :data:`BUSY_POLL_S` while frames are
+        open or packets missing (:attr:`busy`), else at the next receiver report."""
+        times = [self._next_report]
+        if self.busy:
+            times.append(now + BUSY_POLL_S)
         if self.stream is not None:
             due = self.stream.nack.next_due()
             if due is not None:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import asyncio
+import gc
+import threading
 import uuid
 from pathlib import Path
 from typing import Any
@@ -13,8 +15,10 @@ from robot_client.agenda import AdminLink
 from robot_client.config import RobotSettings
 from robot_client.credentials import Credentials
 from robot_client.daemon import VisitRun
+from robot_client.pipeline import EncodedUnit
 from robot_client.sources import Picture
 from robot_client.spool import Spool
+from shared.protocol import control as msg
 from shared.security.tls import ensure_local_tls
 
 
@@ -111,3 +115,49 @@ def test_laser_sets_measured_at_most_measure_hz_one_at_a_time(tmp_path: Path) ->
             await _close(run, spool, admin)
 
     asyncio.run(main())
+
+
+def test_acknowledgements_applied_in_the_spool_writer_not_on_the_loop(tmp_path: Path) -> None:
+    """The server's ``stored`` message drops the payloads in the spool's writer thread (its
+    transaction syncs to disk and waits for the spool's lock while a set is written: the
+    event loop that sends the frames must not), in order with the sets spooled before;
+    once the writer is shut down (the visit is over), on the loop."""
+
+    async def main() -> None:
+        run, spool, admin = await _visit(tmp_path)
+        threads: list[str] = []
+        acknowledge = spool.acknowledge
+
+        def recording(capture_id: str, stream: str, indices: Any) -> int:
+            threads.append(threading.current_thread().name)
+            return acknowledge(capture_id, stream, indices)
+
+        spool.acknowledge = recording  # type: ignore[method-assign]
+        try:
+            units = [EncodedUnit("camera-1", i, bytes([i]) * 100, i == 0, 100.0 + i)
+                     for i in range(5)]  # fmt: skip
+            spool.put_units(run.capture_id, units)
+            visit = str(uuid.uuid4())
+            await run._on_message(msg.Stored(visit_id=visit, stream="camera-1", ranges=[(0, 2)]))
+            assert len(threads) == 1 and threads[0].startswith("spool")
+            assert list(spool.pending(run.capture_id)) == [("camera-1", 3), ("camera-1", 4)]
+            run.spool_writer.shutdown(wait=True)
+            await run._on_message(msg.Stored(visit_id=visit, stream="camera-1", ranges=[(3, 3)]))
+            assert threads[1] == threading.current_thread().name
+            assert list(spool.pending(run.capture_id)) == [("camera-1", 4)]
+        finally:
+            await _close(run, spool, admin)
+
+    asyncio.run(main())
+
+
+def test_settle_heap_freezes_the_start_up_heap() -> None:
+    """After start-up the daemon's heap is out of the collector's reach (full collections
+    over it cost 70-90 ms on the event loop that sends the frames)."""
+    from robot_client.cli import settle_heap
+
+    try:
+        settle_heap()
+        assert gc.get_freeze_count() > 10_000
+    finally:
+        gc.unfreeze()

@@ -149,6 +149,35 @@ async def test_lossy_relay_every_frame_once() -> None:
     assert relay.stats()["rtp"]["forward"]["lost"] > 0
 
 
+async def test_an_idle_session_polls_for_its_reports_only() -> None:
+    """Between frames nothing is open: the poll timer sleeps until the next receiver
+    report (not every 5 ms); the next frame's first packet brings the polls back (a
+    frame with a lost packet is repaired: the lossy relay test, frames 33 ms apart)."""
+    key = os.urandom(32)
+    got: list[ReceivedFrame] = []
+    async with MediaReceiver((LOOPBACK, 0), key, got.append) as rx:
+        async with MediaSender((LOOPBACK, rx.ports[0]), key) as tx:
+            sent = await _send(tx, _units(3, 1), [0, 1, 2])
+            await asyncio.sleep(0.05)
+            polls = 0
+            poll = rx.session.poll
+
+            def counting(now: float) -> list[bytes]:
+                nonlocal polls
+                polls += 1
+                return poll(now)
+
+            rx.session.poll = counting  # type: ignore[method-assign]
+            await asyncio.sleep(0.5)  # idle: two receiver reports (0.25 s), not 100 polls
+            assert polls <= 4
+            assert not rx.session.busy
+            more = await _send(tx, _units(2, 2), [3, 4])
+            await tx.aclose(drain=0.2)
+        async with asyncio.timeout(2):
+            await rx.ended.wait()
+    _check(got, sent + more)
+
+
 async def test_an_announced_salt_ignores_other_sessions() -> None:
     key, salt, other = os.urandom(32), os.urandom(8), os.urandom(8)
     got: list[ReceivedFrame] = []

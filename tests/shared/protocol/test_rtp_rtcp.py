@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import pytest
 from aiortc import rtp as aio
 from hypothesis import given
 from hypothesis import strategies as st
 
-from shared.protocol import rtcp
+from shared.protocol import rtcp, rtp
 from shared.protocol.rtp import RtpPacket, parse_rtp, peek_header, seq_delta
 from shared.protocol.stats import ReceptionStats, ntp_from_unix, round_trip_s, unix_from_ntp
 
@@ -37,6 +38,25 @@ def test_rtp_round_trip_and_aiortc_agrees(packet: RtpPacket, padding: int) -> No
     assert theirs.marker == packet.marker and theirs.payload == packet.payload
     assert tuple(theirs.csrc) == packet.csrc
     assert peek_header(data) == (packet.ssrc, packet.extensions)
+
+
+def test_extension_blocks_cached_per_session_but_each_packet_its_own() -> None:
+    """A session's packets carry one extension block (the key id): built and parsed once,
+    yet every parsed packet owns its extensions, and the caches stay bounded."""
+    kid = bytes(range(10))
+    a = RtpPacket(96, 1, 1000, 7, b"one", extensions={1: kid})
+    b = RtpPacket(96, 2, 1000, 7, b"two", extensions={1: kid})
+    pa, pb = parse_rtp(a.serialize()), parse_rtp(b.serialize())
+    assert pa.extensions == pb.extensions == {1: kid}
+    pa.extensions[1] = b"x" * 10  # as the SRTP layer sets a packet's key id in place
+    assert pb.extensions == {1: kid} and parse_rtp(a.serialize()).extensions == {1: kid}
+    assert peek_header(bytearray(b.serialize())) == (7, {1: kid})  # type: ignore[arg-type]
+    for i in range(3 * rtp._EXT_CACHE_SIZE):  # distinct blocks: the caches do not grow
+        parse_rtp(RtpPacket(96, i, 0, 7, b"", extensions={2: i.to_bytes(4, "big")}).serialize())
+    assert len(rtp._parsed) <= rtp._EXT_CACHE_SIZE
+    assert len(rtp._serialized) <= rtp._EXT_CACHE_SIZE
+    with pytest.raises(ValueError, match="one-byte"):  # still checked, never cached
+        RtpPacket(96, 1, 0, 7, b"", extensions={15: b"x"}).serialize()
 
 
 def test_seq_delta_wraps() -> None:
