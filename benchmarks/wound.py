@@ -1,7 +1,9 @@
-"""Benchmark ``wound``: segmentation on FUSeg images held out from training (the split in
-``shared/wound/model/split.json``) and on medetec-224: mean Dice, IoU, precision, recall
-(per image, then averaged; an image with neither a true nor a predicted wound scores 1),
-and inference ms per 512x512 image on one core (OpenCV DNN, one thread).
+"""Benchmark ``wound``: segmentation on FUSeg's test images (the ``test`` third of the split in
+``shared/wound/model/split.json``: never trained on, never used for a choice; the epoch and
+the mirror averaging were chosen on ``validation``) and on medetec-224: Dice pooled over
+every pixel (FUSeg's way), and mean Dice, IoU, precision, recall (per image, then averaged;
+an image with neither a true nor a predicted wound scores 1), and inference ms per 512x512
+image on one core (OpenCV DNN, one thread).
 
 The classical anchor: a colour threshold (CIELAB a* above Otsu's threshold), which
 CLARIFICATIONS/the issue put at Dice ~0.05 on whole FUSeg images.
@@ -379,7 +381,35 @@ def run(data: Path, out: Path, area_count: int = 12, only: str | None = None) ->
     def area(seed: int) -> dict[str, Any]:
         return area_poses(area_count, seed)
 
+    def segmentation(seed: int) -> dict[str, Any]:
+        del seed  # deterministic: the shipped model on fixed images
+        split = json.loads((MODEL.parent / "split.json").read_text())
+        fuseg = data / "fuseg-train"
+        test = [
+            (fuseg / "images" / f"{n}.jpg", fuseg / "labels" / f"{n}.png") for n in split["test"]
+        ]
+        segment(np.asarray(cv2.imread(str(test[0][0])), np.uint8))  # load the model first
+        medetec = data / "medetec-224"
+        med_pairs = []
+        for sub in ("train", "test"):
+            for img in sorted((medetec / sub / "images").glob("*")):
+                label = next((medetec / sub / "labels").glob(img.stem + ".*"), None)
+                if label is not None:
+                    med_pairs.append((img, label))
+        log = json.loads((MODEL.parent / "train-log.json").read_text())
+        epochs = [e for e in log if "epoch" in e]
+        return {
+            "fuseg_test": evaluate(test),
+            "medetec_224": evaluate(med_pairs),
+            "training": {
+                "epochs": len(epochs),
+                "chosen_epoch": max(epochs, key=lambda e: e["validation_dice_256"]),
+                "validation_choice": log[-1],
+            },
+        }
+
     sections = {
+        "segmentation": (segmentation, table),
         "area": (area, area_table),
         "volume": (infected_volume, volume_table),
         "colour": (colour_steadiness, colour_table),
@@ -400,25 +430,10 @@ def run(data: Path, out: Path, area_count: int = 12, only: str | None = None) ->
             out.write_text(json.dumps(result, indent=2) + "\n")
             print(show(result[name]))
         return
-    split = json.loads((MODEL.parent / "split.json").read_text())
-    fuseg = data / "fuseg-train"
-    held = [
-        (fuseg / "images" / f"{n}.jpg", fuseg / "labels" / f"{n}.png") for n in split["held_out"]
-    ]
-    segment(np.asarray(cv2.imread(str(held[0][0])), np.uint8))  # load the model first
-    medetec = data / "medetec-224"
-    med_pairs = []
-    for sub in ("train", "test"):
-        for img in sorted((medetec / sub / "images").glob("*")):
-            label = next((medetec / sub / "labels").glob(img.stem + ".*"), None)
-            if label is not None:
-                med_pairs.append((img, label))
     result = {
         "benchmark": "wound",
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
-        "fuseg_held_out": evaluate(held),
-        "medetec_224": evaluate(med_pairs),
-        "training_log": json.loads((MODEL.parent / "train-log.json").read_text())[-1],
+        "segmentation": segmentation(seed=2026),
         "area": area_poses(area_count, seed=2026),
         "healing": healing_series(2000, seed=2026),
         "tissue_dfutissue": tissue_agreement(data / "dfutissue"),
@@ -466,19 +481,23 @@ def area_table(area: dict[str, Any]) -> str:
 
 
 def table(result: dict[str, Any]) -> str:
+    """The whole results table, or the segmentation rows alone (``result`` the section)."""
+    seg = result.get("segmentation", result)
     lines = [
         "| data set | images | method | pooled Dice | mean Dice | mean IoU | mean precision "
         "| mean recall | ms / 512x512 |",
         "|---|---:|---|---:|---:|---:|---:|---:|---:|",
     ]
-    for key, name in (("fuseg_held_out", "FUSeg held out"), ("medetec_224", "Medetec 224")):
-        r = result[key]
+    for key, name in (("fuseg_test", "FUSeg test"), ("medetec_224", "Medetec 224")):
+        r = seg[key]
         for method in ("ours", "redness-otsu"):
             m = r[method]
             ms = f"{r['ms_per_512px_image']:.0f}" if method == "ours" else "-"
             cells = " | ".join(f"{m[k]:.3f}" for k in ("dice", "iou", "precision", "recall"))
             pooled = f"{r['pooled_dice'][method]:.3f}"
             lines.append(f"| {name} | {r['images']} | {method} | {pooled} | {cells} | {ms} |")
+    if "area" not in result:
+        return "\n".join(lines)
     lines += ["", area_table(result["area"])]
     lines += [
         "",

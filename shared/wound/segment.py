@@ -39,8 +39,16 @@ def _net(path: str) -> Any:
     return net
 
 
-def wound_probability(image: NDArray[np.uint8], model: Path = MODEL) -> NDArray[np.float32]:
-    """Per-pixel wound probability, (H, W) float32 in 0..1, of a BGR (H, W, 3) photograph."""
+def wound_probability(
+    image: NDArray[np.uint8],
+    model: Path = MODEL,
+    flips: tuple[tuple[int, ...], ...] = TTA_FLIPS,
+) -> NDArray[np.float32]:
+    """Per-pixel wound probability, (H, W) float32 in 0..1, of a BGR (H, W, 3) photograph.
+
+    ``flips``: the mirror images whose logits are averaged (axes of the NCHW blob; ``((),)``
+    for the network's plain output).
+    """
     if (
         not isinstance(image, np.ndarray)
         or image.dtype != np.uint8
@@ -56,11 +64,11 @@ def wound_probability(image: NDArray[np.uint8], model: Path = MODEL) -> NDArray[
     )
     net = _net(str(model))
     logits = np.zeros((INPUT_SIZE, INPUT_SIZE), np.float32)
-    for axes in TTA_FLIPS:  # test-time augmentation: the mean logit over mirror images
+    for axes in flips:  # test-time augmentation: the mean logit over mirror images
         net.setInput(np.ascontiguousarray(np.flip(blob, axes) if axes else blob))
         out = np.asarray(net.forward(), np.float32)[0, 0]
         logits += np.flip(out, tuple(a - 2 for a in axes)) if axes else out
-    logits /= len(TTA_FLIPS)
+    logits /= len(flips)
     full = cv2.resize(logits, (w, h), interpolation=cv2.INTER_LINEAR)
     return np.asarray(1.0 / (1.0 + np.exp(-full)), np.float32)
 

@@ -3,11 +3,16 @@
 ``python -m shared.wound.train --data ../shared/data/wound/fuseg-train --out shared/wound/model``
 
 A small U-Net (4 levels, 16-128 channels, ~0.5 M parameters) on 256x256 inputs, trained on
-80 % of FUSeg's 810 labelled photographs (a seeded split, written to ``split.json``) with
-binary cross-entropy + soft Dice, flips, quarter turns and colour jitter; AdamW with a
-one-cycle schedule. The best epoch on the held-out 20 % (mean Dice at threshold 0.5) is
-exported to ONNX (``wound-seg.onnx``), which the runtime reads through OpenCV's DNN module,
-so nothing else needs PyTorch. ``train-log.json`` records every epoch.
+80 % of FUSeg's 810 labelled photographs with binary cross-entropy + soft Dice, flips,
+quarter turns and colour jitter; AdamW with a one-cycle schedule.
+
+The split is three-way and seeded (``split.json``): ``train`` (80 %), ``validation`` (10 %)
+for every choice (the epoch exported, whether mirror images are averaged at inference) and
+``test`` (10 %), which this script never reads: ``telemed bench wound`` reports it. The best
+epoch on the validation images (mean Dice at threshold 0.5, 256x256) is exported to ONNX
+(``wound-seg.onnx``), which the runtime reads through OpenCV's DNN module, so nothing else
+needs PyTorch; the exported model's validation Dice at full size, with and without the mirror
+averaging, closes ``train-log.json``, which records every epoch.
 """
 
 from __future__ import annotations
@@ -23,13 +28,18 @@ import numpy as np
 SIZE = 256
 
 
-def load_split(data: Path, seed: int, held_out: float) -> tuple[list[str], list[str]]:
+def load_split(data: Path, seed: int, held_out: float) -> dict[str, list[str]]:
+    """``train`` / ``validation`` / ``test`` names: ``held_out`` of the images, seeded, halved
+    between validation and test (the training set is the one earlier models were trained on)."""
     names = sorted(p.stem for p in (data / "images").glob("*.jpg"))
     order = np.random.default_rng(seed).permutation(len(names))
-    n_test = round(held_out * len(names))
-    test = sorted(names[i] for i in order[:n_test])
-    train = sorted(names[i] for i in order[n_test:])
-    return train, test
+    n_held = round(held_out * len(names))
+    n_val = n_held // 2
+    return {
+        "train": sorted(names[i] for i in order[n_held:]),
+        "validation": sorted(names[i] for i in order[:n_val]),
+        "test": sorted(names[i] for i in order[n_val:n_held]),
+    }
 
 
 def load(data: Path, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
@@ -131,13 +141,12 @@ def main() -> None:
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(args.seed)
-    train_names, test_names = load_split(args.data, args.seed, 0.2)
+    split = load_split(args.data, args.seed, 0.2)
+    train_names, val_names = split["train"], split["validation"]
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "split.json").write_text(
-        json.dumps({"seed": args.seed, "train": train_names, "held_out": test_names}, indent=1)
-    )
+    (args.out / "split.json").write_text(json.dumps({"seed": args.seed, **split}, indent=1))
     xtr, ytr = load(args.data, train_names)
-    xte, yte = load(args.data, test_names)
+    xva, yva = load(args.data, val_names)
     model = build_model()
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
     steps = args.epochs * (len(train_names) // args.batch)
@@ -169,15 +178,15 @@ def main() -> None:
         with torch.no_grad():
             probs = np.concatenate(
                 [
-                    torch.sigmoid(model(to_tensor(xte[i : i + 16]))).numpy()[:, 0]
-                    for i in range(0, len(xte), 16)
+                    torch.sigmoid(model(to_tensor(xva[i : i + 16]))).numpy()[:, 0]
+                    for i in range(0, len(xva), 16)
                 ]
             )
-        dice = float(dice_scores(probs, yte.astype(bool)).mean())
+        dice = float(dice_scores(probs, yva.astype(bool)).mean())
         entry = {
             "epoch": epoch + 1,
             "loss": float(np.mean(losses)),
-            "held_out_dice_256": dice,
+            "validation_dice_256": dice,
             "seconds": time.time() - start,
         }
         log.append(entry)
@@ -193,7 +202,34 @@ def main() -> None:
         input_names=["image"], output_names=["logits"], opset_version=17, dynamo=False,
     )  # fmt: skip
     (args.out / "best.pt").unlink()
-    print(json.dumps({"best_held_out_dice_256": best}))
+    log.append(choose_mirror_averaging(args.data, val_names, args.out / "wound-seg.onnx"))
+    log[-1]["best_validation_dice_256"] = best
+    (args.out / "train-log.json").write_text(json.dumps(log, indent=1))
+    print(json.dumps(log[-1]))
+
+
+def choose_mirror_averaging(data: Path, names: list[str], model: Path) -> dict[str, object]:
+    """The exported model's validation Dice at full size (pooled over pixels and mean over
+    images), with the mirror averaging the runtime does and without: the evidence for
+    :data:`shared.wound.segment.TTA_FLIPS`."""
+    from shared.wound.segment import TTA_FLIPS, wound_probability
+
+    result: dict[str, object] = {"choice": "mirror averaging", "images": len(names)}
+    for label, flips in (("mirrors", TTA_FLIPS), ("plain", ((),))):
+        pooled = np.zeros(3)
+        per_image = []
+        for name in names:
+            image = cv2.imread(str(data / "images" / f"{name}.jpg"), cv2.IMREAD_COLOR)
+            truth = cv2.imread(str(data / "labels" / f"{name}.png"), cv2.IMREAD_GRAYSCALE) > 0
+            pred = wound_probability(np.asarray(image, np.uint8), model, flips) > 0.5
+            tp, fp, fn = (pred & truth).sum(), (pred & ~truth).sum(), (~pred & truth).sum()
+            pooled += (tp, fp, fn)
+            per_image.append(2 * tp / (2 * tp + fp + fn) if tp + fp + fn else 1.0)
+        result[label] = {
+            "pooled_dice": round(float(2 * pooled[0] / (2 * pooled[0] + pooled[1] + pooled[2])), 4),
+            "mean_dice": round(float(np.mean(per_image)), 4),
+        }
+    return result
 
 
 if __name__ == "__main__":

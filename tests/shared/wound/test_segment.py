@@ -77,14 +77,14 @@ FUSEG = Path(__file__).resolve().parents[4] / "shared" / "data" / "wound" / "fus
 
 
 def test_real_photographs_held_out_from_training() -> None:
-    """FUSeg photographs the network was not trained on (every 13th of ``split.json``'s held-out
-    list: 13 images): pooled Dice >= 0.7 (0.787 with the shipped model), far above the redness
-    threshold the bench keeps as its classical anchor."""
+    """FUSeg photographs the network was neither trained nor chosen on (every 6th of
+    ``split.json``'s test list: 14 images): pooled Dice >= 0.7, far above the redness threshold
+    the bench keeps as its classical anchor."""
     if not FUSEG.is_dir():
         pytest.skip("FUSeg (../shared/data/wound/fuseg-train) not present")
     split = json.loads((MODEL.parent / "split.json").read_text())
-    names = split["held_out"][::13]
-    assert len(names) == 13 and not set(names) & set(split["train"])
+    names = split["test"][::6]
+    assert len(names) == 14 and not set(names) & (set(split["train"]) | set(split["validation"]))
     ours, anchor = np.zeros(3), np.zeros(3)  # tp, fp, fn over every pixel of the set
     for name in names:
         image = cv2.imread(str(FUSEG / "images" / f"{name}.jpg"), cv2.IMREAD_COLOR)
