@@ -14,23 +14,38 @@ relative to the surrounding skin fitted as a smooth surface, in mm^3, reported p
    NCC patch of the reference view searched along its ray in the other three views, the peak
    refined by a parabola) on a grid of the reference view: first on a ring of skin around the
    region (outside the region dilated by the patch's half width, not on the wound or another
-   region), to which a quadratic height field is fitted robustly (Huber IRLS,
-   :func:`shared.wound.area.fit_surface`): the skin as it would be without the region.
+   region), to which a height field is fitted robustly (Huber IRLS,
+   :func:`shared.wound.area.fit_surface`): the skin as it would be without the region. Its
+   order is chosen on the ring (:data:`SKIN_ORDER` ``"auto"``, :func:`_skin_order`): a
+   quadratic where its curvature terms are significant (an F test, the points counted once
+   per NCC patch), else a plane: on flat skin the quadratic's three extra terms, fitted on a
+   ring and carried into the hole it surrounds, added ~0.05-0.1 mm of noise to the level under
+   a large region (the error of the largest shallow regions).
 3. **Elevation**: points on a 2-px grid over the region dilated by the patch's half width
    are swept in a narrow band about the fitted skin, then refined by surface-guided matching
    (:func:`_refine`: each patch laid on the current relief, its height offset scored by the NCC
    of *every pair* of views, not only of the reference against the others: the reference
    view's sensor noise, common to all three reference pairs, was most of the points' ~0.2 mm
    height noise); each point's height is its distance from the skin surface (towards the
-   cameras positive), re-levelled on the ring of skin refined alike. **Volume** = the sum of
+   cameras positive), re-levelled on the ring of skin refined alike (a plane in the pixel
+   coordinates, :data:`RELEVEL_ORDER`: the curvature is the skin fit's, from the denser swept
+   ring points; a quadratic re-fit on the sparser refined ring put its own curvature noise
+   under the region). **Volume** = the sum of
    height x the cell's area on the fitted skin over the grid cells inside the region's
    half-maximum outline (:data:`INTEGRATE_PX`; cells whose match failed take their
    neighbours' height): summing the rim band too would catch the relief that matching
    spreads past the rim, but for small regions that band is most of the cells and its noise
    outweighs it. Its magnitude is reported as ``volume_mm3``, its sign as ``kind`` (raised: a
    swelling; sunken: a crater; ``flat`` when the mean elevation is under :data:`FLAT_MM`).
-   The parameters (all-pair scoring, :data:`REFINE_PASSES`, :data:`INTEGRATE_PX`) were chosen
-   on simulated scenes of another skin texture and other noise than the benchmark's.
+   The parameters (all-pair scoring, :data:`REFINE_PASSES`, :data:`INTEGRATE_PX`, the skin's
+   order and the re-levelling's) were chosen on simulated scenes of other noise than the
+   benchmark's (capture seeds 5000+ and 7000+; the benchmark's are 2026+). Tried there and
+   not taken (no better or worse): more passes, a wider first pass
+   (:data:`REFINE_STEPS`), moving points whose best offset is at the sweep's end
+   (:data:`REFINE_CLIP`), holding the grid outside the region at the skin's level
+   (:data:`PIN_PX`), a centre-weighted NCC (:data:`REFINE_SIGMA_PX`), cubic and quartic
+   re-levelling, and matching on all three channels (the region's rim, an edge in green and
+   blue, then dominates its patches: median error 35-43 % against 11-14 %).
 4. **3-D area**: every region pixel's ray meets the fitted skin surface, and the area is the
    sum of the pixels' Jacobian parallelograms there (as the wound's, in
    :mod:`shared.wound.area`): the area on the skin around the region, not the image plane.
@@ -56,6 +71,7 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy import stats
 from scipy.interpolate import griddata
 
 from shared.vision.rig import Rig
@@ -68,6 +84,7 @@ from shared.wound.area import (
     _poly,
     _project,
     _rays,
+    _terms,
     fit_surface,
     surface_points,
 )
@@ -105,8 +122,16 @@ REFINE_CLIP = False
 #: Grid points farther than this (pixels) outside the region's half-maximum outline are held
 #: at the ring's level during the surface-guided passes (None: refined like the rest).
 PIN_PX: float | None = None
-#: The order (1 or 2) of the re-levelling of the region's heights on the ring.
-RELEVEL_ORDER = 2
+#: The Gaussian window (pixels) of the NCC in :func:`_refine` (None: uniform over the patch).
+REFINE_SIGMA_PX: float | None = None
+#: The skin's order around a region: 2 (quadratic), or ``"auto"``: a plane where the
+#: quadratic terms are not significant (:func:`_skin_order`).
+SKIN_ORDER: int | str = "auto"
+#: The F test's level in :func:`_skin_order`.
+SKIN_F_P = 0.01
+#: The highest order (1 to 4) of the re-levelling of the region's heights on the ring (at
+#: most the skin's).
+RELEVEL_ORDER = 1
 #: The volume sums the grid cells at most this far (pixels) outside the region's half-maximum
 #: outline (0: the region itself; the relief that matching spreads past the rim is lost, but
 #: so is the noise of the rim band, which for small regions is most of the cells).
@@ -266,11 +291,16 @@ def _refine(
     per_mm = -1.0 / np.minimum(dirs @ up, -1e-3)  # ray length per mm of height (the ray runs down)
     imgs = [np.asarray(g, np.float32) for g in grays]
 
+    weight = np.ones(p, np.float32)
+    if REFINE_SIGMA_PX is not None:
+        weight = np.exp(-0.5 * (offs**2).sum(axis=1) / REFINE_SIGMA_PX**2).astype(np.float32)
+    weight /= weight.mean()
+
     def sample(img: NDArray[np.float32], xy: F64) -> NDArray[np.float32]:
         mx = xy[:, 0].reshape(n, p).astype(np.float32)
         my = xy[:, 1].reshape(n, p).astype(np.float32)
         vals = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        vals = vals - vals.mean(axis=1, keepdims=True)
+        vals = (vals - (vals * weight).mean(axis=1, keepdims=True)) * np.sqrt(weight)
         norm = np.sqrt(np.sum(vals * vals, axis=1, keepdims=True))
         return np.asarray(vals / np.maximum(norm, 1e-6), np.float32)
 
@@ -297,6 +327,20 @@ def _refine(
     if REFINE_CLIP:
         return np.asarray(heights + np.where(inside, delta, deltas[best]), np.float64)
     return np.asarray(heights + np.where(inside, delta, 0.0), np.float64)
+
+
+def _skin_order(points: F64, quadratic: HeightField) -> int:
+    """1 (a plane) or 2: whether the quadratic terms of the skin fit to the ring's ``points``
+    ((N, 3) mm) are significant (F test at :data:`SKIN_F_P` on the residuals, the points
+    counted as independent once per NCC patch: they are correlated over it)."""
+    plane = fit_surface(points, order=1)
+    n_eff = max(len(points) / max(CORE_PATCH**2 / 4.0, 1.0), 8.0)
+    rss1, rss2 = plane.rms_mm**2 * n_eff, quadratic.rms_mm**2 * n_eff
+    dof = n_eff - 6
+    if dof <= 0 or rss2 <= 0:
+        return 2
+    f = ((rss1 - rss2) / 3.0) / (rss2 / dof)
+    return 2 if f > float(stats.f.isf(SKIN_F_P, 3, dof)) else 1
 
 
 def region_geometry(
@@ -329,6 +373,11 @@ def region_geometry(
                               reference=reference, min_ncc=CORE_NCC,
                               patch=CORE_PATCH)  # fmt: skip
     skin = fit_surface(ring_pts, order=2)
+    order = 2
+    if SKIN_ORDER == "auto":
+        order = _skin_order(ring_pts, skin)
+        if order == 1:
+            skin = fit_surface(ring_pts, order=1)
     core_px = _grid(core & ~excluded & inside, 2)
     if len(core_px) == 0:
         raise AreaError("the infected region lies at the edge of the view")
@@ -355,12 +404,12 @@ def region_geometry(
     grid = np.vstack([core_px, ring_sub])
     h_all = np.concatenate([all_h, np.zeros(len(ring_sub))])
     steps = REFINE_STEPS or ((1.2, 0.05),) * REFINE_PASSES
-    n_core, n_terms = len(core_px), 6 if RELEVEL_ORDER == 2 else 3
-    mid = core_px.mean(axis=0)
+    n_core, mid = len(core_px), core_px.mean(axis=0)
+    unit = max(float(np.abs(ring_sub - mid).max()), 1.0)
 
     def quad(px: F64) -> F64:
-        x, y = px[:, 0] - mid[0], px[:, 1] - mid[1]
-        return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1)[:, :n_terms]
+        k = min(RELEVEL_ORDER, order)
+        return _terms((px[:, 0] - mid[0]) / unit, (px[:, 1] - mid[1]) / unit, k)
 
     ring_terms, core_terms = quad(ring_sub), quad(core_px)
     gap = cv2.distanceTransform((~region).astype(np.uint8), cv2.DIST_L2, 5)

@@ -2,10 +2,12 @@
 the skin recovered, a flat red patch of volume ~0; the grade from colour and volume; the
 report's regions carry what the progress series reads.
 
-The bounds are this scene's (1.5-2 mm high regions of 40-120 mm^2: 15 % and 23 % off); over
+The bounds are this scene's (1.5-2 mm high regions of 40-120 mm^2: 14 % and 29 % off); over
 the benchmark's grid (``telemed bench wound --only volume``) the volume's median error is
-19.3 % (plane) and 26.2 % (limb), above the issue's 15 %, with the 1.5 and 3 mm regions at
-9.5 % and 13.0 % median: shallow 0.5 mm regions sit under a ~0.1 mm mean-height noise floor."""
+12.8 % (plane) and 17.4 % (limb), the limb above the issue's 15 %: the 20 mm^2 regions sit
+under the points' height noise (28.7 % median over both surfaces, against 5.3 % at 200 mm^2).
+The skin's order around a region is chosen on its ring: a plane on flat skin, a quadratic on
+the limb."""
 
 from __future__ import annotations
 
@@ -15,8 +17,16 @@ import pytest
 from shared.sim.cross import CrossRig
 from shared.sim.scene import PHOTO, Capture, Patient, Swelling, Wound, beside, capture
 from shared.vision.rig import Rig
+from shared.wound.area import fit_surface
 from shared.wound.history import region_totals
-from shared.wound.volume import RegionGeometry, grade, measure_regions, summary, volume_grade
+from shared.wound.volume import (
+    RegionGeometry,
+    _skin_order,
+    grade,
+    measure_regions,
+    summary,
+    volume_grade,
+)
 
 WOUND = Wound()
 REGIONS = (
@@ -95,3 +105,17 @@ def test_simulated_relief_is_exact(shape: str) -> None:
     heights = bump.height(gu.ravel(), gv.ravel())
     assert -heights.sum() * step * step == pytest.approx(bump.volume_mm3, rel=1e-3)
     assert bump.inside(gu.ravel(), gv.ravel()).sum() * step * step == pytest.approx(50.0, rel=2e-3)
+
+
+def test_skin_order_follows_the_curvature() -> None:
+    """A ring of skin points (2 mm grid, 0.2 mm noise) 6-18 mm about a region: flat skin
+    (tilted) gets a plane, the limb (radius 45 mm) a quadratic."""
+    rng = np.random.default_rng(5)
+    gx, gy = np.meshgrid(np.arange(-18.0, 18.1, 0.9), np.arange(-18.0, 18.1, 0.9))
+    r = np.hypot(gx, gy)
+    x, y = gx[(r > 6) & (r < 18)], gy[(r > 6) & (r < 18)]
+    noise = rng.normal(0.0, 0.2, x.shape)
+    flat = np.stack([x, y, 400 + 0.15 * x - 0.1 * y + noise], axis=1)
+    limb = np.stack([x, y, 400 + 45 - np.sqrt(45**2 - x**2) + noise], axis=1)
+    assert _skin_order(flat, fit_surface(flat, order=2)) == 1
+    assert _skin_order(limb, fit_surface(limb, order=2)) == 2
