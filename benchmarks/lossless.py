@@ -10,6 +10,10 @@ Sets (CLARIFICATIONS.md): ``classic-gray`` = waterloo barb, boat, bridge, camera
 lena2, mandrill, peppers2, zelda; ``synthetic`` = text, circles, slope, squares, crosses,
 horiz, montage, frymire; ``washsat`` alone; ``colour`` = the other colour images;
 ``other-gray`` = the remaining gray images.
+
+The seed's letter beside the default (issue 17): ``seed-ml`` the residual estimate the most
+probable residual of the (W, N, NW, NE) context, ``seed-joint4`` four residuals one symbol
+over the full alphabet (8 per component, escape beyond), ``seed-ml-joint4`` both.
 """
 
 from __future__ import annotations
@@ -45,6 +49,9 @@ OURS = {
     "ours-med": LosslessOptions(predictor="med"),
     "ours-no-correction": LosslessOptions(correction=False),
     "ours-joint4": LosslessOptions(joint=True),
+    "seed-ml": LosslessOptions(estimate="ml"),
+    "seed-joint4": LosslessOptions(joint=True, joint_alphabet="full"),
+    "seed-ml-joint4": LosslessOptions(estimate="ml", joint=True, joint_alphabet="full"),
 }
 Image = np.ndarray
 Codec = tuple[Callable[[Image], bytes], Callable[[bytes, Image], Image]]

@@ -12,7 +12,11 @@ Layout (big-endian)::
 Modes: 0 gray 8-bit, 1 gray 16-bit, 2 RGB 8-bit. Flags: bit 0 MED everywhere, bit 4 the
 predictor chosen per plane (else GAP everywhere), bit 1 no context correction, bit 2 joint
 coding of four, bit 3 no colour transform (RGB planes coded as they are; else JPEG 2000's
-reversible colour transform, RCT).
+reversible colour transform, RCT), bit 5 the seed's ML residual estimate (``seed-ml``: the
+mode per (W, N, NW, NE) context, not the mean; needs the correction, and no bit 2 without
+bit 6), bit 6 with bit 2 the seed's joint symbol of four over the full alphabet
+(``seed-joint4``; else the escape-to-single ternary code). Bits 5 and 6 came later: a stream
+without them reads as before; a decoder refuses any other bit.
 
 Decoding checks everything before it allocates: the magic, the version, a known mode, the
 dimensions against ``max_pixels``, every length against the bytes present, and the bytes
@@ -41,6 +45,10 @@ MAGIC = b"TMLS"
 VERSION = 1
 MODES = {0: ("gray", 8), 1: ("gray", 16), 2: ("rgb", 8)}
 FLAG_MED, FLAG_NO_CORRECTION, FLAG_JOINT, FLAG_NO_RCT, FLAG_AUTO = 1, 2, 4, 8, 16
+FLAG_ML, FLAG_JOINT_FULL = 32, 64
+_KNOWN_FLAGS = (
+    FLAG_MED | FLAG_NO_CORRECTION | FLAG_JOINT | FLAG_NO_RCT | FLAG_AUTO | FLAG_ML | FLAG_JOINT_FULL
+)
 ROI_WHOLE, ROI_RECT, ROI_BITMAP = 0, 1, 2
 PLANE_PLAIN, PLANE_PACKED, PLANE_MED = 0, 1, 2  # plane kind bits: packed, MED predictor
 #: "auto" takes MED only when its residual entropy estimate is this much below GAP's (the
@@ -68,12 +76,35 @@ class LosslessOptions:
     ``predictor="auto"`` picks GAP or MED per plane from a quick residual-entropy estimate
     (MED wins on graphics-like pictures with flat areas and hard edges); the choice is
     recorded per plane in the stream.
+
+    The seed's letter (``telemed bench lossless`` measures both against the default):
+    ``estimate="ml"`` (``seed-ml``) takes as the residual estimate the most probable residual
+    of the context of the quantised (W, N, NW, NE) differences, not the mean error of the
+    texture context (needs ``correction``); ``joint=True, joint_alphabet="full"``
+    (``seed-joint4``) codes four residuals as one symbol over the full alphabet (8 values per
+    component, the last an escape), not the ternary symbol that escapes to single coding.
+    ``estimate="ml"`` codes per symbol or with the full joint alphabet.
     """
 
     predictor: Literal["auto", "gap", "med"] = "auto"
     correction: bool = True
     joint: bool = False
     colour_transform: bool = True
+    estimate: Literal["mean", "ml"] = "mean"
+    joint_alphabet: Literal["ternary", "full"] = "ternary"
+
+    def __post_init__(self) -> None:
+        if self.estimate == "ml" and not self.correction:
+            raise CodecError("estimate='ml' is a context correction: it needs correction=True")
+        if self.joint_alphabet == "full" and not self.joint:
+            raise CodecError("joint_alphabet='full' needs joint=True")
+        if self.estimate == "ml" and self.joint and self.joint_alphabet != "full":
+            raise CodecError("estimate='ml' codes per symbol or with joint_alphabet='full'")
+
+    @property
+    def seed(self) -> bool:
+        """Whether the seed's kernel (:func:`planecoder.code_plane_seed`) codes the planes."""
+        return self.estimate == "ml" or self.joint_alphabet == "full"
 
     @property
     def flags(self) -> int:
@@ -83,19 +114,28 @@ class LosslessOptions:
             | (0 if self.correction else FLAG_NO_CORRECTION)
             | (FLAG_JOINT if self.joint else 0)
             | (0 if self.colour_transform else FLAG_NO_RCT)
+            | (FLAG_ML if self.estimate == "ml" else 0)
+            | (FLAG_JOINT_FULL if self.joint_alphabet == "full" else 0)
         )
 
     @classmethod
     def from_flags(cls, flags: int) -> LosslessOptions:
-        if flags & ~(FLAG_MED | FLAG_NO_CORRECTION | FLAG_JOINT | FLAG_NO_RCT | FLAG_AUTO):
+        if flags & ~_KNOWN_FLAGS:
             raise CodecError(f"unknown coder flags 0x{flags:02x}")
-        if flags & FLAG_MED and flags & FLAG_AUTO:
+        if (
+            (flags & FLAG_MED and flags & FLAG_AUTO)
+            or (flags & FLAG_ML and flags & FLAG_NO_CORRECTION)
+            or (flags & FLAG_JOINT_FULL and not flags & FLAG_JOINT)
+            or (flags & FLAG_ML and flags & FLAG_JOINT and not flags & FLAG_JOINT_FULL)
+        ):
             raise CodecError(f"contradictory coder flags 0x{flags:02x}")
         return cls(
             predictor="auto" if flags & FLAG_AUTO else ("med" if flags & FLAG_MED else "gap"),
             correction=not flags & FLAG_NO_CORRECTION,
             joint=bool(flags & FLAG_JOINT),
             colour_transform=not flags & FLAG_NO_RCT,
+            estimate="ml" if flags & FLAG_ML else "mean",
+            joint_alphabet="full" if flags & FLAG_JOINT_FULL else "ternary",
         )
 
 
@@ -140,6 +180,38 @@ def _crc(image: NDArray[np.generic], mask: NDArray[np.bool_]) -> int:
     return zlib.crc32(samples.tobytes()) & 0xFFFFFFFF
 
 
+def _code(
+    plane: NDArray[np.int32],
+    mask: NDArray[np.uint8],
+    side: NDArray[np.uint8],
+    maxval: int,
+    options: LosslessOptions,
+    pred: int,
+    decode: bool,
+    st: NDArray[np.int64],
+    buf: NDArray[np.uint8],
+    model: NDArray[np.int32],
+    level: NDArray[np.uint8],
+) -> None:
+    """Run the plane kernel of ``options`` (the default's or the seed's) once."""
+    if options.seed:
+        planecoder.code_plane_seed(
+            plane, mask, side, maxval, pred, options.correction, options.estimate == "ml",
+            options.joint_alphabet == "full", decode, st, buf, model, level,
+        )  # fmt: skip
+    else:
+        planecoder.code_plane(
+            plane, mask, side, maxval, pred, options.correction, options.joint, decode, st,
+            buf, model, level,
+        )  # fmt: skip
+
+
+def _model_size(options: LosslessOptions) -> int:
+    if options.seed:
+        return planecoder.seed_model_size(options.joint_alphabet == "full")
+    return planecoder.model_size()
+
+
 def _run_plane(
     plane: NDArray[np.int32],
     mask: NDArray[np.uint8],
@@ -151,20 +223,12 @@ def _run_plane(
     pred: int = 0,
 ) -> tuple[bytes, NDArray[np.uint8]]:
     """Encode a plane (returns its bytes) or decode one from ``data`` (into ``plane``)."""
-    model = new_model(planecoder.model_size())
+    model = new_model(_model_size(options))
     level = np.zeros(plane.shape, np.uint8)
-    args = (
-        mask,
-        side,
-        maxval,
-        pred,
-        options.correction,
-        options.joint,
-    )
     if decode:
         assert data is not None
         st = new_decoder(data)
-        planecoder.code_plane(plane, *args, True, st, data, model, level)
+        _code(plane, mask, side, maxval, options, pred, True, st, data, model, level)
         if st[3] >= 1 << 20:
             raise CodecError("corrupt stream: a decoded sample is out of range")
         if st[3] > 0:
@@ -174,11 +238,11 @@ def _run_plane(
     while True:
         buf = np.zeros(size, np.uint8)
         st = new_encoder()
-        planecoder.code_plane(plane, *args, False, st, buf, model, level)
+        _code(plane, mask, side, maxval, options, pred, False, st, buf, model, level)
         n = finish(st, buf)
         if n <= size:
             return buf[:n].tobytes(), level
-        size, (model) = n + 1024, new_model(planecoder.model_size())
+        size, (model) = n + 1024, new_model(_model_size(options))
         level = np.zeros(plane.shape, np.uint8)
 
 
@@ -340,17 +404,27 @@ class _Reader:
         return len(self.data) - self.pos
 
 
-def plane_floor(coded: int) -> int:
-    """The fewest bytes a plane of ``coded`` ROI pixels codes to (one decision each at
-    least, a fresh model of :func:`planecoder.model_size` contexts)."""
+def plane_floor(coded: int, options: LosslessOptions | None = None) -> int:
+    """The fewest bytes a plane of ``coded`` ROI pixels codes to under ``options``.
+
+    Every pixel costs one decision at least, in a fresh model of
+    :func:`planecoder.model_size` contexts; with the seed's joint symbol (whose model is
+    large) one decision per four pixels at least at one of
+    :data:`planecoder.SEED_FIRST_CONTEXTS` contexts (a group's first decision or a single
+    pixel's zero flag): decisions elsewhere only narrow the range further.
+    """
+    if options is not None and options.joint_alphabet == "full":
+        return min_bytes_read((coded + 3) // 4, planecoder.SEED_FIRST_CONTEXTS)
     return min_bytes_read(coded, planecoder.model_size())
 
 
-def _check_planes_fit(rd: _Reader, w: int, h: int, coded: int, n_planes: int) -> None:
+def _check_planes_fit(
+    rd: _Reader, w: int, h: int, coded: int, n_planes: int, options: LosslessOptions
+) -> None:
     """Refuse, before allocating the planes, a stream too short for ``n_planes`` planes of
     ``coded`` pixels (what follows the ROI: checksum, plane count, per plane kind, length
     and data)."""
-    need = 4 + 1 + n_planes * (1 + 4 + plane_floor(coded))
+    need = 4 + 1 + n_planes * (1 + 4 + plane_floor(coded, options))
     if rd.left() < need:
         raise CodecError(
             f"truncated stream: a {w}x{h} image with {coded} coded pixels needs at least "
@@ -386,13 +460,13 @@ def decode(data: bytes, max_pixels: int = MAX_PIXELS) -> Decoded:
     expected = 3 if kind_name == "rgb" else 1
     (kind,) = rd.unpack(">B", "the ROI kind")
     if kind == ROI_WHOLE:
-        _check_planes_fit(rd, w, h, w * h, expected)
+        _check_planes_fit(rd, w, h, w * h, expected, options)
         mask = np.ones((h, w), np.bool_)
     elif kind == ROI_RECT:
         x0, y0, rw, rh = rd.unpack(">IIII", "the ROI rectangle")
         if not (rw > 0 and rh > 0 and x0 + rw <= w and y0 + rh <= h):
             raise CodecError(f"ROI rectangle ({x0}, {y0}, {rw}, {rh}) is outside the image")
-        _check_planes_fit(rd, w, h, rw * rh, expected)
+        _check_planes_fit(rd, w, h, rw * rh, expected, options)
         mask = masks.rectangle_mask((h, w), x0, y0, rw, rh)
     elif kind == ROI_BITMAP:
         (n,) = rd.unpack(">I", "the ROI bitmap length")
@@ -412,7 +486,7 @@ def decode(data: bytes, max_pixels: int = MAX_PIXELS) -> Decoded:
         mask = bitmap.astype(np.bool_)
         if not mask.any():
             raise CodecError("corrupt stream: the ROI bitmap is empty")
-        _check_planes_fit(rd, w, h, int(np.count_nonzero(mask)), expected)
+        _check_planes_fit(rd, w, h, int(np.count_nonzero(mask)), expected, options)
     else:
         raise CodecError(f"unknown ROI kind {kind}")
     (crc,) = rd.unpack(">I", "the checksum")
@@ -421,7 +495,7 @@ def decode(data: bytes, max_pixels: int = MAX_PIXELS) -> Decoded:
         raise CodecError(f"{n_planes} planes for a {kind_name} image (need {expected})")
     mask_u8 = mask.astype(np.uint8)
     side = np.zeros((h, w), np.uint8)
-    floor = plane_floor(int(np.count_nonzero(mask)))
+    floor = plane_floor(int(np.count_nonzero(mask)), options)
     decoded = []
     for i, maxval in enumerate(_plane_maxvals(mode, options)):
         (kind_of_plane,) = rd.unpack(">B", f"plane {i}'s kind")

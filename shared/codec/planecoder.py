@@ -23,6 +23,13 @@ Per pixel, in raster order, over the pixels of the region of interest only:
 Pixels outside the ROI are not coded: both sides fill them with the prediction, so the
 contexts at the ROI border only ever use pixels the decoder has. Encoder and decoder share
 one kernel (``decode`` flag): the model they run is the same code.
+
+:func:`code_plane_seed` is the seed's letter where the default departs from it (named
+variants, ``telemed bench lossless``): ``seed-ml`` takes as step 2's estimate the most
+probable residual (the mode of an adaptive histogram) in a context of the quantised W, N,
+NW, NE differences; ``seed-joint4`` codes four mapped residuals as one symbol over an
+alphabet of 8 values per component (the last an escape to the per-symbol code), a full
+joint table of 8**4 cells.
 """
 
 from __future__ import annotations
@@ -509,3 +516,303 @@ def residual_bits(  # pragma: no cover - compiled
         if c > 0:
             bits -= c * np.log2(c / total)
     return bits
+
+
+# --- The seed's letter (``seed-ml``, ``seed-joint4``): a kernel of its own, so the default
+# kernel above stays as it is (its output and speed).
+#
+# ``seed-ml``: the residual estimate is the most probable residual (the mode of an adaptive
+# histogram) in a context of the quantised differences of the four neighbours W, N, NW, NE
+# (JPEG-LS's three gradients NE - N, N - NW, NW - W, 9 levels each, sign-merged: 365
+# contexts), not the mean error of CALIC's texture contexts.
+#
+# ``seed-joint4``: four consecutive ROI pixels are one symbol over the alphabet 0 .. JA - 1
+# per component (JA - 1 an escape, "JA - 1 or more", the rest coded after the symbol by the
+# per-symbol coder): a full joint distribution over JA**4 values, as a chain of adaptive
+# conditionals (each component's truncated-unary tree under the components before it).
+
+#: JPEG-LS's gradient thresholds (8-bit scale; times the sample scale for deeper planes).
+ML_T1, ML_T2, ML_T3 = 3, 7, 21
+#: Histogram bins per context: residuals -ML_RANGE .. ML_RANGE (in units of the sample scale);
+#: a residual outside is not counted (it would make the end bin the mode of busy contexts).
+ML_RANGE = 15
+ML_BINS = 2 * ML_RANGE + 1
+#: Contexts: 9 x 9 x 9 (only the 365 sign-merged ones are visited).
+ML_CONTEXTS = 729
+#: A context's histogram is halved when its count reaches this (the estimate adapts).
+ML_LIMIT = 4096
+#: Per-component alphabet of the joint symbol: 0 .. JA - 2 exact, JA - 1 the escape (a
+#: joint table of JA**4 = 4096 cells per class; measured on six classic gray images: the
+#: smaller the alphabet the smaller the output, JA = 2 +0.1 %, 3 +0.3 %, 4 +0.6 %, 8 +2.7 %,
+#: 16 +8 % over the default per-symbol coder).
+JA = 8
+#: Joint-symbol context classes: the first pixel's error-energy level, halved (4 classes;
+#: measured: 8 classes or 1 code larger, the 4095 contexts of a class learn slowly).
+JQ = 4
+#: Prefixes of the chain (1 + JA + JA**2 + JA**3) and binary contexts per class.
+_J_PREFIXES = (JA**4 - 1) // (JA - 1)
+_J_PER_CLASS = _J_PREFIXES * (JA - 1)
+_J_DEPTH = np.array([0, 1, 1 + JA, 1 + JA + JA * JA], np.int64)
+_SEED_JOINT = MODEL_SIZE
+SEED_MODEL_SIZE = MODEL_SIZE + JQ * _J_PER_CLASS
+#: Contexts at which every coded pixel of the seed kernel has, per four pixels at least,
+#: one decision: a group's first decision (one of the JQ roots) or a single's zero flag.
+SEED_FIRST_CONTEXTS = JQ + _NQ * 2
+
+
+def seed_model_size(joint: bool) -> int:
+    """Number of binary contexts :func:`code_plane_seed` uses (``joint``: seed-joint4)."""
+    return SEED_MODEL_SIZE if joint else MODEL_SIZE
+
+
+@numba.njit(cache=True, inline="always")
+def _gradient_level(d: int, scale: int) -> int:  # pragma: no cover - compiled
+    """JPEG-LS's quantisation of a neighbour difference to -4 .. 4."""
+    a = abs(d)
+    if a == 0:
+        q = 0
+    elif a < ML_T1 * scale:
+        q = 1
+    elif a < ML_T2 * scale:
+        q = 2
+    elif a < ML_T3 * scale:
+        q = 3
+    else:
+        q = 4
+    return -q if d < 0 else q
+
+
+@numba.njit(cache=True, inline="always")
+def _ml_context(  # pragma: no cover - compiled
+    r: NDArray[np.int32], y: int, x: int, width: int, mid: int, scale: int
+) -> tuple[int, int]:
+    """(context 0..728, sign +-1) of the quantised (W, N, NW, NE) differences at (y, x),
+    the edges as :func:`_predict` takes them."""
+    if x >= 1:
+        w = r[y, x - 1]
+    elif y >= 1:
+        w = r[y - 1, x]
+    else:
+        w = mid
+    n = r[y - 1, x] if y >= 1 else w
+    nw = r[y - 1, x - 1] if (y >= 1 and x >= 1) else n
+    ne = r[y - 1, x + 1] if (y >= 1 and x + 1 < width) else n
+    q1 = _gradient_level(ne - n, scale)
+    q2 = _gradient_level(n - nw, scale)
+    q3 = _gradient_level(nw - w, scale)
+    sign = 1
+    if q1 < 0 or (q1 == 0 and (q2 < 0 or (q2 == 0 and q3 < 0))):
+        q1, q2, q3, sign = -q1, -q2, -q3, -1
+    return ((q1 + 4) * 9 + q2 + 4) * 9 + q3 + 4, sign
+
+
+@numba.njit(cache=True, inline="always")
+def _ml_update(  # pragma: no cover - compiled
+    hist: NDArray[np.int32],
+    mode: NDArray[np.int32],
+    total: NDArray[np.int32],
+    ctx: int,
+    e: int,
+    scale: int,
+) -> None:
+    """Count residual ``e`` (sign-merged) in context ``ctx``'s histogram; keep its mode."""
+    b = (e + (scale >> 1)) // scale
+    if b < -ML_RANGE or b > ML_RANGE:
+        return
+    i = b + ML_RANGE
+    base = ctx * ML_BINS
+    hist[base + i] += 1
+    if hist[base + i] > hist[base + mode[ctx]]:
+        mode[ctx] = i
+    total[ctx] += 1
+    if total[ctx] >= ML_LIMIT:  # halving keeps the order of the counts: the mode stays one
+        t = 0
+        for j in range(ML_BINS):
+            hist[base + j] >>= 1
+            t += hist[base + j]
+        total[ctx] = t
+
+
+@numba.njit(cache=True, inline="always")
+def _seed_model(  # pragma: no cover - compiled
+    r: NDArray[np.int32],
+    y: int,
+    x: int,
+    width: int,
+    mid: int,
+    pred: int,
+    scale: int,
+    thresholds: NDArray[np.int64],
+    ml: bool,
+    bias: bool,
+    bias_sum: NDArray[np.int64],
+    bias_n: NDArray[np.int64],
+    mode: NDArray[np.int32],
+    maxval: int,
+    ew: int,
+    side: int,
+) -> tuple[int, int, int, int, bool, int, int]:
+    """(prediction, corrected prediction, bias context, ML context, flip, entropy ctx, zero
+    ctx): :func:`_model`, or with ``ml`` the mode of the (W, N, NW, NE) context's
+    histogram as the residual estimate."""
+    if not ml:
+        p, xt, c, flip, q, qz = _model(
+            r, y, x, width, mid, pred, scale, thresholds, bias, bias_sum, bias_n, maxval, ew,
+            side,
+        )  # fmt: skip
+        return p, xt, c, 0, flip, q, qz
+    p, _, grad = _predict(r, y, x, width, mid, pred, scale)
+    q_energy = _energy_level(grad + 2 * abs(ew), thresholds)
+    hc, sign = _ml_context(r, y, x, width, mid, scale)
+    xt = p + sign * (mode[hc] - ML_RANGE) * scale
+    xt = min(max(xt, 0), maxval)
+    q = q_energy + N_ENERGY * side
+    qz = q * 2 + (1 if (q_energy == 0 and ew == 0) else 0)
+    return p, xt, 0, hc, sign < 0, q, qz
+
+
+@numba.njit(cache=True, inline="always")
+def _code_joint(  # pragma: no cover - compiled
+    st: NDArray[np.int64],
+    buf: NDArray[np.uint8],
+    model: NDArray[np.int32],
+    decode: bool,
+    digits: NDArray[np.int64],
+    qj: int,
+) -> None:
+    """Code (or decode into ``digits``) the joint symbol of four components 0 .. JA - 1 in
+    class ``qj``: each component's truncated unary under the components before it."""
+    prefix = 0
+    for k in range(4):
+        base = _SEED_JOINT + qj * _J_PER_CLASS + (_J_DEPTH[k] + prefix) * (JA - 1)
+        if decode:
+            d = 0
+            while d < JA - 1 and decode_bit(st, buf, model, base + d):
+                d += 1
+            digits[k] = d
+        else:
+            d = digits[k]
+            for i in range(min(d + 1, JA - 1)):
+                encode_bit(st, buf, model, base + i, 1 if i < d else 0)
+        prefix = prefix * JA + d
+
+
+@numba.njit(cache=True, nogil=True)  # threads code planes side by side
+def code_plane_seed(  # noqa: PLR0913, PLR0912, PLR0915  # pragma: no cover - compiled
+    plane: NDArray[np.int32],
+    mask: NDArray[np.uint8],
+    side: NDArray[np.uint8],
+    maxval: int,
+    pred: int,
+    bias: bool,
+    ml: bool,
+    joint: bool,
+    decode: bool,
+    st: NDArray[np.int64],
+    buf: NDArray[np.uint8],
+    model: NDArray[np.int32],
+    residual_level: NDArray[np.uint8],
+) -> None:
+    """:func:`code_plane` at the seed's letter: ``ml`` (seed-ml) the residual estimate the
+    mode of the (W, N, NW, NE) context's histogram (else the mean correction, ``bias``),
+    ``joint`` (seed-joint4) four pixels as one symbol over the full alphabet (JA per
+    component, escape beyond). The model: :func:`seed_model_size` contexts; the other
+    arguments as :func:`code_plane`'s.
+    """
+    h, w = plane.shape
+    scale = max(1, (maxval + 1) >> 8)
+    thresholds = ENERGY_THRESHOLDS * scale
+    mid = (maxval + 1) >> 1
+    emax = 0
+    while (maxval >> (emax + 1)) != 0:
+        emax += 1
+    bias_sum = np.zeros(_BIAS_CONTEXTS, np.int64)
+    bias_n = np.zeros(_BIAS_CONTEXTS, np.int64)
+    hist = np.zeros(ML_CONTEXTS * ML_BINS, np.int32)
+    mode = np.full(ML_CONTEXTS, ML_RANGE, np.int32)
+    total = np.zeros(ML_CONTEXTS, np.int32)
+    r = np.full((h, w), mid, np.int32)
+    gm = np.zeros(4, np.int64)
+    gd = np.zeros(4, np.int64)
+    gq = np.zeros(4, np.int64)
+    gqz = np.zeros(4, np.int64)
+    lo, hi, rows = _span(mask, decode)
+    for y in range(rows):
+        if decode and st[3] != 0:
+            return  # ran off the end of the data (or a sample out of range): stop early
+        ew = 0
+        x = lo[y]
+        stop = hi[y] + 1
+        while x < stop:
+            if mask[y, x] == 0:
+                p, _, _ = _predict(r, y, x, w, mid, pred, scale)
+                r[y, x] = p
+                residual_level[y, x] = 0
+                ew = 0
+                x += 1
+                continue
+            group = joint and x + 3 < w and mask[y, x + 1] and mask[y, x + 2] and mask[y, x + 3]
+            if group and not decode:
+                # Model the four first (the decoder sees the same values after decoding).
+                ew0 = ew
+                for k in range(4):
+                    xk = x + k
+                    p, xt, c, hs, flip, q, qz = _seed_model(
+                        r, y, xk, w, mid, pred, scale, thresholds, ml, bias, bias_sum, bias_n,
+                        mode, maxval, ew0, side[y, xk],
+                    )  # fmt: skip
+                    value = plane[y, xk]
+                    gm[k] = _map(value - xt, xt, maxval, flip)
+                    gd[k] = min(gm[k], JA - 1)
+                    gq[k] = q
+                    gqz[k] = qz
+                    ew0 = _commit(
+                        r, y, xk, value, p, xt, c, bias and not ml, bias_sum, bias_n, scale,
+                        residual_level,
+                    )  # fmt: skip
+                    if ml:  # the ML context's sign is the flip
+                        _ml_update(
+                            hist, mode, total, hs, (p - value) if flip else (value - p), scale
+                        )
+                _code_joint(st, buf, model, False, gd, (gq[0] % N_ENERGY) * JQ // N_ENERGY)
+                for k in range(4):
+                    if gd[k] == JA - 1:
+                        _code_symbol(st, buf, model, False, gm[k] - (JA - 1), gq[k], gqz[k], emax)
+                ew = ew0
+                x += 4
+                continue
+            count = 4 if group else 1
+            for k in range(count):
+                xk = x + k
+                p, xt, c, hs, flip, q, qz = _seed_model(
+                    r, y, xk, w, mid, pred, scale, thresholds, ml, bias, bias_sum, bias_n,
+                    mode, maxval, ew, side[y, xk],
+                )  # fmt: skip
+                if group:  # decoding a group: the joint symbol first, then the escapes
+                    if k == 0:
+                        _code_joint(st, buf, model, True, gd, (q % N_ENERGY) * JQ // N_ENERGY)
+                    m = gd[k]
+                    if m == JA - 1:
+                        m += _code_symbol(st, buf, model, True, 0, q, qz, emax)
+                    value = _unmap(m, xt, maxval, flip)
+                elif decode:
+                    m = _code_symbol(st, buf, model, True, 0, q, qz, emax)
+                    value = _unmap(m, xt, maxval, flip)
+                else:
+                    value = plane[y, xk]
+                    m = _map(value - xt, xt, maxval, flip)
+                    _code_symbol(st, buf, model, False, m, q, qz, emax)
+                if value < 0 or value > maxval:  # only a corrupt stream gets here
+                    value = min(max(value, 0), maxval)
+                    st[3] += 1 << 20  # flag: the caller reports a corrupt stream
+                ew = _commit(
+                    r, y, xk, value, p, xt, c, bias and not ml, bias_sum, bias_n, scale,
+                    residual_level,
+                )  # fmt: skip
+                if ml:
+                    _ml_update(hist, mode, total, hs, (p - value) if flip else (value - p), scale)
+            x += count
+    if decode:
+        for y in range(h):
+            for x in range(w):
+                plane[y, x] = r[y, x]

@@ -73,7 +73,12 @@ def test_the_floor_is_below_the_cheapest_real_streams() -> None:
     (each decision near the adaptive probability's limit): they still decode."""
     flat = np.full((1024, 1536), 77, np.uint8)
     everywhere = np.ones(flat.shape, np.bool_)
-    for options in (lossless.LosslessOptions(), lossless.LosslessOptions(joint=True)):
+    for options in (
+        lossless.LosslessOptions(),
+        lossless.LosslessOptions(joint=True),
+        lossless.LosslessOptions(estimate="ml"),
+        lossless.LosslessOptions(joint=True, joint_alphabet="full"),
+    ):
         for roi in (None, everywhere, (0, 0, 1536, 1024)):
             got = lossless.decode(lossless.encode(flat, roi, options))
             assert np.array_equal(got.image, flat)

@@ -1,7 +1,7 @@
 """Fuzzing the lossless decoder: random, truncated, corrupted and hostile streams raise
-CodecError (never another exception); hostile headers are refused before the work they
-claim (counted as the memory the decoder sets up, the same on any machine however loaded);
-past crashers stay as tests."""
+CodecError (never another exception), the seed's variants (seed-ml, seed-joint4) included;
+hostile headers are refused before the work they claim (counted as the memory the decoder
+sets up, the same on any machine however loaded); past crashers stay as tests."""
 
 from __future__ import annotations
 
@@ -14,7 +14,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shared.codec.lossless import MAGIC, VERSION, CodecError, LosslessOptions, decode, encode
+from shared.codec.lossless import (
+    FLAG_AUTO,
+    FLAG_JOINT,
+    FLAG_JOINT_FULL,
+    FLAG_ML,
+    MAGIC,
+    VERSION,
+    CodecError,
+    LosslessOptions,
+    decode,
+    encode,
+)
 
 CORPUS = Path(__file__).parents[2] / "data" / "codec-corpus"
 LIMIT = 1 << 16  # pixels a fuzzed header may claim
@@ -27,6 +38,9 @@ def valid_streams() -> list[bytes]:
         LosslessOptions(),
         LosslessOptions(joint=True),
         LosslessOptions(predictor="med"),
+        LosslessOptions(estimate="ml"),
+        LosslessOptions(joint=True, joint_alphabet="full"),
+        LosslessOptions(estimate="ml", joint=True, joint_alphabet="full"),
     ):
         flat = rng.integers(0, 256, (20, 17), np.uint8)
         flat[5:10] = 100
@@ -63,8 +77,13 @@ def test_corrupted_valid_streams(stream: bytes, where: int, xor: int, cut: bool)
     must_refuse_or_decode(mutated)
 
 
-def test_every_truncation_and_every_bit_flip_of_a_payload_byte_is_caught() -> None:
-    stream = STREAMS[1]
+#: The RGB streams under a bitmap ROI: default, seed-ml, seed-joint4, both.
+EXHAUSTIVE = [1, 10, 13, 16]
+
+
+@pytest.mark.parametrize("index", EXHAUSTIVE)
+def test_every_truncation_and_every_bit_flip_of_a_payload_byte_is_caught(index: int) -> None:
+    stream = STREAMS[index]
     for n in range(len(stream)):
         with pytest.raises(CodecError):
             decode(stream[:n])
@@ -120,3 +139,34 @@ def test_corpus_is_there() -> None:
 def test_regression_corpus_is_refused(path: Path) -> None:
     with pytest.raises(CodecError):
         decode(path.read_bytes())
+
+
+def test_seed_streams_are_fuzzed() -> None:
+    flags = {s[6] for s in STREAMS}
+    assert FLAG_AUTO | FLAG_ML in flags and FLAG_AUTO | FLAG_JOINT | FLAG_JOINT_FULL in flags
+    assert {STREAMS[i][5] for i in EXHAUSTIVE} == {2}  # RGB
+    assert {STREAMS[i][6] for i in EXHAUSTIVE} == {
+        FLAG_AUTO,
+        FLAG_AUTO | FLAG_ML,
+        FLAG_AUTO | FLAG_JOINT | FLAG_JOINT_FULL,
+        FLAG_AUTO | FLAG_ML | FLAG_JOINT | FLAG_JOINT_FULL,
+    }
+
+
+@pytest.mark.parametrize(
+    "flags", [FLAG_AUTO | FLAG_ML, FLAG_AUTO | FLAG_JOINT | FLAG_JOINT_FULL], ids=["ml", "joint4"]
+)
+def test_hostile_seed_headers_are_refused_before_any_work(flags: int) -> None:
+    """seed-joint4's model is large (16k contexts): its floor counts one decision per four
+    pixels at the few contexts every group or single starts at, so a huge claim over an
+    empty payload is still refused before the planes are allocated."""
+    decode(STREAMS[0])  # loaded and compiled outside the count
+    big = struct.pack(">4sBBBII", MAGIC, VERSION, 0, flags, 2048, 2048) + b"\x00"
+    tracemalloc.start()
+    with pytest.raises(CodecError, match="truncated"):
+        decode(big + bytes(4) + b"\x01" + struct.pack(">BI", 0, 200) + bytes(200))
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 256 << 10, peak
+    valid = encode(np.zeros((2048, 2048), np.uint8), None, LosslessOptions.from_flags(flags))
+    assert np.array_equal(decode(valid).image, np.zeros((2048, 2048), np.uint8))

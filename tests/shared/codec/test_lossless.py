@@ -1,5 +1,6 @@
-"""The lossless ROI coder: exact round trips (every variant, gray 8/16-bit, RGB, ROIs),
-the mapping and colour transform, compression that beats the anchors, and bad streams."""
+"""The lossless ROI coder: exact round trips (every variant, the seed's letter included,
+gray 8/16-bit, RGB, ROIs), the flags, the mapping and colour transform, compression that
+beats the anchors, and bad streams."""
 
 from __future__ import annotations
 
@@ -13,6 +14,11 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from shared.codec.lossless import (
+    FLAG_AUTO,
+    FLAG_JOINT,
+    FLAG_JOINT_FULL,
+    FLAG_ML,
+    FLAG_NO_CORRECTION,
     CodecError,
     LosslessOptions,
     decode,
@@ -30,6 +36,12 @@ VARIANTS = [
     LosslessOptions(correction=False),
     LosslessOptions(joint=True),
     LosslessOptions(colour_transform=False),
+    *(
+        SEED_ML := LosslessOptions(estimate="ml"),
+        SEED_JOINT4 := LosslessOptions(joint=True, joint_alphabet="full"),
+        SEED := LosslessOptions(estimate="ml", joint=True, joint_alphabet="full"),
+        LosslessOptions(predictor="med", estimate="ml", colour_transform=False),
+    ),
 ]
 
 
@@ -38,7 +50,9 @@ def gray() -> np.ndarray:
 
 
 def colour() -> np.ndarray:
-    return np.asarray(cv2.cvtColor(cv2.imread(str(DATA / "4.1.05.png")), cv2.COLOR_BGR2RGB))
+    bgr = cv2.imread(str(DATA / "4.1.05.png"))
+    assert bgr is not None
+    return np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
 
 
 @pytest.mark.parametrize("options", VARIANTS, ids=lambda o: f"{o.flags:02x}")
@@ -133,3 +147,92 @@ def test_random_colour_images_and_masks_round_trip(image: np.ndarray, seed: int)
     mask.flat[rng.integers(mask.size)] = True
     got = decode(encode(image, mask))
     assert np.array_equal(got.image[mask], image[mask]) and not got.image[~mask].any()
+
+
+def test_seed_variants_are_their_own_streams_and_flags() -> None:
+    """seed-ml / seed-joint4 write flag bits 5 / 6 (the default's flags byte and output are
+    what they were), and code differently from the default and from each other."""
+    assert LosslessOptions().flags == FLAG_AUTO  # old streams: bits 5 and 6 clear
+    assert SEED_ML.flags == FLAG_AUTO | FLAG_ML
+    assert SEED_JOINT4.flags == FLAG_AUTO | FLAG_JOINT | FLAG_JOINT_FULL
+    for options in VARIANTS:
+        assert LosslessOptions.from_flags(options.flags) == options
+    image = gray()
+    streams = {o: encode(image, None, o) for o in (LosslessOptions(), SEED_ML, SEED_JOINT4, SEED)}
+    assert len({s[15:] for s in streams.values()}) == 4  # the payloads differ
+    for options, data in streams.items():
+        assert data[6] == options.flags
+        assert np.array_equal(decode(data).image, image)
+    # small but not free: within a few per cent of the default (benchmarks/README.md)
+    assert len(streams[SEED_ML]) < 1.1 * len(streams[LosslessOptions()])
+    assert len(streams[SEED_JOINT4]) < 1.15 * len(streams[LosslessOptions()])
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [
+        FLAG_ML | FLAG_NO_CORRECTION,  # an ML correction without the correction
+        FLAG_JOINT_FULL,  # the full joint alphabet without joint coding
+        FLAG_ML | FLAG_JOINT,  # ML with the ternary joint code
+        0x80,
+    ],
+)
+def test_contradictory_and_unknown_seed_flags_are_refused(flags: int) -> None:
+    data = bytearray(encode(gray()[:16, :16], None, LosslessOptions(predictor="gap")))
+    data[6] = flags
+    with pytest.raises(CodecError, match="coder flags"):
+        decode(bytes(data))
+
+
+def test_contradictory_seed_options_are_refused() -> None:
+    with pytest.raises(CodecError, match="needs correction"):
+        LosslessOptions(estimate="ml", correction=False)
+    with pytest.raises(CodecError, match="needs joint"):
+        LosslessOptions(joint_alphabet="full")
+    with pytest.raises(CodecError, match="per symbol"):
+        LosslessOptions(estimate="ml", joint=True)
+
+
+@given(
+    arrays(np.uint16, st.tuples(st.integers(1, 12), st.integers(1, 12))),
+    st.sampled_from([SEED_ML, SEED_JOINT4, SEED]),
+    st.integers(0, 2**32 - 1),
+)
+@settings(max_examples=40, deadline=None)
+def test_random_16_bit_images_seed_variants(
+    image: np.ndarray, options: LosslessOptions, seed: int
+) -> None:
+    rng = np.random.default_rng(seed)
+    mask = rng.random(image.shape) < rng.uniform(0.05, 1.0)
+    mask.flat[rng.integers(mask.size)] = True
+    got = decode(encode(image, mask, options))
+    assert np.array_equal(got.image[mask], image[mask]) and np.array_equal(got.mask, mask)
+
+
+@given(
+    arrays(np.uint8, st.tuples(st.integers(1, 16), st.integers(1, 16), st.just(3))),
+    st.sampled_from([SEED_ML, SEED_JOINT4, SEED]),
+    st.integers(0, 2**32 - 1),
+)
+@settings(max_examples=40, deadline=None)
+def test_random_colour_images_seed_variants(
+    image: np.ndarray, options: LosslessOptions, seed: int
+) -> None:
+    rng = np.random.default_rng(seed)
+    mask = rng.random(image.shape[:2]) < rng.uniform(0.05, 1.0)
+    mask.flat[rng.integers(mask.size)] = True
+    got = decode(encode(image, mask, options))
+    assert np.array_equal(got.image[mask], image[mask]) and not got.image[~mask].any()
+
+
+def test_seed_ml_estimate_ignores_outliers() -> None:
+    """A ramp that wraps modulo 256: GAP's residual is 0 except at the wraps. The mean
+    correction is pulled away by the wraps' large residuals, the most probable residual (the
+    ML estimate) stays 0: seed-ml codes it far smaller, and smaller than no correction."""
+    x = np.arange(256)
+    image = ((x[None, :] * 3 + x[:, None] * 5) % 256).astype(np.uint8)
+    ml = encode(image, None, LosslessOptions(predictor="gap", estimate="ml"))
+    mean = encode(image, None, LosslessOptions(predictor="gap"))
+    off = encode(image, None, LosslessOptions(predictor="gap", correction=False))
+    assert np.array_equal(decode(ml).image, image)
+    assert len(ml) < 0.9 * len(off) and len(ml) < 0.2 * len(mean)
