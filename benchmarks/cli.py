@@ -161,7 +161,8 @@ def wound(
     only: Annotated[
         str | None,
         typer.Option(
-            help="run these sections only (segmentation, area, volume, colour; comma-separated), keeping the rest"
+            help="run these sections only (segmentation, area, volume, colour; comma-separated), "
+            "keeping the rest"
         ),
     ] = None,
 ) -> None:
