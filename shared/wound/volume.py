@@ -40,7 +40,7 @@ relative to the surrounding skin fitted as a smooth surface, in mm^3, reported p
    The parameters (all-pair scoring, :data:`REFINE_PASSES`, :data:`INTEGRATE_PX`, the skin's
    order and the re-levelling's) were chosen on simulated scenes of other noise than the
    benchmark's (capture seeds 5000+ and 7000+; the benchmark's are 2026+). Tried there and
-   not taken (no better or worse): more passes, a wider first pass
+   not taken (no better or worse): more than 3 passes, a wider first pass
    (:data:`REFINE_STEPS`), moving points whose best offset is at the sweep's end
    (:data:`REFINE_CLIP`), holding the grid outside the region at the skin's level
    (:data:`PIN_PX`), a centre-weighted NCC (:data:`REFINE_SIGMA_PX`), cubic and quartic
@@ -111,8 +111,9 @@ RING_PX = 20
 #: Regions larger than this (mm^2, in the photograph's plane) are diffuse erythema, not
 #: measured in 3-D by the visit report.
 MAX_AREA_MM2 = 400.0
-#: Surface-guided matching passes over the region (:func:`_refine`).
-REFINE_PASSES = 2
+#: Surface-guided matching passes over the region (:func:`_refine`; 3 against 2: median
+#: 12.8 / 11.3 -> 11.4 / 9.9 % on the development scenes, limb / plane).
+REFINE_PASSES = 3
 #: Each pass's (sweep span, step), mm, overriding :data:`REFINE_PASSES` passes of (1.2, 0.05)
 #: when set.
 REFINE_STEPS: tuple[tuple[float, float], ...] | None = None

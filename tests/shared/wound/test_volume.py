@@ -2,10 +2,10 @@
 the skin recovered, a flat red patch of volume ~0; the grade from colour and volume; the
 report's regions carry what the progress series reads.
 
-The bounds are this scene's (1.5-2 mm high regions of 40-120 mm^2: 14 % and 29 % off); over
+The bounds are this scene's (1.5-2 mm high regions of 40-120 mm^2: 14 % and 27 % off); over
 the benchmark's grid (``telemed bench wound --only volume``) the volume's median error is
-12.8 % (plane) and 17.4 % (limb), the limb above the issue's 15 %: the 20 mm^2 regions sit
-under the points' height noise (28.7 % median over both surfaces, against 5.3 % at 200 mm^2).
+12.0 % (plane) and 17.2 % (limb), the limb above the issue's 15 %: the 20 mm^2 regions sit
+under the points' height noise (29.9 % median over both surfaces, against 5.5 % at 200 mm^2).
 The skin's order around a region is chosen on its ring: a plane on flat skin, a quadratic on
 the limb."""
 
