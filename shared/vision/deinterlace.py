@@ -57,6 +57,11 @@ DEFAULT_METHOD = "motion-adaptive"
 #: Methods that use one field only (usable frame by frame through :func:`bob`).
 INTRA_METHODS = ("seed-sinc8", "seed-int", "lanczos4", "linear", "line-double")
 METHODS = (DEFAULT_METHOD, *INTRA_METHODS)
+#: ``motion-adaptive`` output frames are allocated in blocks of at least this many bytes
+#: (numpy backs allocations of 4 MiB or more with huge pages) ...
+OUTPUT_BLOCK_BYTES = 16 << 20
+#: ... and at most this many frames (a kept frame keeps its block alive).
+OUTPUT_BLOCK_FRAMES = 8
 
 
 class DeinterlaceError(InputError):
@@ -193,6 +198,8 @@ class Deinterlacer:
         self._received = 0  # fields pushed
         self._emitted = 0  # fields returned
         self._shape: tuple[int, ...] | None = None
+        self._block: Frame | None = None  # output frames not yet handed out
+        self._block_next = 0
 
     def push(self, frame: Frame) -> list[Frame]:
         """Add one interlaced frame; return the progressive frames now ready."""
@@ -219,6 +226,25 @@ class Deinterlacer:
             ready.append(self._emit(self._emitted))
         return ready
 
+    def _new_frame(self, like: Frame) -> Frame:
+        """An uninitialised output frame shaped like ``like``: the next one of a block.
+
+        Blocks of :data:`OUTPUT_BLOCK_BYTES` or more hold several frames, each a view of
+        its own part, so frames stay independent (no two share a byte) and valid as long
+        as they are referenced; a block is freed when none of its frames is. One block per
+        few frames instead of one array per frame: numpy maps blocks of 4 MiB or more with
+        huge pages, so a new 1080p frame costs one page fault instead of 512.
+        """
+        if self._block is None or self._block_next == self._block.shape[0]:
+            count = min(OUTPUT_BLOCK_FRAMES, max(1, -(-OUTPUT_BLOCK_BYTES // like.nbytes)))
+            self._block = np.empty((count, *like.shape), dtype=np.uint8)
+            self._block_next = 0
+        out: Frame = self._block[self._block_next]
+        self._block_next += 1
+        if self._block_next == self._block.shape[0]:
+            self._block = None  # the frames handed out keep it alive, this engine need not
+        return out
+
     def _emit(self, j: int) -> Frame:
         last = self._received - 1
 
@@ -231,14 +257,14 @@ class Deinterlacer:
 
         frame, parity = self._fields[j]
         around = [self._fields[field(j + k)][0] for k in (-2, -1, 0, 1, 2)]
-        out = np.empty_like(frame)
-        out[parity::2] = frame[parity::2]
-        if frame.ndim == 2:
-            interpolate_missing(tuple(around), parity, out)  # type: ignore[arg-type]
+        out = self._new_frame(frame)
+        if frame.ndim == 2:  # the kernel copies the kept rows too, beside the new ones
+            interpolate_missing(tuple(around), parity, out, keep=True)  # type: ignore[arg-type]
         else:  # one channel at a time, each as a plane of its own (unit-stride rows)
+            plane = np.empty(frame.shape[:2], dtype=np.uint8)
             for c in range(frame.shape[2]):
-                plane = np.ascontiguousarray(out[..., c])
-                interpolate_missing(tuple(f[..., c] for f in around), parity, plane)  # type: ignore[arg-type]
+                channels = tuple(f[..., c] for f in around)
+                interpolate_missing(channels, parity, plane, keep=True)  # type: ignore[arg-type]
                 out[..., c] = plane
         self._emitted = j + 1
         for old in [k for k in self._fields if k < j - 1]:

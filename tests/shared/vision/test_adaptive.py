@@ -142,6 +142,29 @@ def test_streaming_lags_two_fields_and_colour_is_per_channel() -> None:
         Deinterlacer("magic")
 
 
+@pytest.mark.parametrize("shape", [(1080, 1920), (9, 7)])
+def test_output_frames_are_independent(shape: tuple[int, int]) -> None:
+    """Frames come from shared blocks: no two share memory, each stays valid after the
+    engine moves on, and writing one changes no other."""
+    rng = np.random.default_rng(5)
+    frames = [rng.integers(0, 256, shape, np.uint8) for _ in range(9)]
+    outs = list(deinterlace(frames))
+    assert len(outs) == 18
+    assert all(o.shape == shape and o.flags.c_contiguous for o in outs)
+    for i, a in enumerate(outs):
+        assert not any(np.shares_memory(a, b) for b in outs[i + 1 :])
+    copies = [o.copy() for o in outs]
+    again = list(deinterlace(frames))  # a second engine: fresh frames, the old ones intact
+    assert all(np.array_equal(a, b) for a, b in zip(outs, again, strict=True))
+    outs[3][...] = 7
+    assert all(
+        np.array_equal(o, c) for k, (o, c) in enumerate(zip(outs, copies, strict=True)) if k != 3
+    )
+    kept = outs[-1]
+    del outs, again
+    assert np.array_equal(kept, copies[-1])
+
+
 def test_cli_default_method_reads_any_video(tmp_path: Path) -> None:
     """An FFV1 (lossless) Matroska file in, y4m out, matching the library bit for bit."""
     import av
