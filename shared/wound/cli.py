@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
+
+if TYPE_CHECKING:
+    import numpy as np
+    from numpy.typing import NDArray
 
 app = typer.Typer(help="Wound analysis (the seed's intelligent system).", no_args_is_help=True)
 
@@ -38,6 +42,43 @@ def segment(
     print(json.dumps({"width": w, "height": h, "wound_pixels": int(mask.sum())}))
 
 
+def _read_mask(path: Path, shape: tuple[int, ...], what: str) -> NDArray[np.bool_]:
+    """The 0/non-0 mask PNG at ``path`` as bool, which must be ``shape`` (the first photo's).
+
+    Parameters
+    ----------
+    path : Path
+        The mask image (grey or colour; read as grey, non-zero pixels are in).
+    shape : tuple of int
+        (H, W) of the first photograph.
+    what : str
+        The option's name for the error message.
+
+    Returns
+    -------
+    (H, W) bool ndarray
+
+    Raises
+    ------
+    SegmentationError
+        When the file is missing, unreadable or not of ``shape``.
+    """
+    import cv2
+    import numpy as np
+
+    from shared.wound.segment import SegmentationError
+
+    data = np.fromfile(str(path), dtype=np.uint8) if path.is_file() else None
+    m = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE) if data is not None and data.size else None
+    if m is None:
+        raise SegmentationError(f"cannot read {what} {path}")
+    if m.shape != tuple(shape):
+        raise SegmentationError(
+            f"{what} {path} is {m.shape[1]}x{m.shape[0]}, the first photo {shape[1]}x{shape[0]}"
+        )
+    return np.asarray(m > 0)
+
+
 @app.command()
 def report(
     photos: Annotated[list[Path], typer.Argument(help="photo i is camera i's view")],
@@ -53,6 +94,12 @@ def report(
     ] = None,
     day: Annotated[float, typer.Option(help="this visit's day (since the first visit)")] = 0.0,
     previous: Annotated[Path | None, typer.Option(help="the last visit's report JSON")] = None,
+    card_mask: Annotated[
+        Path | None,
+        typer.Option(
+            help="camera 1's grey-card mask (PNG, the first photo's size): the colour reference"
+        ),
+    ] = None,
 ) -> None:
     """Measure a visit's wound in 3-D, grade it, put it in its history; JSON + picture."""
     import cv2
@@ -70,12 +117,10 @@ def report(
             raise SegmentationError(f"cannot read image {path}")
         views.append(np.asarray(image, np.uint8))
     if mask is not None:
-        m = cv2.imread(str(mask), cv2.IMREAD_GRAYSCALE) if mask.is_file() else None
-        if m is None or m.shape != views[0].shape[:2]:
-            raise SegmentationError(f"cannot read mask {mask} of the first photo's size")
-        wound = np.asarray(m > 0)
+        wound = _read_mask(mask, views[0].shape[:2], "mask")
     else:
         wound = segment(views[0])
+    card = None if card_mask is None else _read_mask(card_mask, views[0].shape[:2], "card mask")
     past: list[tuple[float, float]] = []
     if history is not None:
         try:
@@ -89,7 +134,7 @@ def report(
             float(before["redness"]["delta_a"])
         except (OSError, ValueError, TypeError, KeyError) as exc:
             raise SegmentationError(f"cannot read the previous report {previous}: {exc}") from None
-    result = analyse(Rig.load(rig), views, wound, distance_mm, past, day, before)
+    result = analyse(Rig.load(rig), views, wound, distance_mm, past, day, before, card)
     out_json.write_text(json.dumps(result, indent=2) + "\n")
     if not cv2.imwrite(str(out_image), render(views[0], wound, result)):
         raise SegmentationError(f"cannot write {out_image}")
