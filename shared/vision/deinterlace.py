@@ -30,6 +30,8 @@ and 4:2:0 chroma planes (passed separately) are handled alike.
 
 from __future__ import annotations
 
+import sys
+import threading
 from collections.abc import Iterable, Iterator
 from typing import Any, Literal
 
@@ -57,11 +59,9 @@ DEFAULT_METHOD = "motion-adaptive"
 #: Methods that use one field only (usable frame by frame through :func:`bob`).
 INTRA_METHODS = ("seed-sinc8", "seed-int", "lanczos4", "linear", "line-double")
 METHODS = (DEFAULT_METHOD, *INTRA_METHODS)
-#: ``motion-adaptive`` output frames are allocated in blocks of at least this many bytes
-#: (numpy backs allocations of 4 MiB or more with huge pages) ...
-OUTPUT_BLOCK_BYTES = 16 << 20
-#: ... and at most this many frames (a kept frame keeps its block alive).
-OUTPUT_BLOCK_FRAMES = 8
+#: The most memory (bytes) the output frame pool keeps for reuse: about two seconds of
+#: bobbed 1080p (60 frames/s at 2 MB each); frames beyond it are plain arrays.
+POOL_BYTES = 256 << 20
 
 
 class DeinterlaceError(InputError):
@@ -174,6 +174,64 @@ def bob(frame: Frame, method: str = "seed-int", order: FieldOrder = "tff") -> tu
     return interpolate_field(frame, first, method), interpolate_field(frame, 1 - first, method)
 
 
+class FramePool:
+    """Output frames recycled once nothing refers to them (as FFmpeg's ``AVBufferPool``).
+
+    A fresh array costs the kernel a page fault per 4 KiB page (or, for the 4 MiB and larger
+    allocations numpy maps with transparent huge pages, a synchronous compaction where the
+    system has ``defrag=madvise``): ~0.1-0.3 s per second of 1080p output, more than the
+    de-interlacing itself. The pool hands out the arrays it already owns once no one else
+    holds a reference to them (nor to any view of them: a view holds its base), so a stream
+    whose consumer lets frames go runs without touching the allocator. Thread-safe; one pool
+    serves every :class:`Deinterlacer` of the process.
+
+    Parameters
+    ----------
+    max_bytes : int
+        The most memory (bytes) the pool keeps; a frame needed beyond it is a plain array,
+        freed as usual.
+    """
+
+    def __init__(self, max_bytes: int = POOL_BYTES) -> None:
+        self.max_bytes = max_bytes
+        self._frames: list[Frame] = []
+        self._bytes = 0
+        self._lock = threading.Lock()
+
+    def take(self, shape: tuple[int, ...]) -> Frame:
+        """An uninitialised C-contiguous uint8 array of ``shape`` that no one else holds."""
+        with self._lock:
+            frames = self._frames
+            for i in range(len(frames)):
+                frame = frames[i]
+                if frame.shape == shape and sys.getrefcount(frame) <= _UNHELD:
+                    frames.append(frames.pop(i))  # most recently handed out last
+                    return frame
+            new: Frame = np.empty(shape, dtype=np.uint8)
+            if self._bytes + new.nbytes <= self.max_bytes:
+                frames.append(new)
+                self._bytes += new.nbytes
+            return new
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+
+def _unheld_refcount() -> int:
+    """``sys.getrefcount`` of a pooled frame that only the pool's list holds, measured the
+    way :meth:`FramePool.take` measures it (the list, the loop's name, the call's argument)."""
+    frames = [np.empty(1, np.uint8)]
+    for i in range(1):
+        frame = frames[i]
+        return sys.getrefcount(frame)
+    raise AssertionError  # pragma: no cover
+
+
+_UNHELD = _unheld_refcount()
+#: The process's output frame pool.
+FRAME_POOL = FramePool()
+
+
 class Deinterlacer:
     """Streaming bob for every method: push interlaced frames, take progressive frames.
 
@@ -198,8 +256,6 @@ class Deinterlacer:
         self._received = 0  # fields pushed
         self._emitted = 0  # fields returned
         self._shape: tuple[int, ...] | None = None
-        self._block: Frame | None = None  # output frames not yet handed out
-        self._block_next = 0
 
     def push(self, frame: Frame) -> list[Frame]:
         """Add one interlaced frame; return the progressive frames now ready."""
@@ -226,25 +282,6 @@ class Deinterlacer:
             ready.append(self._emit(self._emitted))
         return ready
 
-    def _new_frame(self, like: Frame) -> Frame:
-        """An uninitialised output frame shaped like ``like``: the next one of a block.
-
-        Blocks of :data:`OUTPUT_BLOCK_BYTES` or more hold several frames, each a view of
-        its own part, so frames stay independent (no two share a byte) and valid as long
-        as they are referenced; a block is freed when none of its frames is. One block per
-        few frames instead of one array per frame: numpy maps blocks of 4 MiB or more with
-        huge pages, so a new 1080p frame costs one page fault instead of 512.
-        """
-        if self._block is None or self._block_next == self._block.shape[0]:
-            count = min(OUTPUT_BLOCK_FRAMES, max(1, -(-OUTPUT_BLOCK_BYTES // like.nbytes)))
-            self._block = np.empty((count, *like.shape), dtype=np.uint8)
-            self._block_next = 0
-        out: Frame = self._block[self._block_next]
-        self._block_next += 1
-        if self._block_next == self._block.shape[0]:
-            self._block = None  # the frames handed out keep it alive, this engine need not
-        return out
-
     def _emit(self, j: int) -> Frame:
         last = self._received - 1
 
@@ -257,11 +294,11 @@ class Deinterlacer:
 
         frame, parity = self._fields[j]
         around = [self._fields[field(j + k)][0] for k in (-2, -1, 0, 1, 2)]
-        out = self._new_frame(frame)
+        out = FRAME_POOL.take(frame.shape)
         if frame.ndim == 2:  # the kernel copies the kept rows too, beside the new ones
             interpolate_missing(tuple(around), parity, out, keep=True)  # type: ignore[arg-type]
         else:  # one channel at a time, each as a plane of its own (unit-stride rows)
-            plane = np.empty(frame.shape[:2], dtype=np.uint8)
+            plane = FRAME_POOL.take(frame.shape[:2])
             for c in range(frame.shape[2]):
                 channels = tuple(f[..., c] for f in around)
                 interpolate_missing(channels, parity, plane, keep=True)  # type: ignore[arg-type]

@@ -14,6 +14,7 @@ from shared.vision.adaptive import LANCZOS4_TAPS
 from shared.vision.deinterlace import (
     DeinterlaceError,
     Deinterlacer,
+    FramePool,
     deinterlace,
     interlace,
 )
@@ -144,8 +145,8 @@ def test_streaming_lags_two_fields_and_colour_is_per_channel() -> None:
 
 @pytest.mark.parametrize("shape", [(1080, 1920), (9, 7)])
 def test_output_frames_are_independent(shape: tuple[int, int]) -> None:
-    """Frames come from shared blocks: no two share memory, each stays valid after the
-    engine moves on, and writing one changes no other."""
+    """Frames come from the pool: no two share memory, each stays valid after the engine
+    moves on, and writing one changes no other."""
     rng = np.random.default_rng(5)
     frames = [rng.integers(0, 256, shape, np.uint8) for _ in range(9)]
     outs = list(deinterlace(frames))
@@ -154,7 +155,7 @@ def test_output_frames_are_independent(shape: tuple[int, int]) -> None:
     for i, a in enumerate(outs):
         assert not any(np.shares_memory(a, b) for b in outs[i + 1 :])
     copies = [o.copy() for o in outs]
-    again = list(deinterlace(frames))  # a second engine: fresh frames, the old ones intact
+    again = list(deinterlace(frames))  # a second engine: the held frames are not reused
     assert all(np.array_equal(a, b) for a, b in zip(outs, again, strict=True))
     outs[3][...] = 7
     assert all(
@@ -200,3 +201,48 @@ def test_cli_default_method_reads_any_video(tmp_path: Path) -> None:
     bad = run_telemed("vision", "deinterlace", str(junk), str(dst))
     assert bad.returncode == 1 and "cannot open" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_pool_reuses_only_frames_no_one_holds() -> None:
+    """A frame (or a view of it) that anyone still holds is never handed out again; one
+    let go is; the pool keeps no more than its budget."""
+    pool = FramePool(max_bytes=3 * 100)
+    a = pool.take((10, 10))
+    b = pool.take((10, 10))
+    view = b[2:4]
+    a_id = id(a)
+    del a, b
+    c = pool.take((10, 10))
+    assert id(c) == a_id  # a was let go
+    d = pool.take((10, 10))
+    assert not np.shares_memory(d, view)  # b lives on in its view
+    e = pool.take((10, 10))  # the third frame of the budget
+    g = pool.take((10, 10))  # beyond it: a plain array the pool does not keep
+    assert len(pool) == 3
+    assert len({id(x) for x in (c, d, e, g)}) == 4
+    other = pool.take((5, 20))  # another shape: never a frame of the wrong shape
+    assert other.shape == (5, 20) and len(pool) == 3
+    del c
+    assert pool.take((10, 10)).shape == (10, 10)
+
+
+def test_pool_under_threads_never_hands_one_frame_twice() -> None:
+    """Engines on several threads: every frame a thread holds is its own."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = FramePool(max_bytes=64 * 16)
+
+    def work(seed: int) -> bool:
+        held = []
+        for k in range(200):
+            frame = pool.take((4, 4))
+            frame[...] = seed
+            held.append(frame)
+            if k % 3 == 0:
+                held.pop(0)
+            if any(int(h[0, 0]) != seed for h in held):
+                return False
+        return True
+
+    with ThreadPoolExecutor(4) as ex:
+        assert all(ex.map(work, range(1, 9)))
