@@ -199,7 +199,13 @@ class FramePool:
         self._lock = threading.Lock()
 
     def take(self, shape: tuple[int, ...]) -> Frame:
-        """An uninitialised C-contiguous uint8 array of ``shape`` that no one else holds."""
+        """An uninitialised C-contiguous uint8 array of ``shape`` that no one else holds.
+
+        A new array is kept for reuse within the budget, after the unheld frames of the
+        longest-unused shapes are let go to make room for it (a stream changing its frame
+        size, or a process moving on to another stream, does not leave the pool full of
+        frames no one will ask for).
+        """
         with self._lock:
             frames = self._frames
             for i in range(len(frames)):
@@ -208,6 +214,15 @@ class FramePool:
                     frames.append(frames.pop(i))  # most recently handed out last
                     return frame
             new: Frame = np.empty(shape, dtype=np.uint8)
+            i = 0
+            while self._bytes + new.nbytes > self.max_bytes and i < len(frames):
+                frame = frames[i]
+                if sys.getrefcount(frame) <= _UNHELD:  # oldest first
+                    self._bytes -= frame.nbytes
+                    del frames[i]
+                else:
+                    i += 1
+                del frame
             if self._bytes + new.nbytes <= self.max_bytes:
                 frames.append(new)
                 self._bytes += new.nbytes

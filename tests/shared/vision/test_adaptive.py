@@ -226,6 +226,21 @@ def test_pool_reuses_only_frames_no_one_holds() -> None:
     assert pool.take((10, 10)).shape == (10, 10)
 
 
+def test_pool_makes_room_for_a_new_shape() -> None:
+    """Unheld frames of a shape no longer asked for are let go, oldest first, so the pool
+    does not stay full of them; held ones are kept."""
+    pool = FramePool(max_bytes=4 * 100)
+    small = [pool.take((10, 10)) for _ in range(4)]
+    kept = small[1]
+    del small
+    big = [pool.take((20, 10)) for _ in range(2)]  # 200 bytes each: room made for the first
+    assert len(pool) == 2  # the held small frame and one big one (no room for the second)
+    again = pool.take((10, 10))
+    assert again is not kept
+    del big, again
+    assert id(pool.take((20, 10))) in {id(f) for f in pool._frames}
+
+
 def test_pool_under_threads_never_hands_one_frame_twice() -> None:
     """Engines on several threads: every frame a thread holds is its own."""
     from concurrent.futures import ThreadPoolExecutor
