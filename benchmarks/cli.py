@@ -128,15 +128,26 @@ def denoise(
 def lossless(
     image: Annotated[list[Path] | None, typer.Option(help="images (repeatable)")] = None,
     out: Annotated[Path, typer.Option(help="JSON results file")] = RESULTS / "lossless.json",
+    only: Annotated[
+        str | None, typer.Option(help="one section: 'images' or 'temporal' (default: both)")
+    ] = None,
+    frames: Annotated[int, typer.Option(help="temporal: frames per clip")] = 60,
+    key_interval: Annotated[int, typer.Option(help="temporal: frames per key unit")] = 30,
 ) -> None:
     """Bits per pixel and speed: the seed's lossless coder vs PNG, JPEG-LS, JPEG 2000, WebP,
-    JPEG XL, FFV1."""
-    from benchmarks.lossless import run
+    JPEG XL, FFV1; ``temporal``: video ROIs intra-only vs temporal vs FFV1 and x264 qp 0."""
+    from benchmarks.lossless import run, run_temporal
 
-    images = image or sorted((DATA / "images").glob("*/*.png"))
-    if not images:
-        raise typer.BadParameter(f"no images in {DATA / 'images'}; pass --image")
-    run(images=images, out=out)
+    if only not in (None, "images", "temporal"):
+        raise typer.BadParameter(f"--only takes 'images' or 'temporal', not {only!r}")
+    if only != "temporal":
+        images = image or sorted((DATA / "images").glob("*/*.png"))
+        if not images:
+            raise typer.BadParameter(f"no images in {DATA / 'images'}; pass --image")
+        run(images=images, out=out)
+    if only != "images":
+        clips = [DATA / "video" / "Megamind.avi", DATA / "video" / "bikes.mp4"]
+        run_temporal(clips, frames, key_interval, out, sim_frames=frames // 2)
 
 
 @app.command("lossy")

@@ -224,6 +224,9 @@ def run(images: list[Path], out: Path) -> None:
         "images": rows,
         "totals": totals(rows),
     }
+    if out.exists():  # the sections run on their own (``temporal``) are kept
+        old = json.loads(out.read_text())
+        result.update({k: v for k, v in old.items() if k == "temporal"})
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
     print(table(result))
@@ -279,5 +282,175 @@ def table(result: dict[str, Any]) -> str:
             + " | "
             + ", ".join(speed)
             + " |"
+        )
+    return "\n".join(lines)
+
+
+# --- temporal (issue 17): the ROI of a video, intra-only vs temporal, beside FFV1 and x264
+
+
+def centred_ellipse(shape: tuple[int, int], share: float = 0.25) -> np.ndarray:
+    """A (H, W) bool ellipse centred in the frame, axes in the frame's aspect ratio,
+    covering ``share`` of it."""
+    h, w = shape
+    b = np.sqrt(share * h * w / np.pi * h / w)
+    a = b * w / h
+    yy, xx = np.mgrid[:h, :w]
+    return np.asarray(((xx - (w - 1) / 2) / a) ** 2 + ((yy - (h - 1) / 2) / b) ** 2 <= 1)
+
+
+def sim_wound_clip(frames: int, margin: int = 24) -> tuple[list[np.ndarray], np.ndarray]:
+    """Camera 1's luma (480 x 640) of the simulated visit (default patient: breathing 2 mm
+    every 4 s, the simulator's sensor noise, 15 fps, laser off) and the wound ROI: the wound's
+    mask at the start, dilated by ``margin`` pixels (the periwound skin), fixed."""
+    from robot_client.sources import SimSource
+
+    src = SimSource(visit_seconds=frames / 15.0, fps=15.0, realtime=False, supersample=1,
+                    laser_every=10**6, seed=11)  # fmt: skip
+    luma = [np.ascontiguousarray(src.frame(i)[0].planes[0]) for i in range(frames)]
+    wound = src.wound_masks[0].astype(np.uint8)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin + 1, 2 * margin + 1))
+    return luma, cv2.dilate(wound, kernel).astype(np.bool_)
+
+
+def _video_bytes(
+    frames: list[np.ndarray], codec: str, options: dict[str, str], check: bool = True
+) -> tuple[int, float]:
+    """(packets + codec header bytes, seconds to encode and decode) of gray ``frames`` in
+    ``codec`` (PyAV, one thread), every frame decoded back and compared."""
+    import io
+
+    import av
+
+    buf = io.BytesIO()
+    size = 0
+    t0 = time.perf_counter()
+    with av.open(buf, "w", format="matroska") as container:
+        stream: Any = container.add_stream(codec, rate=25)  # a video stream (codec by name)
+        stream.width, stream.height, stream.pix_fmt = frames[0].shape[1], frames[0].shape[0], "gray"
+        stream.codec_context.options = options
+        stream.codec_context.thread_count = 1
+        for f in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(f, format="gray")):
+                size += packet.size
+                container.mux(packet)
+        for packet in stream.encode(None):
+            size += packet.size
+            container.mux(packet)
+        size += len(bytes(stream.codec_context.extradata or b""))
+    buf.seek(0)
+    with av.open(buf, "r") as container:
+        back = [fr.to_ndarray(format="gray") for fr in container.decode(video=0)]
+    if check and (len(back) != len(frames) or any(
+        not np.array_equal(a, b) for a, b in zip(back, frames, strict=True)
+    )):  # fmt: skip
+        raise RuntimeError(f"{codec} did not round-trip")
+    return size, time.perf_counter() - t0
+
+
+def temporal_clip(
+    name: str, frames: list[np.ndarray], mask: np.ndarray, key_interval: int
+) -> dict[str, Any]:
+    """One ROI: our coder intra-only and temporal (bytes, M ROI samples/s), FFV1 and
+    libx264 lossless on the ROI (outside set to 128; FFV1 also on the ROI's bounding box)."""
+    from shared.codec.temporal import decode_sequence, encode_sequence
+
+    samples = int(mask.sum()) * len(frames)
+    row: dict[str, Any] = {
+        "clip": name,
+        "frames": len(frames),
+        "size": list(frames[0].shape),
+        "roi_pixels": int(mask.sum()),
+        "key_interval": key_interval,
+        "bytes": {},
+        "encode_msamples_s": {},
+        "decode_msamples_s": {},
+    }
+    for label, interval in (("intra", 1), ("temporal", key_interval)):
+        t0 = time.perf_counter()
+        units = encode_sequence(frames, mask, interval)
+        t1 = time.perf_counter()
+        back = decode_sequence(units)
+        t2 = time.perf_counter()
+        if any(not np.array_equal(b[mask], f[mask]) for b, f in zip(back, frames, strict=True)):
+            raise RuntimeError(f"{label} is not lossless on {name}")
+        row["bytes"][label] = sum(map(len, units))
+        row["encode_msamples_s"][label] = round(samples / (t1 - t0) / 1e6, 2)
+        row["decode_msamples_s"][label] = round(samples / (t2 - t1) / 1e6, 2)
+        if label == "temporal":
+            row["key_units"] = sum(1 for u in units if u[5] == 0)
+    masked = [np.where(mask, f, 128).astype(np.uint8) for f in frames]
+    ys, xs = np.nonzero(mask)
+    box = [
+        np.ascontiguousarray(f[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1]) for f in frames
+    ]
+    # FFV1 at its best: range coder with large contexts, one key frame (its states carried).
+    ffv1 = {"level": "3", "coder": "1", "context": "1", "g": str(len(frames)), "slices": "4"}
+    for label, clip in (("ffv1", masked), ("ffv1-box", box)):
+        size, secs = _video_bytes(clip, "ffv1", ffv1)
+        row["bytes"][label] = size
+        row["encode_msamples_s"][label + " (enc+dec)"] = round(samples / secs / 1e6, 2)
+    x264 = {"qp": "0", "preset": "medium", "g": str(key_interval)}
+    size, secs = _video_bytes(masked, "libx264", x264, check=False)
+    row["bytes"]["x264-qp0"] = size
+    row["encode_msamples_s"]["x264-qp0 (enc+dec)"] = round(samples / secs / 1e6, 2)
+    b = row["bytes"]
+    row["temporal_vs_intra"] = round(b["temporal"] / b["intra"] - 1, 4)
+    row["temporal_vs_ffv1"] = round(b["temporal"] / min(b["ffv1"], b["ffv1-box"]) - 1, 4)
+    row["temporal_vs_x264"] = round(b["temporal"] / b["x264-qp0"] - 1, 4)
+    return row
+
+
+def run_temporal(
+    clips: list[Path], frames: int, key_interval: int, out: Path, sim_frames: int = 30
+) -> dict[str, Any]:
+    """The ``temporal`` section: each clip's first ``frames`` frames under the centred 25 %
+    ellipse, and ``sim_frames`` of the simulated visit's wound ROI; written into ``out``
+    under ``temporal`` (its other keys kept)."""
+    from shared.codec.temporal import decode_sequence, encode_sequence
+    from shared.vision.video import read_luma
+
+    warm = [np.zeros((32, 32), np.uint8)] * 3
+    decode_sequence(encode_sequence(warm, np.ones((32, 32), np.bool_), 2))  # compile first
+    rows = []
+    for path in clips:
+        luma = [np.ascontiguousarray(f) for f in read_luma(path, frames)]
+        rows.append(temporal_clip(path.name, luma, centred_ellipse(luma[0].shape), key_interval))
+        print(json.dumps(rows[-1]), flush=True)
+    if sim_frames:
+        luma, wound = sim_wound_clip(sim_frames)
+        rows.append(temporal_clip("sim-visit wound", luma, wound, key_interval))
+        print(json.dumps(rows[-1]), flush=True)
+    result = {
+        "date": datetime.now(UTC).isoformat(timespec="seconds"),
+        "anchors": "FFV1 level 3, range coder, large contexts, one key frame, 4 slices, on "
+        "the frames with the outside set to 128 (ffv1) and on the ROI's bounding box "
+        "(ffv1-box); libx264 qp 0 preset medium, GOP = key interval, outside 128; PyAV, "
+        "one thread",
+        "clips": rows,
+    }
+    existing = json.loads(out.read_text()) if out.exists() else {}
+    existing["temporal"] = result
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(existing, indent=2) + "\n")
+    print(temporal_table(result))
+    return result
+
+
+def temporal_table(result: dict[str, Any]) -> str:
+    """Markdown: per clip our intra-only and temporal bytes, the anchors, the speeds."""
+    lines = [
+        "| ROI (frames, ROI px) | intra-only | temporal | vs intra | FFV1 (masked / box) "
+        "| vs FFV1 | x264 qp 0 | vs x264 | enc / dec M samples/s (intra; temporal) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for r in result["clips"]:
+        b, e, d = r["bytes"], r["encode_msamples_s"], r["decode_msamples_s"]
+        lines.append(
+            f"| {r['clip']} ({r['frames']}, {r['roi_pixels']}) | {b['intra']} | {b['temporal']} "
+            f"| {100 * r['temporal_vs_intra']:+.1f} % | {b['ffv1']} / {b['ffv1-box']} "
+            f"| {100 * r['temporal_vs_ffv1']:+.1f} % | {b['x264-qp0']} "
+            f"| {100 * r['temporal_vs_x264']:+.1f} % "
+            f"| {e['intra']:.1f} / {d['intra']:.1f}; {e['temporal']:.1f} / {d['temporal']:.1f} |"
         )
     return "\n".join(lines)
