@@ -22,7 +22,16 @@ Per pixel, in raster order, over the pixels of the region of interest only:
 
 Pixels outside the ROI are not coded: both sides fill them with the prediction, so the
 contexts at the ROI border only ever use pixels the decoder has. Encoder and decoder share
-one kernel (``decode`` flag): the model they run is the same code.
+the model's code (:func:`_model_t`, :func:`_predict`, :func:`_commit`); per-symbol coding
+(the default) has an encoder and a decoder kernel of its own (:func:`_encode_plane`,
+:func:`_decode_plane`) that keep the range coder's state in scalars through the pixel loop
+and take the error-energy level from a table; the joint coding of four runs the kernel
+that codes through the state array (:func:`_code_plane_joint`). Same output bit for bit.
+Measured (issue 17, Zen 5, 512x512 gray images and a 720p ellipse ROI, kernel alone): the
+encoder ~10 -> ~13 M samples/s, the decoder unchanged (~13: each decoded bit steers the
+next decision, so it is bound by the latency of that chain); of the encoder's time about
+half is the model (prediction, contexts, correction update), half the binary decisions
+(8-9 per pixel at 4.5 bpp).
 
 :func:`code_plane_seed` is the seed's letter where the default departs from it (named
 variants, ``telemed bench lossless``): ``seed-ml`` takes as step 2's estimate the most
@@ -40,7 +49,9 @@ from numpy.typing import NDArray
 
 from shared.codec.rangecoder import (
     decode_bit,
+    decode_bit_s,
     encode_bit,
+    encode_bit_s,
 )
 
 PRED_GAP, PRED_MED = 0, 1
@@ -276,8 +287,217 @@ def _model(  # pragma: no cover - compiled
     return p, xt, c, flip, q, qz
 
 
+@numba.njit(cache=True, nogil=True)
+def _energy_table(maxval: int) -> tuple[int, NDArray[np.uint8], int, int]:  # pragma: no cover
+    """(sample scale, error-energy level of every energy ``0 .. last``, ``last``, largest
+    exponent): :func:`_energy_level` as a table (energies above ``last`` are level 7)."""
+    scale = max(1, (maxval + 1) >> 8)
+    thresholds = ENERGY_THRESHOLDS * scale
+    last = thresholds[-1]
+    table = np.zeros(last + 1, np.uint8)
+    for d in range(last + 1):
+        table[d] = _energy_level(d, thresholds)
+    emax = 0
+    while (maxval >> (emax + 1)) != 0:
+        emax += 1
+    return scale, table, last, emax
+
+
+@numba.njit(cache=True, inline="always")
+def _model_t(  # pragma: no cover - compiled
+    r: NDArray[np.int32],
+    y: int,
+    x: int,
+    width: int,
+    mid: int,
+    pred: int,
+    scale: int,
+    table: NDArray[np.uint8],
+    last: int,
+    bias: bool,
+    bias_sum: NDArray[np.int64],
+    bias_n: NDArray[np.int64],
+    maxval: int,
+    ew: int,
+    side: int,
+) -> tuple[int, int, int, bool, int, int]:
+    """:func:`_model` with the energy level from :func:`_energy_table`'s table."""
+    p, texture, grad = _predict(r, y, x, width, mid, pred, scale)
+    q_energy = int(table[min(grad + 2 * abs(ew), last)])
+    c = texture * 4 + (q_energy >> 1)
+    xt = p
+    flip = False
+    if bias and bias_n[c] > 0:
+        s = bias_sum[c]
+        n = bias_n[c]
+        xt = p + (2 * s + n) // (2 * n)
+        flip = s < 0
+    xt = min(max(xt, 0), maxval)
+    q = q_energy + N_ENERGY * side
+    qz = q * 2 + (1 if (q_energy == 0 and ew == 0) else 0)
+    return p, xt, c, flip, q, qz
+
+
+@numba.njit(cache=True, nogil=True)
+def _encode_plane(  # noqa: PLR0913, PLR0912, PLR0915  # pragma: no cover - compiled
+    plane: NDArray[np.int32],
+    mask: NDArray[np.uint8],
+    side: NDArray[np.uint8],
+    maxval: int,
+    pred: int,
+    bias: bool,
+    st: NDArray[np.int64],
+    buf: NDArray[np.uint8],
+    model: NDArray[np.int32],
+    residual_level: NDArray[np.uint8],
+) -> None:
+    """:func:`code_plane`'s encoder, per-symbol coding: the range coder's state in scalars
+    (:func:`~shared.codec.rangecoder.encode_bit_s`) through the pixel loop, ``st`` read at
+    the start and written back at the end; :func:`_code_symbol`'s decisions written out."""
+    h, w = plane.shape
+    scale, table, last, emax = _energy_table(maxval)
+    mid = (maxval + 1) >> 1
+    bias_sum = np.zeros(_BIAS_CONTEXTS, np.int64)
+    bias_n = np.zeros(_BIAS_CONTEXTS, np.int64)
+    r = np.full((h, w), mid, np.int32)
+    lo, hi, rows = _span(mask, False)
+    low, rng, cache, csize, pos = st[0], st[1], st[2], st[3], st[4]
+    for y in range(rows):
+        ew = 0  # the residual at W (0 at the row start and after an uncoded pixel)
+        for x in range(lo[y], hi[y] + 1):
+            if mask[y, x] == 0:
+                p, _, _ = _predict(r, y, x, w, mid, pred, scale)
+                r[y, x] = p
+                residual_level[y, x] = 0
+                ew = 0
+                continue
+            p, xt, c, flip, q, qz = _model_t(
+                r, y, x, w, mid, pred, scale, table, last, bias, bias_sum, bias_n, maxval, ew,
+                side[y, x],
+            )  # fmt: skip
+            value = plane[y, x]
+            m = _map(value - xt, xt, maxval, flip)
+            if m == 0:
+                low, rng, cache, csize, pos = encode_bit_s(
+                    low, rng, cache, csize, pos, buf, model, _ZERO + qz, 0
+                )
+            else:
+                low, rng, cache, csize, pos = encode_bit_s(
+                    low, rng, cache, csize, pos, buf, model, _ZERO + qz, 1
+                )
+                e = 0
+                while (m >> (e + 1)) != 0:
+                    e += 1
+                base = _EXP + q * MAX_EXP
+                for i in range(e):
+                    low, rng, cache, csize, pos = encode_bit_s(
+                        low, rng, cache, csize, pos, buf, model, base + i, 1
+                    )
+                if e < emax:
+                    low, rng, cache, csize, pos = encode_bit_s(
+                        low, rng, cache, csize, pos, buf, model, base + e, 0
+                    )
+                if e >= 1:  # mantissa: two head bits (the second under the first), the tail
+                    head = _HEAD + (q * MAX_EXP + e) * 4
+                    b0 = (m >> (e - 1)) & 1
+                    low, rng, cache, csize, pos = encode_bit_s(
+                        low, rng, cache, csize, pos, buf, model, head, b0
+                    )
+                    if e >= 2:
+                        low, rng, cache, csize, pos = encode_bit_s(
+                            low, rng, cache, csize, pos, buf, model, head + 2 + b0,
+                            (m >> (e - 2)) & 1,
+                        )  # fmt: skip
+                        tail = _TAIL + e * MAX_EXP
+                        for j in range(2, e):
+                            low, rng, cache, csize, pos = encode_bit_s(
+                                low, rng, cache, csize, pos, buf, model, tail + j,
+                                (m >> (e - 1 - j)) & 1,
+                            )  # fmt: skip
+            ew = _commit(r, y, x, value, p, xt, c, bias, bias_sum, bias_n, scale, residual_level)
+    st[0], st[1], st[2], st[3], st[4] = low, rng, cache, csize, pos
+
+
+@numba.njit(cache=True, nogil=True)
+def _decode_plane(  # noqa: PLR0913, PLR0912, PLR0915  # pragma: no cover - compiled
+    plane: NDArray[np.int32],
+    mask: NDArray[np.uint8],
+    side: NDArray[np.uint8],
+    maxval: int,
+    pred: int,
+    bias: bool,
+    st: NDArray[np.int64],
+    buf: NDArray[np.uint8],
+    model: NDArray[np.int32],
+    residual_level: NDArray[np.uint8],
+) -> None:
+    """:func:`code_plane`'s decoder, per-symbol coding: the inverse of
+    :func:`_encode_plane`, the state in scalars (:func:`~shared.codec.rangecoder.
+    decode_bit_s`)."""
+    h, w = plane.shape
+    scale, table, last, emax = _energy_table(maxval)
+    mid = (maxval + 1) >> 1
+    bias_sum = np.zeros(_BIAS_CONTEXTS, np.int64)
+    bias_n = np.zeros(_BIAS_CONTEXTS, np.int64)
+    r = np.full((h, w), mid, np.int32)
+    code, rng, pos, over = st[0], st[1], st[2], st[3]
+    for y in range(h):
+        if over != 0:  # ran off the end of the data (or a sample out of range): stop early
+            st[0], st[1], st[2], st[3] = code, rng, pos, over
+            return
+        ew = 0
+        for x in range(w):
+            if mask[y, x] == 0:
+                p, _, _ = _predict(r, y, x, w, mid, pred, scale)
+                r[y, x] = p
+                residual_level[y, x] = 0
+                ew = 0
+                continue
+            p, xt, c, flip, q, qz = _model_t(
+                r, y, x, w, mid, pred, scale, table, last, bias, bias_sum, bias_n, maxval, ew,
+                side[y, x],
+            )  # fmt: skip
+            bit, code, rng, pos, over = decode_bit_s(code, rng, pos, over, buf, model, _ZERO + qz)
+            m = 0
+            if bit:
+                e = 0
+                base = _EXP + q * MAX_EXP
+                while e < emax:
+                    bit, code, rng, pos, over = decode_bit_s(
+                        code, rng, pos, over, buf, model, base + e
+                    )
+                    if bit == 0:
+                        break
+                    e += 1
+                m = 1
+                if e >= 1:
+                    head = _HEAD + (q * MAX_EXP + e) * 4
+                    b0, code, rng, pos, over = decode_bit_s(code, rng, pos, over, buf, model, head)
+                    m = 2 | b0
+                    if e >= 2:
+                        bit, code, rng, pos, over = decode_bit_s(
+                            code, rng, pos, over, buf, model, head + 2 + b0
+                        )
+                        m = (m << 1) | bit
+                        tail = _TAIL + e * MAX_EXP
+                        for j in range(2, e):
+                            bit, code, rng, pos, over = decode_bit_s(
+                                code, rng, pos, over, buf, model, tail + j
+                            )
+                            m = (m << 1) | bit
+            value = _unmap(m, xt, maxval, flip)
+            if value < 0 or value > maxval:  # only a corrupt stream gets here
+                value = min(max(value, 0), maxval)
+                over += 1 << 20  # flag: the caller reports a corrupt stream
+            ew = _commit(r, y, x, value, p, xt, c, bias, bias_sum, bias_n, scale, residual_level)
+    st[0], st[1], st[2], st[3] = code, rng, pos, over
+    for y in range(h):
+        for x in range(w):
+            plane[y, x] = r[y, x]
+
+
 @numba.njit(cache=True, nogil=True)  # threads code planes side by side
-def code_plane(  # noqa: PLR0913, PLR0912, PLR0915  # pragma: no cover - compiled
+def code_plane(  # noqa: PLR0913  # pragma: no cover - compiled
     plane: NDArray[np.int32],
     mask: NDArray[np.uint8],
     side: NDArray[np.uint8],
@@ -311,7 +531,40 @@ def code_plane(  # noqa: PLR0913, PLR0912, PLR0915  # pragma: no cover - compile
     model : the binary model (:func:`model_size` contexts).
     residual_level : (H, W) uint8, output
         Each coded pixel's residual magnitude level 0..3 (a side context for later planes).
+
+    Notes
+    -----
+    Per-symbol coding (``joint`` off, the default) runs :func:`_encode_plane` /
+    :func:`_decode_plane`, the joint coding of four :func:`_code_plane_joint`: the same
+    model, the same output bit for bit.
     """
+    if joint:
+        _code_plane_joint(
+            plane, mask, side, maxval, pred, bias, joint, decode, st, buf, model, residual_level
+        )
+    elif decode:
+        _decode_plane(plane, mask, side, maxval, pred, bias, st, buf, model, residual_level)
+    else:
+        _encode_plane(plane, mask, side, maxval, pred, bias, st, buf, model, residual_level)
+
+
+@numba.njit(cache=True, nogil=True)
+def _code_plane_joint(  # noqa: PLR0913, PLR0912, PLR0915  # pragma: no cover - compiled
+    plane: NDArray[np.int32],
+    mask: NDArray[np.uint8],
+    side: NDArray[np.uint8],
+    maxval: int,
+    pred: int,
+    bias: bool,
+    joint: bool,
+    decode: bool,
+    st: NDArray[np.int64],
+    buf: NDArray[np.uint8],
+    model: NDArray[np.int32],
+    residual_level: NDArray[np.uint8],
+) -> None:
+    """:func:`code_plane` with any variant (the arguments as its); it runs the joint coding
+    of four (``joint``), with the coder's state in ``st`` through every bit."""
     h, w = plane.shape
     scale = max(1, (maxval + 1) >> 8)
     thresholds = ENERGY_THRESHOLDS * scale

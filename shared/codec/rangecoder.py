@@ -298,3 +298,101 @@ def decode_bypass(  # pragma: no cover - compiled
             st[3] += 1
         st[0] = ((st[0] << 8) | byte) & 0xFFFFFFFF
     return bit
+
+
+# --- The same coder with its state in scalars (the plane kernels' inner loops): each call
+# takes the state and returns it, so the compiler keeps it in registers through a pixel loop.
+# In ``st`` (above) every coded bit loads and stores the state through memory, which the
+# compiler cannot keep in registers across the model's stores (numba gives it no alias
+# information): measured on 512x512 gray images, the plane encoder's kernel ~30 % faster.
+# Bit for bit the same arithmetic as :func:`encode_bit` / :func:`decode_bit` (the clamp of
+# ``p`` to 1 .. PROB_ONE - 1 is left out: from 1/2, both updates keep it inside).
+
+
+@numba.njit(cache=True, inline="always")
+def encode_bit_s(  # noqa: PLR0913  # pragma: no cover - compiled
+    low: int,
+    rng: int,
+    cache: int,
+    csize: int,
+    pos: int,
+    out: NDArray[np.uint8],
+    model: NDArray[np.int32],
+    i: int,
+    bit: int,
+) -> tuple[int, int, int, int, int]:
+    """:func:`encode_bit` on the state ``(low, range, cache, cache_size, out_pos)``;
+    returns the new state."""
+    state = model[i]
+    p = state & 0xFFFF
+    c = state >> 16
+    shift = SHIFTS[c]
+    bound = (rng >> PROB_BITS) * p
+    if bit == 0:
+        rng = bound
+        p += (PROB_ONE - p) >> shift
+    else:
+        low += bound
+        rng -= bound
+        p -= p >> shift
+    if c < COUNT_LIMIT:
+        c += 1
+    model[i] = p | (c << 16)
+    while rng < _TOP:
+        rng <<= 8
+        if low < 0xFF000000 or low >= (1 << 32):
+            carry = low >> 32
+            temp = cache
+            while True:
+                if pos < out.shape[0]:  # the caller sees out_pos > len(out) and retries
+                    out[pos] = (temp + carry) & 0xFF
+                pos += 1
+                temp = 0xFF
+                csize -= 1
+                if csize == 0:
+                    break
+            cache = (low >> 24) & 0xFF
+        csize += 1
+        low = (low & 0x00FFFFFF) << 8
+    return low, rng, cache, csize, pos
+
+
+@numba.njit(cache=True, inline="always")
+def decode_bit_s(  # pragma: no cover - compiled
+    code: int,
+    rng: int,
+    pos: int,
+    overrun: int,
+    data: NDArray[np.uint8],
+    model: NDArray[np.int32],
+    i: int,
+) -> tuple[int, int, int, int, int]:
+    """:func:`decode_bit` on the state ``(code, range, in_pos, overrun)``; returns
+    ``(bit, code, range, in_pos, overrun)``."""
+    state = model[i]
+    p = state & 0xFFFF
+    c = state >> 16
+    shift = SHIFTS[c]
+    bound = (rng >> PROB_BITS) * p
+    if code < bound:
+        rng = bound
+        bit = 0
+        p += (PROB_ONE - p) >> shift
+    else:
+        code -= bound
+        rng -= bound
+        bit = 1
+        p -= p >> shift
+    if c < COUNT_LIMIT:
+        c += 1
+    model[i] = p | (c << 16)
+    while rng < _TOP:
+        rng <<= 8
+        byte = 0
+        if pos < data.shape[0]:
+            byte = data[pos]
+        else:
+            overrun += 1
+        pos += 1
+        code = ((code << 8) | byte) & 0xFFFFFFFF
+    return bit, code, rng, pos, overrun
