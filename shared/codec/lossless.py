@@ -313,6 +313,7 @@ def encode(
         table = b""
         roi_values = plane[mask] if roi is not None else plane.ravel()
         used = np.flatnonzero(np.bincount(roi_values, minlength=maxval + 1)).astype(np.int32)
+        known: tuple[float, float] | None = None  # (GAP, MED) residual bits of ``samples``
         if used.size <= PACK_RATIO * (maxval + 1):
             # A sparse histogram: value indices may code smaller; a cheap entropy estimate
             # of the two decides (coding both would halve the encoder's speed).
@@ -322,13 +323,22 @@ def encode(
             present = np.zeros(maxval + 1, np.bool_)
             present[used] = True
             packed_table = zlib.compress(np.packbits(present).tobytes(), 9)
-            gain_bits = planecoder.residual_bits(
-                plane, mask_u8, maxval, planecoder.PRED_MED
-            ) - planecoder.residual_bits(index, mask_u8, int(used.size) - 1, planecoder.PRED_MED)
+            if options.predictor == "auto":  # both predictors' estimates in one pass each
+                plain = planecoder.residual_bits_both(plane, mask_u8, maxval)
+                packed = planecoder.residual_bits_both(index, mask_u8, int(used.size) - 1)
+                gain_bits = plain[1] - packed[1]
+            else:
+                gain_bits = planecoder.residual_bits(
+                    plane, mask_u8, maxval, planecoder.PRED_MED
+                ) - planecoder.residual_bits(
+                    index, mask_u8, int(used.size) - 1, planecoder.PRED_MED
+                )
             if gain_bits > 8 * (len(packed_table) + 4):
                 kind, samples, top = PLANE_PACKED, index, int(used.size) - 1
                 table = struct.pack(">I", len(packed_table)) + packed_table
-        pred = _choose_predictor(samples, mask_u8, top, options)
+            if options.predictor == "auto":
+                known = packed if kind == PLANE_PACKED else plain
+        pred = _choose_predictor(samples, mask_u8, top, options, known)
         if pred == planecoder.PRED_MED:
             kind |= PLANE_MED
         data, level = _run_plane(samples, mask_u8, side, top, options, False, pred=pred)
@@ -339,14 +349,19 @@ def encode(
 
 
 def _choose_predictor(
-    samples: NDArray[np.int32], mask: NDArray[np.uint8], maxval: int, options: LosslessOptions
+    samples: NDArray[np.int32],
+    mask: NDArray[np.uint8],
+    maxval: int,
+    options: LosslessOptions,
+    known: tuple[float, float] | None = None,
 ) -> int:
+    """The plane's predictor; ``known``: the (GAP, MED) residual bits of ``samples`` when
+    the caller has them (:func:`planecoder.residual_bits_both`)."""
     if options.predictor == "gap":
         return planecoder.PRED_GAP
     if options.predictor == "med":
         return planecoder.PRED_MED
-    gap = planecoder.residual_bits(samples, mask, maxval, planecoder.PRED_GAP)
-    med = planecoder.residual_bits(samples, mask, maxval, planecoder.PRED_MED)
+    gap, med = known if known is not None else planecoder.residual_bits_both(samples, mask, maxval)
     return planecoder.PRED_MED if med < MED_MARGIN * gap else planecoder.PRED_GAP
 
 

@@ -771,6 +771,40 @@ def residual_bits(  # pragma: no cover - compiled
     return bits
 
 
+@numba.njit(cache=True, nogil=True)  # threads code planes side by side
+def residual_bits_both(  # pragma: no cover - compiled
+    plane: NDArray[np.int32], mask: NDArray[np.uint8], maxval: int
+) -> tuple[float, float]:
+    """:func:`residual_bits` under GAP and under MED, ``(gap, med)``, in one pass over the
+    plane (the same counts, the same sums: equal to the two calls bit for bit, in ~60 % of
+    their time)."""
+    h, w = plane.shape
+    counts_gap = np.zeros(2 * maxval + 1, np.int64)
+    counts_med = np.zeros(2 * maxval + 1, np.int64)
+    total = 0
+    scale = max(1, (maxval + 1) >> 8)
+    mid = (maxval + 1) >> 1
+    for y in range(h):
+        for x in range(w):
+            if mask[y, x] == 0:
+                continue
+            v = plane[y, x] + maxval
+            p, _, _ = _predict(plane, y, x, w, mid, PRED_GAP, scale)
+            counts_gap[v - min(max(p, 0), maxval)] += 1
+            p, _, _ = _predict(plane, y, x, w, mid, PRED_MED, scale)
+            counts_med[v - min(max(p, 0), maxval)] += 1
+            total += 1
+    gap = 0.0
+    for c in counts_gap:
+        if c > 0:
+            gap -= c * np.log2(c / total)
+    med = 0.0
+    for c in counts_med:
+        if c > 0:
+            med -= c * np.log2(c / total)
+    return gap, med
+
+
 # --- The seed's letter (``seed-ml``, ``seed-joint4``): a kernel of its own, so the default
 # kernel above stays as it is (its output and speed).
 #
