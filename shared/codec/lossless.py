@@ -30,9 +30,12 @@ off the end, a sample out of range, or the CRC, and raises :class:`CodecError` n
 from __future__ import annotations
 
 import struct
+import threading
 import zlib
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -550,25 +553,55 @@ def decode(data: bytes, max_pixels: int = MAX_PIXELS) -> Decoded:
     return Decoded(image, mask)
 
 
-def encode_masked(planes: list[NDArray[np.uint8]], masks: list[NDArray[np.bool_]]) -> bytes:
+_T = TypeVar("_T")
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def _map_planes(fn: Callable[[int], _T], n: int, threads: int) -> list[_T]:
+    """``[fn(0), ..., fn(n - 1)]``, on up to ``threads`` threads (the plane kernels release
+    the GIL); the results in order, whatever thread ran them."""
+    if threads <= 1 or n <= 1:
+        return [fn(i) for i in range(n)]
+    global _POOL  # noqa: PLW0603 - one pool per process, made on first use
+    with _POOL_LOCK:
+        if _POOL is None or _POOL._max_workers < threads:  # noqa: SLF001
+            _POOL = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="lossless")
+        pool = _POOL
+    return list(pool.map(fn, range(n)))
+
+
+def encode_masked(
+    planes: Sequence[NDArray[np.uint8]], masks: Sequence[NDArray[np.bool_]], threads: int = 1
+) -> bytes:
     """The samples of 8-bit ``planes`` under ``masks`` (no header: the composite frame's
-    lossless layer, whose masks both sides already hold): per plane length u32 + bytes."""
-    out = []
+    lossless layer, whose masks both sides already hold): per plane length u32 + bytes.
+
+    ``threads`` > 1 codes the planes side by side (they are independent: no side context);
+    the output is the same byte for byte.
+    """
     options = LosslessOptions(predictor="gap")
-    for plane, mask in zip(planes, masks, strict=True):
+
+    def one(i: int) -> bytes:
+        plane, mask = planes[i], masks[i]
         if not mask.any():
-            out.append(struct.pack(">I", 0))
-            continue
+            return struct.pack(">I", 0)
         side = np.zeros(plane.shape, np.uint8)
         data, _ = _run_plane(
             plane.astype(np.int32), mask.astype(np.uint8), side, 255, options, False
         )
-        out.append(struct.pack(">I", len(data)) + data)
-    return b"".join(out)
+        return struct.pack(">I", len(data)) + data
+
+    if len(planes) != len(masks):
+        raise ValueError("encode_masked: as many masks as planes")
+    return b"".join(_map_planes(one, len(planes), threads))
 
 
-def decode_masked(data: bytes, masks: list[NDArray[np.bool_]]) -> list[NDArray[np.uint8]]:
-    """Inverse of :func:`encode_masked`: planes exact under ``masks``, zero elsewhere.
+def decode_masked(
+    data: bytes, masks: Sequence[NDArray[np.bool_]], threads: int = 1
+) -> list[NDArray[np.uint8]]:
+    """Inverse of :func:`encode_masked`: planes exact under ``masks``, zero elsewhere
+    (``threads`` > 1: the planes decoded side by side, the same result).
 
     Raises
     ------
@@ -577,8 +610,8 @@ def decode_masked(data: bytes, masks: list[NDArray[np.bool_]]) -> list[NDArray[n
     """
     rd = _Reader(bytes(data))
     options = LosslessOptions(predictor="gap")
-    planes = []
-    for i, mask in enumerate(masks):
+    payloads: list[NDArray[np.uint8] | None] = []
+    for i, mask in enumerate(masks):  # every length checked before anything is decoded
         (n,) = rd.unpack(">I", f"ROI plane {i}'s length")
         coded = int(np.count_nonzero(mask))
         if coded:
@@ -589,17 +622,23 @@ def decode_masked(data: bytes, masks: list[NDArray[np.bool_]]) -> list[NDArray[n
                     f"truncated stream: ROI plane {i} of {coded} pixels needs at least "
                     f"{plane_floor(coded)} bytes, has {n}"
                 )
-        plane = np.zeros(mask.shape, np.int32)
-        if coded:
-            payload = np.frombuffer(rd.take(n, f"ROI plane {i}"), np.uint8).copy()
-            side = np.zeros(mask.shape, np.uint8)
-            _run_plane(plane, mask.astype(np.uint8), side, 255, options, True, payload)
+            payloads.append(np.frombuffer(rd.take(n, f"ROI plane {i}"), np.uint8).copy())
         elif n:
             raise CodecError(f"corrupt stream: ROI plane {i} has data but no mask")
+        else:
+            payloads.append(None)
+    if rd.pos != len(rd.data):
+        raise CodecError(f"corrupt stream: {len(rd.data) - rd.pos} bytes after the ROI layer")
+
+    def one(i: int) -> NDArray[np.uint8]:
+        mask, payload = masks[i], payloads[i]
+        plane = np.zeros(mask.shape, np.int32)
+        if payload is not None:
+            side = np.zeros(mask.shape, np.uint8)
+            _run_plane(plane, mask.astype(np.uint8), side, 255, options, True, payload)
         out = np.where(mask, plane, 0)
         if np.any((out < 0) | (out > 255)):
             raise CodecError(f"corrupt stream: ROI plane {i} has samples out of range")
-        planes.append(out.astype(np.uint8))
-    if rd.pos != len(rd.data):
-        raise CodecError(f"corrupt stream: {len(rd.data) - rd.pos} bytes after the ROI layer")
-    return planes
+        return out.astype(np.uint8)
+
+    return _map_planes(one, len(masks), threads)

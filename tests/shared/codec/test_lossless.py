@@ -236,3 +236,69 @@ def test_seed_ml_estimate_ignores_outliers() -> None:
     off = encode(image, None, LosslessOptions(predictor="gap", correction=False))
     assert np.array_equal(decode(ml).image, image)
     assert len(ml) < 0.9 * len(off) and len(ml) < 0.2 * len(mean)
+
+
+@pytest.mark.parametrize("name", ["camera.png", "4.1.05.png"])
+def test_encodings_are_the_recorded_bytes(name: str) -> None:
+    """The default's streams as the coder wrote them before its kernels were rewritten for
+    speed (issue 17): a faster kernel must code the same bytes."""
+    import hashlib
+
+    image = gray() if name == "camera.png" else colour()
+    mask = polygon_mask(image.shape[:2], [(30, 20), (220, 60), (200, 230), (40, 180)])
+    got = [hashlib.sha256(encode(image, roi, o)).hexdigest()[:16] for roi in (None, mask)
+           for o in (LosslessOptions(), LosslessOptions(predictor="med", joint=True))]  # fmt: skip
+    assert got == RECORDED[name]
+
+
+#: sha256 (first 16 hex digits) of the streams: whole image, then the polygon ROI; default
+#: options, then MED with the joint coding of four.
+RECORDED = {
+    "camera.png": ["e8805f1b450390a8", "1c95f17972300811", "c88e09789135b4a7", "56acc7a3fc7cc545"],
+    "4.1.05.png": ["51049207c6ca2c84", "5a573ffe5b241ba1", "25a7910cde490757", "159dcfaf5b6b92eb"],
+}
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_fast_kernels_match_the_state_array_kernel(seed: int) -> None:
+    """The per-symbol encoder/decoder kernels (coder state in scalars) and the kernel that
+    codes through the state array code the same bytes and levels, and decode alike."""
+    from shared.codec import planecoder
+    from shared.codec.rangecoder import finish, new_decoder, new_encoder, new_model
+
+    rng = np.random.default_rng(seed)
+    h, w = int(rng.integers(1, 40)), int(rng.integers(1, 40))
+    maxval = int(rng.choice([1, 255, 510, 1000, 65535]))
+    plane = np.minimum(np.cumsum(rng.integers(0, 9, (h, w)), axis=1) * rng.integers(1, 40), maxval)
+    plane = plane.astype(np.int32)
+    mask = (rng.random((h, w)) < rng.uniform(0.1, 1.0)).astype(np.uint8)
+    side = rng.integers(0, 4, (h, w)).astype(np.uint8)
+    pred, bias = int(rng.integers(0, 2)), bool(rng.integers(0, 2))
+    outs = []
+    for kernel in (planecoder.code_plane, planecoder._code_plane_joint):
+        st_, buf = new_encoder(), np.zeros(8 * h * w + 64, np.uint8)
+        level = np.zeros((h, w), np.uint8)
+        kernel(plane, mask, side, maxval, pred, bias, False, False, st_, buf, new_model(
+            planecoder.model_size()), level)  # fmt: skip
+        data = buf[: finish(st_, buf)].copy()
+        back, level2 = np.zeros((h, w), np.int32), np.zeros((h, w), np.uint8)
+        dst = new_decoder(data)
+        kernel(back, mask, side, maxval, pred, bias, False, True, dst, data, new_model(
+            planecoder.model_size()), level2)  # fmt: skip
+        assert dst[3] == 0 and np.array_equal(back[mask > 0], plane[mask > 0])
+        outs.append((data.tobytes(), level.tobytes(), level2.tobytes(), back.tobytes()))
+    assert outs[0] == outs[1]
+
+
+def test_masked_planes_on_two_threads_are_the_one_thread_bytes() -> None:
+    from shared.codec.lossless import decode_masked, encode_masked
+
+    image = colour()
+    planes = [np.ascontiguousarray(image[..., i]) for i in range(3)]
+    ms = [polygon_mask(image.shape[:2], [(30, 20), (220, 60), (200, 230), (40, 180)])] * 3
+    ms[2] = np.zeros_like(ms[2])
+    one = encode_masked(planes, ms)
+    assert encode_masked(planes, ms, threads=2) == one
+    for a, b in zip(decode_masked(one, ms, threads=2), decode_masked(one, ms), strict=True):
+        assert np.array_equal(a, b)
