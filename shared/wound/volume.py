@@ -37,15 +37,31 @@ relative to the surrounding skin fitted as a smooth surface, in mm^3, reported p
    spreads past the rim, but for small regions that band is most of the cells and its noise
    outweighs it. Its magnitude is reported as ``volume_mm3``, its sign as ``kind`` (raised: a
    swelling; sunken: a crater; ``flat`` when the mean elevation is under :data:`FLAT_MM`).
-   The parameters (all-pair scoring, :data:`REFINE_PASSES`, :data:`INTEGRATE_PX`, the skin's
-   order and the re-levelling's) were chosen on simulated scenes of other noise than the
-   benchmark's (capture seeds 5000+ and 7000+; the benchmark's are 2026+). Tried there and
-   not taken (no better or worse): more than 3 passes, a wider first pass
+   The parameters (all-pair scoring, :data:`REFINE_PASSES`, the centre-weighted NCC
+   :data:`REFINE_SIGMA_PX`, :data:`INTEGRATE_PX`, the skin's order and the re-levelling's)
+   were chosen on simulated scenes of other noise than the benchmark's (capture seeds 5000+,
+   7000+ and 8000+; the benchmark's are 2026+): a Gaussian NCC window of 3 px with 5 passes
+   (its updates are more local, so slower to converge) against a uniform one with 3, median
+   11.4 / 9.8 -> 9.2 / 8.2 % (mean 19.0 / 17.0 -> 18.4 / 16.3 %) over the development
+   scenes' 36 regions per surface, limb / plane. Tried there and not taken (no better or
+   worse): more passes with the uniform window (5: 11.4 %), a wider first pass
    (:data:`REFINE_STEPS`), moving points whose best offset is at the sweep's end
    (:data:`REFINE_CLIP`), holding the grid outside the region at the skin's level
-   (:data:`PIN_PX`), a centre-weighted NCC (:data:`REFINE_SIGMA_PX`), cubic and quartic
-   re-levelling, and matching on all three channels (the region's rim, an edge in green and
-   blue, then dominates its patches: median error 35-43 % against 11-14 %).
+   (:data:`PIN_PX`), cubic and quartic re-levelling, and matching on all three channels (the
+   region's rim, an edge in green and blue, then dominates its patches: median error 35-43 %
+   against 11-14 %). Tried on the limb (seeds 7000+, 8000+; medians against 11.4 %, mean
+   19.0 %) and not taken: every camera as the reference in turn, the four height maps
+   averaged (:data:`REFERENCES_ALL`: 11.9 %; the errors are common to the four, the skin's
+   texture not the sensor's noise: the limb's median is 6.1 % without sensor noise, its
+   20 mm^2 regions still -95 to +3 %); a circular cylinder for the curved skin
+   (:data:`SKIN_CYLINDER`, :func:`_cylinder_skin`: 13.9 %, with a 30 / 40 px ring 22.6 /
+   33.7 %; the quadratic's two extra terms absorb the ring points' local errors that a
+   cylinder carries into the hole); the NCC window 7 px (12.7 %); the matched image blurred
+   1.2 / 1.6 px (13.6 / 14.3 %); the ring's skin points on 15 px patches
+   (:data:`RING_PATCH`: 10.9 %, mean 19.6 %), the re-levelling on a 2 px ring grid
+   (:data:`RELEVEL_STEP`: 11.3 %) or as an offset alone (:data:`RELEVEL_ORDER` 0: 10.9 %);
+   the wound's and the other regions' pixels left out of the patches
+   (:data:`MASK_EXCLUDED`: 10.9 %; with the chosen window and 5 passes 10.8 / 9.0 %).
 4. **3-D area**: every region pixel's ray meets the fitted skin surface, and the area is the
    sum of the pixels' Jacobian parallelograms there (as the wound's, in
    :mod:`shared.wound.area`): the area on the skin around the region, not the image plane.
@@ -106,14 +122,20 @@ CORE_NCC = 0.5
 MATCH_BLUR_PX = 0.8
 #: The BGR channels averaged into the matched image (:func:`match_image`).
 MATCH_CHANNELS: tuple[int, ...] = (2,)
+#: The NCC window (pixels) of the ring's points the skin is fitted to (None: CORE_PATCH).
+RING_PATCH: int | None = None
+#: The grid step (pixels) of the ring points the region's heights are re-levelled on.
+RELEVEL_STEP = 4
 #: The least width of the ring of skin fitted around a region, pixels.
 RING_PX = 20
 #: Regions larger than this (mm^2, in the photograph's plane) are diffuse erythema, not
 #: measured in 3-D by the visit report.
 MAX_AREA_MM2 = 400.0
 #: Surface-guided matching passes over the region (:func:`_refine`; 3 against 2: median
-#: 12.8 / 11.3 -> 11.4 / 9.9 % on the development scenes, limb / plane).
-REFINE_PASSES = 3
+#: 12.8 / 11.3 -> 11.4 / 9.9 % on the development scenes, limb / plane; 5 with the
+#: centre-weighted NCC of :data:`REFINE_SIGMA_PX`, whose updates are more local and converge
+#: more slowly).
+REFINE_PASSES = 5
 #: Each pass's (sweep span, step), mm, overriding :data:`REFINE_PASSES` passes of (1.2, 0.05)
 #: when set.
 REFINE_STEPS: tuple[tuple[float, float], ...] | None = None
@@ -123,11 +145,16 @@ REFINE_CLIP = False
 #: Grid points farther than this (pixels) outside the region's half-maximum outline are held
 #: at the ring's level during the surface-guided passes (None: refined like the rest).
 PIN_PX: float | None = None
-#: The Gaussian window (pixels) of the NCC in :func:`_refine` (None: uniform over the patch).
-REFINE_SIGMA_PX: float | None = None
+#: The Gaussian window (pixels) of the NCC in :func:`_refine` (None: uniform over the patch;
+#: 3 px with 5 passes against uniform with 3: median 11.4 / 9.8 -> 9.2 / 8.2 % on the
+#: development scenes, limb / plane).
+REFINE_SIGMA_PX: float | None = 3.0
 #: The skin's order around a region: 2 (quadratic), or ``"auto"``: a plane where the
 #: quadratic terms are not significant (:func:`_skin_order`).
 SKIN_ORDER: int | str = "auto"
+#: Where the skin is curved (order 2), fit a circular cylinder (a limb) instead of the
+#: quadratic (:func:`_cylinder_skin`).
+SKIN_CYLINDER = False
 #: The F test's level in :func:`_skin_order`.
 SKIN_F_P = 0.01
 #: The highest order (1 to 4) of the re-levelling of the region's heights on the ring (at
@@ -140,6 +167,14 @@ INTEGRATE_PX = 0.0
 #: Score every pair of views in :func:`_refine`, not only the reference against the others
 #: (the reference view's sensor noise is then not common to every term).
 ALL_PAIRS = True
+#: Leave the excluded pixels (the wound, the other regions) out of the NCC patches of
+#: :func:`_refine`.
+MASK_EXCLUDED = False
+#: Refine the region's relief with every camera as the reference in turn (True), not only
+#: the given one, and combine the height maps per grid point (:data:`REFERENCE_COMBINE`).
+REFERENCES_ALL = False
+#: How the height maps of :data:`REFERENCES_ALL` are combined: "mean" or "median".
+REFERENCE_COMBINE = "mean"
 
 
 @dataclass(frozen=True)
@@ -273,11 +308,13 @@ def _refine(
     heights: F64,
     span_mm: float = 1.2,
     step_mm: float = 0.05,
+    excluded: NDArray[np.bool_] | None = None,
 ) -> F64:
     """One pass of surface-guided matching: each grid point's patch is laid on the current
     relief (``heights`` on ``grid_px``, interpolated to every patch pixel, zero outside),
     and the patch's height offset that maximises the mean NCC in the other views is added to
-    the point's height (parabola-refined; kept only where the peak is inside the sweep)."""
+    the point's height (parabola-refined; kept only where the peak is inside the sweep).
+    ``excluded`` ((H, W) bool of the reference view): pixels left out of every patch."""
     cam = rig.cameras[reference]
     centre = _camera_centre(cam)
     r = CORE_PATCH // 2
@@ -296,12 +333,20 @@ def _refine(
     if REFINE_SIGMA_PX is not None:
         weight = np.exp(-0.5 * (offs**2).sum(axis=1) / REFINE_SIGMA_PX**2).astype(np.float32)
     weight /= weight.mean()
+    w = np.broadcast_to(weight, (n, p)).astype(np.float32)
+    if excluded is not None:  # the wound's and other regions' pixels out of every patch
+        hh, ww = excluded.shape
+        ix = np.clip(np.rint(pix[:, 0]).astype(int), 0, ww - 1)
+        iy = np.clip(np.rint(pix[:, 1]).astype(int), 0, hh - 1)
+        w = w * (~excluded[iy, ix]).reshape(n, p).astype(np.float32)
+    w = w / np.maximum(w.mean(axis=1, keepdims=True), 1e-6)
+    root = np.sqrt(w)
 
     def sample(img: NDArray[np.float32], xy: F64) -> NDArray[np.float32]:
         mx = xy[:, 0].reshape(n, p).astype(np.float32)
         my = xy[:, 1].reshape(n, p).astype(np.float32)
         vals = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        vals = (vals - (vals * weight).mean(axis=1, keepdims=True)) * np.sqrt(weight)
+        vals = (vals - (vals * w).mean(axis=1, keepdims=True)) * root
         norm = np.sqrt(np.sum(vals * vals, axis=1, keepdims=True))
         return np.asarray(vals / np.maximum(norm, 1e-6), np.float32)
 
@@ -344,6 +389,67 @@ def _skin_order(points: F64, quadratic: HeightField) -> int:
     return 2 if f > float(stats.f.isf(SKIN_F_P, 3, dof)) else 1
 
 
+def _cylinder_skin(points: F64, quadratic: HeightField, span_mm: float) -> HeightField | None:
+    """A circular cylinder fitted robustly to ``points`` ((N, 3) mm; Huber on the radial
+    residual, started from ``quadratic``'s larger principal curvature), as a quartic height
+    field in ``quadratic``'s frame over +-``span_mm`` (sampled on the cylinder, so the quartic
+    carries no noise of its own); ``None`` where ``quadratic`` is not one (a plane), is not
+    curved, or the fit fails.
+    """
+    from scipy.optimize import least_squares
+
+    c = quadratic.coeffs
+    if len(c) != 6:
+        return None
+    hess = np.array([[2 * c[3], c[4]], [c[4], 2 * c[5]]])
+    vals, vecs = np.linalg.eigh(hess)
+    k = int(np.argmax(np.abs(vals)))
+    kappa = float(vals[k])
+    if abs(kappa) < 1e-4:
+        return None
+    local = (points - quadratic.origin) @ quadratic.axes.T
+    # The apex of the quadratic near the centroid, the axis along the flatter direction.
+    axis0 = np.array([*vecs[:, 1 - k], 0.0])
+    radius0 = 1.0 / abs(kappa)
+    centre0 = np.array([0.0, 0.0, float(c[0]) + np.sign(kappa) * radius0])
+
+    def resid(q: F64) -> F64:
+        a = q[3:6] / np.linalg.norm(q[3:6])
+        d = local - q[:3]
+        radial = d - np.outer(d @ a, a)
+        return np.asarray(np.linalg.norm(radial, axis=1) - q[6], np.float64)
+
+    q0 = np.concatenate([centre0, axis0, [radius0]])
+    scale = max(float(np.sqrt(np.mean(resid(q0) ** 2))), 0.05)
+    try:
+        fit = least_squares(resid, q0, loss="huber", f_scale=scale, max_nfev=200)
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    q = fit.x
+    if not fit.success or not np.all(np.isfinite(q)) or q[6] <= 0:
+        return None
+    a = q[3:6] / np.linalg.norm(q[3:6])
+    g = np.linspace(-span_mm, span_mm, 41)
+    gx, gy = (m.ravel() for m in np.meshgrid(g, g))
+    # z on the cylinder's near side (the side the quadratic lies on) along the local z.
+    o = np.stack([gx, gy, np.zeros_like(gx)], axis=1) - q[:3]
+    ez = np.array([0.0, 0.0, 1.0])
+    dz = ez - (ez @ a) * a
+    do = o - np.outer(o @ a, a)
+    qa = float(dz @ dz)
+    qb = 2 * (do @ dz)
+    qc = np.sum(do * do, axis=1) - q[6] ** 2
+    disc = qb * qb - 4 * qa * qc
+    if qa < 1e-9 or (disc < 0).any():
+        return None
+    roots = np.stack([(-qb - np.sqrt(disc)) / (2 * qa), (-qb + np.sqrt(disc)) / (2 * qa)])
+    near = float(np.median(local[:, 2]))
+    z = roots[np.argmin(np.abs(roots - near), axis=0), np.arange(len(gx))]
+    coeffs = np.linalg.lstsq(_terms(gx, gy, 4), z, rcond=None)[0]
+    rms = float(np.sqrt(np.mean(resid(q) ** 2)))
+    return HeightField(quadratic.origin, quadratic.axes, np.asarray(coeffs, np.float64), rms)
+
+
 def region_geometry(
     rig: Rig,
     grays: Sequence[NDArray[np.uint8] | NDArray[np.float32]],
@@ -372,13 +478,18 @@ def region_geometry(
     ring_d = np.linalg.norm(skin.intersect(centre, _rays(cam, ring_px)) - centre, axis=1)
     ring_pts = surface_points(rig, grays, ring_px, ring_d, span_mm=4.0, step_mm=0.1,
                               reference=reference, min_ncc=CORE_NCC,
-                              patch=CORE_PATCH)  # fmt: skip
+                              patch=RING_PATCH or CORE_PATCH)  # fmt: skip
     skin = fit_surface(ring_pts, order=2)
     order = 2
     if SKIN_ORDER == "auto":
         order = _skin_order(ring_pts, skin)
         if order == 1:
             skin = fit_surface(ring_pts, order=1)
+    if order == 2 and SKIN_CYLINDER:
+        span = float(np.abs((ring_pts - skin.origin) @ skin.axes[:2].T).max())
+        cyl = _cylinder_skin(ring_pts, skin, span)
+        if cyl is not None:
+            skin = cyl
     core_px = _grid(core & ~excluded & inside, 2)
     if len(core_px) == 0:
         raise AreaError("the infected region lies at the edge of the view")
@@ -401,7 +512,7 @@ def region_geometry(
     # The ring goes through the same surface-guided passes, and the skin is re-levelled on
     # it (a quadratic in the pixel coordinates of the ring's residual heights), so the region
     # and its surroundings are measured alike.
-    ring_sub = _grid(ring, 4)
+    ring_sub = _grid(ring, RELEVEL_STEP)
     grid = np.vstack([core_px, ring_sub])
     h_all = np.concatenate([all_h, np.zeros(len(ring_sub))])
     steps = REFINE_STEPS or ((1.2, 0.05),) * REFINE_PASSES
@@ -410,19 +521,32 @@ def region_geometry(
 
     def quad(px: F64) -> F64:
         k = min(RELEVEL_ORDER, order)
+        if k == 0:
+            return np.ones((len(px), 1))
         return _terms((px[:, 0] - mid[0]) / unit, (px[:, 1] - mid[1]) / unit, k)
 
     ring_terms, core_terms = quad(ring_sub), quad(core_px)
     gap = cv2.distanceTransform((~region).astype(np.uint8), cv2.DIST_L2, 5)
     gap_core = gap[core_px[:, 1].astype(int), core_px[:, 0].astype(int)]
     pinned = gap_core > PIN_PX if PIN_PX is not None else np.zeros(n_core, bool)
-    for span, step in steps:
-        if pinned.any():  # the skin outside the region at the ring's level
-            coef = np.linalg.lstsq(ring_terms, h_all[n_core:], rcond=None)[0]
-            h_all[:n_core][pinned] = (core_terms @ coef)[pinned]
-        h_all = _refine(rig, grays, reference, skin, grid, h_all, span, step)
-    coef = np.linalg.lstsq(ring_terms, h_all[n_core:], rcond=None)[0]
-    all_h = h_all[:n_core] - core_terms @ coef
+    start = h_all.copy()
+    refs = [reference] + [k for k in range(len(rig.cameras)) if k != reference] * REFERENCES_ALL
+    per_ref = []
+    points3d = skin.intersect(centre, _rays(cam, grid))
+    for ref in refs:
+        # Another camera as the reference: the same skin points, seen from it.
+        at = grid if ref == reference else _project(rig.cameras[ref], points3d)
+        h_all = start.copy()
+        for span, step in steps:
+            if pinned.any():  # the skin outside the region at the ring's level
+                coef = np.linalg.lstsq(ring_terms, h_all[n_core:], rcond=None)[0]
+                h_all[:n_core][pinned] = (core_terms @ coef)[pinned]
+            h_all = _refine(rig, grays, ref, skin, at, h_all, span, step,
+                            excluded if MASK_EXCLUDED and ref == reference else None)  # fmt: skip
+        coef = np.linalg.lstsq(ring_terms, h_all[n_core:], rcond=None)[0]
+        per_ref.append(h_all[:n_core] - core_terms @ coef)
+    stack = np.stack(per_ref)
+    all_h = np.median(stack, axis=0) if REFERENCE_COMBINE == "median" else stack.mean(axis=0)
     heights = all_h[ok]
     cells = _pixel_areas(skin, centre, cam, core_px, 1.0)
     counted = gap_core <= INTEGRATE_PX

@@ -4,8 +4,8 @@ report's regions carry what the progress series reads.
 
 The bounds are this scene's (1.5-2 mm high regions of 40-120 mm^2: 14 % and 27 % off); over
 the benchmark's grid (``telemed bench wound --only volume``) the volume's median error is
-12.0 % (plane) and 17.2 % (limb), the limb above the issue's 15 %: the 20 mm^2 regions sit
-under the points' height noise (29.9 % median over both surfaces, against 5.5 % at 200 mm^2).
+8.2 % (plane) and 16.8 % (limb), the limb above the issue's 15 %: the 20 mm^2 regions sit
+under the points' height noise (21.3 % median over both surfaces, against 6.2 % at 200 mm^2).
 The skin's order around a region is chosen on its ring: a plane on flat skin, a quadratic on
 the limb."""
 
@@ -17,10 +17,11 @@ import pytest
 from shared.sim.cross import CrossRig
 from shared.sim.scene import PHOTO, Capture, Patient, Swelling, Wound, beside, capture
 from shared.vision.rig import Rig
-from shared.wound.area import fit_surface
+from shared.wound.area import _poly, fit_surface
 from shared.wound.history import region_totals
 from shared.wound.volume import (
     RegionGeometry,
+    _cylinder_skin,
     _skin_order,
     grade,
     measure_regions,
@@ -119,3 +120,25 @@ def test_skin_order_follows_the_curvature() -> None:
     limb = np.stack([x, y, 400 + 45 - np.sqrt(45**2 - x**2) + noise], axis=1)
     assert _skin_order(flat, fit_surface(flat, order=2)) == 1
     assert _skin_order(limb, fit_surface(limb, order=2)) == 2
+
+
+def test_cylinder_skin_follows_a_limb() -> None:
+    """The (not default) cylinder skin: fitted to a noisy ring on a 45 mm limb, its level
+    under the hole is exact where the quadratic's carries the limb's quartic term."""
+    rng = np.random.default_rng(0)
+    theta, along = rng.uniform(-0.45, 0.45, 3000), rng.uniform(-20, 20, 3000)
+    points = np.stack([45 * np.sin(theta), along, 45 * np.cos(theta) - 45], axis=1)
+    a = 0.3
+    tilt = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    points = points @ tilt.T + np.array([5.0, 3.0, 400.0])
+    ring = np.hypot(points[:, 0] - 5, points[:, 1] - 3) > 8
+    noisy = points + rng.normal(0, 0.05, points.shape)
+    quadratic = fit_surface(noisy[ring], order=2)
+    cylinder = _cylinder_skin(noisy[ring], quadratic, 20.0)
+    assert cylinder is not None
+    errors = []
+    for skin in (quadratic, cylinder):
+        local = (points[~ring] - skin.origin) @ skin.axes.T
+        errors.append(abs(float(np.mean(local[:, 2] - _poly(skin.coeffs, *local[:, :2].T)))))
+    assert errors[1] < 0.005 < 0.01 < errors[0]
+    assert _cylinder_skin(noisy[ring], fit_surface(noisy[ring], order=1), 20.0) is None
