@@ -64,6 +64,32 @@ _BIAS_CONTEXTS = 256 * 4
 
 
 @numba.njit(cache=True, inline="always")
+def texture_bits(  # pragma: no cover - compiled
+    w: int, n: int, ww: int, nn: int, nw: int, ne: int, p: int
+) -> int:
+    """The 8 texture bits of a context: which of N, W, NW, NE, NN, WW and the two linear
+    extrapolations 2N - NN, 2W - WW lie below the prediction ``p`` (CALIC)."""
+    t = 0
+    if n < p:
+        t |= 1
+    if w < p:
+        t |= 2
+    if nw < p:
+        t |= 4
+    if ne < p:
+        t |= 8
+    if nn < p:
+        t |= 16
+    if ww < p:
+        t |= 32
+    if 2 * n - nn < p:
+        t |= 64
+    if 2 * w - ww < p:
+        t |= 128
+    return t
+
+
+@numba.njit(cache=True, inline="always")
 def _predict(  # pragma: no cover - compiled
     r: NDArray[np.int32], y: int, x: int, width: int, mid: int, pred: int, scale: int
 ) -> tuple[int, int, int]:
@@ -107,24 +133,7 @@ def _predict(  # pragma: no cover - compiled
             elif diff < -t8:
                 p2 = (3 * p2 + 4 * n) >> 2
             p = (p2 + 2) >> 2
-    texture = 0
-    if n < p:
-        texture |= 1
-    if w < p:
-        texture |= 2
-    if nw < p:
-        texture |= 4
-    if ne < p:
-        texture |= 8
-    if nn < p:
-        texture |= 16
-    if ww < p:
-        texture |= 32
-    if 2 * n - nn < p:
-        texture |= 64
-    if 2 * w - ww < p:
-        texture |= 128
-    return p, texture, dh + dv
+    return p, texture_bits(w, n, ww, nn, nw, ne, p), dh + dv
 
 
 @numba.njit(cache=True, inline="always")

@@ -65,6 +65,7 @@ from numpy.typing import NDArray
 
 from shared.codec import lossless
 from shared.codec.lossless import CodecError, Decoded
+from shared.codec.planecoder import texture_bits
 from shared.codec.rangecoder import (
     decode_bit,
     encode_bit,
@@ -235,29 +236,7 @@ def _gap(r: NDArray[np.int32], y: int, x: int) -> tuple[int, int, int]:  # pragm
         elif diff < -8:
             p2 = (3 * p2 + 4 * n) >> 2
         p = (p2 + 2) >> 2
-    return p, _texture(w, n, ww, nn, nw, ne, p), dh + dv
-
-
-@numba.njit(cache=True, inline="always")
-def _texture(w: int, n: int, ww: int, nn: int, nw: int, ne: int, p: int) -> int:  # pragma: no cover
-    t = 0
-    if n < p:
-        t |= 1
-    if w < p:
-        t |= 2
-    if nw < p:
-        t |= 4
-    if ne < p:
-        t |= 8
-    if nn < p:
-        t |= 16
-    if ww < p:
-        t |= 32
-    if 2 * n - nn < p:
-        t |= 64
-    if 2 * w - ww < p:
-        t |= 128
-    return t
+    return p, texture_bits(w, n, ww, nn, nw, ne, p), dh + dv
 
 
 @numba.njit(cache=True, inline="always")
@@ -299,14 +278,14 @@ def _predict(  # pragma: no cover - compiled
     if mode == 4 or mode == 7:
         g, _, ge = _gap(r, y, x)
         p = (g + base + 1) >> 1
-        return p, _texture(dw, dn, dww, dnn, dnw, dne, p - base), (grad + ge) >> 1
+        return p, texture_bits(dw, dn, dww, dnn, dnw, dne, p - base), (grad + ge) >> 1
     if mode == 1 or mode == 5:
         dp = 0
     elif mode == 2 or mode == 6:
         dp = _med(dw, dn, dnw)
     else:
         dp = _med(dw, dn, dnw) >> 1
-    return base + dp, _texture(dw, dn, dww, dnn, dnw, dne, dp), grad + (abs(dw) + abs(dn))
+    return base + dp, texture_bits(dw, dn, dww, dnn, dnw, dne, dp), grad + (abs(dw) + abs(dn))
 
 
 @numba.njit(cache=True, inline="always")
@@ -374,7 +353,7 @@ def _blend(  # pragma: no cover - compiled
         total += wk
         smin = min(smin, s)
     pb = (acc + (total >> 1)) // total
-    t = _texture(
+    t = texture_bits(
         db[y, x - 1], db[y - 1, x], db[y, x - 2], db[y - 2, x], db[y - 1, x - 1],
         db[y - 1, x + 1], pb - mb,
     )  # fmt: skip
