@@ -62,7 +62,10 @@ class BodyLimitMiddleware:
     max_body_bytes : int
         The largest body accepted.
     body_timeout_s : float
-        Seconds from the request's start for its whole body to arrive.
+        Seconds for the whole body to arrive, counted from the application's first read
+        of it (time the application spends before reading, in the door's checks of the
+        token for one, is not the client's; a client that trickles while nothing reads
+        is the connection's business: :class:`GuardedH11Protocol`).
 
     Notes
     -----
@@ -93,15 +96,17 @@ class BodyLimitMiddleware:
             await _answer(scope, receive, send, 413, BodyTooLarge(self.max_body_bytes).detail)
             return
         loop = asyncio.get_running_loop()
-        deadline = loop.time() + self.body_timeout_s
+        deadline: float | None = None  # set at the first read
         received = 0
         complete = False
         started = False
 
         async def limited_receive() -> Message:
-            nonlocal received, complete
+            nonlocal received, complete, deadline
             if complete:  # the body is in: wait for the disconnect as long as it takes
                 return await receive()
+            if deadline is None:
+                deadline = loop.time() + self.body_timeout_s
             remaining = deadline - loop.time()
             try:
                 if remaining <= 0:

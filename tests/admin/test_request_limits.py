@@ -33,7 +33,8 @@ FORM = {"Content-Type": "application/x-www-form-urlencoded"}
 @pytest.fixture
 def settings(settings: AdminSettings) -> AdminSettings:
     # short enough for the stalled-body test, long enough that the world's own set-up
-    # requests never hit it on a loaded CI machine (0.5 s did once: a POST /visits got 408)
+    # requests never hit it on a loaded CI machine (0.5 s did once: a POST /visits got 408;
+    # and 3 s once, the door's checks counted, till the deadline started at the first read)
     return settings.model_copy(update={"body_timeout_s": 3.0})
 
 
@@ -215,3 +216,36 @@ def test_the_served_service_limits_slow_and_excess_connections(tmp_path: Path, d
 
         # And the service still answers.
         assert httpx.get(server.base_url + "/health").status_code == 200
+
+
+async def test_the_body_deadline_counts_from_the_first_read() -> None:
+    """Time the application spends before reading (the door's checks under load) is not
+    the client's: a body ready at once is read after a delay longer than the deadline,
+    and a body that stalls after the first read still gets its 408."""
+    from starlette.applications import Starlette
+    from starlette.requests import Request
+    from starlette.responses import PlainTextResponse
+    from starlette.routing import Route
+
+    from shared.api.limits import BodyLimitMiddleware
+
+    async def slow_then_read(request: Request) -> PlainTextResponse:
+        await asyncio.sleep(0.6)  # past the 0.3 s deadline before the first read
+        return PlainTextResponse(str(len(await request.body())))
+
+    app = BodyLimitMiddleware(
+        Starlette(routes=[Route("/", slow_then_read, methods=["POST"])]),
+        max_body_bytes=CAP,
+        body_timeout_s=0.3,
+    )
+    transport = httpx.ASGITransport(app=app)
+    async with httpx.AsyncClient(transport=transport, base_url="http://t") as c:
+        r = await c.post("/", content=b"x" * 1000)
+        assert (r.status_code, r.text) == (200, "1000")
+        stalled = Body(4 * CHUNK, stall_after=CHUNK)
+        started = time.monotonic()
+        r = await asyncio.wait_for(
+            c.post("/", content=stalled, headers={"Content-Length": str(4 * CHUNK)}), 20
+        )
+        assert r.status_code == 408, r.text[:200]
+        assert 0.6 + 0.3 <= time.monotonic() - started < 10
