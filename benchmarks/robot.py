@@ -214,8 +214,8 @@ def patched(stages: Stages) -> Iterator[None]:
         (SeedEncoder, "encode", "encode: seed coder layer"),
         (composite, "_flatten_fills", "encode: ROI flattened for x264"),
         (composite, "_fills", "encode: ROI flattened for x264"),
-        (composite, "_roi_map", "encode: ROI flattened for x264"),
-        (composite, "_masks_of", "encode: ROI masks derived"),
+        (composite, "roi_map", "encode: ROI flattened for x264"),
+        (composite, "masks_of", "encode: ROI masks derived"),
         (lossless, "encode_masked", "encode: lossless ROI layer"),
         (composite, "_code_mask", "encode: ROI mask"),
         (Spool, "put_units", "spool (AES-GCM, SQLite, sync)"),
@@ -607,7 +607,7 @@ def verify_exact(folder: Path, rows: list[list[Any]]) -> dict[str, Any]:
     """Decode the units :data:`KEEP` received (in index order) and compare each exact
     picture's ROI, all three planes, with the file's frame: what a physician's ``frame``
     would show. Counts units, exact pictures and mismatching ones."""
-    from shared.codec.composite import CompositeDecoder, _masks_of
+    from shared.codec.composite import CompositeDecoder, masks_of
     from shared.vision.video import open_video
 
     units = {int(r[0]): bytes.fromhex(r[3]) for r in rows if isinstance(r[3], str)}
@@ -626,7 +626,7 @@ def verify_exact(folder: Path, rows: list[list[Any]]) -> dict[str, Any]:
             if got.mask is None:
                 continue
             exact += 1
-            for a, b, m in zip(got.planes, planes, _masks_of(got.mask), strict=True):
+            for a, b, m in zip(got.planes, planes, masks_of(got.mask), strict=True):
                 if not np.array_equal(a[m], b[m]):
                     bad += 1
                     break

@@ -16,7 +16,7 @@ def _read_image(path: Path, what: str) -> Any:
     import cv2
     import numpy as np
 
-    from shared.codec.lossless import CodecError
+    from shared.codec.errors import CodecError
 
     data = np.fromfile(str(path), dtype=np.uint8) if path.is_file() else None
     if data is None:
@@ -48,7 +48,7 @@ def _roi(
 ) -> Any:
     import numpy as np
 
-    from shared.codec.lossless import CodecError
+    from shared.codec.errors import CodecError
     from shared.codec.masks import polygon_mask
 
     given = [v is not None for v in (mask_path, rect, polygon)]
@@ -108,7 +108,8 @@ def encode(
 
     With an ROI the pixels inside it are exact (the lossless layer) and the rest lossy.
     """
-    from shared.codec.lossless import CodecError, LosslessOptions
+    from shared.codec.errors import CodecError
+    from shared.codec.lossless import LosslessOptions
     from shared.codec.lossless import encode as encode_image
 
     if codec not in ("seed", "x264"):
@@ -151,7 +152,7 @@ def _encode_video(
 
     from shared.codec import container
     from shared.codec.composite import CompositeEncoder
-    from shared.codec.lossless import CodecError
+    from shared.codec.errors import CodecError
     from shared.codec.masks import rectangle_mask
     from shared.vision.video import open_video
 
@@ -211,7 +212,7 @@ def decode(
     picture that cannot be decoded repeats the last good one (counted in the JSON)."""
     import numpy as np
 
-    from shared.codec.lossless import CodecError
+    from shared.codec.errors import CodecError
     from shared.codec.lossless import decode as decode_stream
 
     if not src.is_file():
@@ -244,7 +245,7 @@ def decode(
 
 def _decode_video(src: Path, dst: Path) -> None:
     from shared.codec import container
-    from shared.codec.lossless import CodecError
+    from shared.codec.errors import CodecError
     from shared.vision import y4m
 
     if dst.suffix.lower() != ".y4m":
@@ -273,7 +274,7 @@ def export(
 ) -> None:
     """Export a visit's video to MP4 or Matroska (H.264 High, yuv420p) for any player."""
     from shared.codec import container
-    from shared.codec.lossless import CodecError
+    from shared.codec.errors import CodecError
 
     if not src.is_file():
         raise CodecError(f"cannot read {src}: no such file")

@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.codec import lossless, masks
-from shared.codec.lossless import CodecError
+from shared.codec.errors import CodecError
 from shared.codec.lossy import (
     KIND_I,
     OVERRUN_SLACK,
@@ -41,8 +41,8 @@ from shared.codec.lossy import (
     Planes,
     SeedDecoder,
     SeedEncoder,
-    _roi_map,
     chroma_mask,
+    roi_map,
 )
 from shared.codec.rangecoder import min_bytes_read, new_decoder, new_model
 from shared.codec.x264 import split_i420
@@ -84,13 +84,13 @@ class CompositeFrame:
 Masks = tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]
 
 
-def _masks_of(mask: NDArray[np.bool_]) -> Masks:
+def masks_of(mask: NDArray[np.bool_]) -> Masks:
     c = chroma_mask(mask)
     return (mask, c, c)
 
 
 def _code_mask(mask: NDArray[np.bool_]) -> bytes:
-    return lossless._mask_bytes(mask)
+    return lossless.mask_bytes(mask)
 
 
 def _decode_mask(data: bytes, h: int, w: int) -> NDArray[np.bool_]:
@@ -111,7 +111,7 @@ def _decode_mask(data: bytes, h: int, w: int) -> NDArray[np.bool_]:
 
 def _fills(roi: NDArray[np.uint8], shapes: list[tuple[int, ...]]) -> list[NDArray[np.bool_]]:
     """Per plane, the samples of the macroblocks wholly inside the ROI (``roi``: the
-    macroblock map of :func:`~shared.codec.lossy._roi_map`)."""
+    macroblock map of :func:`~shared.codec.lossy.roi_map`)."""
     out = []
     for i, shape in enumerate(shapes):
         s = 16 if i == 0 else 8
@@ -192,7 +192,7 @@ class CompositeEncoder:
         """The derived masks of ``mask`` (computed again only when the mask changes)."""
         roi = self._roi
         if roi is None or not np.array_equal(roi.mask, mask):
-            roi = self._roi = _Roi(mask.copy(), _masks_of(mask))
+            roi = self._roi = _Roi(mask.copy(), masks_of(mask))
         return roi
 
     def request_key(self) -> None:
@@ -231,7 +231,7 @@ class CompositeEncoder:
             roi = self._roi_of(mask)
             if roi.fills is None:
                 h16, w16 = -(-h // 16) * 16, -(-w // 16) * 16
-                mbs = _roi_map(Overlay(roi.masks, planes), h16, w16)
+                mbs = roi_map(Overlay(roi.masks, planes), h16, w16)
                 roi.fills = _fills(mbs, [np.asarray(p).shape for p in planes])
             lossy = _flatten_fills(planes, roi.fills)
         au, key = self._x264.encode_planes(lossy, key=self._key)
@@ -337,7 +337,7 @@ class CompositeDecoder:
         (crc,) = struct.unpack_from(">I", data, len(data) - 4)
         if zlib.crc32(data[:-4]) & 0xFFFFFFFF != crc:
             raise CodecError("corrupt composite unit: checksum mismatch (damaged or truncated)")
-        rd = lossless._Reader(data[:-4])
+        rd = lossless.Reader(data[:-4])
         rd.pos = _HEAD.size
         skip = not exact and codec == CODECS["x264"]
         mask: NDArray[np.bool_] | None = None
@@ -366,7 +366,7 @@ class CompositeDecoder:
             if layer and mask_frame == NO_MASK:
                 raise CodecError("corrupt composite unit: a lossless layer without a mask")
         elif mask is not None:
-            ms = _masks_of(mask)
+            ms = masks_of(mask)
             samples = lossless.decode_masked(layer, list(ms))
             overlay = Overlay(ms, samples)
         elif layer:
@@ -467,7 +467,7 @@ def encode_image(
         x = X264Encoder(even.shape[1], even.shape[0], qp=qp, preset="medium", gop=1)
         if overlay is not None:
             eh, ew = even.shape[:2]
-            planes = _flatten(planes, _roi_map(overlay, -(-eh // 16) * 16, -(-ew // 16) * 16))
+            planes = _flatten(planes, roi_map(overlay, -(-eh // 16) * 16, -(-ew // 16) * 16))
         lossy, _ = x.encode_planes(planes, key=True)
     else:
         raise CodecError(f"--codec is seed or x264, not {codec!r}")
@@ -477,7 +477,7 @@ def encode_image(
 
 def decode_image(data: bytes) -> tuple[NDArray[np.uint8], NDArray[np.bool_] | None]:
     """Inverse of :func:`encode_image`: (image, ROI mask or None)."""
-    rd = lossless._Reader(bytes(data))
+    rd = lossless.Reader(bytes(data))
     magic, version, colour, codec, w, h = _IMG.unpack(rd.take(_IMG.size, "the image header"))
     if magic != b"TI":
         raise CodecError("not a telemed lossy image (bad magic)")

@@ -17,8 +17,8 @@ from typing import BinaryIO
 import numpy as np
 
 from shared.codec.composite import CODECS, CompositeDecoder
-from shared.codec.lossless import CodecError
-from shared.codec.lossy import Planes
+from shared.codec.errors import CodecError
+from shared.codec.planes import Planes
 
 MAGIC = b"TMVS"
 VERSION = 1

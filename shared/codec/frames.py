@@ -19,8 +19,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.codec.composite import CompositeDecoder, planes_image
-from shared.codec.lossless import CodecError
-from shared.codec.lossy import Planes
+from shared.codec.errors import CodecError
+from shared.codec.planes import Planes
 from shared.codec.stream import composite_frame_number
 from shared.errors import TelemedError
 from shared.vision.y4m import Y4MHeader, write_frame, write_header

@@ -41,8 +41,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.codec import masks, planecoder
+from shared.codec.errors import CodecError as CodecError  # re-exported: its first home
 from shared.codec.rangecoder import finish, min_bytes_read, new_decoder, new_encoder, new_model
-from shared.errors import InputError
 
 MAGIC = b"TMLS"
 VERSION = 1
@@ -66,10 +66,6 @@ PACK_RATIO = 0.9
 MAX_PIXELS = 1 << 26
 MAX_SIDE = 1 << 16
 _HEAD = struct.Struct(">4sBBBII")
-
-
-class CodecError(InputError):
-    """A bitstream or an image the codec refuses (the message says why)."""
 
 
 @dataclass(frozen=True)
@@ -303,7 +299,7 @@ def encode(
             )
         if not mask.any():
             raise CodecError("the ROI mask is empty")
-        coded = _mask_bytes(mask)
+        coded = mask_bytes(mask)
         roi_bytes = struct.pack(">BI", ROI_BITMAP, len(coded)) + coded
     mask_u8 = mask.astype(np.uint8)
     out = [_HEAD.pack(MAGIC, VERSION, mode, options.flags, w, h), roi_bytes]
@@ -368,7 +364,8 @@ def _choose_predictor(
     return planecoder.PRED_MED if med < MED_MARGIN * gap else planecoder.PRED_GAP
 
 
-def _mask_bytes(mask: NDArray[np.bool_]) -> bytes:
+def mask_bytes(mask: NDArray[np.bool_]) -> bytes:
+    """The ROI bitmap, range coded (:func:`shared.codec.masks.code_mask`)."""
     model = new_model(masks.MASK_CONTEXTS)
     size = mask.size // 4 + 1024
     buf = np.zeros(size, np.uint8)
@@ -380,7 +377,7 @@ def _mask_bytes(mask: NDArray[np.bool_]) -> bytes:
     return buf[:n].tobytes()
 
 
-def _value_table(rd: _Reader, maxval: int, i: int) -> NDArray[np.int32]:
+def _value_table(rd: Reader, maxval: int, i: int) -> NDArray[np.int32]:
     """The sorted sample values a packed plane's indices stand for."""
     (n,) = rd.unpack(">I", f"plane {i}'s value table length")
     if n > 2 * (maxval + 1) // 8 + 64:
@@ -400,7 +397,9 @@ def _value_table(rd: _Reader, maxval: int, i: int) -> NDArray[np.int32]:
     return values
 
 
-class _Reader:
+class Reader:
+    """Reads a stream's fields in order; a field past the end raises :class:`CodecError`."""
+
     def __init__(self, data: bytes) -> None:
         self.data = data
         self.pos = 0
@@ -437,7 +436,7 @@ def plane_floor(coded: int, options: LosslessOptions | None = None) -> int:
 
 
 def _check_planes_fit(
-    rd: _Reader, w: int, h: int, coded: int, n_planes: int, options: LosslessOptions
+    rd: Reader, w: int, h: int, coded: int, n_planes: int, options: LosslessOptions
 ) -> None:
     """Refuse, before allocating the planes, a stream too short for ``n_planes`` planes of
     ``coded`` pixels (what follows the ROI: checksum, plane count, per plane kind, length
@@ -461,7 +460,7 @@ def decode(data: bytes, max_pixels: int = MAX_PIXELS) -> Decoded:
     """
     if not isinstance(data, bytes | bytearray | memoryview):
         raise CodecError("a stream must be bytes")
-    rd = _Reader(bytes(data))
+    rd = Reader(bytes(data))
     magic, version, mode, flags, w, h = _HEAD.unpack(rd.take(_HEAD.size, "the header"))
     if magic != MAGIC:
         raise CodecError("not a telemed lossless stream (bad magic)")
@@ -608,7 +607,7 @@ def decode_masked(
     CodecError
         Truncated or corrupt layer data.
     """
-    rd = _Reader(bytes(data))
+    rd = Reader(bytes(data))
     options = LosslessOptions(predictor="gap")
     payloads: list[NDArray[np.uint8] | None] = []
     for i, mask in enumerate(masks):  # every length checked before anything is decoded

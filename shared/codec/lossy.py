@@ -37,11 +37,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.codec import dcplane, deblock, framecoder, motion
-from shared.codec.lossless import CodecError
+from shared.codec.errors import CodecError
+from shared.codec.planes import Planes as Planes  # re-exported: its first home
 from shared.codec.rangecoder import finish, min_bytes_read, new_decoder, new_encoder, new_model
 from shared.codec.transform import QP_MAX, chroma_qp, dc_unit
 
-Planes = list[NDArray[np.uint8]]
 MAGIC = b"TV"
 VERSION = 1
 KIND_I, KIND_P, KIND_B = framecoder.KIND_I, framecoder.KIND_P, framecoder.KIND_B
@@ -132,7 +132,7 @@ def _pad_to(plane: NDArray[np.uint8], h: int, w: int) -> NDArray[np.uint8]:
     return np.pad(plane, ((0, ph), (0, pw)), mode="edge")
 
 
-def _roi_map(overlay: Overlay | None, h16: int, w16: int) -> NDArray[np.uint8]:
+def roi_map(overlay: Overlay | None, h16: int, w16: int) -> NDArray[np.uint8]:
     """(H/16, W/16) 1 where the macroblock lies wholly inside the ROI (all three planes)."""
     mbh, mbw = h16 // 16, w16 // 16
     if overlay is None:
@@ -712,7 +712,7 @@ class SeedEncoder:
                 strict=True,
             )
         ]
-        roi = _roi_map(overlay, pic.h16, pic.w16)
+        roi = roi_map(overlay, pic.h16, pic.w16)
         rec = pic.prefill(overlay, roi)
         if kind == KIND_I:
             ref0 = ref1 = _NO_REF

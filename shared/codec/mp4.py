@@ -28,7 +28,7 @@ from fractions import Fraction
 import av
 
 from shared.codec.composite import CompositeDecoder
-from shared.codec.lossless import CodecError
+from shared.codec.errors import CodecError
 from shared.codec.lossy import MissingReference
 from shared.codec.x264 import planes_to_frame
 

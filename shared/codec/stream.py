@@ -19,8 +19,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.codec.composite import MAGIC, CompositeDecoder
-from shared.codec.lossless import CodecError
-from shared.codec.lossy import MissingReference, Planes
+from shared.codec.errors import CodecError
+from shared.codec.lossy import MissingReference
+from shared.codec.planes import Planes
 
 _FRAME_NUMBER = struct.Struct(">I")  # the composite header's frame number, at byte 4
 
