@@ -160,16 +160,21 @@ def healing_series(trials: int, seed: int) -> dict[str, Any]:
 #: The grid of infected regions: areas (mm^2) x heights (mm, raised and sunken).
 VOLUME_AREAS = (20.0, 60.0, 200.0)
 VOLUME_HEIGHTS = (0.5, 1.5, 3.0)
+#: Draws of each scene, the skin's texture (``Patient.seed = r``) and the sensor noise new
+#: in each: a median over one draw's 18 regions per surface is itself noisy.
+VOLUME_REPEATS = 3
 
 
-def infected_volume(seed: int) -> dict[str, Any]:
+def infected_volume(seed: int, repeats: int = VOLUME_REPEATS) -> dict[str, Any]:
     """Infected regions in 3-D (:mod:`shared.wound.volume`) on the simulated rig: every
     area of :data:`VOLUME_AREAS` at every height of :data:`VOLUME_HEIGHTS`, raised and
     sunken, and a flat red patch of each area, three regions per scene around the wound
     (periwound, 2 mm outside its edge), on a tilted plane and on the limb (radius 45 mm),
     400 mm away, photograph exposure (sensor noise 1.5 levels); the search is centred on the
-    true laser distance. Per surface: median and p90 of the absolute relative volume error
-    and 3-D area error, and the flat patches' mean |elevation| (mm)."""
+    true laser distance; each scene drawn ``repeats`` times (skin texture seed ``r``, capture
+    seeds ``seed + 1000 r + k``; ``r = 0`` is the run before repeats were added). Per
+    surface: median and p90 of the absolute relative volume error and 3-D area error, the
+    volume median of each draw, and the flat patches' mean |elevation| (mm)."""
     from shared.sim.cross import CrossRig
     from shared.sim.scene import PHOTO, Patient, Wound, beside, capture
     from shared.vision.rig import Rig
@@ -185,13 +190,14 @@ def infected_volume(seed: int) -> dict[str, Any]:
         wound = Wound() if shape == "plane" else Wound(centre=(6.0, 12.0), radius_mm=10.0)
         tilt = (10.0, -8.0) if shape == "plane" else (12.0, 0.0)
         vol_err, area_err, flat, rows, failed, start = [], [], [], [], 0, time.perf_counter()
-        for k in range(0, len(specs), 3):
+        per_capture: list[list[float]] = [[] for _ in range(repeats)]
+        for r, k in ((r, k) for r in range(repeats) for k in range(0, len(specs), 3)):
             group = specs[k : k + 3]
             angles = (0.0, 2.1, -2.1)
             regions = tuple(beside(wound, t, a, h) for t, (a, h) in zip(angles, group, strict=True))
             patient = Patient(shape=shape, distance_mm=400.0, tilt_deg=tilt, wound=wound,
-                              regions=regions)  # fmt: skip
-            shot = capture(patient, sim, exposure=PHOTO, seed=seed + k)
+                              regions=regions, seed=r)  # fmt: skip
+            shot = capture(patient, sim, exposure=PHOTO, seed=seed + 1000 * r + k)
             view = shot.views[0]
             try:
                 found = measure_regions(
@@ -219,11 +225,12 @@ def infected_volume(seed: int) -> dict[str, Any]:
                        "area_3d_mm2": round(region.area_3d_mm2, 2),
                        "volume_mm3": round(region.volume_mm3, 2),
                        "true_volume_mm3": round(float(truth["volume_mm3"]), 2),
-                       "kind": region.kind}  # fmt: skip
+                       "kind": region.kind, "capture": r}  # fmt: skip
                 if truth["kind"] == "flat":
                     flat.append(abs(region.mean_elevation_mm))
                 else:
                     vol_err.append(abs(region.volume_mm3 / float(truth["volume_mm3"]) - 1))
+                    per_capture[r].append(vol_err[-1])
                 rows.append(row)
             failed += len(group) - len(seen)
         out[shape] = {
@@ -231,10 +238,15 @@ def infected_volume(seed: int) -> dict[str, Any]:
             "failed": failed,
             "volume_median_pct": round(100 * float(np.median(vol_err)), 1),
             "volume_p90_pct": round(100 * float(np.percentile(vol_err, 90)), 1),
+            "volume_median_pct_per_capture": [
+                round(100 * float(np.median(e)), 1) if e else None for e in per_capture
+            ],
             "area_3d_median_pct": round(100 * float(np.median(area_err)), 2),
             "area_3d_p90_pct": round(100 * float(np.percentile(area_err, 90)), 2),
             "flat_mean_abs_elevation_mm": round(float(np.mean(flat)), 3) if flat else None,
-            "seconds_per_scene": round((time.perf_counter() - start) / (len(specs) / 3), 1),
+            "seconds_per_scene": round(
+                (time.perf_counter() - start) / (repeats * len(specs) / 3), 1
+            ),
             "per_region": rows,
         }
     return out
@@ -448,18 +460,21 @@ def run(data: Path, out: Path, area_count: int = 12, only: str | None = None) ->
 def volume_table(volume: dict[str, Any]) -> str:
     """The infected-region rows: volume and 3-D area errors per surface."""
     lines = [
-        "| surface | regions (failed) | volume median / p90 error | 3-D area median / p90 error "
-        "| flat patch mean abs elevation |",
-        "|---|---:|---:|---:|---:|",
+        "| surface | regions (failed) | volume median / p90 error | median per draw "
+        "| 3-D area median / p90 error | flat patch mean abs elevation |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
     for shape in ("plane", "cylinder"):
         r = volume.get(shape)
         if not r:
             continue
         flat = r["flat_mean_abs_elevation_mm"]
+        draws = " / ".join(
+            "-" if m is None else f"{m:.1f}" for m in r.get("volume_median_pct_per_capture", [])
+        )
         lines.append(
             f"| {shape} | {r['regions']} ({r['failed']}) | {r['volume_median_pct']:.1f} % / "
-            f"{r['volume_p90_pct']:.1f} % | {r['area_3d_median_pct']:.2f} % / "
+            f"{r['volume_p90_pct']:.1f} % | {draws or '-'} % | {r['area_3d_median_pct']:.2f} % / "
             f"{r['area_3d_p90_pct']:.2f} % | {'-' if flat is None else f'{flat:.3f} mm'} |"
         )
     return "\n".join(lines)
