@@ -67,7 +67,11 @@ from shared.codec.framecoder_syntax import (
     P16X8,
     ROI,
     SKIP,
+    DcLevels,
     Grids,
+    PictureParams,
+    RangeState,
+    Yuv,
     direct_vectors,
     half_partition,
     mv_pred,
@@ -86,7 +90,11 @@ __all__ = [
     "N_TYPES",
     "OVERRUN_SLACK",
     "ROI",
+    "DcLevels",
     "Grids",
+    "PictureParams",
+    "RangeState",
+    "Yuv",
     "code_picture",
 ]
 
@@ -102,57 +110,39 @@ SPLIT_FROM = 16 * 16 * 3
 def code_picture(  # pragma: no cover - compiled
     kind: int,
     decode: bool,
-    qp: int,
-    qpc: int,
-    cur_y: NDArray[np.uint8],
-    cur_u: NDArray[np.uint8],
-    cur_v: NDArray[np.uint8],
-    rec_y: NDArray[np.uint8],
-    rec_u: NDArray[np.uint8],
-    rec_v: NDArray[np.uint8],
+    par: PictureParams,
+    cur: Yuv,
+    rec: Yuv,
     roi: NDArray[np.uint8],
-    ref0: NDArray[np.uint8],
-    ref0u: NDArray[np.uint8],
-    ref0v: NDArray[np.uint8],
-    ref1: NDArray[np.uint8],
-    ref1u: NDArray[np.uint8],
-    ref1v: NDArray[np.uint8],
-    dcq: NDArray[np.int32],
-    dcu: NDArray[np.int32],
-    dcv: NDArray[np.int32],
-    geo_l: NDArray[np.int64],
-    geo_c: NDArray[np.int64],
-    dcp: bool,
-    dcstep: int,
-    lam: float,
-    skip_bias: float,
-    intra_bias: float,
-    unit: int,
-    unitc: int,
-    mbt: NDArray[np.int32],
-    cbpg: NDArray[np.uint8],
-    cbpcg: NDArray[np.uint8],
-    imode: NDArray[np.int32],
-    nzl: NDArray[np.uint8],
-    nzc: NDArray[np.uint8],
-    mvg: NDArray[np.int32],
-    hasg: NDArray[np.uint8],
-    st: NDArray[np.int64],
-    buf: NDArray[np.uint8],
-    model: NDArray[np.int32],
+    ref0: Yuv,
+    ref1: Yuv,
+    dc: DcLevels,
+    grids: Grids,
+    coder: RangeState,
     stats: NDArray[np.int64],
 ) -> None:
-    """Encode (or decode) one picture. ``rec_*`` hold the ROI macroblocks' exact samples on
-    entry and the reconstruction on exit. With ``dcp`` (an I picture with DC planes)
-    ``dcq/dcu/dcv`` hold the DC planes' quantised wavelet coefficients (the encoder's input;
-    the decoder's output), dequantised (detail bands by ``dcstep``; the low band is at the
-    fine step) and inverse transformed in place into
-    the blocks' DC values, in 1/4 of ``unit`` / ``unitc``. ``stats[t]`` counts macroblocks
-    by type.
+    """Encode (or decode) one picture. ``rec`` holds the ROI macroblocks' exact samples on
+    entry and the reconstruction on exit. With ``par.dcp`` (an I picture with DC planes)
+    ``dc`` holds the DC planes' quantised wavelet coefficients (the encoder's input; the
+    decoder's output), dequantised (detail bands by ``par.dcstep``; the low band is at the
+    fine step) and inverse transformed in place into the blocks' DC values, in 1/4 of
+    ``par.unit`` / ``par.unitc``. ``stats[t]`` counts macroblocks by type.
 
     The references are (4, H + 2 PAD, W + 2 PAD) luma planes from
-    :func:`shared.codec.motion.half_planes` and padded chroma.
+    :func:`shared.codec.motion.half_planes` and padded chroma (:class:`Yuv`).
     """
+    qp, qpc, dcp, dcstep, geo_l, geo_c = par.qp, par.qpc, par.dcp, par.dcstep, par.geo_l, par.geo_c
+    lam, skip_bias, intra_bias, unit, unitc = (
+        par.lam, par.skip_bias, par.intra_bias, par.unit, par.unitc,
+    )  # fmt: skip
+    cur_y, cur_u, cur_v = cur
+    rec_y = rec.y
+    ref0y, ref1y = ref0.y, ref1.y  # the luma half-sample planes (motion search)
+    dcq, dcu, dcv = dc
+    mbt, imode, nzl, nzc, mvg, hasg = (
+        grids.mbt, grids.imode, grids.nzl, grids.nzc, grids.mvg, grids.hasg,
+    )  # fmt: skip
+    st, buf, model = coder
     mbh, mbw = roi.shape
     if dcp:
         for p in range(3):
@@ -187,9 +177,9 @@ def code_picture(  # pragma: no cover - compiled
     coarse0 = np.zeros((mbh, mbw, 2), np.int32)
     coarse1 = np.zeros((mbh, mbw, 2), np.int32)
     if not decode and kind != KIND_I:
-        coarse0 = motion.coarse_field(cur_y, ref0, 16)
+        coarse0 = motion.coarse_field(cur_y, ref0y, 16)
         if kind == KIND_B:
-            coarse1 = motion.coarse_field(cur_y, ref1, 16)
+            coarse1 = motion.coarse_field(cur_y, ref1y, 16)
     for mby in range(mbh):
         for mbx in range(mbw):
             y, x = 16 * mby, 16 * mbx
@@ -216,11 +206,7 @@ def code_picture(  # pragma: no cover - compiled
                         x,
                         cmv,
                         ref0,
-                        ref0u,
-                        ref0v,
                         ref1,
-                        ref1u,
-                        ref1v,
                         pl,
                         pu,
                         pv,
@@ -238,7 +224,7 @@ def code_picture(  # pragma: no cover - compiled
                     mvs16 = np.zeros((2, 2), np.int32)
                     costs16 = np.zeros(2, np.int64)
                     for lst in range(2 if kind == KIND_B else 1):
-                        refp = ref0 if lst == 0 else ref1
+                        refp = ref0y if lst == 0 else ref1y
                         py, px = mv_pred(mvg, hasg, lst, gy0, gx0, 2, gy0, gx0)
                         n = vector_candidates(mvg, hasg, lst, gy0, gx0, py, px, cands)
                         co = coarse0 if lst == 0 else coarse1
@@ -274,7 +260,7 @@ def code_picture(  # pragma: no cover - compiled
                                 cands[0, 0], cands[0, 1] = mvs16[0, 0], mvs16[0, 1]
                                 cands[1, 0], cands[1, 1] = py, px
                                 my, mx, c = motion.search(
-                                    cur_y, ref0, y + oy, x + ox, 8, 8, cands, 2, py, px, lam_mv, sc
+                                    cur_y, ref0y, y + oy, x + ox, 8, 8, cands, 2, py, px, lam_mv, sc
                                 )
                                 cmv[0, p, 0], cmv[0, p, 1] = my, mx
                                 # later partitions predict from this one
@@ -295,7 +281,7 @@ def code_picture(  # pragma: no cover - compiled
                                 cands[1, 0], cands[1, 1] = py, px
                                 my, mx, c = motion.search(
                                     cur_y,
-                                    ref0,
+                                    ref0y,
                                     y + oy,
                                     x + ox,
                                     bh,
@@ -345,11 +331,7 @@ def code_picture(  # pragma: no cover - compiled
                             x,
                             cmv,
                             ref0,
-                            ref0u,
-                            ref0v,
                             ref1,
-                            ref1u,
-                            ref1v,
                             pl,
                             pu,
                             pv,
@@ -377,11 +359,7 @@ def code_picture(  # pragma: no cover - compiled
                             x,
                             cmv,
                             ref0,
-                            ref0u,
-                            ref0v,
                             ref1,
-                            ref1u,
-                            ref1v,
                             pl,
                             pu,
                             pv,
@@ -418,31 +396,9 @@ def code_picture(  # pragma: no cover - compiled
                         try_intra = sa16 < INTRA_LOOK * pre[order[0]]
                 if try_intra:
                     ji = decide_intra(
-                        kind,
-                        dcp,
-                        cur_y,
-                        cur_u,
-                        cur_v,
-                        rec_y,
-                        rec_u,
-                        rec_v,
-                        mby,
-                        mbx,
-                        imode,
-                        qp,
-                        qpc,
-                        dcq,
-                        dcu,
-                        dcv,
-                        unit,
-                        unitc,
-                        lam,
-                        info,
-                        modes,
-                        lv,
-                        pred,
-                        model,
-                    )
+                        kind, dcp, cur, rec, mby, mbx, imode, qp, qpc, dc, unit, unitc, lam,
+                        info, modes, lv, pred, model,
+                    )  # fmt: skip
                     if kind == KIND_I or ji + lam * intra_bias < best_j:
                         best_info[:] = info
                         best_lv[:, :] = lv
@@ -459,11 +415,7 @@ def code_picture(  # pragma: no cover - compiled
                         x,
                         mv,
                         ref0,
-                        ref0u,
-                        ref0v,
                         ref1,
-                        ref1u,
-                        ref1v,
                         pl,
                         pu,
                         pv,
@@ -473,57 +425,11 @@ def code_picture(  # pragma: no cover - compiled
                     trim_levels(
                         cur_y, cur_u, cur_v, y, x, pl, pu, pv, lv, qp, qpc, lam, model, info
                     )
-            syntax_mb(
-                kind,
-                dcp,
-                decode,
-                st,
-                buf,
-                model,
-                mby,
-                mbx,
-                mbt,
-                cbpg,
-                cbpcg,
-                imode,
-                nzl,
-                nzc,
-                mvg,
-                hasg,
-                info,
-                modes,
-                mv,
-                lv,
-            )
+            syntax_mb(kind, dcp, decode, coder, mby, mbx, grids, info, modes, mv, lv)
             if decode and st[3] > OVERRUN_SLACK:
                 return  # ran off the payload (or a value out of range): refused, stop here
             reconstruct_mb(
-                kind,
-                dcp,
-                mby,
-                mbx,
-                info,
-                modes,
-                mv,
-                lv,
-                nzl,
-                nzc,
-                rec_y,
-                rec_u,
-                rec_v,
-                ref0,
-                ref0u,
-                ref0v,
-                ref1,
-                ref1u,
-                ref1v,
-                qp,
-                qpc,
-                dcq,
-                dcu,
-                dcv,
-                unit,
-                unitc,
-                pred,
-            )
+                kind, dcp, mby, mbx, info, modes, mv, lv, nzl, nzc, rec, ref0, ref1,
+                qp, qpc, dc, unit, unitc, pred,
+            )  # fmt: skip
             stats[info[0]] += 1

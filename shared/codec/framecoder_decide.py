@@ -26,6 +26,8 @@ from shared.codec.framecoder_syntax import (
     P16X8,
     RES,
     SKIP,
+    DcLevels,
+    Yuv,
 )
 from shared.codec.residual import block_cost
 from shared.codec.transform import ZIGZAG, dequantise, forward, inverse, quantise
@@ -264,20 +266,14 @@ def _block_rd(  # pragma: no cover - compiled
 def decide_intra(  # pragma: no cover - compiled
     kind: int,
     dcp: bool,
-    cur_y: NDArray[np.uint8],
-    cur_u: NDArray[np.uint8],
-    cur_v: NDArray[np.uint8],
-    rec_y: NDArray[np.uint8],
-    rec_u: NDArray[np.uint8],
-    rec_v: NDArray[np.uint8],
+    cur: Yuv,
+    rec: Yuv,
     mby: int,
     mbx: int,
     imode: NDArray[np.int32],
     qp: int,
     qpc: int,
-    dcq: NDArray[np.int32],
-    dcu: NDArray[np.int32],
-    dcv: NDArray[np.int32],
+    dc: DcLevels,
     unit: int,
     unitc: int,
     lam: float,
@@ -288,7 +284,10 @@ def decide_intra(  # pragma: no cover - compiled
     model: NDArray[np.int32],
 ) -> float:
     """Choose the 4x4 modes (rate-distortion per block) and the chroma mode; writes the
-    reconstruction into ``rec_*`` as it goes; returns the estimated cost."""
+    reconstruction into ``rec`` as it goes; returns the estimated cost."""
+    cur_y, cur_u, cur_v = cur
+    rec_y, rec_u, rec_v = rec
+    dcq, dcu, dcv = dc
     y, x = 16 * mby, 16 * mbx
     width = rec_y.shape[1]
     nb = np.empty(13, np.int32)
@@ -481,12 +480,8 @@ def inter_pred(  # pragma: no cover - compiled
     y: int,
     x: int,
     mv: NDArray[np.int32],
-    ref0: NDArray[np.uint8],
-    ref0u: NDArray[np.uint8],
-    ref0v: NDArray[np.uint8],
-    ref1: NDArray[np.uint8],
-    ref1u: NDArray[np.uint8],
-    ref1v: NDArray[np.uint8],
+    ref0: Yuv,
+    ref1: Yuv,
     pl: NDArray[np.int32],
     pu: NDArray[np.int32],
     pv: NDArray[np.int32],
@@ -494,6 +489,8 @@ def inter_pred(  # pragma: no cover - compiled
     with_chroma: bool,
 ) -> None:
     """Luma (16, 16) and (``with_chroma``) chroma (8, 8) predictions of an inter type."""
+    ref0y, ref0u, ref0v = ref0
+    ref1y, ref1u, ref1v = ref1
     use0 = t == P16 or t == P8 or t == P16X8 or t == P8X16 or t == B_L0 or t == B_BI
     use1 = t == B_L1 or t == B_BI
     if t == SKIP or t == B_DIRECT:
@@ -503,9 +500,11 @@ def inter_pred(  # pragma: no cover - compiled
     for p in range(parts):
         oy, ox = 8 * (p // 2), 8 * (p % 2)
         if use0:
-            motion.luma_pred(ref0, y + oy, x + ox, mv[0, p, 0], mv[0, p, 1], size, size, pl, oy, ox)
+            motion.luma_pred(
+                ref0y, y + oy, x + ox, mv[0, p, 0], mv[0, p, 1], size, size, pl, oy, ox
+            )
         if use1:
-            motion.luma_pred(ref1, y + oy, x + ox, mv[1, p, 0], mv[1, p, 1], size, size, s, oy, ox)
+            motion.luma_pred(ref1y, y + oy, x + ox, mv[1, p, 0], mv[1, p, 1], size, size, s, oy, ox)
             for j in range(size):
                 for i in range(size):
                     pl[oy + j, ox + i] = (

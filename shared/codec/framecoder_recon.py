@@ -23,6 +23,8 @@ from shared.codec.framecoder_syntax import (
     P16,
     P16X8,
     SKIP,
+    DcLevels,
+    Yuv,
 )
 from shared.codec.transform import dequantise, inverse
 
@@ -105,26 +107,22 @@ def reconstruct_mb(  # pragma: no cover - compiled
     lv: NDArray[np.int32],
     nzl: NDArray[np.uint8],
     nzc: NDArray[np.uint8],
-    rec_y: NDArray[np.uint8],
-    rec_u: NDArray[np.uint8],
-    rec_v: NDArray[np.uint8],
-    ref0: NDArray[np.uint8],
-    ref0u: NDArray[np.uint8],
-    ref0v: NDArray[np.uint8],
-    ref1: NDArray[np.uint8],
-    ref1u: NDArray[np.uint8],
-    ref1v: NDArray[np.uint8],
+    rec: Yuv,
+    ref0: Yuv,
+    ref1: Yuv,
     qp: int,
     qpc: int,
-    dcq: NDArray[np.int32],
-    dcu: NDArray[np.int32],
-    dcv: NDArray[np.int32],
+    dc: DcLevels,
     unit: int,
     unitc: int,
     pred: NDArray[np.int32],
 ) -> None:
     """Rebuild one macroblock from its syntax (the decoder's routine; the encoder runs it
-    too). ``pred`` is (16, 16) scratch; ``dc*`` the I picture's DC levels."""
+    too). ``pred`` is (16, 16) scratch; ``dc`` the I picture's DC levels."""
+    rec_y, rec_u, rec_v = rec
+    ref0y, ref0u, ref0v = ref0
+    ref1y, ref1u, ref1v = ref1
+    dcq, dcu, dcv = dc
     t = info[0]
     y, x = 16 * mby, 16 * mbx
     width = rec_y.shape[1]
@@ -197,12 +195,12 @@ def reconstruct_mb(  # pragma: no cover - compiled
         oy, ox = 8 * (p // 2), 8 * (p % 2)
         if use0:
             motion.luma_pred(
-                ref0, y + oy, x + ox, mv[0, p, 0], mv[0, p, 1], size, size, pred, oy, ox
+                ref0y, y + oy, x + ox, mv[0, p, 0], mv[0, p, 1], size, size, pred, oy, ox
             )
         if use1:
             dst = scratch if use0 else pred
             motion.luma_pred(
-                ref1, y + oy, x + ox, mv[1, p, 0], mv[1, p, 1], size, size, dst, oy, ox
+                ref1y, y + oy, x + ox, mv[1, p, 0], mv[1, p, 1], size, size, dst, oy, ox
             )
             if use0:
                 for j in range(size):

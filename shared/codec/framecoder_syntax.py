@@ -7,6 +7,8 @@ vectors and levels, compiled with numba."""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numba
 import numpy as np
 from numpy.typing import NDArray
@@ -32,20 +34,79 @@ I16C = DCP + 3 * dcplane.N_CONTEXTS
 N_CONTEXTS = I16C + 3
 
 
-class Grids:
+class Grids(NamedTuple):
     """Per-picture state both sides keep: macroblock types, intra modes, coded flags,
-    vectors (arrays only)."""
+    vectors (arrays only: the kernels take it as one argument). :meth:`new` makes them."""
 
-    def __init__(self, height: int, width: int) -> None:
+    mbt: NDArray[np.int32]  # (H/16, W/16) macroblock type, -1 before coding
+    cbp: NDArray[np.uint8]  # (H/8, W/8) luma coded-block bits
+    cbpc: NDArray[np.uint8]  # (H/16, W/16) chroma coded-block bit
+    imode: NDArray[np.int32]  # (H/4, W/4) intra 4x4 modes, -1 where none
+    nzl: NDArray[np.uint8]  # (H/4, W/4) luma blocks with levels
+    nzc: NDArray[np.uint8]  # (2, H/8, W/8) chroma blocks with levels
+    mvg: NDArray[np.int32]  # (2, H/8, W/8, 2) vectors per list on the 8x8 grid
+    hasg: NDArray[np.uint8]  # (2, H/8, W/8) where ``mvg`` holds a vector
+
+    @classmethod
+    def new(cls, height: int, width: int) -> Grids:
         mbh, mbw = height // 16, width // 16
-        self.mbt = np.full((mbh, mbw), -1, np.int32)
-        self.cbp = np.zeros((2 * mbh, 2 * mbw), np.uint8)
-        self.cbpc = np.zeros((mbh, mbw), np.uint8)
-        self.imode = np.full((4 * mbh, 4 * mbw), -1, np.int32)
-        self.nzl = np.zeros((4 * mbh, 4 * mbw), np.uint8)
-        self.nzc = np.zeros((2, 2 * mbh, 2 * mbw), np.uint8)
-        self.mvg = np.zeros((2, 2 * mbh, 2 * mbw, 2), np.int32)
-        self.hasg = np.zeros((2, 2 * mbh, 2 * mbw), np.uint8)
+        return cls(
+            np.full((mbh, mbw), -1, np.int32),
+            np.zeros((2 * mbh, 2 * mbw), np.uint8),
+            np.zeros((mbh, mbw), np.uint8),
+            np.full((4 * mbh, 4 * mbw), -1, np.int32),
+            np.zeros((4 * mbh, 4 * mbw), np.uint8),
+            np.zeros((2, 2 * mbh, 2 * mbw), np.uint8),
+            np.zeros((2, 2 * mbh, 2 * mbw, 2), np.int32),
+            np.zeros((2, 2 * mbh, 2 * mbw), np.uint8),
+        )
+
+
+class Yuv(NamedTuple):
+    """A picture's three planes as one kernel argument: the current picture, the
+    reconstruction, or a reference (whose luma is the (4, H + 2 PAD, W + 2 PAD) half-sample
+    planes of :func:`shared.codec.motion.half_planes`, chroma padded)."""
+
+    y: NDArray[np.uint8]
+    u: NDArray[np.uint8]
+    v: NDArray[np.uint8]
+
+
+class DcLevels(NamedTuple):
+    """An I picture's DC planes (one value per 4x4 block), luma and chroma."""
+
+    y: NDArray[np.int32]
+    u: NDArray[np.int32]
+    v: NDArray[np.int32]
+
+
+class RangeState(NamedTuple):
+    """The range coder's state, its byte buffer and the adaptive model
+    (:mod:`shared.codec.rangecoder`)."""
+
+    st: NDArray[np.int64]
+    buf: NDArray[np.uint8]
+    model: NDArray[np.int32]
+
+
+class PictureParams(NamedTuple):
+    """One picture's coding parameters (the scalars :func:`~shared.codec.framecoder.
+    code_picture` takes). ``dcp``: the DC levels are coded as DC planes (wavelet, detail bands
+    at step ``dcstep``, the geometries ``geo_l`` / ``geo_c``); ``unit`` / ``unitc``: the DC
+    units, luma and chroma; ``lam``: the Lagrangian; ``skip_bias`` / ``intra_bias``: added to
+    skip's and intra's costs, in units of ``lam``."""
+
+    qp: int
+    qpc: int
+    dcp: bool
+    dcstep: int
+    geo_l: NDArray[np.int64]
+    geo_c: NDArray[np.int64]
+    lam: float
+    skip_bias: float
+    intra_bias: float
+    unit: int
+    unitc: int
 
 
 @numba.njit(cache=True)
@@ -143,25 +204,18 @@ def syntax_mb(  # pragma: no cover - compiled
     kind: int,
     dcp: bool,
     decode: bool,
-    st: NDArray[np.int64],
-    buf: NDArray[np.uint8],
-    model: NDArray[np.int32],
+    coder: RangeState,
     mby: int,
     mbx: int,
-    mbt: NDArray[np.int32],
-    cbpg: NDArray[np.uint8],
-    cbpcg: NDArray[np.uint8],
-    imode: NDArray[np.int32],
-    nzl: NDArray[np.uint8],
-    nzc: NDArray[np.uint8],
-    mvg: NDArray[np.int32],
-    hasg: NDArray[np.uint8],
+    grids: Grids,
     info: NDArray[np.int32],
     modes: NDArray[np.int32],
     mv: NDArray[np.int32],
     lv: NDArray[np.int32],
 ) -> None:
     """Code (or parse) one macroblock's syntax; updates the grids. See the module."""
+    st, buf, model = coder
+    mbt, cbpg, cbpcg, imode, nzl, nzc, mvg, hasg = grids
     t = info[0]
     gy0, gx0 = 2 * mby, 2 * mbx
     if kind != KIND_I:

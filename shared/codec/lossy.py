@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 
 from shared.codec import dcplane, deblock, framecoder, motion
 from shared.codec.errors import CodecError
+from shared.codec.framecoder import DcLevels, Grids, PictureParams, RangeState, Yuv
 from shared.codec.planes import Planes as Planes  # re-exported: its first home
 from shared.codec.rangecoder import finish, min_bytes_read, new_decoder, new_encoder, new_model
 from shared.codec.transform import QP_MAX, chroma_qp, dc_unit
@@ -207,7 +208,7 @@ class _Picture:
     ) -> tuple[bytes, NDArray[np.int64], int]:
         """Code (or decode into ``rec``) one picture; (payload, MB type counts, overrun).
         ``model`` (the coder's starting state) ends as the final state."""
-        grids = framecoder.Grids(self.h16, self.w16)
+        grids = Grids.new(self.h16, self.w16)
         stats = np.zeros(framecoder.N_TYPES, np.int64)
         qpc = chroma_qp(qp)
         if decode:
@@ -218,12 +219,14 @@ class _Picture:
         dcp = dc is not None
         if dc is None:
             dc = self.empty_dc()
+        par = PictureParams(
+            qp, qpc, dcp, DC_STEP, self.geo_l, self.geo_c, lagrangian(kind, qp), SKIP_BIAS,
+            INTRA_BIAS, dc_unit(qp), dc_unit(qpc),
+        )  # fmt: skip
         framecoder.code_picture(
-            kind, decode, qp, qpc, cur[0], cur[1], cur[2], rec[0], rec[1], rec[2], roi,
-            ref0.luma, ref0.u, ref0.v, ref1.luma, ref1.u, ref1.v, dc[0], dc[1], dc[2],
-            self.geo_l, self.geo_c, dcp, DC_STEP, lagrangian(kind, qp), SKIP_BIAS, INTRA_BIAS,
-            dc_unit(qp), dc_unit(qpc), grids.mbt, grids.cbp, grids.cbpc, grids.imode,
-            grids.nzl, grids.nzc, grids.mvg, grids.hasg, st, buf, model, stats,
+            kind, decode, par, Yuv(*cur), Yuv(*rec), roi, Yuv(ref0.luma, ref0.u, ref0.v),
+            Yuv(ref1.luma, ref1.u, ref1.v), DcLevels(*dc), grids, RangeState(st, buf, model),
+            stats,
         )  # fmt: skip
         if decode and st[3] > OVERRUN_SLACK:
             return b"", stats, int(st[3])  # stopped early, refused: nothing to deblock
