@@ -68,7 +68,7 @@ _INV_8192 = _F(1.0 / 8192)
 _QUARTER = _F(0.25)
 
 
-_FASTMATH = {"nnan", "ninf", "nsz"}
+_FASTMATH = {"nnan", "ninf", "nsz", "contract"}
 
 
 @numba.njit(cache=True, nogil=True, fastmath=_FASTMATH, inline="always")
@@ -107,8 +107,9 @@ def _pixel(  # noqa: PLR0913 - the 22 values one output pixel reads, the taps
     below 2^24 in magnitude (the largest, bwdif's high band, stays under 2^23), and each
     right shift by k is a floor of a division by 2^k, also exact. float32, because numba
     widens int32 (and uint16) arithmetic to int64 (half the lanes; measured 1.3x slower);
-    ``fastmath`` only as far as no NaN, no infinity and no signed zero (plain vminps/vmaxps),
-    never reassociation.
+    ``fastmath`` only as far as no NaN, no infinity and no signed zero (plain vminps/vmaxps)
+    and contraction (a multiply and an add fused: exact too, every product and sum being an
+    integer below 2^24; measured 2-3 % faster on Zen 3), never reassociation.
     """
     d = np.floor((p + n) * _HALF)
     td0 = abs(p - n)
