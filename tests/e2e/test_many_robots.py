@@ -1,6 +1,9 @@
 """Four robots' visits at once (16 camera sessions), each robot's media through its own
 emulated Wi-Fi link (`telemed netem` relaying the block of ports the server announces for
-its visit): every unit stored once, the server's manifests equal to what the robots sent."""
+its visit): every unit stored once, the server's manifests equal to what the robots sent.
+
+On PostgreSQL only, the database a hospital runs several robots on (SQLite, the embedded
+default, is the single-installation store; the other end-to-end tests run on it)."""
 
 from __future__ import annotations
 
@@ -18,7 +21,7 @@ ROBOTS = 4
 PORTS_PER_VISIT = 10  # five RTP/RTCP pairs: four cameras and the audio
 
 
-@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+@pytest.mark.parametrize("backend", ["postgresql"])
 def test_four_robots_through_wifi_links(tmp_path: Path, db_url: str) -> None:
     h = Hospital(tmp_path, database_url=db_url)
     announce = free_udp_range(40)
@@ -52,7 +55,8 @@ def test_four_robots_through_wifi_links(tmp_path: Path, db_url: str) -> None:
             assert len(fr["audio"]) >= 350  # 8 s in 20 ms packets
             sent_to = {int(m) for m in re.findall(r"(?:camera-\d|audio) -> 127\.0\.0\.1:(\d+)",
                                                   h.log(f"robot-{k}"))}  # fmt: skip
-            assert sent_to and all(announce <= p < announce + 40 for p in sent_to)
+            assert sent_to, f"robot {k} never streamed live: {h.log(f'robot-{k}')[-3000:]}"
+            assert all(announce <= p < announce + 40 for p in sent_to), sent_to
     finally:
         for link in links:
             link.terminate()
