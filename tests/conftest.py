@@ -181,3 +181,19 @@ def run_telemed(
         check=False,
         env=env,
     )
+
+
+# --- pytest-xdist: `./dev test` runs the suite on two workers ----------------------------
+
+SERVICES_GROUP = "services"
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Work units for ``--dist loadgroup``: one test module each (its module fixtures built
+    once), except that the end-to-end and browser tests (a whole hospital of processes
+    each, using every core) form one unit, run one at a time on one worker while the other
+    workers take the in-process tests."""
+    for item in items:
+        e2e = item.nodeid.startswith("tests/e2e/") or item.get_closest_marker("browser")
+        group = SERVICES_GROUP if e2e else item.nodeid.partition("::")[0]
+        item.add_marker(pytest.mark.xdist_group(group))
