@@ -113,9 +113,10 @@ def _pixel(  # noqa: PLR0913 - the 22 values one output pixel reads, the taps
     """
     d = np.floor((p + n) * _HALF)
     td0 = abs(p - n)
-    td1 = np.floor((abs(pa - c) + abs(pb - e)) * _HALF)
-    td2 = np.floor((abs(na - c) + abs(nb - e)) * _HALF)
-    still = max(np.floor(td0 * _HALF), max(td1, td2))  # 0: static, temporal value
+    td1 = abs(pa - c) + abs(pb - e)
+    td2 = abs(na - c) + abs(nb - e)
+    # max(td0 >> 1, td1 >> 1, td2 >> 1) as one shift of the largest (floor is monotone)
+    still = np.floor(max(td0, max(td1, td2)) * _HALF)  # 0: static, temporal value
     up = pm2 + nm2
     down = pp2 + np2
     b = np.floor(up * _HALF) - c
