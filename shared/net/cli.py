@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import signal
 import sys
 from pathlib import Path
 from typing import Annotated, Any
@@ -125,8 +126,9 @@ def receive(
     srtp_profile: Annotated[str, typer.Option(help="SRTP profile")] = "aes-128-gcm",
     srtp: Annotated[bool, typer.Option("--srtp/--no-srtp", help="test-only: plain RTP")] = True,
 ) -> None:
-    """Receive one camera session; prints frames_complete, frames_late, frames_lost,
-    packets_lost_before_repair, packets_lost_after_repair (and more)."""
+    """Receive one camera session until BYE, ``--duration``, or SIGTERM / SIGINT; prints
+    frames_complete, frames_late, frames_lost, packets_lost_before_repair,
+    packets_lost_after_repair (and more)."""
     from shared.net.endpoints import receive_stream
     from shared.protocol.session import ReceiverConfig
 
@@ -137,8 +139,16 @@ def receive(
     cfg = ReceiverConfig(
         deadline=deadline_ms / 1000, nack=nack, srtp=srtp, profile=_profile(srtp_profile)
     )
+
+    async def run() -> dict[str, Any]:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, stop.set)
+        return await receive_stream(address, key, duration, cfg, stop=stop)
+
     try:
-        result = asyncio.run(receive_stream(address, key, duration, cfg))
+        result = asyncio.run(run())
     except OSError as exc:
         raise InputError(f"cannot listen on {listen}: {exc.strerror}") from None
     _print(result)
@@ -170,7 +180,6 @@ def netem(
     """Relay a session's two ports, or a range of session port pairs, through emulated
     links (both directions, every port its own; handover gaps on all at once); prints the
     per-link counts at the end (after ``--duration``, or at SIGTERM / SIGINT)."""
-    import signal
     from dataclasses import replace
 
     from shared.net.netem import Relay

@@ -10,7 +10,6 @@ time limit. Both return the session's counts.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import time
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -95,20 +94,25 @@ async def receive_stream(
     config: ReceiverConfig | None = None,
     ready: asyncio.Event | None = None,
     consumer: FrameCallback | None = None,
+    stop: asyncio.Event | None = None,
 ) -> dict[str, Any]:
-    """Receive one session on ``listen`` (RTP) / ``listen+1`` (RTCP) until BYE or
-    ``duration`` seconds; returns the receiver's counts (and ``bye``).
+    """Receive one session on ``listen`` (RTP) / ``listen+1`` (RTCP) until BYE, ``stop``
+    is set, or ``duration`` seconds; returns the receiver's counts (and ``bye``).
 
     ``consumer`` gets the completed frames (none by default: only counted).
     """
     receiver = MediaReceiver(listen, device_key, consumer or (lambda frame: None), config)
     await receiver.start()
+    waits = [asyncio.ensure_future(receiver.ended.wait())]
+    if stop is not None:
+        waits.append(asyncio.ensure_future(stop.wait()))
     try:
         if ready is not None:
             ready.set()
-        with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(receiver.ended.wait(), duration)
+        await asyncio.wait(waits, timeout=duration, return_when=asyncio.FIRST_COMPLETED)
     finally:
+        for waiting in waits:
+            waiting.cancel()
         await receiver.aclose()
     stats = receiver.session.stats()
     stats["bye"] = receiver.bye

@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -52,12 +53,15 @@ def test_send_receive_through_a_lossy_relay(key_file: Path) -> None:
     rx = _receiver(port, key_file, "30")
     em = _telemed(
         "netem", "--listen", f"127.0.0.1:{relay}", "--to", f"127.0.0.1:{port}",
-        "--profile", "random-0.05", "--delay-ms", "20", "--duration", "12", "--seed", "4",
+        "--profile", "random-0.05", "--delay-ms", "20", "--duration", "120", "--seed", "4",
     )  # fmt: skip
     wait_bound(port, port + 1, process=rx)  # the receiver's RTP/RTCP pair
     wait_bound(relay, relay + 1, process=em)  # the relay's listening pair
     tx = _sender(relay, key_file, "6")
-    sent, got, link = _json(tx), _json(rx), _json(em)
+    sent, got = _json(tx), _json(rx)  # the receiver ends at the sender's BYE
+    assert em.poll() is None  # the relay stops at SIGTERM, not at a clock that load can beat
+    em.terminate()
+    link = _json(em)
     assert sent["frames_sent"] == 180
     media = sent["packets_sent"] - sent["fec_packets"] - sent["rtx_packets"]
     assert link["rtp"]["forward"]["offered"] == sent["packets_sent"]
@@ -74,10 +78,15 @@ def test_wrong_key_receives_nothing_and_says_so(key_file: Path, tmp_path: Path) 
     port = free_udp_ports(12)
     other = tmp_path / "other.key"
     other.write_bytes(os.urandom(32))
-    rx = _receiver(port, other, "6")  # its whole duration: a BYE it cannot authenticate
+    # A BYE it cannot authenticate does not end it: it is stopped (SIGTERM) once the sender
+    # is done, so no wall-clock window has to hold the sender's start on a loaded machine.
+    rx = _receiver(port, other, "120")
     wait_bound(port, port + 1, process=rx)
     tx = _sender(port, key_file, "1", "--drain", "0.2")
     _json(tx)
+    time.sleep(0.5)  # the last datagrams on loopback
+    assert rx.poll() is None, rx.stderr.read() if rx.stderr else ""
+    rx.terminate()
     got = _json(rx)
     assert got["frames_complete"] == 0 and got["dropped"].get("srtp-auth", 0) > 50, got
 
