@@ -8,13 +8,19 @@ A stream is a sequence of **units**, one per frame:
 - a **delta unit** codes the same ROI from the previous decoded frames t - 1 and (when the
   unit before was a delta unit too) t - 2. Per block of :data:`BLOCK` x :data:`BLOCK`
   pixels holding ROI pixels the encoder picks a quarter-sample motion vector into t - 1
-  (SAD over the block's ROI pixels: every second integer vector within +-:data:`SEARCH`,
-  then integer, half and quarter refinements; bilinear interpolation), one into t - 2
-  (searched about twice the first, refined for the mean of both references), and one of
-  :data:`N_MODES` modes by the smaller sum of absolute residuals; all are signalled per
-  block (adaptive binary contexts: the mode under the left block's mode, the t - 1 vector
-  as its difference to the median of the left, upper and upper-right blocks', the t - 2
-  vector as its difference to twice the t - 1 vector). Then, per ROI pixel in raster
+  (SAD over the block's ROI pixels: every second integer vector within +-:data:`SEARCH`
+  of 0 and within +-:data:`SEARCH_NEAR` of two more centres, the best vector of a coarse
+  search on 4 x 4 cell sums within +-:data:`SEARCH_FAR` and the median of the left, upper
+  and upper-right blocks' vectors (fast motion), then integer, half and quarter
+  refinements), one into t - 2 (searched about twice the first, refined for the mean of
+  both references), and one of :data:`N_MODES` modes by the smaller sum of absolute
+  residuals; all are signalled per block. The sub-sample interpolation is chosen per unit,
+  the one whose blocks' chosen residual sums are smaller (the unit's first coded bit):
+  bilinear, or H.264's luma filter (6-tap half samples, quarter samples averaged: a clip
+  that was H.264 once is predicted as its coder did). Adaptive binary contexts code the
+  modes and vectors (the mode under the left block's mode, the t - 1 vector as its
+  difference to the median of the left, upper and upper-right blocks', the t - 2 vector
+  as its difference to twice the t - 1 vector). Then, per ROI pixel in raster
   order, the block's predictor (``mc``: t - 1 at the block's vector, ``mb``: the mean of
   ``mc`` and t - 2 at its vector; ``d = x - mc``, ``db = x - mb``):
 
@@ -77,12 +83,17 @@ from shared.codec.rangecoder import (
 )
 
 MAGIC = b"TMTU"
-VERSION = 1
+VERSION = 2
 KIND_KEY, KIND_DELTA = 0, 1
 #: Block side (pixels) of the per-block mode and motion vector.
 BLOCK = 16
-#: Motion search range (pixels, each axis).
+#: Motion search range about the zero vector (pixels, each axis).
 SEARCH = 16
+#: Range of the coarse search (pixels, each axis) on the planes downsampled 4:1, whose best
+#: vector, like the median of the neighbours' vectors, is then searched about by
+#: :data:`SEARCH_NEAR` pixels: fast motion beyond SEARCH is followed.
+SEARCH_FAR = 48
+SEARCH_NEAR = 4
 #: Single predictors (modes 0 .. N_PRED - 1) and, the last mode, their blend.
 N_PRED = 8
 MODE_BLEND = N_PRED
@@ -97,12 +108,13 @@ N_ENERGY = 8
 MAX_EXP = 8
 _MID = 128
 _MAXVAL = 255
+_TAPS = np.array([1, -5, 20, 20, -5, 1], np.int64)
 #: Largest vector component into t - 1 and into t - 2 (quarter samples): the search
 #: reaches SEARCH pixels about 0, and about twice the t - 1 vector.
-_REACH1 = 4 * SEARCH
-_REACH2 = 12 * SEARCH
+_REACH1 = 4 * (SEARCH_FAR + SEARCH_NEAR)
+_REACH2 = 2 * _REACH1
 #: Margin of the padded references: any vector within reach reads inside them.
-_PAD = 3 * SEARCH + 2
+_PAD = _REACH2 // 4 + 2
 
 # Model layout: zero flags [q][2], exponent bits [q][MAX_EXP], mantissa heads
 # [q][MAX_EXP][2][2], mantissa tails [MAX_EXP][MAX_EXP], block modes [left mode + 1][bit],
@@ -114,9 +126,10 @@ _HEADC = _EXP + _NQ * MAX_EXP
 _TAIL = _HEADC + _NQ * MAX_EXP * 4
 _MODE = _TAIL + MAX_EXP * MAX_EXP
 _MV = _MODE + (N_MODES + 1) * N_MODES
-_MV_EXP = 9  # magnitudes below 2**9 = 512 > 2 _REACH2
+_MV_EXP = 10  # magnitudes below 2**10 = 1024 > 2 _REACH2
 _MV_PER_AXIS = 2 + 2 * _MV_EXP
-MODEL_SIZE = _MV + 4 * _MV_PER_AXIS
+_FILTER = _MV + 4 * _MV_PER_AXIS
+MODEL_SIZE = _FILTER + 1
 _BIAS_PER_MODE = 256 * 4
 
 
@@ -196,11 +209,96 @@ def reference(frame: NDArray[np.generic], mask: NDArray[np.bool_]) -> NDArray[np
     Returns
     -------
     (H + 2 P, W + 2 P) int32
-        P = :data:`SEARCH` + 2 pixels of margin; see :func:`_extend`.
+        P = :data:`_PAD` pixels of margin (any vector within reach reads inside);
+        see :func:`_extend`.
     """
     h, w = frame.shape
     out = np.empty((h + 2 * _PAD, w + 2 * _PAD), np.int32)
     _extend(np.ascontiguousarray(frame), mask.astype(np.uint8), out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def upsample(  # pragma: no cover - compiled
+    ref: NDArray[np.int32], six: bool, out: NDArray[np.int32]
+) -> None:
+    """``out`` (16, H, W): ``ref`` at the 16 quarter-sample phases (fy * 4 + fx): with
+    ``six`` by H.264's luma interpolation (6-tap half samples, quarter samples averaged),
+    else bilinear between the four nearest samples, rounded; taps beyond the edges read
+    the edge."""
+    hp, wp = ref.shape
+    if not six:
+        for y in range(hp):
+            y1 = min(y + 1, hp - 1)
+            for x in range(wp):
+                x1 = min(x + 1, wp - 1)
+                a = ref[y, x]
+                b = ref[y, x1]
+                c = ref[y1, x]
+                e = ref[y1, x1]
+                for fy in range(4):
+                    for fx in range(4):
+                        out[fy * 4 + fx, y, x] = (
+                            (4 - fy) * ((4 - fx) * a + fx * b) + fy * ((4 - fx) * c + fx * e) + 8
+                        ) >> 4
+        return
+    b1 = np.empty((hp, wp), np.int32)
+    bh = np.empty((hp, wp), np.int32)
+    hh = np.empty((hp, wp), np.int32)
+    jj = np.empty((hp, wp), np.int32)
+    for y in range(hp):
+        for x in range(wp):
+            s = 0
+            for k in range(6):
+                xx = min(max(x - 2 + k, 0), wp - 1)
+                s += _TAPS[k] * ref[y, xx]
+            b1[y, x] = s
+            bh[y, x] = min(max((s + 16) >> 5, 0), _MAXVAL)
+            s = 0
+            for k in range(6):
+                yy = min(max(y - 2 + k, 0), hp - 1)
+                s += _TAPS[k] * ref[yy, x]
+            hh[y, x] = min(max((s + 16) >> 5, 0), _MAXVAL)
+    for y in range(hp):
+        for x in range(wp):
+            s = 0
+            for k in range(6):
+                yy = min(max(y - 2 + k, 0), hp - 1)
+                s += _TAPS[k] * b1[yy, x]
+            jj[y, x] = min(max((s + 512) >> 10, 0), _MAXVAL)
+    for y in range(hp):
+        y1 = min(y + 1, hp - 1)
+        for x in range(wp):
+            x1 = min(x + 1, wp - 1)
+            g = ref[y, x]
+            b = bh[y, x]
+            h = hh[y, x]
+            j = jj[y, x]
+            m = hh[y, x1]
+            sb = bh[y1, x]
+            out[0, y, x] = g
+            out[1, y, x] = (g + b + 1) >> 1
+            out[2, y, x] = b
+            out[3, y, x] = (ref[y, x1] + b + 1) >> 1
+            out[4, y, x] = (g + h + 1) >> 1
+            out[5, y, x] = (b + h + 1) >> 1
+            out[6, y, x] = (b + j + 1) >> 1
+            out[7, y, x] = (b + m + 1) >> 1
+            out[8, y, x] = h
+            out[9, y, x] = (h + j + 1) >> 1
+            out[10, y, x] = j
+            out[11, y, x] = (j + m + 1) >> 1
+            out[12, y, x] = (ref[y1, x] + h + 1) >> 1
+            out[13, y, x] = (h + sb + 1) >> 1
+            out[14, y, x] = (j + sb + 1) >> 1
+            out[15, y, x] = (m + sb + 1) >> 1
+
+
+def upsampled(refs: NDArray[np.int32], six: bool) -> NDArray[np.int32]:
+    """(2, 16, H, W) int32: both references at every quarter-sample phase (:func:`upsample`)."""
+    out = np.empty((refs.shape[0], 16, *refs.shape[1:]), np.int32)
+    for i in range(refs.shape[0]):
+        upsample(refs[i], six, out[i])
     return out
 
 
@@ -289,20 +387,10 @@ def _predict(  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, inline="always")
-def _mc(ref: NDArray[np.int32], y: int, x: int, vy: int, vx: int) -> int:  # pragma: no cover
-    """The reference at padded (y, x) displaced by the quarter-sample vector (vy, vx):
-    bilinear between the four nearest samples, rounded."""
-    iy = y + (vy >> 2)
-    ix = x + (vx >> 2)
-    fy = vy & 3
-    fx = vx & 3
-    a = int(ref[iy, ix])
-    if fy == 0 and fx == 0:
-        return a
-    b = int(ref[iy, ix + 1])
-    c = int(ref[iy + 1, ix])
-    e = int(ref[iy + 1, ix + 1])
-    return ((4 - fy) * ((4 - fx) * a + fx * b) + fy * ((4 - fx) * c + fx * e) + 8) >> 4
+def _mc(up: NDArray[np.int32], y: int, x: int, vy: int, vx: int) -> int:  # pragma: no cover
+    """The reference at padded (y, x) displaced by the quarter-sample vector (vy, vx)
+    (``up``: its 16 phases, :func:`upsample`)."""
+    return int(up[(vy & 3) * 4 + (vx & 3), y + (vy >> 2), x + (vx >> 2)])
 
 
 @numba.njit(cache=True, inline="always")
@@ -366,7 +454,7 @@ def _blend(  # pragma: no cover - compiled
 @numba.njit(cache=True, inline="always")
 def _sad2(  # pragma: no cover - compiled
     plane: NDArray[np.int32],
-    refs: NDArray[np.int32],
+    ups: NDArray[np.int32],
     mask: NDArray[np.uint8],
     y0: int,
     y1: int,
@@ -380,10 +468,72 @@ def _sad2(  # pragma: no cover - compiled
     for y in range(y0, y1):
         for x in range(x0, x1):
             if mask[y, x]:
-                a = _mc(refs[0], y + p, x + p, v[0], v[1])
-                b = _mc(refs[1], y + p, x + p, v[2], v[3])
+                a = _mc(ups[0], y + p, x + p, v[0], v[1])
+                b = _mc(ups[1], y + p, x + p, v[2], v[3])
                 sad += abs(plane[y + p, x + p] - ((a + b + 1) >> 1))
     return sad
+
+
+@numba.njit(cache=True, inline="always")
+def _median3(a: int, b: int, c: int) -> int:  # pragma: no cover - compiled
+    return max(min(a, b), min(max(a, b), c))
+
+
+@numba.njit(cache=True, inline="always")
+def _grid_search(  # pragma: no cover - compiled
+    plane: NDArray[np.int32],
+    ref: NDArray[np.int32],
+    mask: NDArray[np.uint8],
+    y0: int,
+    y1: int,
+    x0: int,
+    x1: int,
+    cy: int,
+    cx: int,
+    radius: int,
+    reach: int,
+    best: NDArray[np.int64],
+) -> None:
+    """Every second integer vector within ``radius`` pixels of (cy, cx) (quarter samples,
+    a multiple of 4) and inside +-``reach``, its rough cost in bits (distance to the
+    centre) added; ``best`` (SAD, vy, vx, cy, cx) updated where one is better."""
+    for dy in range(-radius, radius + 1, 2):
+        for dx in range(-radius, radius + 1, 2):
+            vy, vx = cy + 4 * dy, cx + 4 * dx
+            if abs(vy) > reach or abs(vx) > reach:
+                continue
+            sad = _sad(plane, ref, mask, y0, y1, x0, x1, vy, vx) + 4 * (abs(dy) + abs(dx))
+            if best[0] < 0 or sad < best[0]:
+                best[0], best[1], best[2], best[3], best[4] = sad, vy, vx, cy, cx
+
+
+@numba.njit(cache=True, inline="always")
+def _refine(  # pragma: no cover - compiled
+    plane: NDArray[np.int32],
+    ref: NDArray[np.int32],
+    mask: NDArray[np.uint8],
+    y0: int,
+    y1: int,
+    x0: int,
+    x1: int,
+    reach: int,
+    best: NDArray[np.int64],
+) -> tuple[int, int]:
+    """The integer, half and quarter samples around ``best``'s vector: the best one."""
+    by, bx, cy, cx = best[1], best[2], best[3], best[4]
+    bsad = best[0]
+    for step in (4, 2, 1):
+        oy, ox = by, bx
+        for sy in range(-1, 2):
+            for sx in range(-1, 2):
+                vy, vx = oy + step * sy, ox + step * sx
+                if (sy == 0 and sx == 0) or abs(vy) > reach or abs(vx) > reach:
+                    continue
+                sad = _sad(plane, ref, mask, y0, y1, x0, x1, vy, vx)
+                sad += (abs(vy - cy) + abs(vx - cx)) >> 2
+                if sad < bsad:
+                    bsad, by, bx = sad, vy, vx
+    return by, bx
 
 
 @numba.njit(cache=True, inline="always")
@@ -398,45 +548,68 @@ def _search(  # pragma: no cover - compiled
     cy: int,
     cx: int,
     reach: int,
+    best: NDArray[np.int64],
 ) -> tuple[int, int]:
     """The quarter-sample vector of the smallest SAD within ``SEARCH`` pixels of (cy, cx)
     (quarter samples, a multiple of 4) and inside +-``reach``: every second integer vector,
     then the integer ones, the half and the quarter samples around the best (a vector's
     rough cost in bits added)."""
+    best[0] = -1
+    _grid_search(plane, ref, mask, y0, y1, x0, x1, cy, cx, SEARCH, reach, best)
+    return _refine(plane, ref, mask, y0, y1, x0, x1, reach, best)
+
+
+@numba.njit(cache=True, nogil=True)
+def _coarse(plane: NDArray[np.int32], out: NDArray[np.int32]) -> None:  # pragma: no cover
+    """``out`` (Hp // 4, Wp // 4): sums of the padded ``plane``'s 4 x 4 cells, the cells
+    aligned with the picture (offset :data:`_PAD` % 4)."""
+    o = _PAD % 4
+    for i in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            s = 0
+            for y in range(4 * i + o, 4 * i + o + 4):
+                for x in range(4 * j + o, 4 * j + o + 4):
+                    s += plane[y, x]
+            out[i, j] = s
+
+
+@numba.njit(cache=True, inline="always")
+def _coarse_search(  # pragma: no cover - compiled
+    p4: NDArray[np.int32], r4: NDArray[np.int32], y0: int, y1: int, x0: int, x1: int
+) -> tuple[int, int]:
+    """The whole-pixel vector (quarter samples) of the smallest SAD of the block's 4 x 4
+    cells within :data:`SEARCH_FAR` pixels, in steps of 4 pixels (the cells)."""
+    i0 = (y0 + _PAD) // 4
+    i1 = i0 + (y1 - y0 + 3) // 4
+    j0 = (x0 + _PAD) // 4
+    j1 = j0 + (x1 - x0 + 3) // 4
+    r = SEARCH_FAR // 4
     best = -1
-    by, bx = cy, cx
-    for dy in range(-SEARCH, SEARCH + 1, 2):
-        for dx in range(-SEARCH, SEARCH + 1, 2):
-            vy, vx = cy + 4 * dy, cx + 4 * dx
-            if abs(vy) > reach or abs(vx) > reach:
-                continue
-            sad = _sad(plane, ref, mask, y0, y1, x0, x1, vy, vx) + 4 * (abs(dy) + abs(dx))
+    by, bx = 0, 0
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            sad = 0
+            for i in range(i0, i1):
+                for j in range(j0, j1):
+                    sad += abs(p4[i, j] - r4[i + dy, j + dx])
+            sad += 16 * (abs(dy) + abs(dx))
             if best < 0 or sad < best:
-                best, by, bx = sad, vy, vx
-    for step in (4, 2, 1):
-        oy, ox = by, bx
-        for sy in range(-1, 2):
-            for sx in range(-1, 2):
-                vy, vx = oy + step * sy, ox + step * sx
-                if (sy == 0 and sx == 0) or abs(vy) > reach or abs(vx) > reach:
-                    continue
-                sad = _sad(plane, ref, mask, y0, y1, x0, x1, vy, vx)
-                sad += (abs(vy - cy) + abs(vx - cx)) >> 2
-                if sad < best:
-                    best, by, bx = sad, vy, vx
-    return by, bx
+                best, by, bx = sad, dy, dx
+    return 16 * by, 16 * bx
 
 
 @numba.njit(cache=True, nogil=True)
 def choose_blocks(  # noqa: PLR0912, PLR0915  # pragma: no cover - compiled
     plane: NDArray[np.int32],
     refs: NDArray[np.int32],
+    ups: NDArray[np.int32],
     two: bool,
     mask: NDArray[np.uint8],
     modes: NDArray[np.int32],
     mvs: NDArray[np.int32],
-) -> None:
-    """Per block: the motion vectors and the mode of the smallest sum of absolute residuals.
+) -> int:
+    """Per block: the motion vectors and the mode of the smallest sum of absolute residuals;
+    returns the sum over the blocks of their chosen mode's.
 
     Parameters
     ----------
@@ -461,6 +634,12 @@ def choose_blocks(  # noqa: PLR0912, PLR0915  # pragma: no cover - compiled
     preds = np.zeros(N_PRED, np.int64)
     cost = np.zeros(N_MODES, np.int64)
     v = np.zeros(4, np.int64)
+    bs = np.zeros(5, np.int64)
+    total = 0
+    p4 = np.zeros((plane.shape[0] // 4, plane.shape[1] // 4), np.int32)
+    r4 = np.zeros_like(p4)
+    _coarse(plane, p4)
+    _coarse(refs[0], r4)
     for by in range(bh):
         for bx in range(bw):
             y0, x0 = by * BLOCK, bx * BLOCK
@@ -474,13 +653,34 @@ def choose_blocks(  # noqa: PLR0912, PLR0915  # pragma: no cover - compiled
                 mvs[by, bx, i] = 0
             if count == 0:
                 continue
-            v[0], v[1] = _search(plane, refs[0], mask, y0, y1, x0, x1, 0, 0, _REACH1)
+            bs[0] = -1
+            _grid_search(plane, ups[0], mask, y0, y1, x0, x1, 0, 0, SEARCH, _REACH1, bs)
+            fy, fx = _coarse_search(p4, r4, y0, y1, x0, x1)
+            _grid_search(plane, ups[0], mask, y0, y1, x0, x1, fy, fx, SEARCH_NEAR, _REACH1, bs)
+            a = mvs[by, bx - 1] if bx > 0 else mvs[by, bx]
+            b = mvs[by - 1, bx] if by > 0 else a
+            c = mvs[by - 1, bx + 1] if (by > 0 and bx + 1 < bw) else b
+            my = _median3(a[0], b[0], c[0]) & ~3
+            mx = _median3(a[1], b[1], c[1]) & ~3
+            if (my != 0 or mx != 0) and (my != fy or mx != fx):
+                _grid_search(plane, ups[0], mask, y0, y1, x0, x1, my, mx, SEARCH_NEAR, _REACH1, bs)
+            v[0], v[1] = _refine(plane, ups[0], mask, y0, y1, x0, x1, _REACH1, bs)
             v[2], v[3] = 0, 0
             if two:
                 v[2], v[3] = _search(
-                    plane, refs[1], mask, y0, y1, x0, x1, 2 * v[0] & ~3, 2 * v[1] & ~3, _REACH2
+                    plane,
+                    ups[1],
+                    mask,
+                    y0,
+                    y1,
+                    x0,
+                    x1,
+                    2 * v[0] & ~3,
+                    2 * v[1] & ~3,
+                    _REACH2,
+                    bs,
                 )
-                best = _sad2(plane, refs, mask, y0, y1, x0, x1, v)
+                best = _sad2(plane, ups, mask, y0, y1, x0, x1, v)
                 for step in (2, 1):  # t - 2's vector refined for the mean of both
                     oy, ox = v[2], v[3]
                     ky, kx = oy, ox
@@ -491,15 +691,15 @@ def choose_blocks(  # noqa: PLR0912, PLR0915  # pragma: no cover - compiled
                             v[2], v[3] = oy + step * sy, ox + step * sx
                             if abs(v[2]) > _REACH2 or abs(v[3]) > _REACH2:
                                 continue
-                            sad = _sad2(plane, refs, mask, y0, y1, x0, x1, v)
+                            sad = _sad2(plane, ups, mask, y0, y1, x0, x1, v)
                             if sad < best:
                                 best, ky, kx = sad, v[2], v[3]
                     v[2], v[3] = ky, kx
             # The frame differences over the block and its causal rim, at these vectors.
             for y in range(max(y0 - 2, 0), y1):
                 for x in range(max(x0 - 2, 0), min(x1 + 1, w)):
-                    a = _mc(refs[0], y + p, x + p, v[0], v[1])
-                    b = _mc(refs[1], y + p, x + p, v[2], v[3]) if two else a
+                    a = _mc(ups[0], y + p, x + p, v[0], v[1])
+                    b = _mc(ups[1], y + p, x + p, v[2], v[3]) if two else a
                     inside = mask[y, x] != 0
                     d1[y + p, x + p] = plane[y + p, x + p] - a if inside else 0
                     db[y + p, x + p] = plane[y + p, x + p] - ((a + b + 1) >> 1) if inside else 0
@@ -509,8 +709,8 @@ def choose_blocks(  # noqa: PLR0912, PLR0915  # pragma: no cover - compiled
                 for x in range(max(x0 - 1, 0), min(x1 + 1, w)):
                     if mask[y, x] == 0:
                         continue
-                    a = _mc(refs[0], y + p, x + p, v[0], v[1])
-                    b = _mc(refs[1], y + p, x + p, v[2], v[3]) if two else a
+                    a = _mc(ups[0], y + p, x + p, v[0], v[1])
+                    b = _mc(ups[1], y + p, x + p, v[2], v[3]) if two else a
                     val = plane[y + p, x + p]
                     pb, _, _ = _blend(plane, d1, db, err, y + p, x + p, a, (a + b + 1) >> 1, preds)
                     for k in range(N_PRED):
@@ -525,9 +725,11 @@ def choose_blocks(  # noqa: PLR0912, PLR0915  # pragma: no cover - compiled
                 if cost[m] < cost[bm]:
                     bm = m
             modes[by, bx] = bm
+            total += cost[bm]
             if bm != 0:
                 for i in range(4):
                     mvs[by, bx, i] = v[i]
+    return total
 
 
 # --- the coder (one kernel for both sides) -------------------------------------------------
@@ -650,11 +852,6 @@ def _component(  # pragma: no cover - compiled
     return -mag if neg else mag
 
 
-@numba.njit(cache=True, inline="always")
-def _median3(a: int, b: int, c: int) -> int:  # pragma: no cover - compiled
-    return max(min(a, b), min(max(a, b), c))
-
-
 @numba.njit(cache=True, nogil=True)
 def code_blocks(  # pragma: no cover - compiled
     modes: NDArray[np.int32],
@@ -713,6 +910,7 @@ def code_blocks(  # pragma: no cover - compiled
 def code_pixels(  # noqa: PLR0913  # pragma: no cover - compiled
     plane: NDArray[np.int32],
     refs: NDArray[np.int32],
+    ups: NDArray[np.int32],
     two: bool,
     mask: NDArray[np.uint8],
     modes: NDArray[np.int32],
@@ -763,8 +961,8 @@ def code_pixels(  # noqa: PLR0913  # pragma: no cover - compiled
             bx = x // BLOCK
             mode = modes[by, bx]
             yy, xx = y + p, x + p
-            mc1 = _mc(refs[0], yy, xx, mvs[by, bx, 0], mvs[by, bx, 1])
-            mc2 = _mc(refs[1], yy, xx, mvs[by, bx, 2], mvs[by, bx, 3]) if two else mc1
+            mc1 = _mc(ups[0], yy, xx, mvs[by, bx, 0], mvs[by, bx, 1])
+            mc2 = _mc(ups[1], yy, xx, mvs[by, bx, 2], mvs[by, bx, 3]) if two else mc1
             mb = (mc1 + mc2 + 1) >> 1
             pb, tb, gb = _blend(r, d1, db, err, yy, xx, mc1, mb, preds)
             if mode == MODE_BLEND:
@@ -948,16 +1146,24 @@ def encode_delta(
     plane = refs[0].copy()
     inner = plane[p : p + h, p : p + w]
     inner[mask] = frame[mask]
-    modes = _grid(mask)
-    mvs = np.zeros((*modes.shape, 4), np.int32)
-    choose_blocks(plane, refs, two, mask_u8, modes, mvs)
+    best = None
+    for six in (False, True):  # the interpolation of the smaller sum of absolute residuals
+        ups = upsampled(refs, six)
+        modes = _grid(mask)
+        mvs = np.zeros((*modes.shape, 4), np.int32)
+        cost = choose_blocks(plane, refs, ups, two, mask_u8, modes, mvs)
+        if best is None or cost < best[0]:
+            best = (cost, six, ups, modes, mvs)
+    assert best is not None
+    _, six, ups, modes, mvs = best
     size = int(mask.sum()) * 2 + 1024
     while True:
         buf = np.zeros(size, np.uint8)
         st = new_encoder()
         model = new_model(MODEL_SIZE)
+        encode_bit(st, buf, model, _FILTER, int(six))
         code_blocks(modes.copy(), mvs.copy(), two, False, st, buf, model)
-        code_pixels(plane, refs, two, mask_u8, modes, mvs, False, st, buf, model)
+        code_pixels(plane, refs, ups, two, mask_u8, modes, mvs, False, st, buf, model)
         n = finish(st, buf)
         if n <= size:
             coded = modes >= 0
@@ -1066,13 +1272,15 @@ class TemporalDecoder:
         payload = np.frombuffer(body, np.uint8, n, 4).copy()
         st = new_decoder(payload)
         model = new_model(MODEL_SIZE)
+        six = decode_bit(st, payload, model, _FILTER) != 0
         modes = _grid(mask)
         mvs = np.zeros((*modes.shape, 4), np.int32)
         code_blocks(modes, mvs, self._two, True, st, payload, model)
         plane = np.empty_like(self._ref[0])
         if st[3] == 0:
-            code_pixels(plane, self._ref, self._two, mask.astype(np.uint8), modes, mvs, True, st,
-                        payload, model)  # fmt: skip
+            ups = upsampled(self._ref, six)
+            code_pixels(plane, self._ref, ups, self._two, mask.astype(np.uint8), modes, mvs, True,
+                        st, payload, model)  # fmt: skip
         if st[3] >= 1 << 20:
             raise CodecError("corrupt unit: a decoded vector or sample is out of range")
         if st[3] > 0:
