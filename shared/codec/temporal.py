@@ -294,11 +294,24 @@ def upsample(  # pragma: no cover - compiled
             out[15, y, x] = (m + sb + 1) >> 1
 
 
-def upsampled(refs: NDArray[np.int32], six: bool) -> NDArray[np.int32]:
-    """(2, 16, H, W) int32: both references at every quarter-sample phase (:func:`upsample`)."""
-    out = np.empty((refs.shape[0], 16, *refs.shape[1:]), np.int32)
+def upsampled(refs: NDArray[np.int32], six: bool, mask: NDArray[np.bool_]) -> NDArray[np.int32]:
+    """(2, 16, H, W) int32: both references at every quarter-sample phase (:func:`upsample`)
+    where a vector within reach from an ROI pixel of ``mask`` (H - 2 P, W - 2 P) reads,
+    zero elsewhere (the same values as the whole plane's: the window is interpolated with
+    its taps' margins)."""
+    hp, wp = refs.shape[1:]
+    out = np.zeros((refs.shape[0], 16, hp, wp), np.int32)
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        return out
+    m = 3  # the 6-tap filter's reach
+    ya, yb = max(int(rows[0]) - m, 0), min(int(rows[-1]) + 2 * _PAD + 1 + m, hp)
+    xa, xb = max(int(cols[0]) - m, 0), min(int(cols[-1]) + 2 * _PAD + 1 + m, wp)
+    tmp = np.empty((16, yb - ya, xb - xa), np.int32)
     for i in range(refs.shape[0]):
-        upsample(refs[i], six, out[i])
+        upsample(np.ascontiguousarray(refs[i, ya:yb, xa:xb]), six, tmp)
+        out[i, :, ya:yb, xa:xb] = tmp
     return out
 
 
@@ -1148,7 +1161,7 @@ def encode_delta(
     inner[mask] = frame[mask]
     best = None
     for six in (False, True):  # the interpolation of the smaller sum of absolute residuals
-        ups = upsampled(refs, six)
+        ups = upsampled(refs, six, mask)
         modes = _grid(mask)
         mvs = np.zeros((*modes.shape, 4), np.int32)
         cost = choose_blocks(plane, refs, ups, two, mask_u8, modes, mvs)
@@ -1278,7 +1291,7 @@ class TemporalDecoder:
         code_blocks(modes, mvs, self._two, True, st, payload, model)
         plane = np.empty_like(self._ref[0])
         if st[3] == 0:
-            ups = upsampled(self._ref, six)
+            ups = upsampled(self._ref, six, mask)
             code_pixels(plane, self._ref, ups, self._two, mask.astype(np.uint8), modes, mvs, True,
                         st, payload, model)  # fmt: skip
         if st[3] >= 1 << 20:
