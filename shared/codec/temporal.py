@@ -574,8 +574,9 @@ def _search(  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def _coarse(plane: NDArray[np.int32], out: NDArray[np.int32]) -> None:  # pragma: no cover
-    """``out`` (Hp // 4, Wp // 4): sums of the padded ``plane``'s 4 x 4 cells, the cells
-    aligned with the picture (offset :data:`_PAD` % 4)."""
+    """``out`` ((Hp - o) // 4, (Wp - o) // 4), o = :data:`_PAD` % 4: sums of the padded
+    ``plane``'s whole 4 x 4 cells, the cells aligned with the picture (from row and column
+    o; a larger ``out`` would read past the plane's last row and column)."""
     o = _PAD % 4
     for i in range(out.shape[0]):
         for j in range(out.shape[1]):
@@ -649,7 +650,8 @@ def choose_blocks(  # noqa: PLR0912, PLR0915  # pragma: no cover - compiled
     v = np.zeros(4, np.int64)
     bs = np.zeros(5, np.int64)
     total = 0
-    p4 = np.zeros((plane.shape[0] // 4, plane.shape[1] // 4), np.int32)
+    o = _PAD % 4  # the cells are aligned with the picture: whole cells from row / column o
+    p4 = np.zeros(((plane.shape[0] - o) // 4, (plane.shape[1] - o) // 4), np.int32)
     r4 = np.zeros_like(p4)
     _coarse(plane, p4)
     _coarse(refs[0], r4)
