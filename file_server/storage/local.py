@@ -4,8 +4,10 @@ Layout: ``root/objects/<key>``; directories 0700, files 0600. ``put`` writes a t
 ``<name>~<random>.tmp`` in the object's directory (``~`` is outside the key alphabet, so no key
 names a temporary), fsyncs it, renames it over the object and fsyncs the directory: a reader
 sees the old object or the whole new one, and once ``put`` returns the object is on disk.
-Blocking I/O runs in worker threads (``asyncio.to_thread``). One process owns a volume: at
-open, temporaries a crash left behind are removed.
+Blocking I/O runs in worker threads (``asyncio.to_thread``). At open, temporaries a crash
+left behind are removed: those untouched for :data:`SWEEP_AGE_S`, never a younger one, which
+may be another process's put in flight (``telemed server backup`` or ``manifest`` open the
+volume beside the running server).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import builtins
 import errno
 import os
 import secrets
+import time
 from collections.abc import AsyncIterator
 from pathlib import Path
 
@@ -34,6 +37,8 @@ FILE_MODE = 0o600
 _TMP_MARK = "~"
 _TMP_SUFFIX = ".tmp"
 _FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+#: A temporary untouched this long (seconds) is a crash's leftover; a put takes far less.
+SWEEP_AGE_S = 3600.0
 
 
 def _write_all(fd: int, data: bytes) -> None:
@@ -208,17 +213,27 @@ class LocalVolume:
 
     # -- public --------------------------------------------------------------------------
 
-    def sweep_temporaries(self) -> int:
-        """Remove the temporary files a crash left behind; return how many (blocking).
+    def sweep_temporaries(self, min_age_s: float = SWEEP_AGE_S) -> int:
+        """Remove the temporary files a crash left behind, those last modified over
+        ``min_age_s`` seconds ago; return how many (blocking).
 
-        Called at open. Do not call while puts are in flight.
+        Called at open. A younger temporary may be a put in flight in another process that
+        has the volume open (the server, while a CLI command opens it too): it is kept.
         """
         removed = 0
+        cutoff = time.time() - min_age_s
         for dirpath, _dirs, files in os.walk(self.objects):
             for name in files:
-                if _is_temporary(name):
-                    Path(dirpath, name).unlink(missing_ok=True)
-                    removed += 1
+                if not _is_temporary(name):
+                    continue
+                path = Path(dirpath, name)
+                try:
+                    if path.stat().st_mtime > cutoff:
+                        continue
+                    path.unlink()
+                except FileNotFoundError:
+                    continue  # renamed over its object meanwhile
+                removed += 1
         return removed
 
     async def put(self, key: str, data: bytes) -> None:

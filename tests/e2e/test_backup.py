@@ -72,7 +72,7 @@ def test_backup_while_ingesting_restores_every_acknowledged_frame(
         h.start_admin()
         h.start_server()
         h.book(0)
-        h.start_robot(0, seconds=14)
+        h.start_robot(0, seconds=30)  # the backup (two CLI runs) ends inside it, loaded or not
         visit = _wait_opened(h)
         time.sleep(4)
         # What the server holds now: at least every unit it has acknowledged.

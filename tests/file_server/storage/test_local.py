@@ -5,13 +5,14 @@ from __future__ import annotations
 import errno
 import os
 import stat
+import time
 from pathlib import Path
 
 import pytest
 
 from file_server.storage import local
 from file_server.storage.base import StorageError, StorageFull
-from file_server.storage.local import LocalVolume
+from file_server.storage.local import SWEEP_AGE_S, LocalVolume
 
 
 def _files(root: Path) -> set[str]:
@@ -76,11 +77,18 @@ async def test_open_sweeps_crash_temporaries(tmp_path: Path) -> None:
     leftover.write_bytes(b"half")
     top = vol.objects / "seg~00.tmp"
     top.write_bytes(b"")
+    in_flight = vol.objects / "v" / "seg3~fedcba9876543210.tmp"  # another process's put
+    in_flight.write_bytes(b"being written")
+    old = time.time() - SWEEP_AGE_S - 60
+    for crashed in (leftover, top):
+        os.utime(crashed, (old, old))
     assert [k async for k, _ in vol.list()] == ["v/seg"]  # never listed
     reopened = LocalVolume(tmp_path / "vol")
     assert not leftover.exists() and not top.exists()
+    assert in_flight.read_bytes() == b"being written"  # a fresh one is left to its writer
     assert await reopened.get("v/seg") == b"whole"
     assert reopened.sweep_temporaries() == 0
+    assert reopened.sweep_temporaries(min_age_s=0) == 1 and not in_flight.exists()
 
 
 async def test_key_colliding_with_a_directory(volume: LocalVolume) -> None:
