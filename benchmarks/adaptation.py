@@ -292,7 +292,7 @@ def run_case(
     if adapt:
         out["targets_mbit_s_per_second"] = [round(sum(t) / 1e6, 2) for t in targets]
         out["controllers"] = {st: rates[st].stats() for st in streams}
-        out["x264_restarts"] = sum(e._x264.restarts for e in encs.values() if e._x264 is not None)
+        out["x264_restarts"] = sum(e.lossy_layer.restarts for e in encs.values())
     return out
 
 

@@ -194,6 +194,7 @@ def patched(stages: Stages) -> Iterator[None]:
     import robot_client.daemon as daemon
     import robot_client.sources as sources
     import shared.codec.composite as composite
+    import shared.codec.layers as layers
     from robot_client.pipeline import CameraEncoder
     from robot_client.spool import Spool
     from shared.codec import lossless
@@ -212,9 +213,9 @@ def patched(stages: Stages) -> Iterator[None]:
         (CameraEncoder, "flush", "encode: composite unit (rest)"),
         (X264Encoder, "encode_planes", "encode: x264 layer"),
         (SeedEncoder, "encode", "encode: seed coder layer"),
-        (composite, "_flatten_fills", "encode: ROI flattened for x264"),
-        (composite, "_fills", "encode: ROI flattened for x264"),
-        (composite, "roi_map", "encode: ROI flattened for x264"),
+        (layers, "flatten", "encode: ROI flattened for x264"),
+        (layers, "roi_fills", "encode: ROI flattened for x264"),
+        (layers, "roi_map", "encode: ROI flattened for x264"),
         (composite, "masks_of", "encode: ROI masks derived"),
         (lossless, "encode_masked", "encode: lossless ROI layer"),
         (composite, "_code_mask", "encode: ROI mask"),

@@ -53,6 +53,7 @@ from numpy.typing import NDArray
 
 from robot_client.sources import Picture, planes_to_bgr
 from shared.codec.composite import Codec, CompositeEncoder, CompositeUnit
+from shared.codec.layers import LossyLayer
 from shared.codec.masks import polygon_mask
 from shared.errors import InputError
 from shared.vision.rig import Rig
@@ -182,12 +183,11 @@ class CameraEncoder:
             width, height, codec=codec, qp=qp, gop=self.gop, bitrate=bitrate, fps=fps,
             preset=preset, bframes=bframes,
         )  # fmt: skip
-        self._x264 = self._enc._x264  # the lossy layer's encoder (x264), for its bit rate
-        if adaptive_bitrate is not None:
-            if self._x264 is None:
-                raise InputError("an adaptive bit rate needs the x264 layer")
-            self._x264.vbv_s = vbv_s
-            self._x264.set_bitrate(adaptive_bitrate)  # from picture 0, a key picture
+        # from picture 0, a key picture
+        if adaptive_bitrate is not None and not self.lossy_layer.set_bitrate(
+            adaptive_bitrate, vbv_s=vbv_s
+        ):
+            raise InputError("an adaptive bit rate needs the x264 layer")
         self._fps = fps
         self._recent: deque[int] = deque(maxlen=self.gop)  # lossy bytes of the last units
         self._waiting: dict[int, tuple[int, float]] = {}  # encoder frame -> (index, time)
@@ -197,13 +197,16 @@ class CameraEncoder:
         self.stats = EncoderStats()
 
     @property
+    def lossy_layer(self) -> LossyLayer:
+        """The composite's lossy layer (the seed's coder or libx264)."""
+        return self._enc.layer
+
+    @property
     def lossy_bitrate(self) -> float | None:
         """The lossy layer's bit rate cap, bit/s: the one waiting for the next key picture
         if any, else the one in force; None: constant QP (or the seed coder)."""
-        x = self._x264
-        if x is None:
-            return None
-        return x.pending_bitrate if x.pending_bitrate is not None else x.bitrate
+        layer = self._enc.layer
+        return layer.pending_bitrate if layer.pending_bitrate is not None else layer.bitrate
 
     @property
     def lossy_rate_bps(self) -> float | None:
@@ -217,10 +220,7 @@ class CameraEncoder:
         """Cap the lossy layer at ``bitrate`` bit/s from its next key picture on (the rate
         adaptation; the exact ROI is untouched). False where the layer cannot (the seed
         coder: nothing changes)."""
-        if self._x264 is None:
-            return False
-        self._x264.set_bitrate(bitrate)
-        return True
+        return self._enc.layer.set_bitrate(bitrate)
 
     def request_key(self) -> None:
         """Make the next picture a key unit carrying the exact ROI (a receiver lost one)."""

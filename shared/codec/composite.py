@@ -7,6 +7,7 @@ chroma where any of its 2x2 luma is in it); the rest by the lossy layer: the see
 and whose references hold the exact ROI samples, or libx264 (live streaming at low CPU),
 whose ROI macroblocks are flattened to grey so they cost next to nothing. The decoder puts
 the exact samples over the lossy picture: the ROI is bit-exact whatever the lossy layer.
+Both lossy layers stand behind one protocol (:mod:`shared.codec.layers`).
 
 Layout (big-endian)::
 
@@ -25,7 +26,6 @@ from __future__ import annotations
 import struct
 import zlib
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
 
 import cv2
 import numpy as np
@@ -33,30 +33,39 @@ from numpy.typing import NDArray
 
 from shared.codec import lossless, masks
 from shared.codec.errors import CodecError
-from shared.codec.lossy import (
-    KIND_I,
-    OVERRUN_SLACK,
-    MissingReference,
-    Overlay,
-    Planes,
-    SeedDecoder,
-    SeedEncoder,
-    chroma_mask,
-    roi_map,
+from shared.codec.layers import (
+    CODECS,
+    Codec,
+    LayerUnit,
+    LossyLayer,
+    LossyLayerDecoder,
+    layer_decoder,
+    open_layer,
 )
+from shared.codec.lossy import OVERRUN_SLACK, MissingReference, Overlay, Planes, chroma_mask
+from shared.codec.planes import check_planes
 from shared.codec.rangecoder import min_bytes_read, new_decoder, new_model
 from shared.codec.x264 import split_i420
 
-if TYPE_CHECKING:
-    from shared.codec.x264 import H264Decoder
+__all__ = [
+    "CODECS",
+    "Codec",
+    "CompositeDecoder",
+    "CompositeEncoder",
+    "CompositeFrame",
+    "CompositeUnit",
+    "decode_image",
+    "encode_image",
+    "image_planes",
+    "masks_of",
+    "planes_image",
+]
 
 MAGIC = b"TC"
 VERSION = 1
-CODECS = {"seed": 0, "x264": 1}
 NO_MASK = 0xFFFFFFFF
 FLAG_MASK, FLAG_KEY = 1, 2
 _HEAD = struct.Struct(">2sBBIBIHH")
-Codec = Literal["seed", "x264"]
 
 
 @dataclass(frozen=True)
@@ -109,38 +118,14 @@ def _decode_mask(data: bytes, h: int, w: int) -> NDArray[np.bool_]:
     return bitmap.astype(np.bool_)
 
 
-def _fills(roi: NDArray[np.uint8], shapes: list[tuple[int, ...]]) -> list[NDArray[np.bool_]]:
-    """Per plane, the samples of the macroblocks wholly inside the ROI (``roi``: the
-    macroblock map of :func:`~shared.codec.lossy.roi_map`)."""
-    out = []
-    for i, shape in enumerate(shapes):
-        s = 16 if i == 0 else 8
-        m = np.repeat(np.repeat(roi.astype(np.bool_), s, axis=0), s, axis=1)
-        out.append(np.ascontiguousarray(m[: shape[0], : shape[1]]))
-    return out
-
-
-def _flatten_fills(planes: Planes, fills: list[NDArray[np.bool_]]) -> Planes:
-    """Grey over the samples of ``fills`` (see :func:`_flatten`)."""
-    out = [p.copy() for p in planes]
-    for p, m in zip(out, fills, strict=True):
-        p[m] = 128
-    return out
-
-
-def _flatten(planes: Planes, roi: NDArray[np.uint8]) -> Planes:
-    """Grey over the macroblocks wholly inside the ROI (the x264 layer need not code them)."""
-    return _flatten_fills(planes, _fills(roi, [p.shape for p in planes]))
-
-
 @dataclass
 class _Roi:
     """What an encoder derives from one ROI mask, kept while the mask stays the same: the
-    planes' masks, the x264 layer's flattened samples, the coded mask."""
+    planes' masks (the same tuple, so a lossy layer may key its own derivations on it) and
+    the coded mask."""
 
     mask: NDArray[np.bool_]
     masks: Masks
-    fills: list[NDArray[np.bool_]] | None = None
     coded: bytes | None = None
 
 
@@ -166,26 +151,16 @@ class CompositeEncoder:
         bitrate: float | None = None, fps: float = 30.0, preset: str = "veryfast",
         bframes: int = 2,
     ) -> None:  # fmt: skip
-        if codec not in CODECS:
-            raise CodecError(f"--codec is seed or x264, not {codec!r}")
         self.width, self.height, self.codec = width, height, codec
-        self._seed: SeedEncoder | None = None
-        self._x264 = None
-        if codec == "seed":
-            self._seed = SeedEncoder(width, height, qp, gop, bframes, bitrate, fps)
-        else:
-            from shared.codec.x264 import X264Encoder
-
-            if width % 2 or height % 2:
-                raise CodecError(f"picture size {width}x{height} must be even")
-            self._x264 = X264Encoder(
-                width, height, fps, bitrate, preset=preset, gop=gop, qp=None if bitrate else qp
-            )
+        #: the lossy layer (the seed's coder or libx264: :mod:`shared.codec.layers`)
+        self.layer: LossyLayer = open_layer(
+            codec, width, height, qp=qp, gop=gop, bframes=bframes, bitrate=bitrate, fps=fps,
+            preset=preset,
+        )  # fmt: skip
         self._waiting: dict[int, tuple[Planes, NDArray[np.bool_] | None]] = {}
         self._frame = 0
         self._sent: NDArray[np.bool_] | None = None
         self._sent_frame = NO_MASK
-        self._key = False
         self._roi: _Roi | None = None
 
     def _roi_of(self, mask: NDArray[np.bool_]) -> _Roi:
@@ -197,9 +172,7 @@ class CompositeEncoder:
 
     def request_key(self) -> None:
         """Make the next unit a key unit (a receiver lost one)."""
-        self._key = True
-        if self._seed is not None:
-            self._seed.request_key()
+        self.layer.request_key()
 
     def encode(self, planes: Planes, mask: NDArray[np.bool_] | None = None) -> list[CompositeUnit]:
         """Take the next picture and its ROI (luma-sized bool mask, or None)."""
@@ -210,41 +183,24 @@ class CompositeEncoder:
                 raise CodecError(f"the ROI mask must be a ({h}, {w}) bool array")
             if not mask.any():
                 mask = None
+        check_planes(planes, w, h)
+        overlay = Overlay(self._roi_of(mask).masks, planes) if mask is not None else None
         frame = self._frame
-        self._frame += 1
-        if self._seed is not None:
-            overlay = Overlay(self._roi_of(mask).masks, planes) if mask is not None else None
-            self._waiting[frame] = (planes, mask)
-            units = self._seed.encode(planes, overlay)
-            return [self._wrap(u.frame, u.kind == KIND_I, u.data, u.planes) for u in units]
-        assert self._x264 is not None
-        want = [(h, w), (h // 2, w // 2), (h // 2, w // 2)]
-        if len(planes) != 3 or any(
-            np.asarray(p).shape != s for p, s in zip(planes, want, strict=True)
-        ):
-            raise CodecError(
-                f"a picture is 4:2:0 planes of {w}x{h}, {w // 2}x{h // 2}, {w // 2}x{h // 2}"
-            )
         self._waiting[frame] = (planes, mask)
-        lossy = planes
-        if mask is not None:
-            roi = self._roi_of(mask)
-            if roi.fills is None:
-                h16, w16 = -(-h // 16) * 16, -(-w // 16) * 16
-                mbs = roi_map(Overlay(roi.masks, planes), h16, w16)
-                roi.fills = _fills(mbs, [np.asarray(p).shape for p in planes])
-            lossy = _flatten_fills(planes, roi.fills)
-        au, key = self._x264.encode_planes(lossy, key=self._key)
-        self._key = False
-        return [self._wrap(frame, key, au, None)]
+        try:
+            units = self.layer.encode(planes, overlay)
+        except BaseException:
+            del self._waiting[frame]
+            raise
+        self._frame += 1
+        return [self._wrap(u) for u in units]
 
     def flush(self) -> list[CompositeUnit]:
         """The units of the pictures still waiting (the seed coder's B pictures)."""
-        if self._seed is None:
-            return []
-        return [self._wrap(u.frame, u.kind == KIND_I, u.data, u.planes) for u in self._seed.flush()]
+        return [self._wrap(u) for u in self.layer.flush()]
 
-    def _wrap(self, frame: int, key: bool, lossy: bytes, rec: Planes | None) -> CompositeUnit:
+    def _wrap(self, unit: LayerUnit) -> CompositeUnit:
+        frame, key, lossy, rec = unit
         planes, mask = self._waiting.pop(frame)
         flags = FLAG_KEY if key else 0
         mask_bytes = b""
@@ -286,8 +242,7 @@ class CompositeDecoder:
     """Decode composite units in coding order."""
 
     def __init__(self) -> None:
-        self._seed = SeedDecoder()
-        self._h264: H264Decoder | None = None
+        self._layers: dict[int, LossyLayerDecoder] = {}  # codec byte -> its decoder
         self._mask: NDArray[np.bool_] | None = None
         self._mask_raw: bytes | None = None  # the coded mask, until it is needed
         self._mask_frame = NO_MASK
@@ -337,9 +292,12 @@ class CompositeDecoder:
         (crc,) = struct.unpack_from(">I", data, len(data) - 4)
         if zlib.crc32(data[:-4]) & 0xFFFFFFFF != crc:
             raise CodecError("corrupt composite unit: checksum mismatch (damaged or truncated)")
+        layer_dec = self._layers.get(codec)
+        if layer_dec is None:
+            layer_dec = self._layers[codec] = layer_decoder(codec)
         rd = lossless.Reader(data[:-4])
         rd.pos = _HEAD.size
-        skip = not exact and codec == CODECS["x264"]
+        skip = not exact and not layer_dec.needs_overlay
         mask: NDArray[np.bool_] | None = None
         raw: bytes | None = None
         if flags & FLAG_MASK:
@@ -371,42 +329,11 @@ class CompositeDecoder:
             overlay = Overlay(ms, samples)
         elif layer:
             raise CodecError("corrupt composite unit: a lossless layer without a mask")
-        if codec == CODECS["seed"]:
-            pic = self._seed.decode(lossy, overlay)
-            if pic.frame != frame:
-                raise CodecError("corrupt composite unit: the layers disagree on the picture")
-            planes = pic.planes
-        elif skip:
-            planes = self._skip_h264(lossy, w, h)
-        else:
-            planes = self._decode_h264(lossy, w, h, overlay)
+        planes = layer_dec.decode(lossy, frame, w, h, overlay, picture=not skip)
         if flags & FLAG_MASK:
             self._mask, self._mask_raw, self._mask_frame = mask, raw, frame
             self._shape = (h, w)
         return CompositeFrame(frame, planes, mask)
-
-    def _skip_h264(self, au: bytes, w: int, h: int) -> Planes:
-        from shared.codec.x264 import H264Decoder as Decoder
-
-        if self._h264 is None:
-            self._h264 = Decoder()
-        frame = self._h264.decode_frame(au)
-        if frame is None or (frame.height, frame.width) != (h, w):
-            raise MissingReference("the H.264 layer gave no picture (no key frame yet, or damaged)")
-        return []
-
-    def _decode_h264(self, au: bytes, w: int, h: int, overlay: Overlay | None) -> Planes:
-        from shared.codec.x264 import H264Decoder as Decoder
-
-        if self._h264 is None:
-            self._h264 = Decoder()
-        planes = self._h264.decode(au)
-        if planes is None or planes[0].shape != (h, w):
-            raise MissingReference("the H.264 layer gave no picture (no key frame yet, or damaged)")
-        if overlay is not None:
-            for p, m, s in zip(planes, overlay.masks, overlay.samples, strict=True):
-                p[m] = s[m]
-        return planes
 
 
 # ------------------------------------------------------------------------------ images
@@ -458,19 +385,10 @@ def encode_image(
     if mask is not None:
         exact = lossless.encode(image, mask)
         overlay = _image_overlay(even, np.asarray(_even(mask), np.bool_))
-    if codec == "seed":
-        enc = SeedEncoder(even.shape[1], even.shape[0], qp=qp, gop=1, bframes=0)
-        lossy = enc.encode(planes, overlay)[0].data
-    elif codec == "x264":
-        from shared.codec.x264 import X264Encoder
-
-        x = X264Encoder(even.shape[1], even.shape[0], qp=qp, preset="medium", gop=1)
-        if overlay is not None:
-            eh, ew = even.shape[:2]
-            planes = _flatten(planes, roi_map(overlay, -(-eh // 16) * 16, -(-ew // 16) * 16))
-        lossy, _ = x.encode_planes(planes, key=True)
-    else:
-        raise CodecError(f"--codec is seed or x264, not {codec!r}")
+    eh, ew = even.shape[:2]
+    layer = open_layer(codec, ew, eh, qp=qp, gop=1, bframes=0, preset="medium")
+    layer.request_key()
+    lossy = layer.encode(planes, overlay)[0].data
     head = _IMG.pack(b"TI", VERSION, 1 if image.ndim == 3 else 0, CODECS[codec], w, h)
     return head + struct.pack(">I", len(exact)) + exact + struct.pack(">I", len(lossy)) + lossy
 
@@ -502,16 +420,12 @@ def decode_image(data: bytes) -> tuple[NDArray[np.uint8], NDArray[np.bool_] | No
         overlay = _image_overlay(
             np.asarray(_even(exact), np.uint8), np.asarray(_even(mask), np.bool_)
         )
-    if codec == CODECS["seed"]:
-        planes = SeedDecoder().decode(lossy, overlay).planes
-    else:
-        from shared.codec.x264 import H264Decoder
-
-        got = H264Decoder().decode(lossy)
-        if got is None:
-            raise CodecError("corrupt image: the H.264 layer does not decode")
-        planes = got
-    if planes[0].shape != (h + h % 2, w + w % 2):
+    eh, ew = h + h % 2, w + w % 2
+    try:  # the exact pixels go over the picture below, the overlay's samples among them
+        planes = layer_decoder(codec).decode(lossy, 0, ew, eh, overlay)
+    except MissingReference as e:  # a still image has no other picture to lean on
+        raise CodecError(f"corrupt image: the lossy layer does not decode ({e})") from None
+    if planes[0].shape != (eh, ew):
         raise CodecError("corrupt image: the lossy layer has another size")
     out = planes_image(planes, bool(colour))[:h, :w]
     if exact is not None and mask is not None:

@@ -40,6 +40,7 @@ from shared.codec import dcplane, deblock, framecoder, motion
 from shared.codec.errors import CodecError
 from shared.codec.framecoder import DcLevels, Grids, PictureParams, RangeState, Yuv
 from shared.codec.planes import Planes as Planes  # re-exported: its first home
+from shared.codec.planes import check_planes
 from shared.codec.rangecoder import finish, min_bytes_read, new_decoder, new_encoder, new_model
 from shared.codec.transform import QP_MAX, chroma_qp, dc_unit
 
@@ -642,14 +643,7 @@ class SeedEncoder:
     def encode(self, planes: Planes, overlay: Overlay | None = None) -> list[AccessUnit]:
         """Take the next picture (Y (H, W), Cb and Cr (H/2, W/2) uint8); return the units
         that are ready (B pictures wait for their future anchor)."""
-        h, w = self.pic.height, self.pic.width
-        want = [(h, w), (h // 2, w // 2), (h // 2, w // 2)]
-        if len(planes) != 3 or any(
-            np.asarray(p).shape != s for p, s in zip(planes, want, strict=True)
-        ):
-            raise CodecError(
-                f"a picture is 4:2:0 planes of {w}x{h}, {w // 2}x{h // 2}, {w // 2}x{h // 2}"
-            )
+        check_planes(planes, self.pic.width, self.pic.height)
         planes = [np.ascontiguousarray(p, dtype=np.uint8) for p in planes]
         frame = self._frame
         self._frame += 1

@@ -23,6 +23,7 @@ from robot_client.daemon import VisitRun
 from robot_client.pipeline import CameraEncoder, centred_ellipse
 from robot_client.sources import Picture
 from robot_client.spool import Spool
+from shared.codec.layers import X264Layer
 from shared.protocol.session import ReceiverConfig, ReceiverSession
 from shared.security.tls import ensure_local_tls
 
@@ -160,8 +161,8 @@ async def _drive(run: VisitRun, enc: CameraEncoder, tx: Any, ctl: Any) -> None:
         n_exact = enc.stats.exact_pictures
         units = enc.encode(Picture(bank[i % 30], now, 1, i, False), roi)
         lossy.append(enc.stats.lossy_bytes - before_lossy)
-        assert enc._x264 is not None and enc._x264.bitrate is not None
-        caps.append(enc._x264.bitrate)
+        assert enc.lossy_layer.bitrate is not None
+        caps.append(enc.lossy_layer.bitrate)
         if enc.stats.exact_pictures > n_exact:
             exact.setdefault(i % 30, []).append(enc.stats.lossless_bytes - before_exact)
         for u in units:
@@ -176,11 +177,13 @@ async def _drive(run: VisitRun, enc: CameraEncoder, tx: Any, ctl: Any) -> None:
     first, last = np.mean(lossy[5:30]), np.mean(lossy[-30:])
     assert ctl.decreases >= 5 and ctl.increases == 0
     assert enc.lossy_bitrate is not None and enc.lossy_bitrate < 0.5 * 2e6
-    assert enc._x264 is not None and enc._x264.restarts >= 3
+    assert enc.lossy_layer.restarts >= 3
     # the coded lossy pictures follow: the last second well under the first
     assert last < 0.6 * first, (first, last)
     # within x264's VBV bound: a second's bits at most the cap's second plus its buffer
-    vbv_s = enc._x264.vbv_s
+    layer = enc.lossy_layer
+    assert isinstance(layer, X264Layer)
+    vbv_s = layer.vbv_s
     assert last * 8 * FPS <= max(caps[-30:]) * (1 + vbv_s), (last, max(caps[-30:]))
     # the exact ROI is untouched: the same pixels, the same lossless bytes, before and after
     repeated = [sizes for sizes in exact.values() if len(sizes) > 1]

@@ -164,3 +164,42 @@ def test_every_unit_decodes_from_its_last_key_unit(codec: str) -> None:
             np.array_equal(a, b) for a, b in zip(o.planes, clean[o.frame].planes, strict=True)
         ), o.frame
         assert (o.mask is None) == (clean[o.frame].mask is None)
+
+
+@pytest.mark.parametrize("codec", ["seed", "x264"])
+def test_a_refused_picture_leaves_the_stream_whole(codec: str) -> None:
+    """A picture of the wrong size is refused before either layer sees it: the pictures
+    after it are numbered on, and each unit's exact layer is its own picture's (the seed
+    layer once numbered the next picture after the refused one and coded that one's ROI)."""
+    frames = clip(5)
+    mask = ellipse(38, 50, 20, 25)
+    enc = CompositeEncoder(W, H, codec=codec, qp=30, gop=12)  # type: ignore[arg-type]
+    units = list(enc.encode(frames[0], mask))
+    with pytest.raises(CodecError, match="4:2:0 planes"):
+        enc.encode([p[:-2] for p in frames[1]], mask)
+    for f in frames[1:]:
+        units += enc.encode(f, mask)
+    units += enc.flush()
+    dec = CompositeDecoder()
+    out = {(o := dec.decode(u.data)).frame: o for u in units}
+    assert sorted(out) == [0, 1, 2, 3, 4]
+    for i, f in enumerate(frames):
+        assert np.array_equal(out[i].planes[0][mask], f[0][mask])
+
+
+def test_both_lossy_layers_behind_one_protocol() -> None:
+    """The composite composes its lossy layer: the seed's coder and libx264 answer the same
+    calls (a run-time bit rate only where the coder can take one)."""
+    seed = CompositeEncoder(W, H, codec="seed", qp=30).layer
+    x264 = CompositeEncoder(W, H, codec="x264", qp=30).layer
+    assert (seed.codec, x264.codec) == ("seed", "x264")
+    assert seed.set_bitrate(3e5) is False and seed.bitrate is None
+    assert x264.set_bitrate(3e5, vbv_s=0.5) is True and x264.pending_bitrate == 3e5
+    frames = clip(2)
+    for layer in (seed, x264):
+        layer.request_key()
+        units = layer.encode(frames[0], None) + layer.encode(frames[1], None) + layer.flush()
+        assert sorted(u.frame for u in units) == [0, 1] and units[0].key
+    assert x264.bitrate == 3e5 and x264.pending_bitrate is None  # taken at the key picture
+    with pytest.raises(CodecError, match="seed or x264"):
+        CompositeEncoder(W, H, codec="vp9")  # type: ignore[arg-type]
