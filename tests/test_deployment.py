@@ -6,8 +6,8 @@ anchors and fails on a missing secret. The resolved file is then checked against
 pydantic settings (every ``TELEMED_*`` variable a real setting of the service that gets it, the
 values valid, nothing required left unset), their command lines (every option one the command
 has), the ports (published = listened on = announced), health checks, the one-shot migration
-the services wait for, and named volumes. ``docker compose config`` (Compose v2) runs too where
-Docker has it.
+the services wait for, and named volumes. Compose v2 (``docker compose``) is not packaged for
+Debian 12, so no test waits on it: docker-compose 1.29 resolves the same file.
 """
 
 from __future__ import annotations
@@ -207,31 +207,6 @@ def test_no_secret_has_a_default_in_the_file() -> None:
         keys = dict(line.split("=", 1) for line in example.read_text().splitlines() if "=" in line)
         assert set(REQUIRED) <= set(keys)
         assert all(keys[name] == "" for name in SECRETS)
-
-
-def test_docker_compose_v2_config() -> None:
-    docker = shutil.which("docker")
-    has_v2 = docker is not None and (
-        subprocess.run(  # noqa: S603
-            [docker, "compose", "version"], capture_output=True, timeout=30, check=False
-        ).returncode
-        == 0
-    )
-    if not has_v2:
-        pytest.skip(
-            "`docker compose` (Compose v2) is not installed; docker-compose 1.29 checked it"
-        )
-    assert docker is not None
-    run = subprocess.run(  # noqa: S603
-        [docker, "compose", "-f", str(COMPOSE), "config", "--quiet"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-        env=compose_env(),
-        cwd=ROOT,
-    )
-    assert run.returncode == 0, run.stderr
 
 
 # -- the services' environment is their settings -----------------------------------------
