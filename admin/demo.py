@@ -588,6 +588,9 @@ def demo(
         raise _Stop
 
     previous = signal.signal(signal.SIGTERM, on_term)
+    # Ctrl-C stops the demo even when it was started with SIGINT ignored (a background job
+    # of a script, where the shell sets SIG_IGN and Python keeps it): kill -INT works too.
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     serving = interrupted = False
     try:
         run.prepare()
@@ -623,6 +626,7 @@ def demo(
         interrupted = not serving  # while serving, Ctrl-C is how the demo ends
     finally:
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
         started = time.monotonic()
         stopped = run.stop()
         if stopped:

@@ -89,7 +89,8 @@ def test_wristband_confirmed_refused_unattended_and_health(tmp_path: Path, db_ur
 
         # the patient's MRN in view (robot 0) and nobody at the bedside (robot 2, polled)
         h.book(0)
-        h.book(2, start_in_s=12)  # travelling (after its start-up) until the booking starts
+        # travelling (after its start-up: over 12 s on a loaded host) until the booking starts
+        h.book(2, start_in_s=30)
         h.start_robot(0, seconds=3, env={"TELEMED_ROBOT_SIM_WRISTBAND": "MRN-E2E-1"})
         unattended = h.start_robot(2, seconds=3, extra=("--health", "127.0.0.1:0"))
         seen = _poll(_health_url(h, "robot-2", unattended), unattended)

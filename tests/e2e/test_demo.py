@@ -11,7 +11,8 @@ the demo patient's two visits, and what a hospital would check of them.
 - PostgreSQL (``TELEMED_DATABASE_URL``), serving: the report, the viewer's link opened in
   headless Chromium showing the latest visit beside the previous one (a screenshot for the
   README under ``tests/artifacts/``), the live visit running, the exact ROI bit-exact end to
-  end, then Ctrl-C stopping every process.
+  end, then Ctrl-C stopping every process (the demo started with SIGINT ignored, as a
+  script's background job is).
 
 The exact ROI end to end: the robot's acceptance tap (``TELEMED_ROBOT_TAP_DIR``, which the
 demo sets: :mod:`robot_client.tap`) holds the first two pictures per camera and visit whose
@@ -235,6 +236,19 @@ def _wait_line(lines: queue.Queue[str], seen: list[str], start: str, limit: floa
     raise AssertionError(f"no line {start!r} after {limit} s:\n" + "\n".join(seen[-40:]))
 
 
+def _children(pid: int) -> list[int]:
+    """The PIDs whose parent is ``pid`` (Linux ``/proc``)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue  # gone meanwhile
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
 def _canvas_rgb(page: Any, testid: str) -> np.ndarray:
     import base64
 
@@ -252,9 +266,11 @@ def test_demo_serves_viewer_and_stops(tmp_path: Path, db_url: str) -> None:
         pytest.skip(f"{CHROMIUM} is not installed (apt-get install chromium)")
     sync_api = pytest.importorskip("playwright.sync_api")
     work, out = tmp_path / "demo", tmp_path / "report.json"
+    # Started with SIGINT ignored, as a script's background job is (the shell sets SIG_IGN,
+    # which exec keeps): the demo's Ctrl-C must stop it still.
     proc = subprocess.Popen(  # noqa: S603
-        [sys.executable, "-m", "shared.cli_entry", "demo", "--workdir", str(work),
-         "--json-out", str(out)],
+        ["/bin/sh", "-c", 'trap "" INT; exec "$0" "$@"', sys.executable, "-m",
+         "shared.cli_entry", "demo", "--workdir", str(work), "--json-out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(db_url),
         start_new_session=True,
     )  # fmt: skip
@@ -314,8 +330,14 @@ def test_demo_serves_viewer_and_stops(tmp_path: Path, db_url: str) -> None:
         try:
             rc = proc.wait(90)
         except subprocess.TimeoutExpired:
+            children = _children(proc.pid)  # their own sessions: killpg(demo) misses them
             os.killpg(proc.pid, signal.SIGKILL)
             rc = proc.wait()
+            for pid in children:  # never left running for the rest of the suite
+                try:
+                    os.killpg(pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
         pump.join(10)
         while not lines.empty():
             seen.append(lines.get())

@@ -423,7 +423,9 @@ def _polygon_px(points: list[tuple[float, float]]) -> float:
 def test_viewer_redraws_roi_on_live_visit(recorded: Recorded, tmp_path: Path, browser: Any) -> None:
     h, patient = recorded.h, recorded.patient
     h.book(2)
-    h.start_robot(2, seconds=45)
+    # capturing still when the redrawn ROI is sent and its wound measured (the browser
+    # checks before it take over 45 s on a loaded host); the module's teardown stops it
+    h.start_robot(2, seconds=150)
     _wait_log(h, "robot-2", "default ROI")
     env = _env(tmp_path / "doc")
     _login(h, env)
