@@ -21,6 +21,7 @@ _COUNTERS = {
     "telemed_frames_refused_total": ("units_refused", "units the server could not store"),
     "telemed_stored_bytes_total": ("bytes_stored", "plaintext bytes made durable"),
     "telemed_segments_total": ("segments", "segments sealed"),
+    "telemed_storage_retries_total": ("storage_retries", "seals retried after a storage error"),
     "telemed_live_viewers": ("live_viewers", "live views open now (viewer x stream)"),
     "telemed_live_subscriptions_total": ("live_subscriptions", "live views opened"),
     "telemed_live_units_relayed_total": ("live_units_relayed", "units sent to live viewers"),

@@ -6,6 +6,11 @@ stream's units into one object (:mod:`file_server.storage.sealing`), puts the ob
 (atomic and durable), and commits their ``media_segment`` / ``media_frame`` rows in one
 transaction. Only then are the units acknowledged. A crash between the put and the commit
 leaves an object no row names (swept at start-up); it never leaves a row without its object.
+
+A put or commit that fails for a reason other than a full volume or the visit's quota (an
+I/O error, an object store's 5xx, a dropped database connection) is transient: the units go
+back to their stream's buffer and are sealed again after a back-off (0.2 s doubling to 5 s).
+Only a full volume or a spent quota refuses the visit's further units.
 """
 
 from __future__ import annotations
@@ -23,11 +28,19 @@ from sqlalchemy import func, insert, select
 from sqlalchemy.exc import IntegrityError as DbIntegrityError
 from sqlalchemy.ext.asyncio import AsyncSession, async_sessionmaker
 
-from file_server.storage.base import BlobStore, StorageFull
+from file_server.storage.base import BlobStore, StorageError, StorageFull
 from file_server.storage.sealing import seal_object
 from shared.db import MediaFrame, MediaKind, MediaSegment
 
 log = logging.getLogger(__name__)
+
+#: Seconds before the first retry of a stream whose seal failed transiently; doubled per
+#: failure up to :data:`RETRY_MAX_S`.
+RETRY_FIRST_S = 0.2
+RETRY_MAX_S = 5.0
+#: Tries a stream's last units get while the recorder closes before they are left to the
+#: robot's spool (it uploads them again once a server takes them).
+CLOSING_TRIES = 3
 
 #: Called with (visit id, stream, stored indices) once units are durable.
 OnStored = Callable[[uuid.UUID, str, list[int]], Awaitable[None]]
@@ -73,6 +86,9 @@ class StreamBuffer:
     #: The waiters of the batch being sealed now (None when none is), so a flush that finds
     #: nothing pending still waits for the units already taken.
     sealing: list[asyncio.Future[None]] | None = None
+    #: Transient seal failures in a row, and when (monotonic seconds) the next try is due.
+    failures: int = 0
+    retry_at: float = 0.0
 
     def offer(self, unit: Unit) -> str:
         """``"new"``, ``"duplicate"`` (already held with the same bytes) or ``"conflict"``
@@ -94,6 +110,19 @@ class StreamBuffer:
         self.pending_bytes = 0
         self.oldest = None
         return units
+
+    def restore(self, units: list[Unit]) -> None:
+        """Put back units whose seal failed (those not stored or re-buffered meanwhile): due
+        again as soon as the back-off ends."""
+        for u in units:
+            if u.index not in self.stored and u.index not in self.pending:
+                self.pending[u.index] = u
+                self.pending_bytes += len(u.data)
+        if self.pending:
+            self.oldest = 0.0
+
+    def backing_off(self) -> bool:
+        return time.monotonic() < self.retry_at
 
 
 class Recorder:
@@ -150,6 +179,7 @@ class Recorder:
             "units_refused": 0,
             "bytes_stored": 0,
             "segments": 0,
+            "storage_retries": 0,
         }
         self._wake = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
@@ -208,8 +238,12 @@ class Recorder:
         return verdict
 
     async def flush(self, buf: StreamBuffer) -> None:
-        """Seal what ``buf`` holds now and wait until it is durable (or refused), and
-        until the batch of ``buf`` being sealed now, if any, is."""
+        """Seal what ``buf`` holds now and wait until it is durable (or refused, or put back
+        after a transient failure), and until the batch of ``buf`` being sealed now, if any,
+        is. A stream backing off after a failure is not waited for: its units are sealed by
+        the flusher's next try, and the caller sees them not yet stored."""
+        if buf.backing_off() and buf.sealing is None:
+            return
         if not buf.pending:
             if buf.sealing is None:
                 return
@@ -245,14 +279,24 @@ class Recorder:
                 pass
             self._wake.clear()
             closing = self._closing
-            due = [b for b in self.streams.values() if b.pending and (closing or self._due(b))]
+            due = [
+                b
+                for b in self.streams.values()
+                if b.pending and not b.backing_off() and (closing or self._due(b))
+            ]
             if due:
                 try:
                     await self._seal(due)
                 except Exception:  # never let one failure stop ingest; units stay unacked
                     log.exception("sealing %d segment(s) failed", len(due))
-            if closing and not any(b.pending for b in self.streams.values()):
-                return
+            if closing:
+                for b in self.streams.values():
+                    if b.pending and b.failures >= CLOSING_TRIES:
+                        n = len(b.take())
+                        log.error("%d unit(s) of %s left unstored at close (storage errors): "
+                                  "the robot's spool keeps them", n, b.stream)  # fmt: skip
+                if not any(b.pending for b in self.streams.values()):
+                    return
 
     def _due(self, buf: StreamBuffer) -> bool:
         if len(buf.pending) >= self.segment_frames:
@@ -291,12 +335,21 @@ class Recorder:
                 refused.append((buf, "storage-full"))
                 self.counts["units_refused"] += len(units)
             else:
-                log.error("storing a segment of %s failed: %r", buf.stream, result)
-                refused.append((buf, "storage-error"))
-                self.counts["units_refused"] += len(units)
+                self._retry_later(buf, units, result)
         if written:
-            await self._index(written)
+            try:
+                await self._index(written)
+            except Exception as exc:  # e.g. the database connection dropped: nothing indexed
+                for buf, units, seg in written:
+                    self.visit_bytes[buf.visit_id] -= seg.size_bytes
+                    try:
+                        await self.store.delete(seg.storage_key)
+                    except Exception:  # an orphan object: swept at the next start-up
+                        log.warning("could not delete an unindexed object of %s", buf.stream)
+                    self._retry_later(buf, units, exc)
+                written = []
         for buf, units, seg in written:
+            buf.failures, buf.retry_at = 0, 0.0
             indices = [u.index for u in units if buf.stored.get(u.index) == u.sha256]
             self.counts["units_stored"] += len(indices)
             self.counts["bytes_stored"] += seg.size_bytes
@@ -304,6 +357,18 @@ class Recorder:
             await self.on_stored(buf.visit_id, buf.stream, indices)
         for buf, reason in refused:
             await self.on_refused(buf.visit_id, reason)
+
+    def _retry_later(self, buf: StreamBuffer, units: list[Unit], error: BaseException) -> None:
+        """A transient seal failure: the units back to ``buf``, its next try backed off."""
+        buf.restore(units)
+        buf.failures += 1
+        buf.retry_at = time.monotonic() + min(RETRY_MAX_S, RETRY_FIRST_S * 2 ** (buf.failures - 1))
+        self.counts["storage_retries"] += 1
+        if buf.failures == 1 or buf.failures % 10 == 0:  # the store's words; a database
+            # error only by name (its text can hold the statement's parameters)
+            detail = str(error) if isinstance(error, StorageError) else type(error).__name__
+            log.error("sealing %d unit(s) of %s failed (try %d, retrying): %s",
+                      len(units), buf.stream, buf.failures, detail)  # fmt: skip
 
     async def _put(self, buf: StreamBuffer, units: list[Unit]) -> MediaSegment:
         seg_id = uuid.uuid4()

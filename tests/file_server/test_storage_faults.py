@@ -1,0 +1,116 @@
+"""A transient storage failure refuses nothing: the recorder puts the units back, seals them
+again after a back-off, and the visit goes on; only a full volume or a spent quota refuses
+(``tests/e2e/test_visit.py``). The fault is the real volume's: its ``visits`` folder turned
+into a plain file, so every put fails in ``mkdir`` as a broken mount would, then put back."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import time
+from pathlib import Path
+
+import pytest
+from sqlalchemy import func, select
+
+from file_server.ingest import Ingest, VisitState
+from shared.db import Encounter, MediaFrame
+from tests.file_server.live_server import LiveServer, live_server
+
+__all__ = ["live_server"]
+
+STREAM = "camera-1"
+
+
+def _units(first: int, n: int) -> list[tuple[int, bytes, bool, float]]:
+    """``n`` units from index ``first`` as the robot's spool uploads them."""
+    now = time.time()
+    return [(i, os.urandom(300 + i), i % 10 == 0, now + i / 15) for i in range(first, first + n)]
+
+
+class BrokenVolume:
+    """The volume's ``objects/visits`` folder swapped for a plain file while in the block."""
+
+    def __init__(self, storage: Path) -> None:
+        self.visits = storage / "objects" / "visits"
+        self.away = storage / "objects" / "visits.away"
+
+    def __enter__(self) -> BrokenVolume:
+        if self.visits.exists():
+            self.visits.rename(self.away)
+        self.visits.write_bytes(b"not a folder")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.visits.unlink()
+        if self.away.exists():
+            self.away.rename(self.visits)
+
+
+async def _stored(live: LiveServer) -> int:
+    async with live.ctx.sessions() as db:
+        n = await db.scalar(
+            select(func.count())
+            .select_from(MediaFrame)
+            .where(MediaFrame.encounter_id == live.visit_id, MediaFrame.stream == STREAM)
+        )
+    return int(n or 0)
+
+
+async def _attach(live: LiveServer, ingest: Ingest) -> VisitState:
+    async with live.ctx.sessions() as db:
+        visit = await db.get(Encounter, live.visit_id)
+        assert visit is not None
+        robot_id, patient_id = visit.robot_id, visit.patient_id
+    return ingest.attach(live.visit_id, robot_id, patient_id, os.urandom(32), None)
+
+
+async def test_a_transient_storage_error_is_retried_and_refuses_nothing(
+    live_server: LiveServer, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    ingest, recorder = live_server.ctx.ingest, live_server.ctx.ingest.recorder
+    state = await _attach(live_server, ingest)
+    first = await ingest.upload(state, STREAM, _units(0, 12))
+    assert first["stored"] == [(0, 11)]
+    caplog.set_level(logging.ERROR, "file_server.recorder")
+    batch = _units(12, 20)
+    with BrokenVolume(tmp_path / "storage"):
+        during = await ingest.upload(state, STREAM, batch)
+        assert during["stored"] == [] and during["refused"] == []  # not stored, not refused
+        assert state.refused is None
+        again = await ingest.upload(state, STREAM, batch)
+        assert again["stored"] == [] and again["duplicates"] == 20  # held, not yet stored
+        assert state.refused is None
+        await asyncio.sleep(0.5)  # the flusher's retries fail too, and back off
+        retries = recorder.counts["storage_retries"]
+        assert retries >= 2
+        assert await _stored(live_server) == 12
+    assert "failed (try 1, retrying)" in caplog.text
+    for _ in range(150):  # the back-off is 5 s at most: the flusher seals them within 15 s
+        if await _stored(live_server) >= 32:
+            break
+        await asyncio.sleep(0.1)
+    assert await _stored(live_server) == 32
+    after = await ingest.upload(state, STREAM, batch)
+    assert after["stored"] == [(12, 31)] and after["duplicates"] == 20
+    assert recorder.counts["units_refused"] == 0
+    later = await ingest.upload(state, STREAM, _units(32, 5))
+    assert later["stored"] == [(32, 36)]
+
+
+async def test_closing_during_an_outage_ends_and_leaves_the_units_to_the_spool(
+    live_server: LiveServer, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    ingest, recorder = live_server.ctx.ingest, live_server.ctx.ingest.recorder
+    state = await _attach(live_server, ingest)
+    caplog.set_level(logging.ERROR, "file_server.recorder")
+    with BrokenVolume(tmp_path / "storage"):
+        during = await ingest.upload(state, STREAM, _units(0, 8))
+        assert during["stored"] == [] and state.refused is None
+        started = time.monotonic()
+        await asyncio.wait_for(recorder.aclose(), 30)  # it does not wait on the outage
+        assert time.monotonic() - started < 10
+    assert "left unstored at close" in caplog.text
+    assert await _stored(live_server) == 0
+    assert not any(b.pending for b in recorder.streams.values())
