@@ -339,15 +339,8 @@ class Recorder:
         if written:
             try:
                 await self._index(written)
-            except Exception as exc:  # e.g. the database connection dropped: nothing indexed
-                for buf, units, seg in written:
-                    self.visit_bytes[buf.visit_id] -= seg.size_bytes
-                    try:
-                        await self.store.delete(seg.storage_key)
-                    except Exception:  # an orphan object: swept at the next start-up
-                        log.warning("could not delete an unindexed object of %s", buf.stream)
-                    self._retry_later(buf, units, exc)
-                written = []
+            except Exception as exc:  # e.g. the database connection dropped
+                written = await self._unindexed(written, exc)
         for buf, units, seg in written:
             buf.failures, buf.retry_at = 0, 0.0
             indices = [u.index for u in units if buf.stored.get(u.index) == u.sha256]
@@ -357,6 +350,25 @@ class Recorder:
             await self.on_stored(buf.visit_id, buf.stream, indices)
         for buf, reason in refused:
             await self.on_refused(buf.visit_id, reason)
+
+    async def _unindexed(
+        self, written: list[tuple[StreamBuffer, list[Unit], MediaSegment]], error: Exception
+    ) -> list[tuple[StreamBuffer, list[Unit], MediaSegment]]:
+        """After a failed index commit: the segments whose units are indexed all the same
+        (committed one by one before the failure), the others' objects deleted and their
+        units put back for a retry."""
+        done = []
+        for buf, units, seg in written:
+            if all(buf.stored.get(u.index) == u.sha256 for u in units):
+                done.append((buf, units, seg))
+                continue
+            self.visit_bytes[buf.visit_id] -= seg.size_bytes
+            try:
+                await self.store.delete(seg.storage_key)  # no row names it
+            except Exception:  # an orphan object: swept at the next start-up
+                log.warning("could not delete an unindexed object of %s", buf.stream)
+            self._retry_later(buf, units, error)
+        return done
 
     def _retry_later(self, buf: StreamBuffer, units: list[Unit], error: BaseException) -> None:
         """A transient seal failure: the units back to ``buf``, its next try backed off."""
@@ -409,6 +421,15 @@ class Recorder:
         )
 
     async def _index(self, written: list[tuple[StreamBuffer, list[Unit], MediaSegment]]) -> None:
+        try:
+            await self._commit(written)
+        except DbIntegrityError:
+            # another process stored some of these units first: index one segment at a time
+            for item in written:
+                await self._index_one(*item)
+
+    async def _commit(self, written: list[tuple[StreamBuffer, list[Unit], MediaSegment]]) -> None:
+        """The segments' and their units' rows in one transaction; the units marked stored."""
         rows = []
         for _, units, seg in written:
             offset = 0
@@ -429,17 +450,11 @@ class Recorder:
                     }
                 )
                 offset += len(u.data)
-        try:
-            async with self.sessions() as db:
-                db.add_all([seg for _, _, seg in written])
-                await db.flush()
-                await db.execute(insert(MediaFrame), rows)
-                await db.commit()
-        except DbIntegrityError:
-            # another process stored some of these units first: index one segment at a time
-            for item in written:
-                await self._index_one(*item)
-            return
+        async with self.sessions() as db:
+            db.add_all([seg for _, _, seg in written])
+            await db.flush()
+            await db.execute(insert(MediaFrame), rows)
+            await db.commit()
         for buf, units, _ in written:
             for u in units:
                 buf.stored[u.index] = u.sha256
@@ -454,6 +469,14 @@ class Recorder:
             held = {int(i): str(s) for i, s in rows}
         buf.stored.update(held)
         fresh = [u for u in units if u.index not in held]
+        if len(fresh) == len(units):  # none stored first: this segment may go in as it is
+            try:
+                await self._commit([(buf, units, seg)])
+            except DbIntegrityError as exc:  # refused for another reason: retried later
+                raise RuntimeError(
+                    "the index refused a segment none of whose units it holds"
+                ) from exc
+            return
         if not fresh:
             await self.store.delete(seg.storage_key)
             return

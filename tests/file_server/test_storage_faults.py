@@ -12,10 +12,10 @@ import time
 from pathlib import Path
 
 import pytest
-from sqlalchemy import func, select
+from sqlalchemy import func, select, text
 
 from file_server.ingest import Ingest, VisitState
-from shared.db import Encounter, MediaFrame
+from shared.db import Encounter, MediaFrame, MediaSegment
 from tests.file_server.live_server import LiveServer, live_server
 
 __all__ = ["live_server"]
@@ -114,3 +114,68 @@ async def test_closing_during_an_outage_ends_and_leaves_the_units_to_the_spool(
     assert "left unstored at close" in caplog.text
     assert await _stored(live_server) == 0
     assert not any(b.pending for b in recorder.streams.values())
+
+
+_BLOCK = {
+    "sqlite": [
+        "CREATE TRIGGER telemed_test_block BEFORE INSERT ON media_frame "
+        "BEGIN SELECT RAISE(ABORT, 'index blocked'); END"
+    ],
+    "postgresql": [
+        "CREATE FUNCTION telemed_test_block() RETURNS trigger LANGUAGE plpgsql AS "
+        "$$ BEGIN RAISE EXCEPTION 'index blocked'; END $$",
+        "CREATE TRIGGER telemed_test_block BEFORE INSERT ON media_frame "
+        "FOR EACH ROW EXECUTE FUNCTION telemed_test_block()",
+    ],
+}
+_UNBLOCK = {
+    "sqlite": ["DROP TRIGGER telemed_test_block"],
+    "postgresql": [
+        "DROP TRIGGER telemed_test_block ON media_frame",
+        "DROP FUNCTION telemed_test_block()",
+    ],
+}
+
+
+async def _ddl(live: LiveServer, statements: list[str]) -> None:
+    async with live.ctx.sessions() as db:
+        for sql in statements:
+            await db.execute(text(sql))
+        await db.commit()
+
+
+async def test_a_failed_index_commit_leaves_no_object_and_is_retried(
+    live_server: LiveServer, tmp_path: Path, backend: str
+) -> None:
+    """The database refusing the index's commit (a trigger raising, as a failing server
+    would): the segment's object is deleted (no object without rows), its units go back and
+    are indexed once the database takes them."""
+    ingest, recorder = live_server.ctx.ingest, live_server.ctx.ingest.recorder
+    state = await _attach(live_server, ingest)
+    folder = tmp_path / "storage" / "objects" / "visits" / str(live_server.visit_id) / STREAM
+    batch = _units(0, 10)
+    await _ddl(live_server, _BLOCK[backend])
+    try:
+        during = await ingest.upload(state, STREAM, batch)
+        assert during["stored"] == [] and state.refused is None
+        assert recorder.counts["storage_retries"] >= 1
+        assert not list(folder.glob("*.tso"))  # the unindexed object was deleted
+    finally:
+        await _ddl(live_server, _UNBLOCK[backend])
+    for _ in range(150):
+        if await _stored(live_server) >= 10:
+            break
+        await asyncio.sleep(0.1)
+    assert await _stored(live_server) == 10
+    async with live_server.ctx.sessions() as db:
+        keys = set(
+            await db.scalars(
+                select(MediaSegment.storage_key).where(
+                    MediaSegment.encounter_id == live_server.visit_id
+                )
+            )
+        )
+    on_disk = {str(p.relative_to(tmp_path / "storage" / "objects")) for p in folder.glob("*.tso")}
+    assert on_disk == keys and len(keys) >= 1  # every object named by a row, and only those
+    after = await ingest.upload(state, STREAM, batch)
+    assert after["stored"] == [(0, 9)]
