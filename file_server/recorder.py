@@ -293,6 +293,10 @@ class Recorder:
                 for b in self.streams.values():
                     if b.pending and b.failures >= CLOSING_TRIES:
                         n = len(b.take())
+                        waiters, b.waiters = b.waiters, []
+                        for fut in waiters:  # a flush that came during the last try
+                            if not fut.done():
+                                fut.set_result(None)
                         log.error("%d unit(s) of %s left unstored at close (storage errors): "
                                   "the robot's spool keeps them", n, b.stream)  # fmt: skip
                 if not any(b.pending for b in self.streams.values()):
@@ -354,21 +358,41 @@ class Recorder:
     async def _unindexed(
         self, written: list[tuple[StreamBuffer, list[Unit], MediaSegment]], error: Exception
     ) -> list[tuple[StreamBuffer, list[Unit], MediaSegment]]:
-        """After a failed index commit: the segments whose units are indexed all the same
-        (committed one by one before the failure), the others' objects deleted and their
-        units put back for a retry."""
+        """After a failed index commit: the segments indexed all the same (committed one by
+        one before the failure, or by a commit whose reply was lost: its row is there), and
+        the others' objects deleted and their units put back for a retry. Where the database
+        cannot say which segments it holds, every object is kept (an object no row names is
+        swept at start-up; a row without its object would lose acknowledged units)."""
+        try:
+            async with self.sessions() as db:
+                ids = [seg.id for _, _, seg in written]
+                held = set(
+                    await db.scalars(select(MediaSegment.id).where(MediaSegment.id.in_(ids)))
+                )
+        except Exception:
+            held = None
         done = []
         for buf, units, seg in written:
+            if held is not None and seg.id in held:
+                for u in units:
+                    buf.stored[u.index] = u.sha256
             if all(buf.stored.get(u.index) == u.sha256 for u in units):
                 done.append((buf, units, seg))
                 continue
-            self.visit_bytes[buf.visit_id] -= seg.size_bytes
-            try:
-                await self.store.delete(seg.storage_key)  # no row names it
-            except Exception:  # an orphan object: swept at the next start-up
-                log.warning("could not delete an unindexed object of %s", buf.stream)
+            if held is not None:  # no row names it
+                await self._discard(buf, seg)
             self._retry_later(buf, units, error)
         return done
+
+    async def _discard(self, buf: StreamBuffer, seg: MediaSegment) -> None:
+        """Delete the object of a segment no row names, and give its bytes back to the
+        visit's quota (once: a discarded segment counts 0 bytes)."""
+        self.visit_bytes[buf.visit_id] -= seg.size_bytes
+        seg.size_bytes = 0
+        try:
+            await self.store.delete(seg.storage_key)
+        except Exception:  # an orphan object: swept at the next start-up
+            log.warning("could not delete an unindexed object of %s", buf.stream)
 
     def _retry_later(self, buf: StreamBuffer, units: list[Unit], error: BaseException) -> None:
         """A transient seal failure: the units back to ``buf``, its next try backed off."""
@@ -460,6 +484,10 @@ class Recorder:
                 buf.stored[u.index] = u.sha256
 
     async def _index_one(self, buf: StreamBuffer, units: list[Unit], seg: MediaSegment) -> None:
+        """Index one segment of a batch the database refused: its units another process
+        stored first are dropped from it (the object re-sealed with the others, its sequence
+        number moved past the stream's last); those stored with the same bytes are
+        acknowledged all the same."""
         async with self.sessions() as db:
             rows = await db.execute(
                 select(MediaFrame.frame_index, MediaFrame.sha256).where(
@@ -467,24 +495,31 @@ class Recorder:
                 )
             )
             held = {int(i): str(s) for i, s in rows}
+            last = await db.scalar(
+                select(func.max(MediaSegment.sequence)).where(
+                    MediaSegment.encounter_id == buf.visit_id, MediaSegment.stream == buf.stream
+                )
+            )
         buf.stored.update(held)
+        buf.next_sequence = max(buf.next_sequence, int(last or 0) + 1)
         fresh = [u for u in units if u.index not in held]
-        if len(fresh) == len(units):  # none stored first: this segment may go in as it is
-            try:
+        clash = last is not None and seg.sequence <= int(last)
+        if len(fresh) == len(units) and not clash:
+            try:  # refused with the others, not for itself
                 await self._commit([(buf, units, seg)])
-            except DbIntegrityError as exc:  # refused for another reason: retried later
-                raise RuntimeError(
-                    "the index refused a segment none of whose units it holds"
-                ) from exc
-            return
+                return
+            except DbIntegrityError as exc:
+                raise RuntimeError("the index refused a segment it holds nothing of") from exc
+        await self._discard(buf, seg)
         if not fresh:
-            await self.store.delete(seg.storage_key)
             return
-        # re-seal only the fresh units so the object holds exactly what its rows name
-        await self.store.delete(seg.storage_key)
+        # re-sealed with only the fresh units, so the object holds exactly what its rows name
         seg2 = await self._put(buf, fresh)
-        await self._index([(buf, fresh, seg2)])
-        units[:] = fresh
+        try:
+            await self._commit([(buf, fresh, seg2)])
+        except Exception:
+            await self._discard(buf, seg2)
+            raise
 
 
 def utc(ts: float) -> datetime:

@@ -15,7 +15,8 @@ import pytest
 from sqlalchemy import func, select, text
 
 from file_server.ingest import Ingest, VisitState
-from shared.db import Encounter, MediaFrame, MediaSegment
+from file_server.recorder import Recorder, Unit, utc
+from shared.db import Encounter, MediaFrame, MediaKind, MediaSegment
 from tests.file_server.live_server import LiveServer, live_server
 
 __all__ = ["live_server"]
@@ -179,3 +180,68 @@ async def test_a_failed_index_commit_leaves_no_object_and_is_retried(
     assert on_disk == keys and len(keys) >= 1  # every object named by a row, and only those
     after = await ingest.upload(state, STREAM, batch)
     assert after["stored"] == [(0, 9)]
+
+
+async def test_two_servers_storing_one_stream_index_each_unit_once(
+    live_server: LiveServer, tmp_path: Path
+) -> None:
+    """Two recorders (two server processes after a robot's fail-over) on one database and
+    volume, writing the same stream: the second's segment clashes on units and on its
+    sequence number; it is re-sealed with only the units the first had not stored, under
+    the next free number, at once (no back-off), and each unit has one row whose object
+    exists."""
+    first = live_server.ctx.ingest.recorder
+    acked: list[int] = []
+
+    async def on_stored(visit: object, stream: str, indices: list[int]) -> None:
+        acked.extend(indices)
+
+    async def on_refused(visit: object, reason: str) -> None:
+        raise AssertionError(f"refused: {reason}")
+
+    second = Recorder(first.sessions, first.store, first.kek, on_stored, on_refused)
+    second.start()
+    try:
+        a = await first.stream(live_server.visit_id, "camera-2", MediaKind.video, "composite")
+        b = await second.stream(live_server.visit_id, "camera-2", MediaKind.video, "composite")
+        assert a.next_sequence == b.next_sequence  # both opened before either stored
+        now = time.time()
+        units = {i: Unit(i, os.urandom(200 + i), i == 0, utc(now + i / 15), None, False)
+                 for i in range(30)}  # fmt: skip
+        for i in range(10):
+            first.add(a, units[i])
+        await first.flush(a)
+        for i in range(5, 15):  # 5-9 the first stored already, and its sequence number
+            second.add(b, units[i])
+        await second.flush(b)
+        assert sorted(acked) == list(range(5, 15))
+        for i in range(20, 25):  # the next segment takes the next free number at once
+            second.add(b, units[i])
+        await second.flush(b)
+        assert sorted(acked) == [*range(5, 15), *range(20, 25)]
+        assert second.counts["storage_retries"] == 0
+    finally:
+        await second.aclose()
+    async with live_server.ctx.sessions() as db:
+        frames = (
+            await db.execute(
+                select(MediaFrame.frame_index, MediaFrame.sha256, MediaSegment.storage_key)
+                .join(MediaSegment, MediaSegment.id == MediaFrame.segment_id)
+                .where(
+                    MediaFrame.encounter_id == live_server.visit_id, MediaFrame.stream == "camera-2"
+                )  # fmt: skip
+            )
+        ).all()
+        keys = set(
+            await db.scalars(
+                select(MediaSegment.storage_key).where(
+                    MediaSegment.encounter_id == live_server.visit_id,
+                    MediaSegment.stream == "camera-2",
+                )
+            )
+        )
+    assert sorted(f.frame_index for f in frames) == [*range(15), *range(20, 25)]
+    assert all(f.sha256 == units[f.frame_index].sha256 for f in frames)
+    objects = tmp_path / "storage" / "objects"
+    on_disk = {str(p.relative_to(objects)) for p in objects.rglob("*.tso") if "camera-2" in str(p)}
+    assert on_disk == keys  # every row's object there, no object left without a row
