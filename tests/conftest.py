@@ -188,6 +188,32 @@ def run_telemed(
 SERVICES_GROUP = "services"
 
 
+def _partition_port_search() -> None:
+    """Each worker picks its free ports from its own slice of the search range.
+
+    A port pick is released before the service it is for binds it (``free_udp_ports``,
+    ``free_port``), and the file server binds its media ports only when a stream opens; in
+    that window the other worker's tests could find the same ports free and take them (seen:
+    a visit's server refused a stream, ``busy: the server's media port for this stream is
+    taken``, when an in-process test on the other worker held it).
+    """
+    from admin import launcher
+    from shared.net import udp
+
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if not worker.startswith("gw") or count < 2:
+        return
+    k = int(worker[2:])
+    for module in (udp, launcher):
+        low, high = module._SEARCH
+        step = (high - low) // count // 2 * 2  # slices start on even ports (RTP)
+        module._SEARCH = (low + k * step, low + (k + 1) * step)
+
+
+_partition_port_search()
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Work units for ``--dist loadgroup``: one test module each (its module fixtures built
     once), except that the end-to-end and browser tests (a whole hospital of processes

@@ -10,6 +10,7 @@ import asyncio
 import logging
 import random
 import socket
+from collections import deque
 from collections.abc import Callable
 from typing import Any, cast
 
@@ -22,6 +23,10 @@ log = logging.getLogger(__name__)
 #: The port range searched for free pairs (above the usual registered services, below
 #: Linux's default ephemeral range).
 _SEARCH = (20_000, 32_768)
+#: The ranges :func:`free_udp_ports` handed out lately in this process, ``(first, count)``: a
+#: later pick avoids them, so ranges a caller takes one after another before binding any (a
+#: server's media ports, then the link in front of it) never overlap.
+_RECENT: deque[tuple[int, int]] = deque(maxlen=16)
 
 
 def ephemeral_ports() -> tuple[int, int]:
@@ -41,7 +46,8 @@ def free_udp_ports(count: int = 2, host: str = "127.0.0.1") -> int:
     The ports are released again before this returns: a test helper, racy by nature;
     services bind through :func:`open_pair`, which holds what it finds. The search stays
     below the system's ephemeral range (:func:`ephemeral_ports`), so a port found free is not
-    handed, before its user binds it, to some process's outgoing socket.
+    handed, before its user binds it, to some process's outgoing socket; nor does it overlap
+    the last ranges this process was handed (:data:`_RECENT`).
     """
     rng = random.SystemRandom()
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
@@ -50,12 +56,15 @@ def free_udp_ports(count: int = 2, host: str = "127.0.0.1") -> int:
         low, high = 1024, ephemeral_ports()[0] - count
     for _ in range(200):
         base = rng.randrange(low, high, 2)
+        if any(base < first + n and first < base + count for first, n in _RECENT):
+            continue
         socks = []
         try:
             for i in range(count):
                 s = socket.socket(family, socket.SOCK_DGRAM)
                 socks.append(s)
                 s.bind((host, base + i))
+            _RECENT.append((base, count))
             return base
         except OSError:
             continue

@@ -31,3 +31,11 @@ def test_the_ports_found_are_free() -> None:
     finally:
         for s in socks:
             s.close()
+
+
+def test_ranges_picked_one_after_another_never_overlap() -> None:
+    # a server's media range and the link in front of it are picked before either binds
+    picks = [(free_udp_ports(40), 40) for _ in range(16)]
+    for i, (a, n) in enumerate(picks):
+        for b, m in picks[:i]:
+            assert a + n <= b or b + m <= a, (a, b)
