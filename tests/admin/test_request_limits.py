@@ -30,12 +30,19 @@ CHUNK = 64 * 1024
 FORM = {"Content-Type": "application/x-www-form-urlencoded"}
 
 
+#: The tests whose app has a 3 s body deadline; the others keep the default (30 s). Only the
+#: stalled-body test needs a short one, and it builds no world: the world's own set-up
+#: requests hit a short deadline on a loaded CI machine (0.5 s once: a POST /visits got 408;
+#: 3 s once with the door's checks counted; 3 s again counted from the first read, a POST
+#: /patients, on a two-core machine running the rest of the suite beside it).
+SHORT_DEADLINE = frozenset({"test_a_body_that_stalls_times_out"})
+
+
 @pytest.fixture
-def settings(settings: AdminSettings) -> AdminSettings:
-    # short enough for the stalled-body test, long enough that the world's own set-up
-    # requests never hit it on a loaded CI machine (0.5 s did once: a POST /visits got 408;
-    # and 3 s once, the door's checks counted, till the deadline started at the first read)
-    return settings.model_copy(update={"body_timeout_s": 3.0})
+def settings(settings: AdminSettings, request: pytest.FixtureRequest) -> AdminSettings:
+    if request.node.originalname in SHORT_DEADLINE:
+        return settings.model_copy(update={"body_timeout_s": 3.0})
+    return settings
 
 
 class Body:
@@ -82,7 +89,7 @@ async def test_a_chunked_body_is_cut_at_the_cap(client: httpx.AsyncClient, world
     assert body.pulled <= CAP + CHUNK
 
 
-async def test_a_body_that_stalls_times_out(client: httpx.AsyncClient, world: World) -> None:
+async def test_a_body_that_stalls_times_out(client: httpx.AsyncClient) -> None:
     body = Body(4 * CHUNK, stall_after=CHUNK)
     started = time.monotonic()
     r = await asyncio.wait_for(
