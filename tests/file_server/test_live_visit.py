@@ -37,6 +37,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["sqlite"])]
 
 OTHER_PW = "e2e-other-physician-passphrase-1"
 PORTS_PER_VISIT = 10  # five RTP/RTCP pairs: four cameras and the audio
+RECENT = 8  # the units handed to the encoder last that the browser's last picture may be
 VISIT_RE = re.compile(r"visit opened ([0-9a-f-]{36})")
 
 
@@ -90,7 +91,9 @@ async def _watch(ws: ClientConnection) -> tuple[list[live.LiveUnit], list[dict[s
     return units, texts, ws.close_code
 
 
-async def _browser_frames(bridge: LiveBridge, visit: str, want: int) -> list[Any]:
+async def _browser_frames(bridge: LiveBridge, visit: str, want: int) -> tuple[list[Any], list[int]]:
+    """The browser's first ``want`` pictures, and the units the bridge had handed to its VP8
+    encoder when the last came in (their indices, oldest first)."""
     browser = RTCPeerConnection()
     tracks: asyncio.Queue[MediaStreamTrack] = asyncio.Queue()
     browser.on("track", tracks.put_nowait)
@@ -103,7 +106,8 @@ async def _browser_frames(bridge: LiveBridge, visit: str, want: int) -> list[Any
         got = []
         while len(got) < want:
             got.append(await asyncio.wait_for(track.recv(), 20))
-        return got
+        handed = bridge.views[next(iter(bridge.views))][1].handed
+        return got, list(dict.fromkeys(index for index, _ in handed))
     finally:
         await browser.close()
 
@@ -149,9 +153,8 @@ async def _scenario(h: Hospital) -> dict[str, Any]:
     noticed = asyncio.create_task(_stored_notice(client, visit))
     try:
         try:
-            pictures = await _browser_frames(bridge, visit, want=10)
+            pictures, handed = await _browser_frames(bridge, visit, want=10)
             view = bridge.stats()[0]
-            shown = bridge.views[next(iter(bridge.views))][1].handed[-1][0]
         finally:
             await bridge.aclose()
         result = await asyncio.to_thread(h.robot_result, 0)
@@ -161,13 +164,16 @@ async def _scenario(h: Hospital) -> dict[str, Any]:
         units, texts, code = await asyncio.wait_for(watching, 60)
         stalled.transport.abort()
         await asyncio.wait_for(stalled.wait_closed(), 10)
-        stored = await client.frame(visit, "camera-1", shown, "y4m")  # the last one shown
+        # the browser's last picture is one of the last units handed to the encoder before it
+        # came in: which one depends on the encoder's and the path's delay (on a loaded CI
+        # machine the last unit handed when the bridge was closed, later, was not it: 8 dB)
+        stored = [await client.frame(visit, "camera-1", i, "y4m") for i in handed[-RECENT:]]
     finally:
         await client.aclose()
     return {"visit": visit, "result": result, "units": units, "texts": texts, "code": code,
             "notice": notice, "others": others,
             "refusal": refusal, "pictures": pictures, "view": view,
-            "stored_y": _y4m_luma(stored.data)}  # fmt: skip
+            "stored_y": [_y4m_luma(s.data) for s in stored]}  # fmt: skip
 
 
 def test_live_views_of_a_running_visit(tmp_path: Path, db_url: str) -> None:
@@ -225,12 +231,14 @@ def test_live_views_of_a_running_visit(tmp_path: Path, db_url: str) -> None:
         assert out["refusal"] == (live.CLOSE_POLICY, "no such visit among those you may see")
         last = out["pictures"][-1]
         y = last.to_ndarray(format="yuv420p")[: last.height].astype(np.float64)
-        want = out["stored_y"].astype(np.float64)
-        assert y.shape == want.shape == (480, 640)
-        # a real picture, not a blank one (the skin's texture: the wound is ~0.2 % of it)
-        assert float(want.std()) > 1.0 and float(want.max() - want.min()) > 20
-        psnr = 10 * np.log10(255**2 / max(float(np.mean((y - want) ** 2)), 1e-9))
-        assert psnr > 30, psnr  # the browser shows what the server stored (VP8 on top)
+        psnrs = []
+        for stored_y in out["stored_y"]:
+            want = stored_y.astype(np.float64)
+            assert y.shape == want.shape == (480, 640)
+            # a real picture, not a blank one (the skin's texture: the wound is ~0.2 % of it)
+            assert float(want.std()) > 1.0 and float(want.max() - want.min()) > 20
+            psnrs.append(10 * np.log10(255**2 / max(float(np.mean((y - want) ** 2)), 1e-9)))
+        assert max(psnrs) > 30, psnrs  # the browser shows what the server stored (VP8 on top)
         assert out["view"]["decoded"] >= 10 and out["view"]["errors"] == 0
         entries = asyncio.run(media_audit(db_url, visit))
         live_reads = [(str(e.actor_id), e.outcome) for e in entries
